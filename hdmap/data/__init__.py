@@ -1,0 +1,37 @@
+"""Logs on disk -> `Sequence` of `CameraFrame`s, plus maps, cuboids and ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from hdmap.data import argoverse1, argoverse2
+from hdmap.data.records import CameraFrame, Cuboids, SequenceInfo, VectorMap
+from hdmap.data.sequence import Sequence
+from hdmap.errors import MissingFileError
+
+__all__ = ["CameraFrame", "Cuboids", "Sequence", "SequenceInfo", "VectorMap", "open_sequence"]
+
+
+def open_sequence(path: str | Path, camera: str | None = None) -> Sequence:
+    """Open a log folder, detecting its format (Argoverse 2 sensor or Argoverse 1 tracking).
+
+    Args:
+        path: the log folder.
+        camera: camera name; each format's default (ring_front_center) when None.
+
+    Raises:
+        MissingFileError: the folder does not exist or is neither format.
+    """
+    root = Path(path)
+    if not root.is_dir():
+        raise MissingFileError(f"{root}: no such log folder")
+    if argoverse2.is_argoverse2_log(root):
+        return argoverse2.load(root, camera or argoverse2.DEFAULT_CAMERA)
+    if argoverse1.is_argoverse1_log(root):
+        return argoverse1.load(root, camera or argoverse1.DEFAULT_CAMERA)
+    raise MissingFileError(
+        f"{root}: not a log folder; expected an Argoverse 2 sensor log "
+        f"({argoverse2.POSES_FILE}, {argoverse2.INTRINSICS_FILE}, {argoverse2.CAMERAS_DIR}/<camera>/) "
+        f"or an Argoverse 1 tracking log ({argoverse1.CALIBRATION_FILE}, poses/, <camera>/)")
+
+

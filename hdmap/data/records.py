@@ -1,0 +1,137 @@
+"""Typed records passed between the data layer and the rest of hdmap."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hdmap.geometry.camera import PinholeCamera
+from hdmap.geometry.se3 import SE3
+
+
+@dataclass(frozen=True, eq=False)
+class CameraFrame:
+    """One camera image with everything needed to place it.
+
+    Attributes:
+        timestamp_ns: camera exposure time.
+        image: (H, W, 3) uint8 RGB, undistorted, matching `camera`'s size.
+        camera: intrinsics/extrinsics valid for `image`.
+        city_SE3_ego: ego pose interpolated at `timestamp_ns`.
+        index: position of the frame in its sequence.
+    """
+
+    timestamp_ns: int
+    image: np.ndarray
+    camera: PinholeCamera
+    city_SE3_ego: SE3
+    index: int = 0
+
+    @property
+    def city_SE3_cam(self) -> SE3:  # noqa: N802
+        return self.city_SE3_ego.compose(self.camera.ego_SE3_cam)
+
+
+@dataclass(frozen=True, eq=False)
+class Cuboids:
+    """3-D boxes in one frame (ego frame unless said otherwise).
+
+    Attributes:
+        categories: (N,) str, Argoverse 2 category names (e.g. "REGULAR_VEHICLE").
+        track_ids: (N,) str.
+        sizes_m: (N, 3) float64 length (x), width (y), height (z).
+        centers_m: (N, 3) float64 box centres.
+        rotations: (N, 3, 3) float64 box orientations (box x along its length).
+    """
+
+    categories: np.ndarray
+    track_ids: np.ndarray
+    sizes_m: np.ndarray
+    centers_m: np.ndarray
+    rotations: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.categories)
+
+    @classmethod
+    def empty(cls) -> Cuboids:
+        return cls(np.array([], dtype=object), np.array([], dtype=object), np.zeros((0, 3)),
+                   np.zeros((0, 3)), np.zeros((0, 3, 3)))
+
+    def transformed(self, dst_SE3_src: SE3) -> Cuboids:  # noqa: N803
+        return Cuboids(
+            self.categories, self.track_ids, self.sizes_m,
+            dst_SE3_src.transform_points(self.centers_m),
+            np.einsum("ij,njk->nik", dst_SE3_src.rotation, self.rotations))
+
+    def select(self, mask: np.ndarray) -> Cuboids:
+        return Cuboids(self.categories[mask], self.track_ids[mask], self.sizes_m[mask],
+                       self.centers_m[mask], self.rotations[mask])
+
+    def corners(self) -> np.ndarray:
+        """(N, 8, 3) box corners; the first four are the bottom face, counter-clockwise
+        seen from above (front-left, rear-left, rear-right, front-right)."""
+        signs = np.array([[1, 1, -1], [-1, 1, -1], [-1, -1, -1], [1, -1, -1],
+                          [1, 1, 1], [-1, 1, 1], [-1, -1, 1], [1, -1, 1]], dtype=np.float64)
+        local = signs[None] * self.sizes_m[:, None, :] / 2
+        return np.einsum("nij,nkj->nki", self.rotations, local) + self.centers_m[:, None, :]
+
+    def footprints_xy(self) -> np.ndarray:
+        """(N, 4, 2) bottom-face corners projected on the x/y plane."""
+        return self.corners()[:, :4, :2]
+
+
+@dataclass(frozen=True)
+class LaneSegment:
+    """A lane of the vector map (city frame).
+
+    Attributes:
+        id: map element id.
+        left_boundary_m, right_boundary_m: (N, 3) polylines.
+        left_mark_type, right_mark_type: Argoverse 2 mark types ("DASHED_WHITE", "NONE", ...).
+        is_intersection: lies inside an intersection.
+    """
+
+    id: int
+    left_boundary_m: np.ndarray
+    right_boundary_m: np.ndarray
+    left_mark_type: str = "NONE"
+    right_mark_type: str = "NONE"
+    is_intersection: bool = False
+    lane_type: str = "VEHICLE"
+
+
+@dataclass(frozen=True)
+class VectorMap:
+    """The log's vector map in the city frame.
+
+    Attributes:
+        drivable_areas: list of (N, 3) closed polygon boundaries (no repeated end point).
+        lane_segments: lanes with their boundaries.
+        pedestrian_crossings: list of ((N, 3) edge1, (N, 3) edge2) pairs.
+        source: file it came from.
+    """
+
+    drivable_areas: list[np.ndarray]
+    lane_segments: list[LaneSegment] = field(default_factory=list)
+    pedestrian_crossings: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    source: str = ""
+
+
+@dataclass(frozen=True)
+class SequenceInfo:
+    """Summary of a log, as `hdmap inspect` prints it."""
+
+    path: str
+    format: str
+    log_id: str
+    city: str
+    camera: str
+    image_size: tuple[int, int]
+    num_frames: int
+    duration_s: float
+    path_length_m: float
+    has_map: bool
+    has_annotations: bool
+    georeferenced: bool
