@@ -161,7 +161,7 @@ def load(root: Path, camera: str = DEFAULT_CAMERA) -> Sequence:
     match = _MAP_NAME.search(map_file.name) if map_file else None
     city = match.group("city") if match else "UNKNOWN"
     return Sequence(
-        root=root, format=FORMAT, log_id=root.name, city=city, camera=cameras[camera],
+        root=root, format=FORMAT, log_id=match.group("log") if match else root.name, city=city, camera=cameras[camera],
         image_paths=paths, timestamps_ns=stamps, trajectory=trajectory, annotations=annotations,
         load_vector_map=(lambda: read_vector_map(map_file)) if map_file else None)
 

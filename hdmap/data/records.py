@@ -59,6 +59,15 @@ class Cuboids:
         return cls(np.array([], dtype=object), np.array([], dtype=object), np.zeros((0, 3)),
                    np.zeros((0, 3)), np.zeros((0, 3, 3)))
 
+    @classmethod
+    def concat(cls, parts: list[Cuboids]) -> Cuboids:
+        parts = [p for p in parts if len(p)] or [cls.empty()]
+        return cls(np.concatenate([p.categories for p in parts]).astype(object),
+                   np.concatenate([p.track_ids for p in parts]).astype(object),
+                   np.concatenate([p.sizes_m for p in parts]),
+                   np.concatenate([p.centers_m for p in parts]),
+                   np.concatenate([p.rotations for p in parts]))
+
     def transformed(self, dst_SE3_src: SE3) -> Cuboids:  # noqa: N803
         return Cuboids(
             self.categories, self.track_ids, self.sizes_m,

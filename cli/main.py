@@ -1,0 +1,44 @@
+"""The `hdmap` command: a click group; each command group lives in its own module."""
+
+from __future__ import annotations
+
+import logging
+
+import click
+
+from hdmap.cli.inspect import inspect_command
+from hdmap.cli.simulate import simulate_command
+from hdmap.errors import HdmapError
+
+
+class HdmapGroup(click.Group):
+    """Turns library errors into a one-line message and exit code 1 (traceback with --debug)."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except HdmapError as err:
+            if ctx.obj and ctx.obj.get("debug"):
+                raise
+            raise click.ClickException(str(err)) from err
+
+
+@click.group(cls=HdmapGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--debug", is_flag=True, help="Show tracebacks of errors.")
+@click.option("-v", "--verbose", is_flag=True, help="More log output.")
+@click.version_option(package_name="hdmap")
+@click.pass_context
+def cli(ctx: click.Context, debug: bool, verbose: bool) -> None:
+    """hdmap: panorama HD maps from one front camera."""
+    ctx.ensure_object(dict)
+    ctx.obj["debug"] = debug
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+cli.add_command(simulate_command)
+cli.add_command(inspect_command)
+
+
+def main() -> None:
+    cli(obj={})

@@ -1,0 +1,285 @@
+"""Write complete Argoverse 2 sensor logs: a simulated city, or images for a real log.
+
+A log is written into a temporary folder beside its destination and renamed into place
+when complete, so an interrupted run leaves no half-written log behind.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from hdmap.data import argoverse2
+from hdmap.data.annotations import Annotations
+from hdmap.data.groundtruth import GroundTruthRasterizer, class_set
+from hdmap.data.records import Cuboids
+from hdmap.data.simulate.motion import add_traffic, drive, ego_trajectory, random_route
+from hdmap.data.simulate.render import Palette, Renderer, Scene, polygon_rings
+from hdmap.data.simulate.world import World, WorldConfig, generate_world
+from hdmap.errors import ConfigError, HdmapError, MissingFileError
+from hdmap.visualize import bev_to_rgb
+from hdmap.geometry.camera import PinholeCamera
+from hdmap.geometry.grid import BevGrid
+from hdmap.geometry.se3 import SE3, yaw_to_matrix
+
+log = logging.getLogger(__name__)
+
+# The Argoverse 2 ring_front_center calibration (log 7fab2350 of the val split): portrait
+# 1550 x 2048, mounted 1.40 m high, 1.64 m ahead of the rear axle.
+AV2_RING_FRONT_CENTER = PinholeCamera(
+    name="ring_front_center", fx_px=1776.0414843455, fy_px=1776.0414843455,
+    cx_px=777.9905731522801, cy_px=1013.5243245107571, width_px=1550, height_px=2048,
+    ego_SE3_cam=SE3.from_quat_wxyz(
+        [0.5016454083000883, -0.49861992463738697, 0.5010700093854159, -0.4986570973931321],
+        [1.6350176513238963, 0.0026764466473251165, 1.3979667966613305]))
+
+START_NS = 315_970_000_000_000_000  # simulated logs start in the Argoverse 2 epoch range
+POSE_RATE_HZ = 100.0
+SWEEP_RATE_HZ = 10.0
+ANNOTATION_RANGE_M = 100.0
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """What `hdmap simulate` makes.
+
+    Attributes:
+        seed: the world, route, traffic, palette and sensor noise all derive from it.
+        frames: camera frames to render.
+        fps: camera frame rate.
+        camera_scale: image size relative to the real 1550 x 2048 camera (intrinsics
+            scale with it). 0.25 gives 388 x 512 images, about 40 KB each as JPEG.
+        speed_mps: cruise speed of the ego.
+        traffic: moving vehicles.
+        jpeg_quality: 0..100.
+    """
+
+    seed: int = 0
+    frames: int = 200
+    fps: float = 10.0
+    camera_scale: float = 0.25
+    speed_mps: float = 10.0
+    traffic: int = 25
+    jpeg_quality: int = 90
+    world: WorldConfig = field(default_factory=WorldConfig)
+
+    def __post_init__(self) -> None:
+        if self.frames < 1:
+            raise ConfigError(f"frames must be >= 1, got {self.frames}")
+        if not 0 < self.fps <= 100:
+            raise ConfigError(f"fps must be in (0, 100], got {self.fps}")
+        if not 0.05 <= self.camera_scale <= 1.0:
+            raise ConfigError(f"camera scale must be in [0.05, 1], got {self.camera_scale}")
+        if not 0 <= self.jpeg_quality <= 100:
+            raise ConfigError(f"JPEG quality must be in 0..100, got {self.jpeg_quality}")
+
+
+@dataclass(frozen=True)
+class LogSummary:
+    path: str
+    frames: int
+    duration_s: float
+    path_length_m: float
+    image_size: tuple[int, int]
+    size_bytes: int
+    render_fps: float
+    preview: str | None
+
+
+def _actor_cuboids(world: World, t_s: float, city_SE3_ego: SE3, range_m: float) -> Cuboids:  # noqa: N803
+    """The world's vehicles at time `t_s`, in the ego frame, within `range_m`."""
+    if not world.actors:
+        return Cuboids.empty()
+    poses = [a.pose_at(t_s) for a in world.actors]
+    xy = np.array([p[0] for p in poses])
+    keep = np.flatnonzero(np.linalg.norm(xy - city_SE3_ego.translation[:2], axis=1) <= range_m)
+    ego_SE3_city = city_SE3_ego.inverse()
+    sizes = np.array([world.actors[i].size_m for i in keep]).reshape(-1, 3)
+    centers = np.column_stack([xy[keep], sizes[:, 2] / 2]) if len(keep) else np.zeros((0, 3))
+    rotations = np.array([yaw_to_matrix(poses[i][1]) for i in keep]).reshape(-1, 3, 3)
+    city = Cuboids(np.array([world.actors[i].category for i in keep], dtype=object),
+                   np.array([world.actors[i].track_id for i in keep], dtype=object),
+                   sizes, centers, rotations)
+    return city.transformed(ego_SE3_city)
+
+
+def _frame_times_ns(start_ns: int, frames: int, fps: float) -> np.ndarray:
+    return start_ns + np.round(np.arange(frames) * 1e9 / fps).astype(np.int64)
+
+
+def _staging(out: Path) -> Path:
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise HdmapError(f"{out}: already exists and is not empty; choose a new folder")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    return tmp
+
+
+def _commit(tmp: Path, out: Path) -> None:
+    if out.exists():
+        out.rmdir()  # empty, checked by _staging
+    tmp.rename(out)
+
+
+def _write_images(root: Path, renderer: Renderer, camera: PinholeCamera, stamps: np.ndarray,
+                  pose_at, cuboids_at, quality: int, desc: str) -> float:
+    """Render and write one JPEG per timestamp; returns the rendering rate in frames/s."""
+    folder = root / argoverse2.CAMERAS_DIR / camera.name
+    folder.mkdir(parents=True, exist_ok=True)
+    render_s = 0.0
+    for k, t in enumerate(tqdm(stamps, desc=desc, unit="frame", leave=False)):
+        pose = pose_at(int(t))
+        t0 = time.perf_counter()
+        rgb = renderer.render(pose, cuboids_at(k, int(t), pose))
+        render_s += time.perf_counter() - t0
+        ok, data = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+        if not ok:
+            raise HdmapError(f"JPEG encoding failed for frame {k}")
+        (folder / f"{int(t)}.jpg").write_bytes(data.tobytes())
+    return len(stamps) / max(render_s, 1e-9)
+
+
+def _folder_bytes(root: Path) -> int:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+
+
+def simulate_log(out: Path, config: SimulationConfig | None = None, preview: bool = True) -> LogSummary:
+    """Generate a city from the seed, drive through it and write an Argoverse 2 log at `out`."""
+    cfg = config or SimulationConfig()
+    out = Path(out)
+    rng = np.random.default_rng(cfg.seed)
+    world = generate_world(int(rng.integers(2**31)), cfg.world)
+    duration_s = (cfg.frames - 1) / cfg.fps
+    ego_drive = drive(random_route(world, rng, cfg.speed_mps * duration_s + 50.0), cfg.speed_mps)
+    # Poses run a little past the last frame so that every frame has a pose to both sides.
+    trajectory = ego_trajectory(ego_drive, START_NS, duration_s + 0.2, POSE_RATE_HZ)
+    add_traffic(world, rng, ego_drive, duration_s + 0.2, cfg.traffic)
+    camera = AV2_RING_FRONT_CENTER.scaled(cfg.camera_scale)
+    scene = Scene.from_vector_map(
+        world.vector_map(), rng, buildings=[(b.footprint, b.height_m, b.color) for b in world.buildings],
+        sidewalk_polys=[r for p in world.sidewalk for r in polygon_rings(p)],
+        kerb_polys=[r for p in world.kerbs for r in polygon_rings(p)])
+    scene.track_colors.update({a.track_id: a.color for a in world.actors})
+    renderer = Renderer(camera, scene, Palette.random(rng), seed=int(rng.integers(2**31)))
+
+    tmp = _staging(out)
+    try:
+        argoverse2.write_trajectory(tmp, trajectory)
+        argoverse2.write_calibration(tmp, [camera])
+        argoverse2.write_vector_map(tmp, out.name, world.city, world.vector_map())
+        sweeps = _frame_times_ns(START_NS, int(np.floor((duration_s + 0.2) * SWEEP_RATE_HZ)) + 1, SWEEP_RATE_HZ)
+        stamps, rows = [], []
+        for t in sweeps:
+            c = _actor_cuboids(world, (t - START_NS) / 1e9, trajectory.at(int(t)), ANNOTATION_RANGE_M)
+            stamps.append(np.full(len(c), t, dtype=np.int64))
+            rows.append(c)
+        argoverse2.write_annotations(tmp, np.concatenate(stamps), Cuboids.concat(rows))
+        stamps_cam = _frame_times_ns(START_NS, cfg.frames, cfg.fps)
+        fps = _write_images(
+            tmp, renderer, camera, stamps_cam, trajectory.at,
+            lambda k, t, pose: _actor_cuboids(world, (t - START_NS) / 1e9, pose, 160.0),
+            cfg.jpeg_quality, f"rendering {out.name}")
+        (tmp / "simulation.json").write_text(_json({"simulator": asdict(cfg)}))
+        preview_path = write_preview(tmp, out.name) if preview else None
+        size = _folder_bytes(tmp)
+        _commit(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return LogSummary(str(out), cfg.frames, duration_s, trajectory.path_length_m(), camera.size, size, fps,
+                      str(out / preview_path.name) if preview_path else None)
+
+
+def render_real_log(log_dir: Path, out: Path, camera_scale: float = 0.25, fps: float = 20.0,
+                    seed: int = 0, jpeg_quality: int = 90, max_frames: int | None = None,
+                    preview: bool = True) -> LogSummary:
+    """Render camera images for a real Argoverse 2 log that has poses, calibration, a map
+    and cuboids but no images, keeping its poses, map and annotations. The camera keeps
+    its real intrinsics scaled by `camera_scale`, without lens distortion (the images are
+    rendered undistorted)."""
+    log_dir, out = Path(log_dir), Path(out)
+    if not log_dir.is_dir():
+        raise MissingFileError(f"{log_dir}: no such log folder")
+    trajectory = argoverse2.read_trajectory(log_dir)
+    cameras = argoverse2.read_cameras(log_dir)
+    if argoverse2.DEFAULT_CAMERA not in cameras:
+        raise MissingFileError(f"{log_dir / argoverse2.INTRINSICS_FILE}: no {argoverse2.DEFAULT_CAMERA} calibration")
+    map_file = argoverse2.find_map_file(log_dir)
+    if map_file is None:
+        raise MissingFileError(f"{log_dir / 'map'}: no log_map_archive_*.json; a map is needed to render")
+    vector_map = argoverse2.read_vector_map(map_file)
+    ann_file = log_dir / argoverse2.ANNOTATIONS_FILE
+    annotations = None
+    if ann_file.is_file():
+        annotations = Annotations.from_rows(*argoverse2.read_cuboid_rows(ann_file), trajectory.at)
+    camera = cameras[argoverse2.DEFAULT_CAMERA].undistorted().scaled(camera_scale)
+    first = trajectory.start_ns
+    count = int(np.floor((trajectory.end_ns - first) / 1e9 * fps)) + 1
+    stamps = _frame_times_ns(first, min(count, max_frames or count), fps)
+    rng = np.random.default_rng(seed)
+    scene = Scene.from_vector_map(vector_map, rng, around=trajectory.translations_m[::20, :2])
+    renderer = Renderer(camera, scene, Palette.random(rng), seed=seed)
+
+    tmp = _staging(out)
+    try:
+        shutil.copy2(log_dir / argoverse2.POSES_FILE, tmp / argoverse2.POSES_FILE)
+        if ann_file.is_file():
+            shutil.copy2(ann_file, tmp / argoverse2.ANNOTATIONS_FILE)
+        shutil.copytree(log_dir / "map", tmp / "map")
+        others = [c for name, c in sorted(cameras.items()) if name != camera.name]
+        argoverse2.write_calibration(tmp, [camera, *others])
+        empty = Cuboids.empty()
+        rate = _write_images(
+            tmp, renderer, camera, stamps, trajectory.at,
+            lambda k, t, pose: annotations.ego_cuboids_at(t, pose) if annotations else empty,
+            jpeg_quality, f"rendering {log_dir.name}")
+        (tmp / "simulation.json").write_text(_json({"rendered_from": str(log_dir), "seed": seed,
+                                                    "camera_scale": camera_scale, "fps": fps}))
+        preview_path = write_preview(tmp, log_dir.name) if preview else None
+        size = _folder_bytes(tmp)
+        _commit(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    duration = (stamps[-1] - stamps[0]) / 1e9
+    return LogSummary(str(out), len(stamps), float(duration),
+                      trajectory.path_length_m(int(stamps[0]), int(stamps[-1])), camera.size, size, rate,
+                      str(out / preview_path.name) if preview_path else None)
+
+
+def write_preview(root: Path, title: str, count: int = 4) -> Path:
+    """`preview.png` in `root`: a few frames above their ground-truth BEVs, read back
+    through the Argoverse 2 reader (so it also shows the log round-trips)."""
+
+    seq = argoverse2.load(root)
+    grid = BevGrid()
+    gt = GroundTruthRasterizer(grid, seq.camera, class_set("default"))
+    picks = np.unique(np.linspace(0, len(seq) - 1, min(count, len(seq))).round().astype(int))
+    columns = []
+    for i in picks:
+        frame = seq.frame(int(i))
+        labels = gt(frame.city_SE3_ego, seq.vector_map, seq.cuboids_at(frame.timestamp_ns, frame.city_SE3_ego))
+        bev = bev_to_rgb(labels.masks, labels.classes, labels.visible)
+        h = frame.image.shape[0] * bev.shape[1] // frame.image.shape[1]
+        image = cv2.resize(frame.image, (bev.shape[1], h), interpolation=cv2.INTER_AREA)
+        columns.append(np.vstack([image, bev]))
+    sheet = np.hstack([np.pad(c, ((4, 4), (4, 4), (0, 0)), constant_values=255) for c in columns])
+    path = root / "preview.png"
+    cv2.imwrite(str(path), sheet[:, :, ::-1])
+    return path
+
+
+def _json(data: dict) -> str:
+    return json.dumps(data, indent=2, default=str)
