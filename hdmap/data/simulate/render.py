@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from shapely.geometry import Polygon
+from shapely.geometry import LineString, Polygon
 from shapely.ops import unary_union
 from shapely.prepared import prep
 
@@ -388,23 +388,37 @@ class Renderer:
         a2 = pix_from_bev[:2, :2] @ bev_SE3_city.rotation[:2, :2]
         b2 = pix_from_bev[:2, :2] @ bev_SE3_city.translation[:2] + pix_from_bev[:2, 2]
 
-        def to_px(xy: np.ndarray) -> np.ndarray:
-            return np.round((xy @ a2.T + b2) * _SCALE).astype(np.int32)
+        def to_px(rings: list[np.ndarray]) -> list[np.ndarray]:
+            """Many rings through the affine in one product (per-ring calls dominate)."""
+            if not rings:
+                return []
+            flat = np.round((np.concatenate(rings) @ a2.T + b2) * _SCALE).astype(np.int32)
+            return np.split(flat, np.cumsum([len(r) for r in rings])[:-1])
 
         def fill(layer: str, polys: list[list[np.ndarray]], color) -> None:
-            # One call per polygon: OpenCV's even-odd rule then leaves its holes open.
-            for i in scene.near(layer, centre, reach):
-                cv2.fillPoly(out, [to_px(ring) for ring in polys[i]], color, lineType=cv2.LINE_8, shift=_SHIFT)
+            # One call per polygon: OpenCV's even-odd rule then leaves its holes open
+            # (and would cancel the overlap of two polygons drawn in one call).
+            chosen = [polys[i] for i in scene.near(layer, centre, reach)]
+            px = to_px([ring for poly in chosen for ring in poly])
+            k = 0
+            for poly in chosen:
+                cv2.fillPoly(out, px[k:k + len(poly)], color, lineType=cv2.LINE_8, shift=_SHIFT)
+                k += len(poly)
 
         fill("sidewalk", scene.sidewalk_polys, pal.sidewalk)
         fill("kerb", scene.kerb_polys, pal.kerb)
         fill("road", scene.road_polys, pal.asphalt)
-        colors = {"white": pal.white_paint, "yellow": pal.yellow_paint}
+        groups: dict[tuple[str, int], list[np.ndarray]] = {}
         for i in scene.near("strokes", centre, reach):
             line, color, width_m = scene.strokes[i]
-            thickness = max(1, int(round(width_m / raster.cell_m)))
-            cv2.polylines(out, [to_px(line)], False, colors[color], thickness, cv2.LINE_AA, _SHIFT)
-        fill("paint", scene.paint_polys, pal.white_paint)
+            groups.setdefault((color, max(1, int(round(width_m / raster.cell_m)))), []).append(line)
+        colors = {"white": pal.white_paint, "yellow": pal.yellow_paint}
+        for (color, thickness), lines in groups.items():
+            cv2.polylines(out, to_px(lines), False, colors[color], thickness, cv2.LINE_AA, _SHIFT)
+        # Crossing stripes never overlap: one call for all.
+        stripes = to_px([ring for i in scene.near("paint", centre, reach) for ring in scene.paint_polys[i]])
+        if stripes:
+            cv2.fillPoly(out, stripes, pal.white_paint, lineType=cv2.LINE_8, shift=_SHIFT)
         if raster is self.rasters[-1]:
             self._apply_texture(out, a2, b2, raster)
         if len(cuboids):
@@ -433,16 +447,21 @@ class Renderer:
                     cuboids: Cuboids) -> None:
         scene = self.scene
         cam_xy = city_SE3_ego.ground_projection().transform_points(self._cam_pos_ego[None])[0, :2]
-        items = []  # (distance, parts in ego frame as (8, 3) corners, colour)
+        items = []  # (distance, kind, parts as ((8, 3) ego corners, colour), window height)
+        near = scene.near("buildings", cam_xy, 220.0)
         footprints_ego = []
-        for i in scene.near("buildings", cam_xy, 220.0):
-            fp, height, color = scene.buildings[i]
-            fp_ego = ego_SE3_city.transform_points(np.column_stack([fp, np.zeros(4)]))[:, :2]
-            footprints_ego.append(fp_ego)
-            d = float(np.linalg.norm(fp_ego.mean(0) - self._cam_pos_ego[:2]))
-            items.append((d, 0, [(_prism(fp_ego, 0.0, height), color)], height))
+        if len(near):
+            fps = np.stack([scene.buildings[i][0] for i in near])
+            flat = np.column_stack([fps.reshape(-1, 2), np.zeros(4 * len(near))])
+            fps_ego = ego_SE3_city.transform_points(flat)[:, :2].reshape(-1, 4, 2)
+            for i, fp_ego in zip(near[self._in_view(fps_ego)], fps_ego[self._in_view(fps_ego)], strict=True):
+                _, height, color = scene.buildings[i]
+                footprints_ego.append(fp_ego)
+                d = float(np.linalg.norm(fp_ego.mean(0) - self._cam_pos_ego[:2]))
+                items.append((d, 0, [(_prism(fp_ego, 0.0, height), color)], height))
         blockers = [Polygon(f) for f in footprints_ego if np.linalg.norm(f.mean(0)) < 120]
-        for k in range(len(cuboids)):
+        visible = self._in_view(cuboids.footprints_xy()) if len(cuboids) else []
+        for k in np.flatnonzero(visible):
             c = cuboids.centers_m[k]
             d = float(np.linalg.norm(c[:2] - self._cam_pos_ego[:2]))
             if d > 150.0:
@@ -466,6 +485,19 @@ class Renderer:
             for corners, color in parts:
                 self._draw_prism(img, corners, color, d, windows=height if kind == 0 else 0.0)
 
+    def _in_view(self, footprints_ego: np.ndarray) -> np.ndarray:
+        """(N,) bool for (N, 4, 2) ego footprints: some part may lie in the horizontal
+        frustum (tested on the ground; the camera's pitch is small)."""
+        n = len(footprints_ego)
+        pts = np.concatenate([footprints_ego.reshape(-1, 2), np.zeros((4 * n, 1))], axis=1)
+        cam = self._cam_SE3_ego.transform_points(pts).reshape(n, 4, 3)
+        x, z = cam[..., 0], cam[..., 2]
+        ahead = z > NEAR_PLANE_M
+        slope = x / np.maximum(z, NEAR_PLANE_M)
+        all_left = (ahead & (slope < self._tan_left)).all(1)
+        all_right = (ahead & (slope > self._tan_right)).all(1)
+        return ~(~ahead).all(1) & ~all_left & ~all_right
+
     def _draw_prism(self, img: np.ndarray, corners: np.ndarray, color, distance: float,
                     windows: float) -> None:
         """Draw a box given as 8 ego-frame corners (bottom ring, then top ring, both
@@ -481,11 +513,11 @@ class Renderer:
         base = np.asarray(color, dtype=np.float32)
         horizon = np.asarray(pal.sky_horizon, dtype=np.float32)
         bottom = corners[:4]
-        edges = np.roll(bottom, -1, axis=0) - bottom
+        edges = bottom[_NEXT] - bottom
         normals = np.column_stack([edges[:, 1], -edges[:, 0], np.zeros(4)])  # outward for CCW
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-9)
         normals = np.vstack([normals, [0.0, 0.0, 1.0]])
-        centres = np.vstack([(bottom + np.roll(bottom, -1, axis=0)) / 2, corners[4:].mean(0, keepdims=True)])
+        centres = np.vstack([(bottom + bottom[_NEXT]) / 2, corners[4:].mean(0, keepdims=True)])
         centres[:4, 2] = (corners[0, 2] + corners[4, 2]) / 2
         facing = np.einsum("ij,ij->i", normals, centres - self._cam_pos_ego) < 0
         shade = pal.ambient + (1 - pal.ambient) * np.maximum(normals @ self._sun, 0.0)
@@ -536,6 +568,7 @@ class Renderer:
         cv2.fillConvexPoly(img, np.round(uv * _SCALE).astype(np.int32), color.tolist(), cv2.LINE_AA, _SHIFT)
 
 
+_NEXT = np.array([1, 2, 3, 0])
 # Faces of a prism by corner index: four sides (starting on the bottom ring), then the top.
 _FACES = [[0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7], [4, 5, 6, 7]]
 
@@ -555,8 +588,6 @@ def _signed_area(p: np.ndarray) -> float:
 
 def _hidden(eye: np.ndarray, target: np.ndarray, blockers: list[Polygon]) -> bool:
     """True when the sight line to `target` passes through a building footprint."""
-    from shapely.geometry import LineString
-
     line = LineString([eye, target])
     return any(b.intersects(line) for b in blockers)
 
