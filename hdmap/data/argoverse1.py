@@ -13,7 +13,6 @@ Argoverse 1 keeps its vector maps per city outside the logs, so these logs have 
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 
 import numpy as np

@@ -118,7 +118,8 @@ class Sequence:
         """Annotated cuboids in the ego frame at `timestamp_ns`; None if the log has none."""
         if self.annotations is None:
             return None
-        pose = city_SE3_ego if city_SE3_ego is not None else self.trajectory.at(timestamp_ns)
+        pose = (city_SE3_ego if city_SE3_ego is not None
+                else self.trajectory.at(timestamp_ns, self.pose_tolerance_ns))
         return self.annotations.ego_cuboids_at(timestamp_ns, pose)
 
     def info(self) -> SequenceInfo:

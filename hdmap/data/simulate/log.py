@@ -25,10 +25,10 @@ from hdmap.data.simulate.motion import add_traffic, drive, ego_trajectory, rando
 from hdmap.data.simulate.render import Palette, Renderer, Scene, polygon_rings
 from hdmap.data.simulate.world import World, WorldConfig, generate_world
 from hdmap.errors import ConfigError, HdmapError, MissingFileError
-from hdmap.visualize import bev_to_rgb
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3, yaw_to_matrix
+from hdmap.visualize import bev_to_rgb
 
 log = logging.getLogger(__name__)
 

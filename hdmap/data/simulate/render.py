@@ -547,12 +547,17 @@ class Renderer:
         cam = self._cam_SE3_ego.transform_points(quads).reshape(-1, 4, 3)
         ok = (cam[:, :, 2] > NEAR_PLANE_M).all(1)
         cam = cam[ok]
-        uv = cam[..., :2] / cam[..., 2:3] * [self.camera.fx_px, self.camera.fy_px] + [self.camera.cx_px, self.camera.cy_px]
+        uv = self._project(cam)
         w, h = self.camera.width_px, self.camera.height_px
         inside = (uv[..., 0].max(1) >= 0) & (uv[..., 0].min(1) < w) & (uv[..., 1].max(1) >= 0) & (uv[..., 1].min(1) < h)
         c = color.tolist()
         for quad in np.round(uv[inside] * _SCALE).astype(np.int32):
             cv2.fillConvexPoly(img, quad, c, cv2.LINE_AA, _SHIFT)
+
+    def _project(self, pts_cam: np.ndarray) -> np.ndarray:
+        """(..., 3) camera-frame points in front of the near plane -> (..., 2) pixels."""
+        cam = self.camera
+        return pts_cam[..., :2] / pts_cam[..., 2:3] * [cam.fx_px, cam.fy_px] + [cam.cx_px, cam.cy_px]
 
     def _fill_cam_polygon(self, img: np.ndarray, pts: np.ndarray, color) -> None:
         """Fill a convex polygon given in the camera frame, clipped at the near plane."""
@@ -560,7 +565,7 @@ class Renderer:
             pts = _clip_near(pts, NEAR_PLANE_M)
             if len(pts) < 3:
                 return
-        uv = pts[:, :2] / pts[:, 2:3] * [self.camera.fx_px, self.camera.fy_px] + [self.camera.cx_px, self.camera.cy_px]
+        uv = self._project(pts)
         w, h = self.camera.width_px, self.camera.height_px
         if (uv[:, 0] < 0).all() or (uv[:, 0] > w).all() or (uv[:, 1] < 0).all() or (uv[:, 1] > h).all():
             return
