@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import click
-from hdmap.cli.options import camera_option, echo_record, json_option
 
+from hdmap.cli.options import camera_option, echo_record, json_option
 from hdmap.data import open_sequence
 
 

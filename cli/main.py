@@ -5,9 +5,9 @@ from __future__ import annotations
 import logging
 
 import click
+
 from hdmap.cli.inspect import inspect_command
 from hdmap.cli.simulate import simulate_command
-
 from hdmap.errors import HdmapError
 
 

@@ -9,8 +9,7 @@ import pytest
 
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import GroundTruthRasterizer, class_set
-from hdmap.data.simulate.log import (AV2_RING_FRONT_CENTER, START_NS, SimulationConfig, render_real_log,
-                                     simulate_log)
+from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER, START_NS, SimulationConfig, render_real_log, simulate_log
 from hdmap.errors import ConfigError, HdmapError, MissingFileError
 from hdmap.geometry.grid import BevGrid
 from tests.conftest import AV2_LOG, AV2_LOG_ID
