@@ -45,7 +45,7 @@ class Sequence:
         trajectory: ego poses `city_SE3_ego`.
         annotations: cuboids, if the log has them.
         load_vector_map: returns the log's vector map, if it has one.
-        skipped: frames `frames()` had to skip, with the reason.
+        skipped: frames the latest `frames()` pass had to skip, with the reason.
     """
 
     root: Path
@@ -104,9 +104,11 @@ class Sequence:
 
     def frames(self, every: int = 1, start: int = 0, stop: int | None = None) -> Iterator[CameraFrame]:
         """Frames `start:stop:every`, loaded one at a time. A frame whose image or pose is
-        bad is skipped with a warning and recorded in `skipped`."""
+        bad is skipped with a warning and recorded in `skipped` (which each call resets,
+        so it always describes the latest pass)."""
         if every < 1:
             raise FormatError(f"every must be >= 1, got {every}")
+        self.skipped.clear()
         for i in range(start, len(self) if stop is None else min(stop, len(self)), every):
             try:
                 yield self.frame(i)

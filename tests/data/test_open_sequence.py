@@ -72,3 +72,12 @@ def test_missing_pose_file_via_open_sequence(av2_copy):
     with pytest.raises(MissingFileError) as err:
         open_sequence(av2_copy.root)
     assert str(path) in str(err.value)
+
+
+def test_skipped_describes_the_latest_pass_only(av2_copy):
+    images = sorted(av2_copy.image_dir.glob("*.jpg"))
+    images[1].write_bytes(b"not a jpeg")
+    seq = open_sequence(av2_copy.root)
+    for _ in range(2):
+        assert len(list(seq.frames())) == len(images) - 1
+        assert [s.index for s in seq.skipped] == [1]
