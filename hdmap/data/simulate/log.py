@@ -10,6 +10,8 @@ import json
 import logging
 import shutil
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -115,8 +117,10 @@ def _frame_times_ns(start_ns: int, frames: int, fps: float) -> np.ndarray:
     return start_ns + np.round(np.arange(frames) * 1e9 / fps).astype(np.int64)
 
 
-def _staging(out: Path) -> Path:
-    out = Path(out)
+@contextmanager
+def _staged(out: Path) -> Iterator[Path]:
+    """A hidden folder beside `out` to write into; renamed to `out` when the block
+    completes, removed when it fails. `out` must be new or empty."""
     if out.exists() and any(out.iterdir()):
         raise HdmapError(f"{out}: already exists and is not empty; choose a new folder")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -124,13 +128,22 @@ def _staging(out: Path) -> Path:
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
-    return tmp
-
-
-def _commit(tmp: Path, out: Path) -> None:
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     if out.exists():
-        out.rmdir()  # empty, checked by _staging
+        out.rmdir()  # empty, checked above
     tmp.rename(out)
+
+
+def _finish(tmp: Path, metadata: dict, preview: bool) -> tuple[int, bool]:
+    """Write the log's metadata and preview; returns (bytes written, preview made)."""
+    (tmp / "simulation.json").write_text(json.dumps(metadata, indent=2, default=str))
+    if preview:
+        write_preview(tmp)
+    return _folder_bytes(tmp), preview
 
 
 def _write_images(root: Path, renderer: Renderer, camera: PinholeCamera, stamps: np.ndarray,
@@ -174,8 +187,7 @@ def simulate_log(out: Path, config: SimulationConfig | None = None, preview: boo
     scene.track_colors.update({a.track_id: a.color for a in world.actors})
     renderer = Renderer(camera, scene, Palette.random(rng), seed=int(rng.integers(2**31)))
 
-    tmp = _staging(out)
-    try:
+    with _staged(out) as tmp:
         argoverse2.write_trajectory(tmp, trajectory)
         argoverse2.write_calibration(tmp, [camera])
         argoverse2.write_vector_map(tmp, out.name, world.city, world.vector_map())
@@ -191,15 +203,9 @@ def simulate_log(out: Path, config: SimulationConfig | None = None, preview: boo
             tmp, renderer, camera, stamps_cam, trajectory.at,
             lambda k, t, pose: _actor_cuboids(world, (t - START_NS) / 1e9, pose, 160.0),
             cfg.jpeg_quality, f"rendering {out.name}")
-        (tmp / "simulation.json").write_text(_json({"simulator": asdict(cfg)}))
-        preview_path = write_preview(tmp, out.name) if preview else None
-        size = _folder_bytes(tmp)
-        _commit(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        size, previewed = _finish(tmp, {"simulator": asdict(cfg)}, preview)
     return LogSummary(str(out), cfg.frames, duration_s, trajectory.path_length_m(), camera.size, size, fps,
-                      str(out / preview_path.name) if preview_path else None)
+                      str(out / "preview.png") if previewed else None)
 
 
 def render_real_log(log_dir: Path, out: Path, camera_scale: float = 0.25, fps: float = 20.0,
@@ -232,8 +238,7 @@ def render_real_log(log_dir: Path, out: Path, camera_scale: float = 0.25, fps: f
     scene = Scene.from_vector_map(vector_map, rng, around=trajectory.translations_m[::20, :2])
     renderer = Renderer(camera, scene, Palette.random(rng), seed=seed)
 
-    tmp = _staging(out)
-    try:
+    with _staged(out) as tmp:
         shutil.copy2(log_dir / argoverse2.POSES_FILE, tmp / argoverse2.POSES_FILE)
         if ann_file.is_file():
             shutil.copy2(ann_file, tmp / argoverse2.ANNOTATIONS_FILE)
@@ -245,21 +250,15 @@ def render_real_log(log_dir: Path, out: Path, camera_scale: float = 0.25, fps: f
             tmp, renderer, camera, stamps, trajectory.at,
             lambda k, t, pose: annotations.ego_cuboids_at(t, pose) if annotations else empty,
             jpeg_quality, f"rendering {log_dir.name}")
-        (tmp / "simulation.json").write_text(_json({"rendered_from": str(log_dir), "seed": seed,
-                                                    "camera_scale": camera_scale, "fps": fps}))
-        preview_path = write_preview(tmp, log_dir.name) if preview else None
-        size = _folder_bytes(tmp)
-        _commit(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        metadata = {"rendered_from": str(log_dir), "seed": seed, "camera_scale": camera_scale, "fps": fps}
+        size, previewed = _finish(tmp, metadata, preview)
     duration = (stamps[-1] - stamps[0]) / 1e9
     return LogSummary(str(out), len(stamps), float(duration),
                       trajectory.path_length_m(int(stamps[0]), int(stamps[-1])), camera.size, size, rate,
-                      str(out / preview_path.name) if preview_path else None)
+                      str(out / "preview.png") if previewed else None)
 
 
-def write_preview(root: Path, title: str, count: int = 4) -> Path:
+def write_preview(root: Path, count: int = 4) -> Path:
     """`preview.png` in `root`: a few frames above their ground-truth BEVs, read back
     through the Argoverse 2 reader (so it also shows the log round-trips)."""
 
@@ -279,7 +278,3 @@ def write_preview(root: Path, title: str, count: int = 4) -> Path:
     path = root / "preview.png"
     cv2.imwrite(str(path), sheet[:, :, ::-1])
     return path
-
-
-def _json(data: dict) -> str:
-    return json.dumps(data, indent=2, default=str)
