@@ -130,14 +130,20 @@ class VectorMap:
 
 @dataclass(frozen=True)
 class SequenceInfo:
-    """Summary of a log, as `hdmap inspect` prints it."""
+    """Summary of a log, as `hdmap inspect` prints it.
+
+    `image_size` is the (width, height) of the stored images (read from the first one
+    that decodes; None without images), `calibrated_size` the size the calibration
+    describes. They differ when images were stored resized.
+    """
 
     path: str
     format: str
     log_id: str
     city: str
     camera: str
-    image_size: tuple[int, int]
+    image_size: tuple[int, int] | None
+    calibrated_size: tuple[int, int]
     num_frames: int
     duration_s: float
     path_length_m: float

@@ -130,10 +130,18 @@ class Sequence:
         start, end = (int(t[0]), int(t[-1])) if len(t) else (None, None)
         return SequenceInfo(
             path=str(self.root), format=self.format, log_id=self.log_id, city=self.city,
-            camera=self.camera.name, image_size=self.camera.size, num_frames=len(self),
+            camera=self.camera.name, image_size=self._stored_image_size(),
+            calibrated_size=self.camera.size, num_frames=len(self),
             duration_s=duration, path_length_m=self.trajectory.path_length_m(start, end),
             has_map=self.vector_map is not None, has_annotations=self.annotations is not None,
             georeferenced=self.georeference is not None)
+
+    def _stored_image_size(self) -> tuple[int, int] | None:
+        for path in self.image_paths[:5]:
+            bgr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if bgr is not None:
+                return bgr.shape[1], bgr.shape[0]
+        return None
 
     def _camera_for(self, width: int, height: int, path: Path) -> PinholeCamera:
         """The calibrated camera, rescaled when the image was stored at another size."""

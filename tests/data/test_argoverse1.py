@@ -108,7 +108,8 @@ def test_info(av1_log):
     assert info.format == "argoverse1"
     assert info.log_id == "1" and info.city == "PIT"
     assert info.camera == "ring_front_center"
-    assert info.image_size == (1920, 1200)
+    assert info.calibrated_size == (1920, 1200)
+    assert info.image_size == (200, 125)  # the test log's placeholder images
     assert info.num_frames == 4
     assert info.duration_s == pytest.approx(3e-9)
     # (1, 0, 0) -> (2, 0, 0) -> (2, 1, 0)

@@ -227,7 +227,8 @@ def test_info(av2_copy, av2_log):
     assert info.log_id == "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
     assert info.city == "PIT"
     assert info.camera == "ring_front_center"
-    assert info.image_size == (FULL_W, FULL_H)
+    assert info.calibrated_size == (FULL_W, FULL_H)
+    assert info.image_size == av2_copy.image_size
     assert info.num_frames == 3
     assert info.duration_s == pytest.approx(0.1)
     assert info.path_length_m == pytest.approx(expected_length)

@@ -204,7 +204,8 @@ def simulate_log(out: Path, config: SimulationConfig | None = None, preview: boo
             lambda k, t, pose: _actor_cuboids(world, (t - START_NS) / 1e9, pose, 160.0),
             cfg.jpeg_quality, f"rendering {out.name}")
         size, previewed = _finish(tmp, {"simulator": asdict(cfg)}, preview)
-    return LogSummary(str(out), cfg.frames, duration_s, trajectory.path_length_m(), camera.size, size, fps,
+    span = trajectory.path_length_m(int(stamps_cam[0]), int(stamps_cam[-1]))
+    return LogSummary(str(out), cfg.frames, duration_s, span, camera.size, size, fps,
                       str(out / "preview.png") if previewed else None)
 
 
