@@ -19,7 +19,7 @@ import numpy as np
 
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER, START_NS, _actor_cuboids
 from hdmap.data.simulate.motion import add_traffic, drive, ego_trajectory, random_route
-from hdmap.data.simulate.render import Palette, Renderer, Scene, polygon_rings
+from hdmap.data.simulate.render import Palette, Renderer, Scene
 from hdmap.data.simulate.world import generate_world
 
 
@@ -37,10 +37,7 @@ def main() -> None:
     trajectory = ego_trajectory(ego, START_NS, duration + 0.2)
     add_traffic(world, rng, ego, duration + 0.2, 25)
     camera = AV2_RING_FRONT_CENTER.scaled(args.scale)
-    scene = Scene.from_vector_map(
-        world.vector_map(), rng, buildings=[(b.footprint, b.height_m, b.color) for b in world.buildings],
-        sidewalk_polys=[r for p in world.sidewalk for r in polygon_rings(p)],
-        kerb_polys=[r for p in world.kerbs for r in polygon_rings(p)])
+    scene = Scene.from_world(world, rng)
     renderer = Renderer(camera, scene, Palette.random(rng), seed=1)
     render_ms, total_ms = [], []
     for k in range(args.frames):

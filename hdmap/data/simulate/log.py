@@ -24,7 +24,7 @@ from hdmap.data.annotations import Annotations
 from hdmap.data.groundtruth import GroundTruthRasterizer, class_set
 from hdmap.data.records import Cuboids
 from hdmap.data.simulate.motion import add_traffic, drive, ego_trajectory, random_route
-from hdmap.data.simulate.render import Palette, Renderer, Scene, polygon_rings
+from hdmap.data.simulate.render import Palette, Renderer, Scene
 from hdmap.data.simulate.world import World, WorldConfig, generate_world
 from hdmap.errors import ConfigError, HdmapError, MissingFileError
 from hdmap.geometry.camera import PinholeCamera
@@ -180,11 +180,7 @@ def simulate_log(out: Path, config: SimulationConfig | None = None, preview: boo
     trajectory = ego_trajectory(ego_drive, START_NS, duration_s + 0.2, POSE_RATE_HZ)
     add_traffic(world, rng, ego_drive, duration_s + 0.2, cfg.traffic)
     camera = AV2_RING_FRONT_CENTER.scaled(cfg.camera_scale)
-    scene = Scene.from_vector_map(
-        world.vector_map(), rng, buildings=[(b.footprint, b.height_m, b.color) for b in world.buildings],
-        sidewalk_polys=[r for p in world.sidewalk for r in polygon_rings(p)],
-        kerb_polys=[r for p in world.kerbs for r in polygon_rings(p)])
-    scene.track_colors.update({a.track_id: a.color for a in world.actors})
+    scene = Scene.from_world(world, rng)
     renderer = Renderer(camera, scene, Palette.random(rng), seed=int(rng.integers(2**31)))
 
     with _staged(out) as tmp:

@@ -21,9 +21,9 @@ import cv2
 import numpy as np
 from shapely.geometry import LineString, Polygon
 from shapely.ops import unary_union
-from shapely.prepared import prep
 
 from hdmap.data.records import Cuboids, LaneSegment, VectorMap
+from hdmap.data.simulate.world import CAR_COLORS, Building, World, place_buildings
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
@@ -91,7 +91,7 @@ class Scene:
             order over the terrain; each polygon is a list of (N, 2) rings, the exterior
             first and then its holes.
         strokes: lane markings as (polyline (N, 2), colour name, width_m).
-        buildings: (footprint (4, 2), height_m, colour).
+        buildings: roadside structures.
         track_colors: body colour by track id (others get a colour from the id's hash).
     """
 
@@ -100,7 +100,7 @@ class Scene:
     road_polys: list[list[np.ndarray]]
     paint_polys: list[list[np.ndarray]]
     strokes: list[tuple[np.ndarray, str, float]]
-    buildings: list[tuple[np.ndarray, float, tuple[int, int, int]]]
+    buildings: list[Building]
     track_colors: dict[str, tuple[int, int, int]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -115,7 +115,7 @@ class Scene:
             "road": boxes([p[0] for p in self.road_polys]),
             "paint": boxes([p[0] for p in self.paint_polys]),
             "strokes": boxes([s[0] for s in self.strokes]),
-            "buildings": boxes([b[0] for b in self.buildings]),
+            "buildings": boxes([b.footprint for b in self.buildings]),
         }
 
     def near(self, layer: str, center_xy: np.ndarray, radius_m: float) -> np.ndarray:
@@ -128,9 +128,19 @@ class Scene:
         return np.flatnonzero(dx**2 + dy**2 <= radius_m**2)
 
     @classmethod
+    def from_world(cls, world: World, rng: np.random.Generator) -> Scene:
+        """The scene of a simulated city: its own sidewalks, kerbs, buildings and colours."""
+        scene = cls.from_vector_map(
+            world.vector_map(), rng, buildings=world.buildings,
+            sidewalk_polys=[r for p in world.sidewalk for r in polygon_rings(p)],
+            kerb_polys=[r for p in world.kerbs for r in polygon_rings(p)])
+        scene.track_colors.update({a.track_id: a.color for a in world.actors})
+        return scene
+
+    @classmethod
     def from_vector_map(cls, vector_map: VectorMap, rng: np.random.Generator,
                         sidewalk_m: float = 2.8, kerb_m: float = 0.25,
-                        buildings: list | None = None,
+                        buildings: list[Building] | None = None,
                         sidewalk_polys: list[list[np.ndarray]] | None = None,
                         kerb_polys: list[list[np.ndarray]] | None = None,
                         around: np.ndarray | None = None) -> Scene:
@@ -158,29 +168,13 @@ def polygon_rings(geom) -> list[list[np.ndarray]]:
 
 
 def _buildings_along(rng: np.random.Generator, keep_out, around: np.ndarray | None,
-                     count: int = 120) -> list:
+                     count: int = 120) -> list[Building]:
+    """Buildings scattered within some 35 m of the `around` points (e.g. a trajectory)."""
     if around is None or not len(around):
         return []
-    blocked = prep(keep_out)
-    out, placed = [], []
-    for _ in range(count * 4):
-        if len(out) >= count:
-            break
-        base = around[rng.integers(len(around))]
-        c = base + rng.normal(0, 35, 2)
-        yaw = rng.uniform(0, np.pi)
-        length, width = rng.uniform(8, 28), rng.uniform(8, 20)
-        cs, sn = np.cos(yaw), np.sin(yaw)
-        fp = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * [length / 2, width / 2]
-        fp = fp @ np.array([[cs, sn], [-sn, cs]]) + c
-        poly = Polygon(fp)
-        if blocked.intersects(poly) or any(poly.distance(p) < 1.5 for p in placed):
-            continue
-        placed.append(poly)
-        tone = rng.uniform(0.35, 0.85)
-        color = tuple(int(np.clip(255 * tone * t, 0, 255)) for t in rng.uniform(0.85, 1.15, 3))
-        out.append((fp, float(rng.uniform(4, 25)), color))
-    return out
+    return place_buildings(
+        rng, keep_out, lambda: (around[rng.integers(len(around))] + rng.normal(0, 35, 2), rng.uniform(0, np.pi)),
+        count)
 
 
 def lane_strokes(lane: LaneSegment) -> list[tuple[np.ndarray, str, float]]:
@@ -276,9 +270,7 @@ def color_for_track(track_id: str) -> tuple[int, int, int]:
     h = np.frombuffer(track_id.encode(), dtype=np.uint8).astype(np.uint64)
     seed = int((h * np.arange(1, len(h) + 1, dtype=np.uint64)).sum() % (2**32))
     rng = np.random.default_rng(seed)
-    palette = [(235, 235, 235), (20, 20, 22), (128, 130, 135), (190, 192, 196), (40, 50, 90),
-               (150, 20, 25), (25, 70, 40), (200, 170, 120), (30, 90, 160)]
-    return palette[int(rng.integers(len(palette)))]
+    return CAR_COLORS[int(rng.integers(len(CAR_COLORS)))]
 
 
 @dataclass(frozen=True)
@@ -451,11 +443,11 @@ class Renderer:
         near = scene.near("buildings", cam_xy, 220.0)
         footprints_ego = []
         if len(near):
-            fps = np.stack([scene.buildings[i][0] for i in near])
+            fps = np.stack([scene.buildings[i].footprint for i in near])
             flat = np.column_stack([fps.reshape(-1, 2), np.zeros(4 * len(near))])
             fps_ego = ego_SE3_city.transform_points(flat)[:, :2].reshape(-1, 4, 2)
             for i, fp_ego in zip(near[self._in_view(fps_ego)], fps_ego[self._in_view(fps_ego)], strict=True):
-                _, height, color = scene.buildings[i]
+                height, color = scene.buildings[i].height_m, scene.buildings[i].color
                 footprints_ego.append(fp_ego)
                 d = float(np.linalg.norm(fp_ego.mean(0) - self._cam_pos_ego[:2]))
                 items.append((d, 0, [(_prism(fp_ego, 0.0, height), color)], height))

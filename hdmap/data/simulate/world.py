@@ -300,28 +300,34 @@ def _lanes_and_crossings(roads: list[Road], radii: np.ndarray):
     return lanes, crossings
 
 
-def _buildings(rng: np.random.Generator, cfg: WorldConfig, nodes: np.ndarray, streets) -> list[Building]:
-    lo, hi = nodes.min(0) - 40, nodes.max(0) + 40
-    area_ha = np.prod(hi - lo) / 1e4
-    blocked = prep(streets.buffer(2.0))
-    placed = []
+def place_buildings(rng: np.random.Generator, keep_out, sample_pose, count: int) -> list[Building]:
+    """Up to `count` non-overlapping buildings outside the `keep_out` geometry, at
+    footprint centres and headings drawn by `sample_pose() -> (xy, yaw)`."""
+    blocked = prep(keep_out)
+    placed: list[Polygon] = []
     out: list[Building] = []
-    for _ in range(int(area_ha * cfg.buildings_per_hectare * 3)):
-        c = rng.uniform(lo, hi)
-        length, width = rng.uniform(8, 30), rng.uniform(8, 22)
-        yaw = rng.normal(0, 0.05) + rng.integers(0, 2) * np.pi / 2
-        corners = _rect(c, yaw, length, width)
+    for _ in range(count * 3):
+        if len(out) >= count:
+            break
+        centre, yaw = sample_pose()
+        corners = _rect(centre, yaw, rng.uniform(8, 30), rng.uniform(8, 22))
         poly = Polygon(corners)
         if blocked.intersects(poly) or any(poly.distance(p) < 1.5 for p in placed):
             continue
         placed.append(poly)
         tone = rng.uniform(0.35, 0.85)
-        tint = rng.uniform(0.85, 1.15, 3)
-        color = tuple(int(np.clip(255 * tone * t, 0, 255)) for t in tint)
+        color = tuple(int(np.clip(255 * tone * t, 0, 255)) for t in rng.uniform(0.85, 1.15, 3))
         out.append(Building(corners, float(rng.uniform(4, 28)), color))
-        if len(out) >= area_ha * cfg.buildings_per_hectare:
-            break
     return out
+
+
+def _buildings(rng: np.random.Generator, cfg: WorldConfig, nodes: np.ndarray, streets) -> list[Building]:
+    """City blocks: buildings anywhere off the streets, roughly aligned with the grid."""
+    lo, hi = nodes.min(0) - 40, nodes.max(0) + 40
+    count = int(np.prod(hi - lo) / 1e4 * cfg.buildings_per_hectare)
+    return place_buildings(
+        rng, streets.buffer(2.0),
+        lambda: (rng.uniform(lo, hi), rng.normal(0, 0.05) + rng.integers(0, 2) * np.pi / 2), count)
 
 
 def _rect(center: np.ndarray, yaw: float, length: float, width: float) -> np.ndarray:
@@ -331,7 +337,7 @@ def _rect(center: np.ndarray, yaw: float, length: float, width: float) -> np.nda
 
 
 # Body colours of real cars: mostly greys, whites, blacks, a few strong colours.
-_CAR_COLORS = [(235, 235, 235), (20, 20, 22), (128, 130, 135), (190, 192, 196), (40, 50, 90),
+CAR_COLORS = [(235, 235, 235), (20, 20, 22), (128, 130, 135), (190, 192, 196), (40, 50, 90),
                (150, 20, 25), (25, 70, 40), (200, 170, 120), (90, 60, 40), (30, 90, 160)]
 VEHICLE_TYPES = {  # category: (length, width, height) ranges
     "REGULAR_VEHICLE": ((3.9, 5.2), (1.7, 2.0), (1.4, 1.9)),
@@ -345,7 +351,7 @@ def random_vehicle(rng: np.random.Generator, weights: tuple[float, ...] = (0.8, 
     """(category, size (l, w, h), colour) of a random vehicle."""
     category = str(rng.choice(list(VEHICLE_TYPES), p=np.array(weights) / sum(weights)))
     size = tuple(float(rng.uniform(*r)) for r in VEHICLE_TYPES[category])
-    base = np.array(_CAR_COLORS[rng.integers(len(_CAR_COLORS))], dtype=float)
+    base = np.array(CAR_COLORS[rng.integers(len(CAR_COLORS))], dtype=float)
     color = tuple(int(v) for v in np.clip(base * rng.uniform(0.85, 1.15), 0, 255))
     if category == "BUS":
         color = tuple(int(v) for v in rng.choice([(230, 180, 30), (210, 210, 215), (40, 90, 170)]))

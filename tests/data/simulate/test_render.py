@@ -9,6 +9,7 @@ from hdmap.data.groundtruth import GroundTruthRasterizer, class_set
 from hdmap.data.records import Cuboids, VectorMap
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER
 from hdmap.data.simulate.render import Palette, Renderer, Scene
+from hdmap.data.simulate.world import Building
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3, yaw_to_matrix
 
@@ -116,7 +117,8 @@ def test_render_is_deterministic_and_noise_is_seeded():
 @pytest.mark.parametrize("ego_x", [0.0, 35.0])
 def test_boxes_behind_or_beside_the_camera_do_not_break_rendering(ego_x):
     scene, _ = _straight_road_scene(2.0)
-    scene.buildings.append((np.array([[30.0, 6.0], [30.0, 20.0], [60.0, 20.0], [60.0, 6.0]]), 12.0, (150, 120, 100)))
+    footprint = np.array([[30.0, 6.0], [30.0, 20.0], [60.0, 20.0], [60.0, 6.0]])
+    scene.buildings.append(Building(footprint, 12.0, (150, 120, 100)))
     scene.__post_init__()
     image = _renderer(scene).render(SE3.from_yaw(0.0, [ego_x, 0.0, 0.0]), None)
     assert np.isfinite(image).all()
