@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from shapely.geometry import LineString, Point, Polygon, box
+from shapely.geometry import LineString, Point, Polygon
 from shapely.ops import unary_union
 from shapely.prepared import prep
 
@@ -383,12 +383,3 @@ def _parked_vehicles(rng: np.random.Generator, cfg: WorldConfig, roads: list[Roa
                     actors.append(Actor.parked(track, category, size, color, xy, yaw))
                 s += size[0] + rng.uniform(0.8, 6.0)
     return actors
-
-
-def box_polygon(center_xy: np.ndarray, yaw: float, length: float, width: float) -> Polygon:
-    return Polygon(_rect(np.asarray(center_xy), yaw, length, width))
-
-
-def world_bounds(world: World) -> Polygon:
-    lo, hi = world.nodes.min(0), world.nodes.max(0)
-    return box(*lo, *hi)
