@@ -26,7 +26,7 @@ from hdmap.data.records import Cuboids, LaneSegment, VectorMap
 from hdmap.data.simulate.world import CAR_COLORS, Building, World, place_buildings
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
-from hdmap.geometry.se3 import SE3
+from hdmap.geometry.se3 import SE3, yaw_to_matrix
 
 _SHIFT = 4  # sub-pixel bits for OpenCV drawing
 _SCALE = 1 << _SHIFT
@@ -351,7 +351,6 @@ class Renderer:
     def render(self, city_SE3_ego: SE3, cuboids_ego: Cuboids | None,  # noqa: N803
                t_index: int = 0) -> np.ndarray:
         """(H, W, 3) uint8 RGB image of the scene from the ego pose."""
-        ego_SE3_city = city_SE3_ego.ground_projection().inverse()
         cuboids = cuboids_ego if cuboids_ego is not None else Cuboids.empty()
         img = self._sky.copy()
         for raster, hom in zip(self.rasters, self._homographies, strict=True):
@@ -360,7 +359,7 @@ class Renderer:
                                 flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
         img *= self._keep
         img += self._haze_term
-        self._draw_boxes(img, city_SE3_ego, ego_SE3_city, cuboids)
+        self._draw_boxes(img, city_SE3_ego, cuboids)
         oy, ox = self.rng.integers(0, 64, 2)
         img += self._noise[oy:oy + img.shape[0], ox:ox + img.shape[1]]
         return np.clip(img, 0, 255).astype(np.uint8)
@@ -435,10 +434,11 @@ class Renderer:
                                borderMode=cv2.BORDER_WRAP)
         out *= grain[..., None]
 
-    def _draw_boxes(self, img: np.ndarray, city_SE3_ego: SE3, ego_SE3_city: SE3,  # noqa: N803
-                    cuboids: Cuboids) -> None:
+    def _draw_boxes(self, img: np.ndarray, city_SE3_ego: SE3, cuboids: Cuboids) -> None:  # noqa: N803
         scene = self.scene
-        cam_xy = city_SE3_ego.ground_projection().transform_points(self._cam_pos_ego[None])[0, :2]
+        ground = city_SE3_ego.ground_projection()  # buildings are placed like the map
+        ego_SE3_city = ground.inverse()
+        cam_xy = ground.transform_points(self._cam_pos_ego[None])[0, :2]
         items = []  # (distance, kind, parts as ((8, 3) ego corners, colour), window height)
         near = scene.near("buildings", cam_xy, 220.0)
         footprints_ego = []
@@ -446,7 +446,8 @@ class Renderer:
             fps = np.stack([scene.buildings[i].footprint for i in near])
             flat = np.column_stack([fps.reshape(-1, 2), np.zeros(4 * len(near))])
             fps_ego = ego_SE3_city.transform_points(flat)[:, :2].reshape(-1, 4, 2)
-            for i, fp_ego in zip(near[self._in_view(fps_ego)], fps_ego[self._in_view(fps_ego)], strict=True):
+            in_view = self._in_view(fps_ego)
+            for i, fp_ego in zip(near[in_view], fps_ego[in_view], strict=True):
                 height, color = scene.buildings[i].height_m, scene.buildings[i].color
                 footprints_ego.append(fp_ego)
                 d = float(np.linalg.norm(fp_ego.mean(0) - self._cam_pos_ego[:2]))
@@ -463,13 +464,12 @@ class Renderer:
             rot = cuboids.rotations[k]
             yaw = np.arctan2(rot[1, 0], rot[0, 0])
             color = scene.track_colors.get(cuboids.track_ids[k]) or color_for_track(str(cuboids.track_ids[k]))
+            ego_R_box = yaw_to_matrix(yaw)  # boxes stand upright on the flat ground
             parts = []
             for p in vehicle_parts(str(cuboids.categories[k]), cuboids.sizes_m[k], color):
                 local = np.array([[x, y, z] for z in p.z for x, y in
                                   ((p.x[1], p.y[1]), (p.x[0], p.y[1]), (p.x[0], p.y[0]), (p.x[1], p.y[0]))])
-                cs, sn = np.cos(yaw), np.sin(yaw)
-                r = np.array([[cs, -sn, 0], [sn, cs, 0], [0, 0, 1]])
-                parts.append((local @ r.T + [c[0], c[1], 0.0], p.color))
+                parts.append((local @ ego_R_box.T + [c[0], c[1], 0.0], p.color))
             items.append((d, 1, parts, 0.0))
         # Buildings first (they stand behind the kerb), then objects; each far to near.
         items.sort(key=lambda it: (it[1], -it[0]))
