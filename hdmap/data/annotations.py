@@ -8,6 +8,7 @@ ego frame of the query time.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,7 +37,7 @@ class Annotations:
 
     @classmethod
     def from_rows(cls, timestamps_ns: np.ndarray, cuboids_ego: Cuboids,
-                  city_SE3_ego_at: callable) -> Annotations:  # noqa: N803
+                  city_SE3_ego_at: Callable[[int], SE3]) -> Annotations:  # noqa: N803
         """Group rows by timestamp and move each sweep into the city frame with
         `city_SE3_ego_at(timestamp_ns) -> SE3`."""
         order = np.argsort(timestamps_ns, kind="stable")

@@ -16,6 +16,7 @@ from hdmap.data.records import CameraFrame, Cuboids, SequenceInfo, VectorMap
 from hdmap.errors import CorruptFileError, FormatError, HdmapError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.geo import GeoReference
+from hdmap.geometry.se3 import SE3
 from hdmap.geometry.trajectory import DEFAULT_TOLERANCE_NS, Trajectory
 
 log = logging.getLogger(__name__)
@@ -116,7 +117,7 @@ class Sequence:
                 self.skipped.append(SkippedFrame(i, str(self.image_paths[i]), str(err)))
                 log.warning("skipping frame %d: %s", i, err)
 
-    def cuboids_at(self, timestamp_ns: int, city_SE3_ego=None) -> Cuboids | None:  # noqa: N803
+    def cuboids_at(self, timestamp_ns: int, city_SE3_ego: SE3 | None = None) -> Cuboids | None:  # noqa: N803
         """Annotated cuboids in the ego frame at `timestamp_ns`; None if the log has none."""
         if self.annotations is None:
             return None
