@@ -8,6 +8,7 @@ import click
 
 from hdmap.cli.inspect import inspect_command
 from hdmap.cli.simulate import simulate_command
+from hdmap.cli.train import train_command
 from hdmap.errors import HdmapError
 
 
@@ -38,6 +39,7 @@ def cli(ctx: click.Context, debug: bool, verbose: bool) -> None:
 
 cli.add_command(simulate_command)
 cli.add_command(inspect_command)
+cli.add_command(train_command)
 
 
 def main() -> None:

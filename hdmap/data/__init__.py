@@ -9,7 +9,7 @@ from hdmap.data.records import CameraFrame, Cuboids, SequenceInfo, VectorMap
 from hdmap.data.sequence import Sequence
 from hdmap.errors import MissingFileError
 
-__all__ = ["CameraFrame", "Cuboids", "Sequence", "SequenceInfo", "VectorMap", "open_sequence"]
+__all__ = ["CameraFrame", "Cuboids", "Sequence", "SequenceInfo", "VectorMap", "expand_logs", "is_log", "open_sequence"]
 
 
 def open_sequence(path: str | Path, camera: str | None = None) -> Sequence:
@@ -35,3 +35,21 @@ def open_sequence(path: str | Path, camera: str | None = None) -> Sequence:
         f"or an Argoverse 1 tracking log ({argoverse1.CALIBRATION_FILE}, poses/, <camera>/)")
 
 
+
+
+def is_log(path: Path) -> bool:
+    return path.is_dir() and (argoverse2.is_argoverse2_log(path) or argoverse1.is_argoverse1_log(path))
+
+
+def expand_logs(paths: list[str | Path]) -> list[Path]:
+    """Log folders from paths that are logs or folders of logs (sorted children)."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if is_log(p):
+            out.append(p)
+            continue
+        children = sorted(c for c in p.iterdir() if is_log(c)) if p.is_dir() else []
+        if not children:
+            raise MissingFileError(f"{p}: neither a log folder nor a folder of logs")
+        out.extend(children)
+    return out

@@ -7,17 +7,22 @@ cell by the cell's centre alone.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from rasterio import features
 from rasterio.transform import Affine
 
-from hdmap.data.records import Cuboids, VectorMap
+from hdmap.data.records import CameraFrame, Cuboids, VectorMap
 from hdmap.errors import ConfigError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
+
+if TYPE_CHECKING:
+    from hdmap.data.sequence import Sequence
 
 DRIVABLE = "drivable"
 
@@ -143,3 +148,23 @@ class GroundTruthRasterizer:
                 keep = np.isin(cuboids_ego.categories, list(cls.categories))
                 masks[i] = self._rasterize(list(footprints[keep]))
         return BevLabels(masks, self.visible, tuple(c.name for c in self.classes))
+
+
+def labelled_frames(sequence: Sequence, classes: tuple[LayerClass, ...], grid: BevGrid | None = None,
+                    every: int = 1) -> Iterator[tuple[CameraFrame, BevLabels]]:
+    """Frames of `sequence` with their ground truth (bad frames are skipped by the
+    sequence, with a warning)."""
+    grid = grid or BevGrid()
+    vector_map = sequence.vector_map
+    rasterizer: GroundTruthRasterizer | None = None
+    for frame in sequence.frames(every=every):
+        cam = frame.camera
+        if rasterizer is None or not _same_camera(rasterizer.camera, cam):
+            rasterizer = GroundTruthRasterizer(grid, cam, classes)
+        cuboids = sequence.cuboids_at(frame.timestamp_ns, frame.city_SE3_ego)
+        yield frame, rasterizer(frame.city_SE3_ego, vector_map, cuboids)
+
+
+def _same_camera(a: PinholeCamera, b: PinholeCamera) -> bool:
+    return (a is b or ((a.fx_px, a.fy_px, a.cx_px, a.cy_px, a.size) == (b.fx_px, b.fy_px, b.cx_px, b.cy_px, b.size)
+                       and np.array_equal(a.ego_SE3_cam.as_matrix(), b.ego_SE3_cam.as_matrix())))

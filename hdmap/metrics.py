@@ -1,0 +1,98 @@
+"""BEV segmentation metrics on valid (visible) cells.
+
+- Dataset-level IoU per class: TP/FP/FN summed over all frames, threshold 0.5 (the PON
+  protocol).
+- Average precision: area under the precision-recall curve of the probabilities, from
+  1000-bin histograms of positive and negative cells.
+- "Paper protocol" (the FTVP/PYVA/MonoLayout tables): the per-image mean of foreground
+  IoU and of foreground precision; a frame without foreground in the ground truth scores 1
+  on both, and a frame with foreground but no predicted cell scores precision 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+BINS = 1000
+
+
+@dataclass
+class _ClassStats:
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    positives: np.ndarray = field(default_factory=lambda: np.zeros(BINS, dtype=np.int64))
+    negatives: np.ndarray = field(default_factory=lambda: np.zeros(BINS, dtype=np.int64))
+    image_iou: list[float] = field(default_factory=list)
+    image_precision: list[float] = field(default_factory=list)
+
+
+def average_precision(positives: np.ndarray, negatives: np.ndarray) -> float:
+    """AP from score histograms (bin i holds scores in [i/B, (i+1)/B)): the
+    precision-recall curve swept from the highest threshold down, integrated as the
+    sum of precision times recall increments (as scikit-learn's average_precision_score)."""
+    tp = np.cumsum(positives[::-1])
+    fp = np.cumsum(negatives[::-1])
+    total = tp[-1] if len(tp) else 0
+    if total == 0:
+        return float("nan")
+    predicted = tp + fp
+    precision = np.divide(tp, predicted, out=np.ones(len(tp)), where=predicted > 0)
+    recall = tp / total
+    return float(np.sum(np.diff(recall, prepend=0.0) * precision))
+
+
+class SegmentationMetrics:
+    """Accumulates frames; `summary()` gives the per-class and mean figures."""
+
+    def __init__(self, classes: tuple[str, ...], threshold: float = 0.5):
+        self.classes = classes
+        self.threshold = threshold
+        self.frames = 0
+        self._stats = {c: _ClassStats() for c in classes}
+
+    def update(self, probabilities: np.ndarray, masks: np.ndarray, visible: np.ndarray) -> None:
+        """probabilities (C, H, W) float, masks (C, H, W) bool, visible (H, W) bool."""
+        if probabilities.shape != masks.shape or probabilities.shape[0] != len(self.classes):
+            raise ValueError(f"shapes differ: probabilities {probabilities.shape}, masks {masks.shape}, "
+                             f"classes {self.classes}")
+        self.frames += 1
+        for name, p, m in zip(self.classes, probabilities, masks, strict=True):
+            s = self._stats[name]
+            p, m = p[visible], m[visible].astype(bool)
+            pred = p >= self.threshold
+            tp = int(np.count_nonzero(pred & m))
+            fp = int(np.count_nonzero(pred & ~m))
+            fn = int(np.count_nonzero(~pred & m))
+            s.tp, s.fp, s.fn = s.tp + tp, s.fp + fp, s.fn + fn
+            bins = np.clip((p * BINS).astype(np.int64), 0, BINS - 1)
+            s.positives += np.bincount(bins[m], minlength=BINS)
+            s.negatives += np.bincount(bins[~m], minlength=BINS)
+            if not m.any():
+                s.image_iou.append(1.0)
+                s.image_precision.append(1.0)
+            else:
+                s.image_iou.append(tp / (tp + fp + fn))
+                s.image_precision.append(tp / (tp + fp) if tp + fp else 0.0)
+
+    def summary(self) -> dict:
+        per_class = {}
+        for name, s in self._stats.items():
+            union = s.tp + s.fp + s.fn
+            per_class[name] = {
+                "iou": s.tp / union if union else float("nan"),
+                "ap": average_precision(s.positives, s.negatives),
+                "paper_protocol": {"mean_iou": float(np.mean(s.image_iou)) if s.image_iou else float("nan"),
+                                   "mean_precision": (float(np.mean(s.image_precision))
+                                                      if s.image_precision else float("nan"))},
+                "tp": s.tp, "fp": s.fp, "fn": s.fn,
+            }
+        def mean(key, sub=None):
+            vals = [(v[key] if sub is None else v[key][sub]) for v in per_class.values()]
+            return float(np.nanmean(vals)) if vals and not np.all(np.isnan(vals)) else float("nan")
+        return {"frames": self.frames, "threshold": self.threshold, "classes": per_class,
+                "mean": {"iou": mean("iou"), "ap": mean("ap"),
+                         "paper_protocol": {"mean_iou": mean("paper_protocol", "mean_iou"),
+                                            "mean_precision": mean("paper_protocol", "mean_precision")}}}

@@ -1,0 +1,79 @@
+"""Checkpoints: {format, model, config, epoch, metrics, ...} written atomically, read as
+untrusted input (weights_only=True, strict loading)."""
+
+from __future__ import annotations
+
+import os
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from hdmap.config import from_dict, to_dict
+from hdmap.errors import ConfigError, CorruptFileError, MissingFileError
+from hdmap.model.config import ModelConfig
+from hdmap.model.ftvp import FTVP
+
+FORMAT = "hdmap-ftvp-1"
+DEFAULT_WEIGHTS = "cpu_default.pt"
+
+
+def default_weights() -> Path:
+    """The shipped weights of the CPU default (hdmap/weights/cpu_default.pt)."""
+    return Path(str(resources.files("hdmap").joinpath("weights", DEFAULT_WEIGHTS)))
+
+
+def save_checkpoint(path: Path, model: FTVP, *, epoch: int, metrics: dict[str, Any],
+                    extra: dict[str, Any] | None = None, half: bool = False) -> None:
+    """Write atomically (temporary file, then rename). `half` stores float weights as
+    float16 (the shipped weights); they are cast back to float32 on load."""
+    state = {k: (v.half() if half and v.is_floating_point() else v).detach().clone()
+             for k, v in model.state_dict().items()}
+    payload = {"format": FORMAT, "model": state, "config": to_dict(model.config), "epoch": int(epoch),
+               "metrics": metrics, **(extra or {})}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.partial")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """The checkpoint's payload, checked for its format."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingFileError(f"{path}: weights file not found")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for a damaged or foreign file
+        raise CorruptFileError(f"{path}: not a readable PyTorch checkpoint ({type(err).__name__}: {err})") from err
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CorruptFileError(f"{path}: not an hdmap FTVP checkpoint (expected format {FORMAT!r})")
+    for key in ("model", "config", "epoch"):
+        if key not in payload:
+            raise CorruptFileError(f"{path}: checkpoint lacks {key!r}")
+    return payload
+
+
+def checkpoint_config(payload: dict[str, Any], path: Path) -> ModelConfig:
+    return from_dict(ModelConfig, payload["config"], f"{path} (config)")
+
+
+def load_model(path: Path, expected: ModelConfig | None = None) -> tuple[FTVP, dict[str, Any]]:
+    """Build the network of the checkpoint's config and load its weights strictly.
+
+    With `expected`, a checkpoint trained for another config is an error that names both.
+    """
+    payload = load_checkpoint(path)
+    config = checkpoint_config(payload, path)
+    if expected is not None and expected != config:
+        diff = {k: (v, getattr(config, k)) for k, v in to_dict(expected).items() if to_dict(config)[k] != v}
+        raise ConfigError(f"{path}: checkpoint was trained with config {config.name!r}, not {expected.name!r}; "
+                          f"differences (expected, checkpoint): {diff}")
+    model = FTVP(config)
+    try:
+        model.load_state_dict(payload["model"], strict=True)
+    except RuntimeError as err:
+        raise ConfigError(f"{path}: weights do not fit config {config.name!r}: {err}") from err
+    return model.eval(), payload

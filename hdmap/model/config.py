@@ -1,0 +1,97 @@
+"""Model configuration: the network's input camera, widths, and the ablation switches.
+
+The paper's ablation rows (baseline, +MLP, +correlation, +cycle, +feature selection,
++multi-scale, +deep supervision) are switches of the same network, not copies of it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hdmap.config import from_dict, packaged_config, read_toml
+from hdmap.errors import ConfigError
+from hdmap.geometry.camera import PinholeCamera
+from hdmap.geometry.se3 import SE3
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    """The virtual pinhole camera the network sees: every frame is resampled into it.
+
+    Only intrinsics are fixed here; the orientation and position stay those of the
+    frame's camera, so the resampling is a pure scale and shift of the image.
+    """
+
+    width_px: int = 256
+    height_px: int = 256
+    focal_px: float = 293.0
+    cx_px: float = 128.0
+    cy_px: float = 85.0
+
+    def camera(self, ego_SE3_cam: SE3, name: str = "network_input") -> PinholeCamera:  # noqa: N803
+        return PinholeCamera(name=name, fx_px=self.focal_px, fy_px=self.focal_px, cx_px=self.cx_px,
+                             cy_px=self.cy_px, width_px=self.width_px, height_px=self.height_px,
+                             ego_SE3_cam=ego_SE3_cam)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Attributes:
+        name: config name, stored in checkpoints.
+        classes: class set of hdmap.data.groundtruth ("default" or "argoverse").
+        input: the network's input camera.
+        encoder_width: channels of the ResNet-18 stem (64 in the paper); stages double it.
+        bottleneck_size: top-view side of the deepest FTVP output; five x2 blocks decode it
+            to 32x that side (8 -> 256, the BevGrid).
+        decoder_channels: output channels of the five decoder blocks.
+        mlp .. deep_supervision: the ablation switches of the paper's Table.
+        cycle_weight: lambda of the cycle loss.
+    """
+
+    name: str = "cpu_default"
+    classes: str = "default"
+    input: InputConfig = field(default_factory=InputConfig)
+    encoder_width: int = 32
+    bottleneck_size: int = 8
+    decoder_channels: tuple[int, ...] = (128, 64, 32, 16, 8)
+    mlp: bool = True
+    correlation: bool = True
+    cycle: bool = True
+    feature_selection: bool = True
+    multi_scale: bool = True
+    deep_supervision: bool = True
+    cycle_weight: float = 0.001
+
+    def __post_init__(self) -> None:
+        if len(self.decoder_channels) != 5:
+            raise ConfigError(f"{self.name}: decoder_channels needs 5 entries (one per x2 block)")
+        if self.feature_selection and not self.correlation:
+            raise ConfigError(f"{self.name}: feature_selection needs correlation (it uses its argmax)")
+        if self.correlation and not self.mlp:
+            raise ConfigError(f"{self.name}: correlation needs mlp (it correlates X' with X)")
+        if self.cycle and not self.mlp:
+            raise ConfigError(f"{self.name}: cycle needs mlp (it projects X' back)")
+        strides = (8, 16, 32)
+        for stride, scale in zip(strides, (4, 2, 1), strict=True):
+            front = (self.input.height_px // stride, self.input.width_px // stride)
+            if min(front) < self.bottleneck_size * scale:
+                raise ConfigError(f"{self.name}: input {self.input.width_px}x{self.input.height_px} gives "
+                                  f"{front} features at stride {stride}, fewer than the "
+                                  f"{self.bottleneck_size * scale} top-view cells they project to")
+
+    @property
+    def output_size(self) -> int:
+        return self.bottleneck_size * 2 ** 5
+
+
+def load_model_config(name_or_path: str | Path) -> ModelConfig:
+    """A packaged config by name ("cpu_default", "ftvp_paper") or a TOML file path."""
+    path = Path(name_or_path)
+    if path.suffix != ".toml":
+        path = packaged_config(str(name_or_path))
+    data = read_toml(path)
+    unknown = sorted(set(data) - {"model", "train"})
+    if unknown or "model" not in data:
+        raise ConfigError(f"{path}: expected a [model] table (and optionally [train]); found {sorted(data)}")
+    return from_dict(ModelConfig, data["model"], str(path))

@@ -1,0 +1,132 @@
+"""Inference: camera frames -> per-frame class probabilities on the BevGrid.
+
+Every frame is resampled into the network's virtual input camera (same pose, the
+config's intrinsics), so a model trained on one camera model serves logs recorded at
+another resolution or focal length. Batches run under torch.inference_mode.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from hdmap.data.records import CameraFrame
+from hdmap.geometry.camera import PinholeCamera
+from hdmap.geometry.grid import BevGrid
+from hdmap.model.checkpoint import default_weights, load_model
+from hdmap.model.config import InputConfig, ModelConfig
+
+
+class InputWarp:
+    """Resamples images of any pinhole camera into the network's input camera.
+
+    The map is a scale and a shift: u_in = f_in / f_src (u_src - cx_src) + cx_in. A large
+    reduction first goes through an area resize, so that bilinear sampling does not alias.
+    """
+
+    def __init__(self, config: InputConfig):
+        self.config = config
+        self._visible: dict[tuple, np.ndarray] = {}
+
+    def camera(self, source: PinholeCamera) -> PinholeCamera:
+        return self.config.camera(source.ego_SE3_cam, name=f"{source.name}@input")
+
+    def __call__(self, image: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+        """(H, W, 3) uint8 of `camera` -> (h_in, w_in, 3) uint8 of the input camera."""
+        cfg = self.config
+        scale = cfg.focal_px / np.sqrt(camera.fx_px * camera.fy_px)
+        if scale < 0.5:
+            # Area-reduce to about twice the final scale first.
+            pre = camera.scaled(2 * scale)
+            image = cv2.resize(image, pre.size, interpolation=cv2.INTER_AREA)
+            camera = pre
+        sx, sy = cfg.focal_px / camera.fx_px, cfg.focal_px / camera.fy_px
+        matrix = np.array([[sx, 0.0, cfg.cx_px - sx * camera.cx_px],
+                           [0.0, sy, cfg.cy_px - sy * camera.cy_px]])
+        return cv2.warpAffine(image, matrix, (cfg.width_px, cfg.height_px), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+
+    def visible(self, grid: BevGrid, camera: PinholeCamera) -> np.ndarray:
+        """(H, W) bool: cells seen by the source camera and by the input camera."""
+        key = (camera.fx_px, camera.fy_px, camera.cx_px, camera.cy_px, camera.size,
+               camera.ego_SE3_cam.as_matrix().tobytes())
+        if key not in self._visible:
+            self._visible = {key: grid.visibility_mask(camera) & grid.visibility_mask(self.camera(camera))}
+        return self._visible[key]
+
+
+def images_to_tensor(images: list[np.ndarray]) -> torch.Tensor:
+    """list of (H, W, 3) uint8 -> (B, 3, H, W) float in [0, 1]."""
+    batch = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2)
+    return batch.float().div_(255.0)
+
+
+@dataclass(frozen=True, eq=False)
+class BevPrediction:
+    """Class probabilities of one frame on the BevGrid of its camera.
+
+    Attributes:
+        probabilities: (C, H, W) float32 in [0, 1], one independent layer per class.
+        visible: (H, W) bool, cells inside the camera's field of view.
+        classes: layer names.
+        timestamp_ns: the frame's time.
+    """
+
+    probabilities: np.ndarray
+    visible: np.ndarray
+    classes: tuple[str, ...]
+    timestamp_ns: int
+
+
+class Predictor:
+    """Loads a checkpoint and predicts BEVs for frames.
+
+    Args:
+        weights: checkpoint path; None for the shipped CPU-default weights.
+        config: if given, the checkpoint must have been trained with it.
+        batch_size: frames per forward pass.
+        threads: torch intra-op threads (None keeps torch's default).
+    """
+
+    def __init__(self, weights: Path | None = None, config: ModelConfig | None = None,
+                 batch_size: int = 1, threads: int | None = None):
+        self.weights = Path(weights) if weights is not None else default_weights()
+        self.model, payload = load_model(self.weights, expected=config)
+        self.config: ModelConfig = self.model.config
+        self.classes = self.model.classes
+        self.metrics = payload.get("metrics", {})
+        self.batch_size = max(1, int(batch_size))
+        self.grid = BevGrid()
+        if self.config.output_size != self.grid.rows:
+            raise ValueError(f"{self.weights}: model output {self.config.output_size} != BevGrid {self.grid.shape}")
+        self.warp = InputWarp(self.config.input)
+        if threads is not None:
+            torch.set_num_threads(threads)
+
+    @torch.inference_mode()
+    def probabilities(self, images: list[np.ndarray]) -> np.ndarray:
+        """Preprocessed input images -> (B, C, H, W) float32 probabilities."""
+        logits = self.model(images_to_tensor(images)).logits
+        return torch.sigmoid(logits).numpy()
+
+    def predict(self, frames: Iterable[CameraFrame]) -> Iterator[tuple[CameraFrame, BevPrediction]]:
+        """Lazily predict, batching `batch_size` frames at a time."""
+        batch: list[CameraFrame] = []
+        for frame in frames:
+            batch.append(frame)
+            if len(batch) == self.batch_size:
+                yield from self._run(batch)
+                batch = []
+        if batch:
+            yield from self._run(batch)
+
+    def _run(self, frames: list[CameraFrame]) -> Iterator[tuple[CameraFrame, BevPrediction]]:
+        probs = self.probabilities([self.warp(f.image, f.camera) for f in frames])
+        for frame, p in zip(frames, probs, strict=True):
+            yield frame, BevPrediction(p, self.warp.visible(self.grid, frame.camera), self.classes,
+                                       frame.timestamp_ns)
