@@ -6,7 +6,9 @@ import logging
 
 import click
 
+from hdmap.cli.evaluate import eval_command
 from hdmap.cli.inspect import inspect_command
+from hdmap.cli.model import model_group
 from hdmap.cli.simulate import simulate_command
 from hdmap.cli.train import train_command
 from hdmap.errors import HdmapError
@@ -40,6 +42,8 @@ def cli(ctx: click.Context, debug: bool, verbose: bool) -> None:
 cli.add_command(simulate_command)
 cli.add_command(inspect_command)
 cli.add_command(train_command)
+cli.add_command(eval_command)
+cli.add_command(model_group)
 
 
 def main() -> None:

@@ -1,0 +1,287 @@
+"""`build sequence`: one log -> fused map -> exports. The product's main job.
+
+Outputs are staged in a hidden sibling folder and renamed into place at the end, so a
+failed or interrupted build never leaves a half-written output folder.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rasterio import features
+from tqdm import tqdm
+
+from hdmap.config import to_dict
+from hdmap.data import open_sequence
+from hdmap.data.groundtruth import DRIVABLE, GroundTruthRasterizer, class_set, labelled_frames
+from hdmap.data.records import VectorMap
+from hdmap.errors import FormatError, HdmapError
+from hdmap.export import FORMATS, export_raster
+from hdmap.export.raster import MapRaster
+from hdmap.export.rerun import RerunRecorder
+from hdmap.geometry.geo import GeoReference
+from hdmap.geometry.grid import BevGrid
+from hdmap.mapping.fusion import Fuser, FusionConfig
+from hdmap.mapping.tiles import TiledMap
+
+log = logging.getLogger(__name__)
+
+STATE_DIR = "map_state"
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    """Attributes:
+        weights: checkpoint (None: the shipped weights); unused for groundtruth.
+        camera: camera name (None: the format's default).
+        every: fuse every n-th frame.
+        bev_source: "model" (FTVP predictions) or "groundtruth" (BEVs from map + cuboids).
+        formats: subset of FORMATS.
+        origin: (lat, lon) of the city origin, overriding the log's city.
+        fusion: fusion parameters.
+        batch_size: frames per network call.
+    """
+
+    weights: Path | None = None
+    camera: str | None = None
+    every: int = 1
+    bev_source: str = "model"
+    formats: tuple[str, ...] = FORMATS
+    origin: tuple[float, float] | None = None
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    batch_size: int = 1
+
+
+def georeference_for(city: str, origin: tuple[float, float] | None) -> GeoReference | None:
+    if origin is not None:
+        return GeoReference.from_origin(*origin)
+    return GeoReference.for_city(city)
+
+
+def georef_dict(georef: GeoReference | None) -> dict[str, Any] | None:
+    if georef is None:
+        return None
+    return {"origin_lat_deg": georef.origin_lat_deg, "origin_lon_deg": georef.origin_lon_deg,
+            "utm_zone": georef.utm_zone, "epsg": georef.epsg}
+
+
+def georef_from_dict(data: dict[str, Any] | None) -> GeoReference | None:
+    if not data:
+        return None
+    return GeoReference(data["origin_lat_deg"], data["origin_lon_deg"], data["utm_zone"])
+
+
+def drivable_accuracy(raster: MapRaster, vector_map: VectorMap) -> dict[str, float]:
+    """IoU of the fused drivable layer against the map's drivable areas rasterised on the
+    raster's grid (cell centres inside), on observed cells."""
+    shapes = [({"type": "Polygon", "coordinates": [area[:, :2].tolist()]}, 1)
+              for area in vector_map.drivable_areas if len(area) >= 3]
+    truth = features.rasterize(shapes, out_shape=raster.shape, transform=raster.city_transform(), fill=0,
+                               dtype="uint8").astype(bool) if shapes else np.zeros(raster.shape, bool)
+    pred = raster.mask(DRIVABLE)
+    obs = raster.observed
+    tp = int(np.count_nonzero(pred & truth & obs))
+    fp = int(np.count_nonzero(pred & ~truth & obs))
+    fn = int(np.count_nonzero(~pred & truth & obs))
+    return {"drivable_iou": tp / max(tp + fp + fn, 1), "observed_cells": int(obs.sum()), "tp": tp, "fp": fp, "fn": fn}
+
+
+def _frame_iou(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> float | None:
+    p, t = pred[valid], truth[valid]
+    union = np.count_nonzero(p | t)
+    return None if union == 0 else np.count_nonzero(p & t) / union
+
+
+def stage(out: Path) -> Path:
+    tmp = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    return tmp
+
+
+def publish(tmp: Path, out: Path) -> None:
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bool = True) -> dict[str, Any]:
+    """Build the map of one log into `out` and return the summary (also in summary.json)."""
+    started = time.perf_counter()
+    if options.bev_source not in ("model", "groundtruth"):
+        raise FormatError(f"bev source {options.bev_source!r}; expected 'model' or 'groundtruth'")
+    sequence = open_sequence(log_dir, options.camera)
+    if len(sequence) == 0:
+        raise FormatError(f"{log_dir}: the log has no images for camera {sequence.camera.name}")
+    georef = georeference_for(sequence.city, options.origin)
+    vector_map = sequence.vector_map
+    grid = BevGrid()
+    predictor = None
+    if options.bev_source == "groundtruth":
+        if vector_map is None and sequence.annotations is None:
+            raise FormatError(f"{log_dir}: --bev-source groundtruth needs a log with a map or annotations")
+        classes = tuple(c.name for c in class_set("default"))
+    else:
+        from hdmap.predict import Predictor
+
+        predictor = Predictor(options.weights, batch_size=options.batch_size)
+        classes = predictor.classes
+    fuser = Fuser.new_map(classes, options.fusion, city=sequence.city)
+    fuser.map.logs.append(sequence.log_id)
+
+    out = Path(out)
+    tmp = stage(out)
+    recorder = RerunRecorder(tmp / "map.rrd", classes, georef, sequence.log_id) if "rrd" in options.formats else None
+    try:
+        summary = _run(sequence, predictor, fuser, recorder, grid, vector_map, options, progress, classes)
+        if fuser.frames == 0:
+            raise FormatError(f"{log_dir}: no frame could be used ({len(sequence.skipped)} skipped: "
+                              f"{sequence.skipped[0].reason if sequence.skipped else 'none read'})")
+        t0 = time.perf_counter()
+        fuser.map.save(tmp / STATE_DIR, extra={"georeference": georef_dict(georef), "fusion": to_dict(options.fusion)})
+        raster = MapRaster.from_map(fuser.map, options.fusion)
+        written = export_raster(raster, tmp, options.formats, georef)
+        if recorder is not None:
+            recorder.close(raster)
+            recorder = None
+            written["rrd"] = "map.rrd"
+        summary["timings_s"]["export"] = time.perf_counter() - t0
+        summary.update(_map_summary(raster, fuser.map))
+        if vector_map is not None and DRIVABLE in classes:
+            summary["accuracy"] = drivable_accuracy(raster, vector_map)
+        summary["outputs"] = {**written, "map_state": STATE_DIR, "summary": "summary.json"}
+        summary["georeference"] = georef_dict(georef)
+        summary["config"] = {"log": str(log_dir), "out": str(out), **to_dict(options),
+                             "model": to_dict(predictor.config) if predictor else None,
+                             "weights": str(predictor.weights) if predictor else None}
+        summary["timings_s"]["total"] = time.perf_counter() - started
+        write_json(tmp / "summary.json", summary)
+        publish(tmp, out)
+        return summary
+    except BaseException:
+        if recorder is not None:
+            recorder.abort()
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map, options: BuildOptions,
+         progress: bool, classes: tuple[str, ...]) -> dict[str, Any]:
+    timings = {"predict": 0.0, "fuse": 0.0, "record": 0.0}
+    drivable = classes.index(DRIVABLE) if DRIVABLE in classes else None
+    per_frame_iou: list[float] = []
+    rasterizer: GroundTruthRasterizer | None = None
+    total = len(range(0, len(sequence), options.every))
+    if predictor is not None:
+        stream = predictor.predict(sequence.frames(every=options.every))
+        pairs = ((f, p.probabilities, p.visible) for f, p in stream)
+    else:
+        stream = labelled_frames(sequence, class_set("default"), grid, every=options.every)
+        pairs = ((f, labels.masks.astype(np.float32), labels.visible) for f, labels in stream)
+    bar = tqdm(total=total, desc=f"building {sequence.log_id}", unit="frame", disable=not progress)
+    loop_start = time.perf_counter()
+    t = time.perf_counter()
+    for frame, probabilities, visible in pairs:
+        timings["predict"] += time.perf_counter() - t
+        t = time.perf_counter()
+        fuser.add(probabilities, visible, frame.city_SE3_cam, frame.timestamp_ns)
+        timings["fuse"] += time.perf_counter() - t
+        if predictor is not None and vector_map is not None and drivable is not None:
+            if rasterizer is None or rasterizer.camera is not frame.camera:
+                rasterizer = GroundTruthRasterizer(grid, frame.camera, class_set("default")[:1])
+            truth = rasterizer(frame.city_SE3_ego, vector_map, None).masks[0]
+            iou = _frame_iou(probabilities[drivable] > options.fusion.threshold, truth, visible)
+            if iou is not None:
+                per_frame_iou.append(iou)
+        t = time.perf_counter()
+        if recorder is not None:
+            recorder.frame(frame, probabilities, visible)
+        timings["record"] += time.perf_counter() - t
+        bar.update()
+        t = time.perf_counter()
+    bar.close()
+    loop_s = time.perf_counter() - loop_start
+    skipped = [{"index": s.index, "path": s.path, "reason": s.reason} for s in sequence.skipped]
+    if skipped:
+        log.warning("%d of %d frames skipped (see summary.json)", len(skipped), total)
+    summary: dict[str, Any] = {
+        "log_id": sequence.log_id, "city": sequence.city, "format": sequence.format,
+        "camera": sequence.camera.name, "bev_source": options.bev_source,
+        "frames": {"total": len(sequence), "considered": total, "used": fuser.frames, "skipped": len(skipped)},
+        "skipped": skipped,
+        "timings_s": {**timings, "loop": loop_s},
+        "frames_per_s": fuser.frames / loop_s if loop_s > 0 else None,
+    }
+    if per_frame_iou:
+        summary["per_frame"] = {"drivable_iou_mean": float(np.mean(per_frame_iou)), "frames": len(per_frame_iou)}
+    return summary
+
+
+def _map_summary(raster: MapRaster, tiled_map: TiledMap) -> dict[str, Any]:
+    cell = raster.resolution_m ** 2
+    return {"map": {"observed_area_m2": float(raster.observed.sum() * cell),
+                    "class_area_m2": {c: float(raster.mask(c).sum() * cell) for c in raster.classes},
+                    "tiles": len(tiled_map.tiles), "tile_m": tiled_map.tile_m,
+                    "resolution_m": raster.resolution_m, "state_bytes": tiled_map.nbytes}}
+
+
+def load_state(folder: Path) -> tuple[TiledMap, dict[str, Any]]:
+    """A saved map state and the extra metadata written beside it."""
+    folder = Path(folder)
+    if (folder / STATE_DIR).is_dir():
+        folder = folder / STATE_DIR
+    tiled_map = TiledMap.load(folder)
+    meta = json.loads((folder / "map.json").read_text())
+    return tiled_map, meta
+
+
+def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
+                  origin: tuple[float, float] | None = None) -> dict[str, Any]:
+    """Merge one or more saved states (one: just re-export) and export into `out`."""
+    if not states:
+        raise FormatError("no map state given")
+    merged, meta = load_state(states[0])
+    georef = georef_from_dict(meta.get("georeference"))
+    fusion = FusionConfig(**{**meta.get("fusion", {})}) if meta.get("fusion") else FusionConfig()
+    for path in states[1:]:
+        other, other_meta = load_state(path)
+        if other_meta.get("georeference") != meta.get("georeference") and origin is None:
+            raise FormatError(f"{path}: georeference differs from {states[0]}'s; pass --origin to choose one")
+        merged.merge(other)
+    if origin is not None:
+        georef = GeoReference.from_origin(*origin)
+    out = Path(out)
+    tmp = stage(out)
+    try:
+        merged.save(tmp / STATE_DIR, extra={"georeference": georef_dict(georef), "fusion": to_dict(fusion)})
+        raster = MapRaster.from_map(merged, fusion)
+        written = export_raster(raster, tmp, formats, georef)
+        if "rrd" in formats:
+            recorder = RerunRecorder(tmp / "map.rrd", merged.classes, georef, "+".join(merged.logs))
+            recorder.close(raster)
+            written["rrd"] = "map.rrd"
+        summary = {"states": [str(s) for s in states], "logs": merged.logs, **_map_summary(raster, merged),
+                   "outputs": {**written, "map_state": STATE_DIR}, "georeference": georef_dict(georef)}
+        write_json(tmp / "summary.json", summary)
+        publish(tmp, out)
+        return summary
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+__all__ = ["BuildOptions", "HdmapError", "build_sequence", "export_states", "load_state"]

@@ -1,0 +1,92 @@
+"""The fused map as one north-up raster: what every export reads."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from rasterio.transform import Affine
+
+from hdmap.mapping.fusion import FusionConfig, logit
+from hdmap.mapping.tiles import TiledMap
+
+
+@dataclass(frozen=True, eq=False)
+class MapRaster:
+    """Attributes:
+        probabilities: (C, H, W) float32 fused probability, NaN where unobserved.
+        count: (H, W) int32 frames that observed each cell.
+        classes: layer names.
+        resolution_m: cell size.
+        left_m, top_m: city x of the left edge and city y of the top edge (row 0 is north).
+    """
+
+    probabilities: np.ndarray
+    count: np.ndarray
+    classes: tuple[str, ...]
+    resolution_m: float
+    left_m: float
+    top_m: float
+    threshold: float = 0.5
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.count.shape
+
+    @property
+    def observed(self) -> np.ndarray:
+        return self.count > 0
+
+    def mask(self, name: str) -> np.ndarray:
+        """(H, W) bool: observed cells above the threshold for class `name`."""
+        p = self.probabilities[self.classes.index(name)]
+        return self.observed & (np.nan_to_num(p, nan=0.0) > self.threshold)
+
+    def city_transform(self) -> Affine:
+        """Affine from (col, row) pixel-corner coordinates to city (x, y)."""
+        r = self.resolution_m
+        return Affine(r, 0.0, self.left_m, 0.0, -r, self.top_m)
+
+    def cell_centers_city(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        x = self.left_m + (np.asarray(cols) + 0.5) * self.resolution_m
+        y = self.top_m - (np.asarray(rows) + 0.5) * self.resolution_m
+        return np.stack([x, y], axis=-1)
+
+    @classmethod
+    def from_map(cls, tiled_map: TiledMap, config: FusionConfig, crop: bool = True) -> MapRaster:
+        """Clamp and convert the sums to probabilities (static classes) or take the latest
+        layer (dynamic classes); crop to the observed cells."""
+        tx0, ty0, tx1, ty1 = tiled_map.bounds_tiles()
+        n = tiled_map.tile_px
+        h, w = (ty1 - ty0 + 1) * n, (tx1 - tx0 + 1) * n
+        c = len(tiled_map.classes)
+        probs = np.full((c, h, w), np.nan, np.float32)
+        count = np.zeros((h, w), np.int32)
+        prior = logit(np.array(tiled_map.priors, dtype=np.float32))[:, None, None]
+        dynamic = tiled_map.dynamic_index
+        for (tx, ty), tile in tiled_map.tiles.items():
+            r0, c0 = (ty1 - ty) * n, (tx - tx0) * n
+            block = (slice(r0, r0 + n), slice(c0, c0 + n))
+            seen = tile.count > 0
+            lo = np.clip(tile.logodds, -config.clamp, config.clamp) + prior
+            p = (1.0 / (1.0 + np.exp(-lo))).astype(np.float32)
+            if dynamic:
+                p[dynamic] = tile.latest
+            p[:, ~seen] = np.nan
+            probs[(slice(None), *block)] = p
+            count[block] = tile.count
+        left = tx0 * tiled_map.tile_m
+        top = (ty1 + 1) * tiled_map.tile_m
+        raster = cls(probs, count, tiled_map.classes, tiled_map.resolution_m, left, top, config.threshold)
+        return raster.cropped() if crop else raster
+
+    def cropped(self, margin: int = 2) -> MapRaster:
+        rows = np.flatnonzero(self.observed.any(axis=1))
+        cols = np.flatnonzero(self.observed.any(axis=0))
+        if len(rows) == 0:
+            return self
+        r0, r1 = max(rows[0] - margin, 0), min(rows[-1] + margin + 1, self.shape[0])
+        c0, c1 = max(cols[0] - margin, 0), min(cols[-1] + margin + 1, self.shape[1])
+        r = self.resolution_m
+        return MapRaster(self.probabilities[:, r0:r1, c0:c1].copy(), self.count[r0:r1, c0:c1].copy(),
+                         self.classes, r, self.left_m + c0 * r, self.top_m - r0 * r, self.threshold)

@@ -1,0 +1,151 @@
+"""Rerun export: `map.rrd` with the camera and its pinhole, the per-frame BEV, the ego
+trajectory and the stitched map in the city frame, plus geo entities when the log is
+georeferenced, and a blueprint that opens on a useful layout.
+
+Entities:
+    world                      city frame, z up
+    world/ego                  ego pose per frame (Transform3D)
+    world/ego/camera           extrinsics (static), pinhole, image per frame
+    world/map                  the stitched map as a textured quad on the ground
+    world/trajectory           ego path (line strip)
+    bev                        per-frame BEV as a segmentation image
+    map                        the stitched map as a segmentation image (2D view)
+    geo/trajectory, geo/ego    WGS84 line and current position, for the map view
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from hdmap.data.records import CameraFrame
+from hdmap.export.png import colorize
+from hdmap.export.raster import MapRaster
+from hdmap.geometry.geo import GeoReference
+from hdmap.geometry.se3 import SE3
+from hdmap.visualize import CLASS_COLORS
+
+UNOBSERVED_ID = 255
+
+
+def class_ids(layers: np.ndarray, classes: tuple[str, ...], observed: np.ndarray | None,
+              threshold: float = 0.5) -> np.ndarray:
+    """(C, H, W) probabilities -> (H, W) uint8 ids: 0 none, i + 1 class i (later classes
+    over earlier), 255 unobserved."""
+    ids = np.zeros(layers.shape[1:], np.uint8)
+    for i, layer in enumerate(layers):
+        ids[np.nan_to_num(layer, nan=0.0) > threshold] = i + 1
+    if observed is not None:
+        ids[~observed] = UNOBSERVED_ID
+    return ids
+
+
+def annotation_context(classes: tuple[str, ...]) -> rr.AnnotationContext:
+    infos = [rr.AnnotationInfo(id=0, label="none", color=(58, 64, 70))]
+    infos += [rr.AnnotationInfo(id=i + 1, label=c, color=CLASS_COLORS.get(c, (160, 160, 160)))
+              for i, c in enumerate(classes)]
+    infos.append(rr.AnnotationInfo(id=UNOBSERVED_ID, label="not observed", color=(0, 0, 0, 0)))
+    return rr.AnnotationContext(infos)
+
+
+def blueprint(georeferenced: bool) -> rrb.Blueprint:
+    right = [rrb.Spatial2DView(origin="map", name="stitched map")]
+    if georeferenced:
+        right.append(rrb.MapView(origin="geo", name="on the Earth"))
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="world", name="city frame"),
+            rrb.Vertical(rrb.Spatial2DView(origin="world/ego/camera", name="camera"),
+                         rrb.Spatial2DView(origin="bev", name="BEV")),
+            rrb.Vertical(*right),
+            column_shares=[3, 2, 2]),
+        collapse_panels=True)
+
+
+def _transform(pose: SE3) -> rr.Transform3D:
+    q = pose.quat_wxyz
+    return rr.Transform3D(translation=pose.translation, quaternion=[q[1], q[2], q[3], q[0]])
+
+
+class RerunRecorder:
+    """Streams a build into `path` (staged as a hidden file, renamed by `close`)."""
+
+    def __init__(self, path: Path, classes: tuple[str, ...], georef: GeoReference | None, name: str,
+                 jpeg_quality: int = 85):
+        self.path = Path(path)
+        self.tmp = self.path.with_name(f".{self.path.stem}.partial.rrd")
+        self.classes = classes
+        self.georef = georef
+        self.jpeg_quality = jpeg_quality
+        # A recording id derived from the log name keeps outputs reproducible.
+        rid = str(uuid.uuid5(uuid.NAMESPACE_URL, f"hdmap/{name}"))
+        self.rec = rr.RecordingStream("hdmap", recording_id=rid)
+        self.rec.save(self.tmp, default_blueprint=blueprint(georef is not None))
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self.rec.log("bev", annotation_context(classes), static=True)
+        self.rec.log("map", annotation_context(classes), static=True)
+        self._camera_logged = False
+        self.positions: list[np.ndarray] = []
+
+    def frame(self, frame: CameraFrame, probabilities: np.ndarray, visible: np.ndarray) -> None:
+        rec = self.rec
+        rec.set_time("frame", sequence=int(frame.index))
+        rec.set_time("time", timestamp=frame.timestamp_ns * 1e-9)
+        rec.log("world/ego", _transform(frame.city_SE3_ego))
+        cam = frame.camera
+        if not self._camera_logged:
+            rec.log("world/ego/camera", _transform(cam.ego_SE3_cam), static=True)
+            rec.log("world/ego/camera", rr.Pinhole(image_from_camera=cam.K, resolution=[cam.width_px, cam.height_px],
+                                                   camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=2.0),
+                    static=True)
+            self._camera_logged = True
+        ok, jpeg = cv2.imencode(".jpg", frame.image[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        if ok:
+            rec.log("world/ego/camera", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+        rec.log("bev", rr.SegmentationImage(class_ids(probabilities, self.classes, visible)))
+        xyz = frame.city_SE3_ego.translation
+        self.positions.append(xyz.copy())
+        if self.georef is not None:
+            lon, lat = self.georef.city_to_wgs84(xyz[None, :2])[0]
+            rec.log("geo/ego", rr.GeoPoints(lat_lon=[[lat, lon]], radii=rr.Radius.ui_points(8.0),
+                                            colors=[(255, 80, 0)]))
+
+    def close(self, raster: MapRaster | None, max_side_px: int = 4096) -> None:
+        """Log the stitched map and the trajectory (static), finish the file."""
+        rec = self.rec
+        if self.positions:
+            path = np.array(self.positions)
+            rec.log("world/trajectory", rr.LineStrips3D([path], colors=[(255, 80, 0)], radii=0.15), static=True)
+            if self.georef is not None:
+                lonlat = self.georef.city_to_wgs84(path[:, :2])
+                rec.log("geo/trajectory", rr.GeoLineStrings(lat_lon=[lonlat[:, ::-1]], colors=[(255, 80, 0)],
+                                                            radii=rr.Radius.ui_points(3.0)), static=True)
+        if raster is not None:
+            step = max(1, int(np.ceil(max(raster.shape) / max_side_px)))
+            probs, observed = raster.probabilities[:, ::step, ::step], raster.observed[::step, ::step]
+            rec.log("map", rr.SegmentationImage(class_ids(probs, raster.classes, observed, raster.threshold)),
+                    static=True)
+            rgba = colorize(raster)[::step, ::step]
+            h, w = raster.shape
+            left, top, r = raster.left_m, raster.top_m, raster.resolution_m
+            right, bottom = left + w * r, top - h * r
+            z = -0.02  # just under the ego's ground plane, so trajectory and boxes stay visible
+            corners = np.array([[left, top, z], [right, top, z], [right, bottom, z], [left, bottom, z]])
+            rec.log("world/map", rr.Mesh3D(vertex_positions=corners, triangle_indices=[[0, 1, 2], [0, 2, 3]],
+                                           vertex_texcoords=[[0, 0], [1, 0], [1, 1], [0, 1]],
+                                           albedo_texture=rgba, vertex_normals=[[0, 0, 1]] * 4), static=True)
+        rec.flush()
+        rec.disconnect()
+        os.replace(self.tmp, self.path)
+
+    def abort(self) -> None:
+        try:
+            self.rec.disconnect()
+        finally:
+            self.tmp.unlink(missing_ok=True)

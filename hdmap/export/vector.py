@@ -1,0 +1,69 @@
+"""GeoJSON export (RFC 7946: WGS84 longitude/latitude, counter-clockwise exteriors):
+drivable-area polygons and vehicle footprints vectorised from the fused map."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import shapely
+from rasterio import features
+from shapely.geometry import mapping, shape
+from shapely.geometry.polygon import orient
+
+from hdmap.export.raster import MapRaster
+from hdmap.geometry.geo import GeoReference
+from hdmap.mapping.fusion import DYNAMIC_CLASSES
+
+PRECISION_DEG = 8  # ~1 mm of latitude
+
+
+def polygons_city(mask: np.ndarray, raster: MapRaster, simplify_m: float, min_area_m2: float) -> list[shapely.Geometry]:
+    """Connected regions of `mask` as valid, simplified polygons in city metres."""
+    if not mask.any():
+        return []
+    shapes = features.shapes(mask.astype(np.uint8), mask=mask, connectivity=4, transform=raster.city_transform())
+    polys = [shape(geom) for geom, value in shapes if value == 1]
+    merged = shapely.make_valid(shapely.unary_union(polys))
+    simplified = shapely.make_valid(merged.simplify(simplify_m, preserve_topology=True))
+    parts = [g for g in getattr(simplified, "geoms", [simplified]) if g.geom_type == "Polygon"]
+    return [p for p in parts if p.area >= min_area_m2]
+
+
+def _to_wgs84(geom: shapely.Geometry, georef: GeoReference) -> shapely.Geometry:
+    lonlat = shapely.transform(geom, lambda xy: georef.city_to_wgs84(xy))
+    lonlat = shapely.set_precision(lonlat, 10 ** -PRECISION_DEG)
+    return orient(lonlat, sign=1.0) if lonlat.geom_type == "Polygon" else lonlat
+
+
+def feature_collection(raster: MapRaster, georef: GeoReference, simplify_m: float = 0.2) -> dict[str, Any]:
+    feats = []
+    for name in raster.classes:
+        mask = raster.mask(name)
+        if name in DYNAMIC_CLASSES:
+            for region in polygons_city(mask, raster, simplify_m=0.05, min_area_m2=1.0):
+                box = region.minimum_rotated_rectangle
+                xy = np.asarray(box.exterior.coords)[:4]
+                sides = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)
+                feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(box, georef)),
+                              "properties": {"class": name, "kind": "footprint", "area_m2": round(region.area, 2),
+                                             "length_m": round(float(sides.max()), 2),
+                                             "width_m": round(float(sides.min()), 2)}})
+        else:
+            for region in polygons_city(mask, raster, simplify_m=simplify_m, min_area_m2=2.0):
+                feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(region, georef)),
+                              "properties": {"class": name, "kind": "area", "area_m2": round(region.area, 2)}})
+    return {"type": "FeatureCollection", "features": feats}
+
+
+def write_geojson(raster: MapRaster, path: Path, georef: GeoReference) -> int:
+    """Write `path`; returns the number of features."""
+    collection = feature_collection(raster, georef)
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(json.dumps(collection))
+    os.replace(tmp, path)
+    return len(collection["features"])

@@ -1,0 +1,137 @@
+"""Log-odds fusion of per-frame BEVs into a `TiledMap`.
+
+Per class c and map cell: L_c += w (logit(p_c) - logit(prior_c)), p clipped to
+[eps, 1 - eps] first, w a per-cell confidence: 0 outside the frame's visibility mask,
+1 up to `near_m` from the camera, falling linearly to `far_weight` at the far edge.
+Evidence is computed on the BEV grid, then resampled (bilinear) into the tiles.
+
+Moving vehicles: summing their evidence would paint every place a car drove through.
+Dynamic classes (vehicles) are therefore also kept latest-wins: each cell holds the
+probability of its latest confident observation, so the exported layer shows where
+vehicles were when the cell was last seen — a parked car stays, a car that drove on
+leaves no trail. The sums are kept for them too (they merge and say how often a cell
+was occupied); exports use the latest layer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hdmap.geometry.grid import BevGrid
+from hdmap.geometry.se3 import SE3
+from hdmap.mapping.tiles import TiledMap
+from hdmap.mapping.warp import city_SE3_bev, warp_to_tiles
+
+DYNAMIC_CLASSES = ("vehicle", "pedestrian", "large_vehicle", "bicycle", "bus", "trailer", "motorcycle")
+
+
+def logit(p: np.ndarray | float) -> np.ndarray:
+    p = np.asarray(p, dtype=np.float32)
+    return np.log(p / (1 - p))
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Attributes:
+        resolution_m, tile_px: map cell size and tile side (cells).
+        eps: probabilities are clipped to [eps, 1 - eps] (|logit| <= 3.9 for 0.02).
+        priors: prior probability per class name (default 0.5: a cell nobody saw is
+            undecided, and the network's own 0.5 threshold stays the decision boundary).
+        near_m, far_weight: confidence 1 up to near_m from the camera, then linear down to
+            far_weight at the far edge of the BEV.
+        observed_weight: a cell counts as observed by a frame when its resampled weight
+            is at least this (cells on the border of the field of view are not).
+        clamp: |L| is clamped to this at export.
+        threshold: probability above which a cell is the class, at export.
+    """
+
+    resolution_m: float = 0.15625
+    tile_px: int = 256
+    eps: float = 0.02
+    priors: dict[str, float] = field(default_factory=dict)
+    near_m: float = 10.0
+    far_weight: float = 0.25
+    observed_weight: float = 0.1
+    clamp: float = 12.0
+    threshold: float = 0.5
+
+    def prior(self, name: str) -> float:
+        return float(self.priors.get(name, 0.5))
+
+
+def confidence_weights(grid: BevGrid, visible: np.ndarray, config: FusionConfig) -> np.ndarray:
+    """(H, W) float32 confidence of each BEV cell."""
+    distance = np.linalg.norm(grid.cell_centers_bev(), axis=2)
+    far = np.hypot(grid.forward_m, grid.width_m / 2)
+    fall = np.clip((distance - config.near_m) / max(far - config.near_m, 1e-6), 0.0, 1.0)
+    w = 1.0 - (1.0 - config.far_weight) * fall
+    return (w * visible).astype(np.float32)
+
+
+class Fuser:
+    """Adds frames to a map. `add` is the only writer of map tiles during a build."""
+
+    def __init__(self, tiled_map: TiledMap, config: FusionConfig, grid: BevGrid | None = None):
+        self.map = tiled_map
+        self.config = config
+        self.grid = grid or BevGrid()
+        self._prior_logit = logit(np.array(tiled_map.priors, dtype=np.float32))[:, None, None]
+        self._dynamic = tiled_map.dynamic_index
+        self._weights: dict[bytes, np.ndarray] = {}
+        self.frames = 0
+
+    @classmethod
+    def new_map(cls, classes: tuple[str, ...], config: FusionConfig, city: str = "") -> Fuser:
+        dynamic = tuple(c for c in classes if c in DYNAMIC_CLASSES)
+        m = TiledMap(classes, dynamic, tuple(config.prior(c) for c in classes), config.resolution_m,
+                     config.tile_px, city)
+        return cls(m, config)
+
+    def _weight(self, visible: np.ndarray) -> np.ndarray:
+        key = np.packbits(visible).tobytes()
+        w = self._weights.get(key)
+        if w is None:
+            w = self._weights[key] = confidence_weights(self.grid, visible, self.config)
+        return w
+
+    def channels(self, probabilities: np.ndarray, visible: np.ndarray) -> np.ndarray:
+        """(H, W, C + 1 + D) float32: weighted evidence per class, the weight, and the
+        weighted probabilities of the dynamic classes (divided by the resampled weight
+        after warping, so cells outside the view do not bleed into the latest layer)."""
+        eps = self.config.eps
+        w = self._weight(visible)
+        p = np.clip(probabilities, eps, 1 - eps).astype(np.float32)
+        evidence = (logit(p) - self._prior_logit) * w
+        parts = [evidence, w[None], p[self._dynamic] * w]
+        return np.ascontiguousarray(np.concatenate(parts, axis=0).transpose(1, 2, 0))
+
+    def add(self, probabilities: np.ndarray, visible: np.ndarray, city_SE3_cam: SE3,  # noqa: N803
+            timestamp_ns: int) -> None:
+        """Fuse one frame: (C, H, W) probabilities on the BevGrid of a camera at
+        `city_SE3_cam`, with its (H, W) visibility mask."""
+        c, d = len(self.map.classes), len(self._dynamic)
+        if probabilities.shape[0] != c:
+            raise ValueError(f"{probabilities.shape[0]} layers for map classes {self.map.classes}")
+        values = self.channels(probabilities, visible)
+        pose = city_SE3_bev(city_SE3_cam)
+        threshold = self.config.observed_weight
+        for patch in warp_to_tiles(values, self.grid, pose, self.map.tile_px, self.map.resolution_m):
+            tile = self.map.tile(patch.key)
+            v = patch.values
+            region = (slice(None), patch.rows, patch.cols)
+            tile.logodds[region] += v[:, :, :c].transpose(2, 0, 1)
+            w = v[:, :, c]
+            tile.weight[patch.rows, patch.cols] += w
+            seen = w >= threshold
+            tile.count[patch.rows, patch.cols] += seen
+            if d:
+                latest_t = tile.latest_t[patch.rows, patch.cols]
+                newer = seen & (timestamp_ns >= latest_t)
+                latest_t[newer] = timestamp_ns
+                p = v[:, :, c + 1:] / np.maximum(w, 1e-6)[:, :, None]
+                block = tile.latest[region]
+                block[:, newer] = np.clip(p[newer].T, 0.0, 1.0)
+        self.frames += 1
+
