@@ -6,6 +6,7 @@ import logging
 
 import click
 
+from hdmap.cli.build import build_group, demo_command, export_command, merge_command, view_command
 from hdmap.cli.evaluate import eval_command
 from hdmap.cli.inspect import inspect_command
 from hdmap.cli.model import model_group
@@ -44,6 +45,8 @@ cli.add_command(inspect_command)
 cli.add_command(train_command)
 cli.add_command(eval_command)
 cli.add_command(model_group)
+for command in (build_group, export_command, merge_command, view_command, demo_command):
+    cli.add_command(command)
 
 
 def main() -> None:

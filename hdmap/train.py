@@ -153,7 +153,11 @@ def validate(model: FTVP, frames: FrameSet, batch_size: int = 8) -> dict[str, An
     for start in range(0, len(frames), batch_size):
         index = np.arange(start, min(start + batch_size, len(frames)))
         images, masks, valid = frames.batch(index)
-        probs = torch.sigmoid(model(images).logits).numpy()
+        logits = model(images).logits
+        if logits.shape[-2:] != masks.shape[-2:]:
+            logits = torch.nn.functional.interpolate(logits, size=masks.shape[-2:], mode="bilinear",
+                                                     align_corners=False)
+        probs = torch.sigmoid(logits).numpy()
         for p, m, v in zip(probs, masks.numpy().astype(bool), valid.numpy(), strict=True):
             metrics.update(p, m, v)
     return metrics.summary()

@@ -154,3 +154,32 @@ def simple_camera() -> PinholeCamera:
     ego_R_cam = base @ pitch.T
     return PinholeCamera("simple", 500.0, 500.0, 319.5, 239.5, 640, 480,
                          SE3(ego_R_cam, [1.0, 0.0, 1.5]))
+
+
+@pytest.fixture(scope="session")
+def sim_log(tmp_path_factory) -> Path:
+    """A small simulated log (40 frames at 10 Hz, seed 5), shared read-only by tests."""
+    from hdmap.data.simulate.log import SimulationConfig, simulate_log
+
+    out = tmp_path_factory.mktemp("sim") / "sim-5"
+    simulate_log(out, SimulationConfig(seed=5, frames=40, traffic=15), preview=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_model_config():
+    """A model small enough to train a few steps in a test (output 128, upsampled to the
+    256-cell grid by the loss); every switch on."""
+    from hdmap.model.config import InputConfig, ModelConfig
+
+    return ModelConfig(name="tiny", input=InputConfig(width_px=128, height_px=128, focal_px=146.5, cx_px=64.0,
+                                                      cy_px=42.5),
+                       encoder_width=8, bottleneck_size=4, decoder_channels=(16, 16, 8, 8, 8))
+
+
+@pytest.fixture(scope="session")
+def grid_model_config():
+    """A small model whose output matches the BevGrid (256), for predictor/build tests."""
+    from hdmap.model.config import InputConfig, ModelConfig
+
+    return ModelConfig(name="small", input=InputConfig(), encoder_width=8, decoder_channels=(16, 16, 8, 8, 4))

@@ -1,0 +1,54 @@
+"""Segmentation metrics against counts done by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hdmap.metrics import SegmentationMetrics, average_precision
+
+
+def test_iou_counts_only_visible_cells():
+    m = SegmentationMetrics(("a",))
+    truth = np.zeros((1, 4, 4), bool)
+    truth[0, :2, :2] = True                 # 4 cells
+    prob = np.zeros((1, 4, 4))
+    prob[0, :2, :3] = 0.9                   # 6 cells: 4 TP, 2 FP
+    prob[0, 3, 3] = 0.9                     # an FP outside the visible area
+    visible = np.ones((4, 4), bool)
+    visible[3, 3] = False
+    m.update(prob, truth, visible)
+    s = m.summary()["classes"]["a"]
+    assert (s["tp"], s["fp"], s["fn"]) == (4, 2, 0)
+    assert s["iou"] == pytest.approx(4 / 6)
+    assert s["paper_protocol"]["mean_precision"] == pytest.approx(4 / 6)
+
+
+def test_paper_protocol_scores_frames_without_foreground_as_one():
+    m = SegmentationMetrics(("a",))
+    empty = np.zeros((1, 2, 2), bool)
+    m.update(np.full((1, 2, 2), 0.9), empty, np.ones((2, 2), bool))   # FPs, but no foreground
+    full = np.ones((1, 2, 2), bool)
+    m.update(np.zeros((1, 2, 2)), full, np.ones((2, 2), bool))        # all missed
+    s = m.summary()["classes"]["a"]
+    assert s["paper_protocol"]["mean_iou"] == pytest.approx(0.5)
+    assert s["paper_protocol"]["mean_precision"] == pytest.approx(0.5)
+    assert s["iou"] == 0.0                   # dataset level: 0 TP, 4 FP, 4 FN
+
+
+def test_average_precision():
+    rng = np.random.default_rng(0)
+    truth = rng.random(20000) < 0.2
+    perfect = np.where(truth, 0.9, 0.1)
+    pos = np.bincount((perfect[truth] * 1000).astype(int), minlength=1000)
+    neg = np.bincount((perfect[~truth] * 1000).astype(int), minlength=1000)
+    assert average_precision(pos, neg) == pytest.approx(1.0)
+    noise = rng.random(20000)
+    pos = np.bincount((noise[truth] * 1000).astype(int), minlength=1000)
+    neg = np.bincount((noise[~truth] * 1000).astype(int), minlength=1000)
+    assert average_precision(pos, neg) == pytest.approx(0.2, abs=0.02)   # chance = prevalence
+
+
+def test_shape_mismatch_is_an_error():
+    with pytest.raises(ValueError, match="shapes differ"):
+        SegmentationMetrics(("a", "b")).update(np.zeros((1, 2, 2)), np.zeros((2, 2, 2), bool), np.ones((2, 2), bool))

@@ -1,0 +1,87 @@
+"""Training: loss weighting, augmentation, a few steps that lower the loss, resume."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hdmap.model import FTVP
+from hdmap.model.checkpoint import load_checkpoint
+from hdmap.model.losses import ftvp_loss, positive_weights, segmentation_loss
+from hdmap.train import TrainConfig, build_frameset, colour_jitter, load_train_config, train
+
+
+@pytest.fixture(scope="module")
+def frames(sim_log, tiny_model_config):
+    return build_frameset([sim_log], tiny_model_config, every=4)
+
+
+def test_frameset_holds_labelled_input_images(frames):
+    assert frames.images.shape == (10, 128, 128, 3) and frames.images.dtype == np.uint8
+    assert frames.masks.shape == (10, 2, 256, 256)
+    assert frames.visible.shape[1:] == (256, 256)
+    f = frames.class_frequencies()
+    assert 0.2 < f[0] < 0.9 and 0.0 < f[1] < 0.2      # road common, vehicles rare
+
+
+def test_positive_weights_are_the_square_root_of_the_inverse_frequency_ratio():
+    w = positive_weights(torch.tensor([0.5, 0.04]))
+    assert torch.allclose(w, torch.tensor([1.0, (0.96 / 0.04) ** 0.5]))
+
+
+def test_loss_ignores_invisible_cells():
+    logits = torch.zeros(1, 1, 4, 4)
+    masks = torch.zeros(1, 1, 4, 4)
+    valid = torch.zeros(1, 4, 4, dtype=torch.bool)
+    valid[0, 0, 0] = True
+    masks[0, 0, 1:, 1:] = 1.0                      # wrong labels only where invisible
+    loss = segmentation_loss(logits, masks, valid, torch.ones(1))
+    assert loss.item() == pytest.approx(np.log(2.0), rel=1e-6)
+
+
+def test_colour_jitter_is_seeded_and_stays_in_range():
+    images = torch.rand(4, 3, 8, 8)
+    cfg = TrainConfig()
+    a = colour_jitter(images, torch.Generator().manual_seed(1), cfg)
+    b = colour_jitter(images, torch.Generator().manual_seed(1), cfg)
+    assert torch.equal(a, b) and not torch.equal(a, images)
+    assert a.min() >= 0 and a.max() <= 1
+
+
+def test_a_few_steps_lower_the_loss(frames, tiny_model_config):
+    torch.manual_seed(0)
+    model = FTVP(tiny_model_config).train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    pos_weight = positive_weights(torch.tensor(frames.class_frequencies(), dtype=torch.float32))
+    images, masks, valid = frames.batch(np.arange(4))
+    losses = []
+    for _ in range(12):
+        loss, _ = ftvp_loss(model(images), masks, valid, pos_weight, 0.001)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert np.mean(losses[-3:]) < 0.8 * np.mean(losses[:3])
+
+
+def test_train_writes_checkpoints_curves_and_resumes(tmp_path, sim_log, tiny_model_config):
+    cfg = TrainConfig(epochs=2, batch_size=4, lr=1e-3, every=8, threads=1)
+    out = tmp_path / "run"
+    train([sim_log], [sim_log], out, tiny_model_config, TrainConfig(**{**cfg.__dict__, "epochs": 1}))
+    first = load_checkpoint(out / "last.pt")
+    assert first["epoch"] == 0 and "optimizer" in first
+    assert (out / "best.pt").is_file() and (out / "curves.png").is_file()
+    train([sim_log], [sim_log], out, tiny_model_config, cfg, resume=True)
+    second = load_checkpoint(out / "last.pt")
+    assert second["epoch"] == 1
+    history = json.loads((out / "history.json").read_text())
+    assert [h["epoch"] for h in history] == [1, 2]
+    assert set(history[-1]["val"]["classes"]) == {"drivable", "vehicle"}
+
+
+def test_train_config_of_the_cpu_default():
+    cfg = load_train_config("cpu_default")
+    assert (cfg.lr, cfg.poly_power) == (1e-4, 0.9)
