@@ -1,0 +1,203 @@
+"""Warp geometry, log-odds fusion, latest-wins vehicles and the tiled map."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER
+from hdmap.errors import CorruptFileError, FormatError, MissingFileError
+from hdmap.export.raster import MapRaster
+from hdmap.geometry.grid import BevGrid
+from hdmap.geometry.se3 import SE3
+from hdmap.mapping.fusion import Fuser, FusionConfig, confidence_weights
+from hdmap.mapping.tiles import TiledMap
+from hdmap.mapping.warp import city_SE3_bev, city_from_tile_pixel, city_to_tile_pixel, tile_of
+
+GRID = BevGrid()
+CAMERA = AV2_RING_FRONT_CENTER
+CLASSES = ("drivable", "vehicle")
+
+
+def cam_pose(yaw: float, x: float, y: float) -> SE3:
+    return SE3.from_yaw(yaw, [x, y, 0.0]).compose(CAMERA.ego_SE3_cam)
+
+
+def empty_bev() -> np.ndarray:
+    return np.zeros((2, *GRID.shape), np.float32)
+
+
+@given(st.floats(-np.pi, np.pi), st.floats(-500, 500), st.floats(-500, 500),
+       st.integers(20, 230), st.integers(20, 230))
+def test_a_bev_cell_lands_on_the_map_cell_at_its_city_position(yaw, x, y, row, col):
+    fuser = Fuser.new_map(CLASSES, FusionConfig())
+    p = empty_bev()
+    p[0, row - 2:row + 3, col - 2:col + 3] = 1.0      # a 5x5 block: its centre cell is exact
+    pose = cam_pose(yaw, x, y)
+    fuser.add(p, np.ones(GRID.shape, bool), pose, 0)
+    raster = MapRaster.from_map(fuser.map, FusionConfig())
+    bev = GRID.cell_to_bev(np.array([[row, col]]))
+    city = city_SE3_bev(pose).transform_points(np.c_[bev, [0.0]])[0, :2]
+    # The map cell containing that city point is drivable (one frame: the evidence is
+    # logit(1 - eps) times the range weight, at least 0.25).
+    c = int(np.floor((city[0] - raster.left_m) / raster.resolution_m))
+    r = int(np.floor((raster.top_m - city[1]) / raster.resolution_m))
+    assert raster.probabilities[0, r, c] > 0.7
+    mask = raster.mask("drivable")
+    rows, cols = np.nonzero(mask)
+    centre = raster.cell_centers_city(rows, cols).mean(axis=0)
+    # Thresholding a resampled 5x5 block can add or drop an edge row or column.
+    assert np.linalg.norm(centre - city) < 0.75 * raster.resolution_m
+
+
+@given(st.floats(-1e4, 1e4), st.floats(-1e4, 1e4))
+def test_tile_pixel_round_trip(x, y):
+    key = tuple(tile_of(np.array([x, y]), 256, 0.15625))
+    px = city_to_tile_pixel(np.array([[x, y]]), key, 256, 0.15625)
+    assert np.all(px > -0.5 - 1e-6) and np.all(px < 255.5 + 1e-6)
+    back = px[0] @ city_from_tile_pixel(key, 256, 0.15625)[:2, :2].T + city_from_tile_pixel(key, 256, 0.15625)[:2, 2]
+    np.testing.assert_allclose(back, [x, y], atol=1e-6)
+
+
+def test_bev_frame_is_the_ground_projection_of_the_camera():
+    pose = cam_pose(0.3, 10.0, -4.0)
+    bev = city_SE3_bev(pose)
+    assert bev.yaw_rad == pytest.approx(0.3, abs=0.02)   # the camera looks almost along the ego x
+    np.testing.assert_allclose(bev.translation[:2], pose.translation[:2])
+    assert bev.translation[2] == 0.0
+
+
+def test_confidence_is_zero_outside_the_view_and_falls_with_range():
+    visible = GRID.visibility_mask(CAMERA)
+    w = confidence_weights(GRID, visible, FusionConfig())
+    assert np.all(w[~visible] == 0)
+    d = (256 - 0.5 - 5) * GRID.cell_forward_m                  # row 5, centre column: 39.1 m ahead
+    assert w[200, 128] == 1.0                                    # 8.7 m ahead: full confidence
+    assert w[5, 128] == pytest.approx(1 - 0.75 * (d - 10) / (np.hypot(40, 20) - 10), abs=0.01)
+
+
+def random_frames(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    vis = GRID.visibility_mask(CAMERA)
+    return [(rng.random((2, *GRID.shape), dtype=np.float32), vis, cam_pose(0.05 * i, 3.0 * i, 0.5 * i), i * 10**8)
+            for i in range(n)]
+
+
+def test_sums_do_not_depend_on_frame_order():
+    frames = random_frames(6)
+    a = Fuser.new_map(CLASSES, FusionConfig())
+    b = Fuser.new_map(CLASSES, FusionConfig())
+    for f in frames:
+        a.add(*f)
+    for f in reversed(frames):
+        b.add(*f)
+    assert set(a.map.tiles) == set(b.map.tiles)
+    for key, tile in a.map.tiles.items():
+        other = b.map.tiles[key]
+        np.testing.assert_allclose(tile.logodds, other.logodds, atol=1e-4)
+        np.testing.assert_allclose(tile.weight, other.weight, atol=1e-5)
+        np.testing.assert_array_equal(tile.count, other.count)
+        np.testing.assert_array_equal(tile.latest_t, other.latest_t)
+        np.testing.assert_array_equal(tile.latest, other.latest)
+
+
+def test_merging_two_halves_equals_the_whole():
+    frames = random_frames(8, seed=1)
+    whole, first, second = (Fuser.new_map(CLASSES, FusionConfig()) for _ in range(3))
+    for f in frames:
+        whole.add(*f)
+    for f in frames[:4]:
+        first.add(*f)
+    for f in frames[4:]:
+        second.add(*f)
+    first.map.merge(second.map)
+    for key, tile in whole.map.tiles.items():
+        merged = first.map.tiles[key]
+        np.testing.assert_allclose(merged.logodds, tile.logodds, atol=1e-4)
+        np.testing.assert_array_equal(merged.count, tile.count)
+        np.testing.assert_array_equal(merged.latest, tile.latest)
+
+
+def test_a_vehicle_that_drives_off_leaves_no_ghost_and_a_parked_one_stays():
+    """The ego waits 20 frames behind a car stopped 12 m ahead (a red light), then both
+    drive off at 1 m per frame; a car is parked 25 m down the road on the right."""
+    fuser = Fuser.new_map(CLASSES, FusionConfig())
+    vis = GRID.visibility_mask(CAMERA)
+    bev_from_ego = GRID.ego_SE3_bev(CAMERA).inverse()
+    parked = np.array([25.0, -4.0])
+    stop = np.array([12.0, 0.3])
+    frames = 36
+    for i in range(frames):
+        ego_x = float(max(0, i - 20))
+        p = empty_bev()
+        p[0] = 1.0
+        for centre_city in (np.array([ego_x + 12.0, 0.3]), parked):
+            centre_ego = np.array([centre_city[0] - ego_x, centre_city[1], 0.0])
+            bev = bev_from_ego.transform_points(centre_ego[None])[0, :2]
+            if bev[0] > 40:
+                continue
+            rc = GRID.bev_to_cell(np.array([[bev[0], bev[1]]]))[0].round().astype(int)
+            p[1, max(rc[0] - 14, 0):rc[0] + 15, max(rc[1] - 6, 0):rc[1] + 7] = 1.0   # 4.5 x 2 m
+        fuser.add(p, vis, cam_pose(0.0, ego_x, 0.0), i * 10**8)
+    raster = MapRaster.from_map(fuser.map, FusionConfig())
+    vehicle = raster.mask("vehicle")
+    rows, cols = np.nonzero(vehicle)
+    xy = raster.cell_centers_city(rows, cols)
+    near_parked = np.linalg.norm(xy - parked, axis=1) < 3.0
+    near_final = np.linalg.norm(xy - [frames - 21 + 12.0, 0.3], axis=1) < 3.0
+    assert near_parked.sum() * raster.resolution_m ** 2 > 6.0        # the parked car is there
+    assert np.all(near_parked | near_final)                           # no ghost where the car waited
+    # Summed evidence alone would keep that ghost: 20 occupied frames outweigh the few
+    # free ones seen after the car left.
+    key = tuple(tile_of(stop, 256, 0.15625))
+    local = np.floor(city_to_tile_pixel(stop[None], key, 256, 0.15625)[0] + 0.5).astype(int)
+    assert fuser.map.tiles[key].logodds[1, local[1], local[0]] > 0
+
+
+def test_memory_follows_the_visited_area_not_the_bounding_box():
+    fuser = Fuser.new_map(CLASSES, FusionConfig())
+    vis = GRID.visibility_mask(CAMERA)
+    p = empty_bev()
+    for i in range(100):                   # an L: 1 km east, then 1 km north
+        x, y, yaw = (i * 20.0, 0.0, 0.0) if i < 50 else (1000.0, (i - 50) * 20.0, np.pi / 2)
+        fuser.add(p, vis, cam_pose(yaw, x, y), i)
+    tiles = len(fuser.map.tiles)
+    tx0, ty0, tx1, ty1 = fuser.map.bounds_tiles()
+    assert tiles < 0.25 * (tx1 - tx0 + 1) * (ty1 - ty0 + 1)
+    assert fuser.map.nbytes == tiles * fuser.map.tiles[next(iter(fuser.map.tiles))].nbytes
+
+
+def test_map_state_round_trip_and_errors(tmp_path):
+    fuser = Fuser.new_map(CLASSES, FusionConfig(), city="PIT")
+    for f in random_frames(3):
+        fuser.add(*f)
+    fuser.map.logs.append("log-a")
+    fuser.map.save(tmp_path / "state")
+    loaded = TiledMap.load(tmp_path / "state")
+    assert loaded.meta() == fuser.map.meta()
+    for key, tile in fuser.map.tiles.items():
+        np.testing.assert_array_equal(loaded.tiles[key].logodds, tile.logodds)
+        np.testing.assert_array_equal(loaded.tiles[key].latest_t, tile.latest_t)
+    with pytest.raises(MissingFileError):
+        TiledMap.load(tmp_path / "nope")
+    (tmp_path / "state" / "tiles.npz").write_bytes(b"broken")
+    with pytest.raises(CorruptFileError, match="unreadable map state"):
+        TiledMap.load(tmp_path / "state")
+    other = Fuser.new_map(CLASSES, FusionConfig(), city="MIA").map
+    with pytest.raises(FormatError, match="city differs"):
+        loaded.merge(other)
+
+
+def test_exported_probabilities_are_clamped_and_unobserved_is_nan():
+    fuser = Fuser.new_map(CLASSES, FusionConfig(clamp=2.0))
+    p = empty_bev()
+    p[0] = 1.0
+    for i in range(20):
+        fuser.add(p, GRID.visibility_mask(CAMERA), cam_pose(0.0, 0.0, 0.0), i)
+    raster = MapRaster.from_map(fuser.map, FusionConfig(clamp=2.0), crop=False)
+    seen = raster.observed
+    assert np.nanmax(raster.probabilities[0]) == pytest.approx(1 / (1 + np.exp(-2.0)), abs=1e-6)
+    assert np.all(np.isnan(raster.probabilities[:, ~seen]))
+    assert raster.count[seen].max() == 20
