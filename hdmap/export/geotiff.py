@@ -26,7 +26,8 @@ def utm_transform(raster: MapRaster, georef: GeoReference) -> Affine:
 
 
 def write_geotiff(raster: MapRaster, path: Path, georef: GeoReference | None) -> None:
-    """Write `path` as a COG with overviews (GDAL's COG driver, deflate, 512 px blocks).
+    """Write `path` as a COG with overviews (GDAL's COG driver, deflate, 256 px blocks,
+    overviews down to about 128 px, at least one even for a small map).
     Without a georeference the raster keeps city coordinates and has no CRS."""
     path = Path(path)
     h, w = raster.shape
@@ -36,7 +37,8 @@ def write_geotiff(raster: MapRaster, path: Path, georef: GeoReference | None) ->
     tmp = path.with_name(f".{path.stem}.partial.tif")
     profile = {"driver": "COG", "width": w, "height": h, "count": data.shape[0], "dtype": "float32",
                "nodata": float("nan"), "transform": transform, "compress": "deflate", "predictor": 3,
-               "blocksize": 512, "overview_resampling": "average", "bigtiff": "if_safer"}
+               "blocksize": 256, "overview_resampling": "average", "bigtiff": "if_safer",
+               "overview_count": int(min(8, max(1, np.ceil(np.log2(max(h, w) / 128)))))}
     if georef:
         profile["crs"] = f"EPSG:{georef.epsg}"
     with rasterio.open(tmp, "w", **profile) as dst:

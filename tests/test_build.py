@@ -1,0 +1,250 @@
+"""`build sequence` end to end: geometry with ground-truth BEVs, every export read back,
+merging, and bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rasterio
+import rerun as rr
+import shapely
+import torch
+from click.testing import CliRunner
+from shapely.geometry import shape
+
+from hdmap.build import BuildOptions, build_sequence, export_states, load_state
+from hdmap.cli.main import cli
+from hdmap.data import open_sequence
+from hdmap.data.groundtruth import class_set, labelled_frames
+from hdmap.errors import CorruptFileError, FormatError, MissingFileError
+from hdmap.geometry.geo import GeoReference
+from hdmap.mapping.fusion import Fuser, FusionConfig
+from hdmap.model import FTVP
+from hdmap.model.checkpoint import save_checkpoint
+from tests.conftest import AV2_LOG
+
+ORIGIN = (40.44, -79.99)
+
+
+@pytest.fixture(scope="module")
+def built(sim_log, tmp_path_factory):
+    out = tmp_path_factory.mktemp("build") / "map"
+    summary = build_sequence(sim_log, out, BuildOptions(bev_source="groundtruth", origin=ORIGIN), progress=False)
+    return out, summary
+
+
+def test_groundtruth_build_reproduces_the_drivable_area(built):
+    out, summary = built
+    assert summary["frames"] == {"total": 40, "considered": 40, "used": 40, "skipped": 0}
+    assert summary["accuracy"]["drivable_iou"] >= 0.97
+    assert summary["map"]["class_area_m2"]["drivable"] > 500
+    assert json.loads((out / "summary.json").read_text())["accuracy"] == summary["accuracy"]
+    assert not list(out.parent.glob(".*partial*"))
+
+
+def test_geotiff_is_a_cog_in_utm_with_named_bands(built, sim_log):
+    out, _ = built
+    georef = GeoReference.from_origin(*ORIGIN)
+    with rasterio.open(out / "map.tif") as src:
+        assert src.crs.to_epsg() == 32617
+        assert src.descriptions == ("drivable", "vehicle", "observations")
+        assert src.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG"
+        assert src.overviews(1) and src.profile["tiled"]
+        assert np.isnan(src.nodata)
+        drivable, count = src.read(1), src.read(3)
+        transform = src.transform
+    observed = np.isfinite(count)
+    assert np.all(np.isnan(drivable[~observed])) and np.all(count[observed] >= 1)
+    # Drivable cells sit inside the log's drivable polygons, in UTM.
+    polygons = shapely.unary_union([shapely.Polygon(georef.city_to_utm(a[:, :2]))
+                                    for a in open_sequence(sim_log).vector_map.drivable_areas])
+    rows, cols = np.nonzero(observed & (np.nan_to_num(drivable) > 0.5))
+    xs, ys = rasterio.transform.xy(transform, rows, cols)
+    inside = shapely.contains_xy(polygons, np.asarray(xs), np.asarray(ys))
+    assert inside.mean() > 0.99
+
+
+def test_geojson_is_valid_wgs84(built):
+    out, _ = built
+    data = json.loads((out / "map.geojson").read_text())
+    assert data["type"] == "FeatureCollection"
+    kinds = {f["properties"]["class"] for f in data["features"]}
+    assert kinds == {"drivable", "vehicle"}
+    for feature in data["features"]:
+        geom = shape(feature["geometry"])
+        assert geom.is_valid and geom.geom_type == "Polygon"
+        assert geom.exterior.is_ccw                                     # RFC 7946 winding
+        lon, lat = geom.centroid.x, geom.centroid.y
+        assert abs(lat - ORIGIN[0]) < 0.01 and abs(lon - ORIGIN[1]) < 0.01
+    cars = [f for f in data["features"] if f["properties"]["class"] == "vehicle"]
+    assert all(1.0 <= f["properties"]["area_m2"] for f in cars)
+
+
+def test_png_map_and_xyz_tiles(built):
+    out, _ = built
+    import cv2
+
+    image = cv2.imread(str(out / "map.png"))
+    assert image is not None and image.shape[1] > 230
+    index = json.loads((out / "tiles" / "index.json").read_text())
+    assert index["scheme"] == "xyz" and index["crs"] == "EPSG:3857"
+    z = index["zoom_max"]
+    tiles = list((out / "tiles" / str(z)).glob("*/*.png"))
+    assert len(tiles) > 0
+    # The tile holding the origin's neighbourhood is where the slippy-map formula says.
+    x_numbers = {int(p.parent.name) for p in tiles}
+    lat, lon = ORIGIN
+    n = 2 ** z
+    expected_x = int((lon + 180) / 360 * n)
+    assert min(x_numbers) - 3 <= expected_x <= max(x_numbers) + 3
+    assert (out / "tiles" / str(index["zoom_min"])).is_dir()
+
+
+def test_rrd_reads_back_with_rerun(built):
+    out, _ = built
+    reader = rr.chunk.RrdReader(out / "map.rrd")
+    entities: dict[str, int] = {}
+    for chunk in reader.stream().to_chunks():
+        entities[chunk.entity_path] = entities.get(chunk.entity_path, 0) + chunk.num_rows
+    for entity in ("/world/ego", "/world/ego/camera", "/bev", "/map", "/world/map", "/world/trajectory",
+                   "/geo/trajectory"):
+        assert entity in entities, entity
+    assert entities["/bev"] >= 40 + 1          # one BEV per frame, plus the annotation context
+    assert reader.blueprints()
+
+
+def test_merging_two_halves_of_a_log_equals_the_whole(sim_log, tmp_path):
+    sequence = open_sequence(sim_log)
+    classes = class_set("default")
+    frames = list(labelled_frames(sequence, classes))
+    config = FusionConfig()
+    whole, first, second = (Fuser.new_map(("drivable", "vehicle"), config, city="SIM") for _ in range(3))
+    for k, (frame, labels) in enumerate(frames):
+        args = (labels.masks.astype(np.float32), labels.visible, frame.city_SE3_cam, frame.timestamp_ns)
+        whole.add(*args)
+        (first if k < len(frames) // 2 else second).add(*args)
+    first.map.save(tmp_path / "a")
+    second.map.save(tmp_path / "b")
+    whole.map.save(tmp_path / "whole")
+    export_states([tmp_path / "a", tmp_path / "b"], tmp_path / "merged", ("png",))
+    merged, _ = load_state(tmp_path / "merged")
+    reference, _ = load_state(tmp_path / "whole")
+    assert set(merged.tiles) == set(reference.tiles)
+    for key, tile in reference.tiles.items():
+        np.testing.assert_allclose(merged.tiles[key].logodds, tile.logodds, atol=1e-4)
+        np.testing.assert_array_equal(merged.tiles[key].count, tile.count)
+        np.testing.assert_array_equal(merged.tiles[key].latest, tile.latest)
+
+
+def test_model_build_with_a_checkpoint(sim_log, tmp_path, grid_model_config):
+    torch.manual_seed(0)
+    weights = tmp_path / "w.pt"
+    save_checkpoint(weights, FTVP(grid_model_config), epoch=0, metrics={})
+    out = tmp_path / "map"
+    summary = build_sequence(sim_log, out, BuildOptions(weights=weights, every=8, formats=("png", "geotiff")),
+                             progress=False)
+    assert summary["frames"]["used"] == 5
+    assert "per_frame" in summary and 0.0 <= summary["accuracy"]["drivable_iou"] <= 1.0
+    assert summary["outputs"]["geotiff"]["crs"] is None          # a "SIM" city has no georeference
+    assert sorted(p.name for p in out.iterdir()) == ["map.png", "map.tif", "map_state", "summary.json"]
+
+
+def test_bad_weights_fail_cleanly(sim_log, tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00" * 100)
+    out = tmp_path / "map"
+    with pytest.raises(CorruptFileError, match="bad.pt"):
+        build_sequence(sim_log, out, BuildOptions(weights=bad), progress=False)
+    assert not out.exists() and not list(tmp_path.glob(".map*"))
+
+
+def test_empty_log_and_missing_log(sim_log, tmp_path):
+    empty = tmp_path / "empty"
+    shutil.copytree(sim_log, empty)
+    for image in (empty / "sensors" / "cameras" / "ring_front_center").glob("*.jpg"):
+        image.unlink()
+    out = tmp_path / "map"
+    with pytest.raises(FormatError, match="no images"):
+        build_sequence(empty, out, BuildOptions(bev_source="groundtruth"), progress=False)
+    assert not out.exists()
+    with pytest.raises(MissingFileError):
+        build_sequence(tmp_path / "nope", out, BuildOptions(bev_source="groundtruth"), progress=False)
+
+
+def test_frames_without_poses_are_skipped_and_counted(sim_log, tmp_path):
+    log = tmp_path / "log"
+    shutil.copytree(sim_log, log)
+    images = sorted((log / "sensors" / "cameras" / "ring_front_center").glob("*.jpg"))
+    # Two images far after the last pose: no pose for them.
+    last = int(images[-1].stem)
+    for k in (1, 2):
+        shutil.copyfile(images[-1], images[-1].with_name(f"{last + k * 10**10}.jpg"))
+    summary = build_sequence(log, tmp_path / "map", BuildOptions(bev_source="groundtruth", formats=("png",)),
+                             progress=False)
+    assert summary["frames"]["skipped"] == 2 and summary["frames"]["used"] == 40
+    assert all("pose" in s["reason"] for s in summary["skipped"])
+
+
+def test_groundtruth_needs_a_map_or_annotations(sim_log, tmp_path):
+    log = tmp_path / "log"
+    shutil.copytree(sim_log, log)
+    shutil.rmtree(log / "map")
+    (log / "annotations.feather").unlink()
+    with pytest.raises(FormatError, match="needs a log with a map or annotations"):
+        build_sequence(log, tmp_path / "map", BuildOptions(bev_source="groundtruth"), progress=False)
+
+
+def test_cli_build_export_merge(sim_log, tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "a"
+    result = runner.invoke(cli, ["build", "sequence", str(sim_log), "--bev-source", "groundtruth", "--out", str(out),
+                                 "--formats", "png,geojson", "--origin", "40.44,-79.99", "--every", "2"])
+    assert result.exit_code == 0, result.output
+    assert "drivable IoU against the log's map" in result.output
+    assert (out / "map.geojson").is_file() and not (out / "map.tif").exists()
+    result = runner.invoke(cli, ["export", str(out), "--out", str(tmp_path / "b"), "--formats", "geotiff"])
+    assert result.exit_code == 0, result.output
+    with rasterio.open(tmp_path / "b" / "map.tif") as src:
+        assert src.crs.to_epsg() == 32617                       # the origin travels with the state
+    result = runner.invoke(cli, ["merge", str(out), str(tmp_path / "b"), "--out", str(tmp_path / "c"),
+                                 "--formats", "png"])
+    assert result.exit_code == 0, result.output
+    merged, _ = load_state(tmp_path / "c")
+    single, _ = load_state(out)
+    key = next(iter(single.tiles))
+    np.testing.assert_allclose(merged.tiles[key].logodds, 2 * single.tiles[key].logodds, rtol=1e-5, atol=1e-5)
+    result = runner.invoke(cli, ["build", "sequence", str(sim_log), "--formats", "pdf", "--out", str(tmp_path / "d")])
+    assert result.exit_code == 1 and "unknown formats" in result.output
+    result = runner.invoke(cli, ["view", str(out)])
+    assert result.exit_code == 1 and "no recording" in result.output
+
+
+@pytest.mark.skipif(not AV2_LOG.exists(), reason="shared AV2 log not available")
+def test_av2_log_groundtruth_build_matches_the_map_in_utm(tmp_path):
+    from hdmap.data.simulate.log import render_real_log
+
+    log = tmp_path / "av2"
+    render_real_log(AV2_LOG, log, camera_scale=0.125, fps=10.0, preview=False)
+    out = tmp_path / "map"
+    summary = build_sequence(log, out, BuildOptions(bev_source="groundtruth", formats=("geotiff",)), progress=False)
+    assert summary["accuracy"]["drivable_iou"] >= 0.95
+    sequence = open_sequence(log)
+    georef = GeoReference.for_city(sequence.city)
+    with rasterio.open(out / "map.tif") as src:
+        assert src.crs.to_epsg() == georef.epsg
+        drivable, count, transform = src.read(1), src.read(3), src.transform
+    truth = shapely.make_valid(shapely.unary_union(
+        [shapely.Polygon(georef.city_to_utm(a[:, :2])) for a in sequence.vector_map.drivable_areas]))
+    observed = np.isfinite(count)
+    rows, cols = np.nonzero(observed)
+    xs, ys = (np.asarray(v) for v in rasterio.transform.xy(transform, rows, cols))
+    inside = shapely.contains_xy(truth, xs, ys)
+    predicted = np.nan_to_num(drivable[rows, cols]) > 0.5
+    wrong = predicted != inside
+    # Every disagreement lies within 0.5 m of a map polygon edge.
+    distance = shapely.distance(truth.boundary, shapely.points(np.c_[xs[wrong], ys[wrong]]))
+    assert wrong.mean() < 0.02 and (distance.max() if len(distance) else 0.0) < 0.5
