@@ -62,7 +62,7 @@ class MapRaster:
         c = len(tiled_map.classes)
         probs = np.full((c, h, w), np.nan, np.float32)
         count = np.zeros((h, w), np.int32)
-        prior = logit(np.array(tiled_map.priors, dtype=np.float32))[:, None, None]
+        prior = logit(np.array(tiled_map.priors, dtype=np.float32))
         dynamic = tiled_map.dynamic_index
         for (tx, ty), tile in tiled_map.tiles.items():
             r0, c0 = (ty1 - ty) * n, (tx - tx0) * n
@@ -71,9 +71,9 @@ class MapRaster:
             lo = np.clip(tile.logodds, -config.clamp, config.clamp) + prior
             p = (1.0 / (1.0 + np.exp(-lo))).astype(np.float32)
             if dynamic:
-                p[dynamic] = tile.latest
-            p[:, ~seen] = np.nan
-            probs[(slice(None), *block)] = p
+                p[:, :, dynamic] = tile.latest
+            p[~seen] = np.nan
+            probs[(slice(None), *block)] = p.transpose(2, 0, 1)
             count[block] = tile.count
         left = tx0 * tiled_map.tile_m
         top = (ty1 + 1) * tiled_map.tile_m

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from hdmap.geometry.grid import BevGrid
@@ -29,7 +30,7 @@ DYNAMIC_CLASSES = ("vehicle", "pedestrian", "large_vehicle", "bicycle", "bus", "
 
 def logit(p: np.ndarray | float) -> np.ndarray:
     p = np.asarray(p, dtype=np.float32)
-    return np.log(p / (1 - p))
+    return np.log(p / (1 - p), dtype=np.float32)
 
 
 @dataclass(frozen=True)
@@ -77,7 +78,7 @@ class Fuser:
         self.map = tiled_map
         self.config = config
         self.grid = grid or BevGrid()
-        self._prior_logit = logit(np.array(tiled_map.priors, dtype=np.float32))[:, None, None]
+        self._prior_logit = logit(np.array(tiled_map.priors, dtype=np.float32))
         self._dynamic = tiled_map.dynamic_index
         self._weights: dict[bytes, np.ndarray] = {}
         self.frames = 0
@@ -96,16 +97,18 @@ class Fuser:
             w = self._weights[key] = confidence_weights(self.grid, visible, self.config)
         return w
 
-    def channels(self, probabilities: np.ndarray, visible: np.ndarray) -> np.ndarray:
-        """(H, W, C + 1 + D) float32: weighted evidence per class, the weight, and the
-        weighted probabilities of the dynamic classes (divided by the resampled weight
-        after warping, so cells outside the view do not bleed into the latest layer)."""
+    def layers(self, probabilities: np.ndarray, visible: np.ndarray) -> np.ndarray:
+        """(H, W, C + 1 + D) float32, laid out as `Tile.sums`: weighted evidence per class,
+        the weight, and the weighted probabilities of the dynamic classes (divided by the
+        resampled weight after warping, so cells outside the view do not bleed into the
+        latest layer)."""
         eps = self.config.eps
         w = self._weight(visible)
-        p = np.clip(probabilities, eps, 1 - eps).astype(np.float32)
-        evidence = (logit(p) - self._prior_logit) * w
-        parts = [evidence, w[None], p[self._dynamic] * w]
-        return np.ascontiguousarray(np.concatenate(parts, axis=0).transpose(1, 2, 0))
+        # Planar maths (contiguous, fast), then one interleave into (H, W, K) for OpenCV.
+        p = np.clip(probabilities, eps, 1 - eps, dtype=np.float32)
+        evidence = (logit(p) - self._prior_logit[:, None, None]) * w
+        planes = [*evidence, w, *(p[self._dynamic] * w)]
+        return cv2.merge(planes).reshape(*w.shape, len(planes))
 
     def add(self, probabilities: np.ndarray, visible: np.ndarray, city_SE3_cam: SE3,  # noqa: N803
             timestamp_ns: int) -> None:
@@ -114,24 +117,25 @@ class Fuser:
         c, d = len(self.map.classes), len(self._dynamic)
         if probabilities.shape[0] != c:
             raise ValueError(f"{probabilities.shape[0]} layers for map classes {self.map.classes}")
-        values = self.channels(probabilities, visible)
+        layers = self.layers(probabilities, visible)
         pose = city_SE3_bev(city_SE3_cam)
         threshold = self.config.observed_weight
-        for patch in warp_to_tiles(values, self.grid, pose, self.map.tile_px, self.map.resolution_m):
+        for patch in warp_to_tiles([layers], self.grid, pose, self.map.tile_px, self.map.resolution_m):
             tile = self.map.tile(patch.key)
-            v = patch.values
-            region = (slice(None), patch.rows, patch.cols)
-            tile.logodds[region] += v[:, :, :c].transpose(2, 0, 1)
-            w = v[:, :, c]
-            tile.weight[patch.rows, patch.cols] += w
+            values = patch.values[0]
+            block = (patch.rows, patch.cols)
+            tile.sums[block] += values
+            planes = cv2.split(values)         # contiguous planes for the per-cell logic
+            w = planes[c]
             seen = w >= threshold
-            tile.count[patch.rows, patch.cols] += seen
+            tile.count[block] += seen
             if d:
-                latest_t = tile.latest_t[patch.rows, patch.cols]
+                latest_t = tile.latest_t[block]
                 newer = seen & (timestamp_ns >= latest_t)
                 latest_t[newer] = timestamp_ns
-                p = v[:, :, c + 1:] / np.maximum(w, 1e-6)[:, :, None]
-                block = tile.latest[region]
-                block[:, newer] = np.clip(p[newer].T, 0.0, 1.0)
+                inverse_w = 1.0 / np.maximum(w, 1e-6)
+                latest = tile.latest[block]
+                for k in range(d):
+                    np.copyto(latest[:, :, k], np.minimum(planes[c + 1 + k] * inverse_w, 1.0), where=newer)
         self.frames += 1
 

@@ -1,11 +1,13 @@
 """`TiledMap`: sparse square tiles in the city frame, allocated on demand.
 
 Each tile keeps, for its N x N cells (north-up, see `hdmap.mapping.warp`):
-- `logodds` (C, N, N) float32: unclamped sums of weighted log-odds evidence per class;
-- `weight` (N, N) float32: the sum of confidence weights;
+- `logodds` (N, N, C) float32: unclamped sums of weighted log-odds evidence per class;
+- `weight` (N, N) float32: the sum of confidence weights (both views into `Tile.sums`);
 - `count` (N, N) int32: frames that observed the cell;
-- `latest_t` (N, N) int64 and `latest` (D, N, N) float32: time and probability of the
+- `latest_t` (N, N) int64 and `latest` (N, N, D) float32: time and probability of the
   latest confident observation, for the dynamic classes (vehicles, see fusion.py).
+Class layers are the last axis, the layout the warp produces, so fusing a frame adds
+contiguous blocks.
 Sums merge by addition and `latest` by the later time, so maps of several logs or of
 parts of one log combine in any order. Memory grows with the visited area only.
 """
@@ -23,35 +25,56 @@ import numpy as np
 
 from hdmap.errors import CorruptFileError, FormatError, MissingFileError
 
-STATE_VERSION = 1
+STATE_VERSION = 2
 NEVER = np.iinfo(np.int64).min
 
 
 @dataclass(eq=False)
 class Tile:
-    logodds: np.ndarray
-    weight: np.ndarray
+    """One tile's layers. `sums` (N, N, C + 1 + D) holds, along its last axis, the
+    log-odds sums of the C classes, the weight sum, and the weighted probability sums of
+    the D dynamic classes: one contiguous block, so a frame is added in one operation."""
+
+    sums: np.ndarray
     count: np.ndarray
     latest_t: np.ndarray
     latest: np.ndarray
 
     @classmethod
     def empty(cls, classes: int, dynamic: int, n: int) -> Tile:
-        return cls(np.zeros((classes, n, n), np.float32), np.zeros((n, n), np.float32),
-                   np.zeros((n, n), np.int32), np.full((n, n), NEVER, np.int64),
-                   np.zeros((dynamic, n, n), np.float32))
+        return cls(np.zeros((n, n, classes + 1 + dynamic), np.float32), np.zeros((n, n), np.int32),
+                   np.full((n, n), NEVER, np.int64), np.zeros((n, n, dynamic), np.float32))
+
+    @property
+    def classes(self) -> int:
+        return self.sums.shape[2] - 1 - self.latest.shape[2]
+
+    @property
+    def logodds(self) -> np.ndarray:
+        """(N, N, C) view: unclamped log-odds sums."""
+        return self.sums[:, :, :self.classes]
+
+    @property
+    def weight(self) -> np.ndarray:
+        """(N, N) view: sum of confidence weights."""
+        return self.sums[:, :, self.classes]
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.logodds, self.weight, self.count, self.latest_t, self.latest))
+        return sum(a.nbytes for a in (self.sums, self.count, self.latest_t, self.latest))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"sums": self.sums, "count": self.count, "latest_t": self.latest_t, "latest": self.latest}
+
+    def copy(self) -> Tile:
+        return Tile(*(a.copy() for a in self.arrays().values()))
 
     def merge(self, other: Tile) -> None:
-        self.logodds += other.logodds
-        self.weight += other.weight
+        self.sums += other.sums
         self.count += other.count
         newer = other.latest_t > self.latest_t
         self.latest_t = np.where(newer, other.latest_t, self.latest_t)
-        self.latest = np.where(newer[None], other.latest, self.latest)
+        self.latest = np.where(newer[:, :, None], other.latest, self.latest)
 
 
 @dataclass(eq=False)
@@ -115,8 +138,7 @@ class TiledMap:
             if key in self.tiles:
                 self.tiles[key].merge(tile)
             else:
-                self.tiles[key] = Tile(*(a.copy() for a in (tile.logodds, tile.weight, tile.count,
-                                                               tile.latest_t, tile.latest)))
+                self.tiles[key] = tile.copy()
         self.logs.extend(x for x in other.logs if x not in self.logs)
 
     def observed_cells(self) -> int:
@@ -143,8 +165,8 @@ class TiledMap:
         tmp.mkdir(parents=True)
         arrays = {}
         for (tx, ty), t in self.tiles.items():
-            for name in ("logodds", "weight", "count", "latest_t", "latest"):
-                arrays[f"{tx}_{ty}_{name}"] = getattr(t, name)
+            for name, array in t.arrays().items():
+                arrays[f"{tx}_{ty}_{name}"] = array
         np.savez(tmp / "tiles.npz", **arrays)
         (tmp / "map.json").write_text(json.dumps({**self.meta(), **(extra or {})}, indent=1))
         if folder.exists():
@@ -166,7 +188,7 @@ class TiledMap:
                 raise CorruptFileError(f"{meta_path}: state version {meta.get('version')}, expected {STATE_VERSION}")
             with np.load(tiles_path, allow_pickle=False) as data:
                 for tx, ty in meta["tiles"]:
-                    parts = [data[f"{tx}_{ty}_{name}"] for name in ("logodds", "weight", "count", "latest_t", "latest")]
+                    parts = [data[f"{tx}_{ty}_{name}"] for name in ("sums", "count", "latest_t", "latest")]
                     m.tiles[(int(tx), int(ty))] = Tile(*parts)
         except (KeyError, ValueError, OSError, json.JSONDecodeError) as err:
             raise CorruptFileError(f"{folder}: unreadable map state ({type(err).__name__}: {err})") from err

@@ -48,19 +48,20 @@ def tile_of(xy: np.ndarray, tile_px: int, resolution_m: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class TilePatch:
-    """Part of one tile touched by a frame: `values` (h, w, K) resampled channels for
-    `rows`, `cols` of tile `key`."""
+    """Part of one tile touched by a frame: `values`, one resampled (h, w[, K]) array per
+    input layer group, for `rows`, `cols` of tile `key`."""
 
     key: tuple[int, int]
     rows: slice
     cols: slice
-    values: np.ndarray
+    values: list[np.ndarray]
 
 
-def warp_to_tiles(channels: np.ndarray, grid: BevGrid, city_SE3_bev_: SE3, tile_px: int,  # noqa: N803
+def warp_to_tiles(layers: list[np.ndarray], grid: BevGrid, city_SE3_bev_: SE3, tile_px: int,  # noqa: N803
                   resolution_m: float) -> Iterator[TilePatch]:
-    """Resample (H, W, K) float32 BEV channels (bilinear) into every tile they touch,
-    only over the bounding box of the BEV footprint."""
+    """Resample float32 BEV layer groups ((H, W) or (H, W, K) each) bilinearly into every
+    tile they touch, only over the bounding box of the BEV footprint. Each group comes
+    back contiguous, so callers add whole blocks."""
     h, w = grid.shape
     corners_cell = np.array([[-0.5, -0.5], [-0.5, w - 0.5], [h - 0.5, -0.5], [h - 0.5, w - 0.5]])  # (row, col)
     corners_bev = grid.cell_to_bev(corners_cell)
@@ -85,17 +86,17 @@ def warp_to_tiles(channels: np.ndarray, grid: BevGrid, city_SE3_bev_: SE3, tile_
                 continue
             shift = np.array([[1.0, 0.0, c0], [0.0, 1.0, r0], [0.0, 0.0, 1.0]])
             m = cell_from_city @ city_from_tile_pixel(key, tile_px, resolution_m) @ shift
-            values = _warp(channels, m[:2], (c1 - c0, r1 - r0))
+            values = [_warp(layer, m[:2], (c1 - c0, r1 - r0)) for layer in layers]
             yield TilePatch(key, slice(r0, r1), slice(c0, c1), values)
 
 
-def _warp(channels: np.ndarray, src_from_dst: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """cv2.warpAffine over any number of channels (OpenCV takes at most 4 at once)."""
-    k = channels.shape[2]
-    parts = []
-    for i in range(0, k, 4):
-        chunk = np.ascontiguousarray(channels[:, :, i:i + 4])
-        out = cv2.warpAffine(chunk, src_from_dst, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        parts.append(out.reshape(size[1], size[0], -1))
+def _warp(layer: np.ndarray, src_from_dst: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """cv2.warpAffine of (H, W) or (H, W, K) (OpenCV takes at most 4 channels at once)."""
+    def one(chunk: np.ndarray) -> np.ndarray:
+        return cv2.warpAffine(chunk, src_from_dst, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    if layer.ndim == 2:
+        return one(layer)
+    k = layer.shape[2]
+    parts = [one(np.ascontiguousarray(layer[:, :, i:i + 4])).reshape(size[1], size[0], -1) for i in range(0, k, 4)]
     return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=2)

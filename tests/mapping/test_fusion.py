@@ -153,7 +153,7 @@ def test_a_vehicle_that_drives_off_leaves_no_ghost_and_a_parked_one_stays():
     # free ones seen after the car left.
     key = tuple(tile_of(stop, 256, 0.15625))
     local = np.floor(city_to_tile_pixel(stop[None], key, 256, 0.15625)[0] + 0.5).astype(int)
-    assert fuser.map.tiles[key].logodds[1, local[1], local[0]] > 0
+    assert fuser.map.tiles[key].logodds[local[1], local[0], 1] > 0
 
 
 def test_memory_follows_the_visited_area_not_the_bounding_box():
