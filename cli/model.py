@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import click
 import torch
@@ -10,6 +11,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from hdmap.cli.options import json_option
 from hdmap.model import FTVP, load_model_config
+from hdmap.model.checkpoint import load_model, save_checkpoint
 
 PAPER = {"params_m": 24.43, "gflops": 48.04, "fps_titan_xp": 25}
 
@@ -50,3 +52,23 @@ def info_command(config_name: str, as_json: bool) -> None:
                f"{info['gmacs']:.2f} G multiply-accumulates")
     click.echo(f"  paper       {PAPER['params_m']} M parameters, {PAPER['gflops']} GFLOPs "
                "(1024x1024; counts a multiply-accumulate as one FLOP)")
+
+
+@model_group.command("pack")
+@click.argument("checkpoint", type=click.Path(path_type=Path))
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--full", is_flag=True, help="Keep float32 weights (default: float16, half the size).")
+def pack_command(checkpoint: Path, out: Path, full: bool) -> None:
+    """Strip a training checkpoint to what inference needs (weights, config, metrics,
+    how it was trained) and store it in half precision: this is how the shipped weights
+    are made."""
+    model, payload = load_model(checkpoint)
+    keep = {k: payload[k] for k in ("train_config", "class_frequencies", "train_logs", "val_logs") if k in payload}
+    if "history" in payload:
+        keep["history"] = [{"epoch": h["epoch"], "loss": h["loss"]["total"],
+                            "val_iou": {c: v["iou"] for c, v in h["val"]["classes"].items()}}
+                           for h in payload["history"]]
+    save_checkpoint(out, model, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=keep,
+                    half=not full)
+    click.echo(f"{out}: {out.stat().st_size / 1e6:.1f} MB, epoch {payload['epoch'] + 1}, "
+               f"{'float32' if full else 'float16'}")

@@ -248,3 +248,51 @@ def test_av2_log_groundtruth_build_matches_the_map_in_utm(tmp_path):
     # Every disagreement lies within 0.5 m of a map polygon edge.
     distance = shapely.distance(truth.boundary, shapely.points(np.c_[xs[wrong], ys[wrong]]))
     assert wrong.mean() < 0.02 and (distance.max() if len(distance) else 0.0) < 0.5
+
+
+def test_moving_vehicles_do_not_smear_in_a_simulated_log(sim_log):
+    """Each moving vehicle shows up at most about once in the fused map, not as a streak
+    along the way it drove; parked ones stay."""
+    from collections import defaultdict
+
+    from hdmap.export.raster import MapRaster
+
+    sequence = open_sequence(sim_log)
+    frames = list(labelled_frames(sequence, class_set("default")))
+    fuser = Fuser.new_map(("drivable", "vehicle"), FusionConfig(), city="SIM")
+    footprints = defaultdict(list)
+    for frame, labels in frames:
+        fuser.add(labels.masks.astype(np.float32), labels.visible, frame.city_SE3_cam, frame.timestamp_ns)
+        city = sequence.annotations.city_cuboids_at(frame.timestamp_ns)
+        for track, footprint in zip(city.track_ids, city.footprints_xy(), strict=True):
+            footprints[track].append(shapely.Polygon(footprint))
+    raster = MapRaster.from_map(fuser.map, FusionConfig())
+    rows, cols = np.nonzero(raster.mask("vehicle"))
+    xy = raster.cell_centers_city(rows, cols)
+    cell = raster.resolution_m ** 2
+    moving = {t: f for t, f in footprints.items()
+              if np.linalg.norm(np.ptp([p.centroid.coords[0] for p in f], axis=0)) > 5.0}
+    assert len(moving) >= 3
+    checked = 0
+    for polygons in moving.values():
+        swept = shapely.unary_union(polygons)
+        shown = shapely.contains_xy(swept, xy[:, 0], xy[:, 1]).sum() * cell
+        one_car = polygons[0].area
+        if shown > 0:
+            checked += 1
+        assert shown <= 1.5 * one_car, f"{shown:.1f} m2 of vehicle along a {swept.area:.0f} m2 sweep"
+    parked = [f for t, f in footprints.items() if t not in moving]
+    assert parked and checked >= 1
+    seen_parked = shapely.unary_union([f[0] for f in parked])
+    assert shapely.contains_xy(seen_parked, xy[:, 0], xy[:, 1]).sum() * cell > 0.5 * 10.0
+
+
+def test_builds_are_deterministic(sim_log, tmp_path):
+    options = BuildOptions(bev_source="groundtruth", formats=("geotiff",), every=4)
+    a = build_sequence(sim_log, tmp_path / "a", options, progress=False)
+    b = build_sequence(sim_log, tmp_path / "b", options, progress=False)
+    assert a["map"] == b["map"] and a["accuracy"] == b["accuracy"]
+    with np.load(tmp_path / "a" / "map_state" / "tiles.npz") as x, np.load(tmp_path / "b" / "map_state" / "tiles.npz") as y:
+        assert sorted(x.files) == sorted(y.files)
+        for name in x.files:
+            np.testing.assert_array_equal(x[name], y[name])

@@ -54,8 +54,8 @@ class MapRaster:
 
     @classmethod
     def from_map(cls, tiled_map: TiledMap, config: FusionConfig, crop: bool = True) -> MapRaster:
-        """Clamp and convert the sums to probabilities (static classes) or take the latest
-        layer (dynamic classes); crop to the observed cells."""
+        """Clamp and convert the sums to probabilities (static classes), or combine the
+        latest and the mean layers (dynamic classes); crop to the observed cells."""
         tx0, ty0, tx1, ty1 = tiled_map.bounds_tiles()
         n = tiled_map.tile_px
         h, w = (ty1 - ty0 + 1) * n, (tx1 - tx0 + 1) * n
@@ -71,7 +71,11 @@ class MapRaster:
             lo = np.clip(tile.logodds, -config.clamp, config.clamp) + prior
             p = (1.0 / (1.0 + np.exp(-lo))).astype(np.float32)
             if dynamic:
-                p[:, :, dynamic] = tile.latest
+                # A vehicle stays on the map where the latest view still shows it and the
+                # weighted mean of all views agrees (see hdmap.mapping.fusion).
+                c = len(tiled_map.classes)
+                mean = tile.sums[:, :, c + 1:] / np.maximum(tile.weight, 1e-6)[:, :, None]
+                p[:, :, dynamic] = np.minimum(tile.latest, mean)
             p[~seen] = np.nan
             probs[(slice(None), *block)] = p.transpose(2, 0, 1)
             count[block] = tile.count

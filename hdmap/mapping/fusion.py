@@ -5,12 +5,14 @@ Per class c and map cell: L_c += w (logit(p_c) - logit(prior_c)), p clipped to
 1 up to `near_m` from the camera, falling linearly to `far_weight` at the far edge.
 Evidence is computed on the BEV grid, then resampled (bilinear) into the tiles.
 
-Moving vehicles: summing their evidence would paint every place a car drove through.
-Dynamic classes (vehicles) are therefore also kept latest-wins: each cell holds the
-probability of its latest confident observation, so the exported layer shows where
-vehicles were when the cell was last seen — a parked car stays, a car that drove on
-leaves no trail. The sums are kept for them too (they merge and say how often a cell
-was occupied); exports use the latest layer.
+Moving vehicles: summing their evidence would leave a ghost wherever a car stood for a
+while (the ego waiting behind it at a light), and keeping only the latest view would
+freeze an oncoming car into every cell it covered as those cells left the field of view.
+Dynamic classes (vehicles) therefore keep two mergeable layers: the probability of each
+cell's latest confident observation (merged by time) and the weighted sum of their
+probabilities (merged by addition). At export a cell is a vehicle only where both the
+latest view and the weighted mean of all views say so: parked cars stay, cars that drove
+on leave neither a ghost nor a trail. The log-odds sums are kept for them too.
 """
 
 from __future__ import annotations

@@ -1,0 +1,91 @@
+"""`hdmap model`, `hdmap train`, `hdmap eval`, `hdmap demo` from the command line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from hdmap.cli.main import cli
+from hdmap.model.checkpoint import load_checkpoint
+
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+
+TINY_TOML = """
+[model]
+name = "tiny"
+encoder_width = 8
+bottleneck_size = 8
+decoder_channels = [16, 16, 8, 8, 4]
+
+[train]
+epochs = 1
+batch_size = 4
+lr = 1e-3
+every = 8
+threads = 1
+"""
+
+
+def test_model_info_counts_parameters_and_flops():
+    result = CliRunner().invoke(cli, ["model", "info", "--config", "ftvp_paper", "--json"])
+    assert result.exit_code == 0, result.output
+    info = json.loads(result.output)
+    assert info["input"] == [1024, 1024] and info["output"] == [256, 256]
+    assert 20e6 < info["params"] < 30e6                       # the paper: 24.43 M
+    assert info["gmacs"] == pytest.approx(info["torch_flops"] / 2e9)
+    assert 30 < info["gmacs"] < 60                            # the paper: 48.04 G
+    result = CliRunner().invoke(cli, ["model", "info"])
+    assert result.exit_code == 0 and "cpu_default" in result.output
+
+
+def test_train_eval_and_pack(tmp_path, sim_log):
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY_TOML)
+    runner = CliRunner()
+    out = tmp_path / "run"
+    result = runner.invoke(cli, ["train", str(sim_log), "--val", str(sim_log), "--out", str(out),
+                                 "--config", str(config)])
+    assert result.exit_code == 0, result.output
+    assert (out / "best.pt").is_file() and (out / "curves.png").is_file()
+    packed = tmp_path / "packed.pt"
+    result = runner.invoke(cli, ["model", "pack", str(out / "best.pt"), str(packed)])
+    assert result.exit_code == 0, result.output
+    assert "optimizer" not in load_checkpoint(packed) and packed.stat().st_size < (out / "last.pt").stat().st_size
+    pictures = tmp_path / "eval"
+    result = runner.invoke(cli, ["eval", str(sim_log), "--weights", str(packed), "--every", "10", "--json",
+                                 "--out", str(pictures), "--pictures", "2"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.output[result.output.index("{"):])
+    assert summary["frames"] == 4
+    assert set(summary["classes"]) == {"drivable", "vehicle"}
+    for name in ("iou", "ap"):
+        assert 0.0 <= summary["classes"]["drivable"][name] <= 1.0
+    assert "paper_protocol" in summary["mean"]
+    assert len(list(pictures.glob("*.png"))) == 2
+
+
+def test_eval_of_a_missing_checkpoint_is_one_clear_line(sim_log, tmp_path):
+    result = CliRunner().invoke(cli, ["eval", str(sim_log), "--weights", str(tmp_path / "none.pt")])
+    assert result.exit_code == 1
+    assert "none.pt: weights file not found" in result.output
+
+
+def test_readme_main_command_runs_on_the_shipped_example(tmp_path):
+    example = PROJECT_ROOT / "examples" / "sim-0042"
+    out = tmp_path / "example"
+    result = CliRunner().invoke(cli, ["build", "sequence", str(example), "--origin", "40.44,-79.99",
+                                      "--out", str(out), "--every", "10"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"]["used"] == 10 and summary["config"]["weights"].endswith("cpu_default.pt")
+    assert {"rrd", "png", "tiles", "geotiff", "geojson"} <= set(summary["outputs"])
+
+
+def test_demo(tmp_path):
+    result = CliRunner().invoke(cli, ["demo", "--out", str(tmp_path / "demo"), "--frames", "12"])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "demo" / "map" / "map.png").is_file()
+    assert "hdmap view" in result.output
