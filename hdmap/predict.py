@@ -62,7 +62,9 @@ class InputWarp:
 
 def images_to_tensor(images: list[np.ndarray]) -> torch.Tensor:
     """list of (H, W, 3) uint8 -> (B, 3, H, W) float in [0, 1]."""
-    batch = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2)
+    # Contiguous NCHW: a channels-last view reaches oneDNN kernels that crash in backward
+    # for narrow layers (seen with 8-channel stems on torch 2.13 CPU).
+    batch = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous()
     return batch.float().div_(255.0)
 
 
