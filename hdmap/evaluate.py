@@ -43,15 +43,9 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
         n = len(range(0, len(sequence), every))
         chosen = set(np.linspace(0, n - 1, min(pictures, n)).round().astype(int).tolist()) if out else set()
         labelled = labelled_frames(sequence, classes, predictor.grid, every=every)
-        frames = ((frame, labels) for frame, labels in labelled)
-        label_of: dict[int, Any] = {}
-        def frames_only():
-            for frame, labels in frames:
-                label_of[frame.index] = labels
-                yield frame
-        for k, (frame, prediction) in enumerate(tqdm(predictor.predict(frames_only()), total=n,
-                                                     desc=f"evaluating {sequence.log_id}", unit="frame", leave=False)):
-            labels = label_of.pop(frame.index)
+        predictions = predictor.predict_with(labelled)
+        for k, (frame, labels, prediction) in enumerate(tqdm(predictions, total=n, desc=f"evaluating {sequence.log_id}",
+                                                             unit="frame", leave=False)):
             visible = labels.visible & prediction.visible
             metrics.update(prediction.probabilities, labels.masks, visible)
             if k in chosen:

@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import cv2
 import numpy as np
@@ -20,6 +21,8 @@ from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
 from hdmap.model.checkpoint import default_weights, load_model
 from hdmap.model.config import InputConfig, ModelConfig
+
+T = TypeVar("T")
 
 
 class InputWarp:
@@ -118,17 +121,22 @@ class Predictor:
 
     def predict(self, frames: Iterable[CameraFrame]) -> Iterator[tuple[CameraFrame, BevPrediction]]:
         """Lazily predict, batching `batch_size` frames at a time."""
-        batch: list[CameraFrame] = []
-        for frame in frames:
-            batch.append(frame)
+        for frame, _, prediction in self.predict_with((f, None) for f in frames):
+            yield frame, prediction
+
+    def predict_with(self, items: Iterable[tuple[CameraFrame, T]]) -> Iterator[tuple[CameraFrame, T, BevPrediction]]:
+        """Like `predict`, carrying a companion of each frame (e.g. its labels) along."""
+        batch: list[tuple[CameraFrame, T]] = []
+        for item in items:
+            batch.append(item)
             if len(batch) == self.batch_size:
                 yield from self._run(batch)
                 batch = []
         if batch:
             yield from self._run(batch)
 
-    def _run(self, frames: list[CameraFrame]) -> Iterator[tuple[CameraFrame, BevPrediction]]:
-        probs = self.probabilities([self.warp(f.image, f.camera) for f in frames])
-        for frame, p in zip(frames, probs, strict=True):
-            yield frame, BevPrediction(p, self.warp.visible(self.grid, frame.camera), self.classes,
-                                       frame.timestamp_ns)
+    def _run(self, items: list[tuple[CameraFrame, T]]) -> Iterator[tuple[CameraFrame, T, BevPrediction]]:
+        probs = self.probabilities([self.warp(f.image, f.camera) for f, _ in items])
+        for (frame, extra), p in zip(items, probs, strict=True):
+            yield frame, extra, BevPrediction(p, self.warp.visible(self.grid, frame.camera), self.classes,
+                                              frame.timestamp_ns)

@@ -225,7 +225,8 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
         seconds = time.perf_counter() - started
         val = validate(model, val_set)
         entry = {"epoch": epoch + 1, "loss": {k: v / steps for k, v in sums.items()}, "val": val,
-                 "seconds": seconds, "frames_per_s": steps * cfg.batch_size / seconds, "lr": lr_at((epoch + 1) * steps_per_epoch)}
+                 "seconds": seconds, "frames_per_s": steps * cfg.batch_size / seconds,
+                 "lr": lr_at((epoch + 1) * steps_per_epoch)}
         history.append(entry)
         mean_iou = val["mean"]["iou"]
         metrics = {"val_mean_iou": mean_iou, **{f"val_{c}_iou": v["iou"] for c, v in val["classes"].items()}}

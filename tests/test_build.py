@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -292,7 +291,8 @@ def test_builds_are_deterministic(sim_log, tmp_path):
     a = build_sequence(sim_log, tmp_path / "a", options, progress=False)
     b = build_sequence(sim_log, tmp_path / "b", options, progress=False)
     assert a["map"] == b["map"] and a["accuracy"] == b["accuracy"]
-    with np.load(tmp_path / "a" / "map_state" / "tiles.npz") as x, np.load(tmp_path / "b" / "map_state" / "tiles.npz") as y:
+    state = "map_state/tiles.npz"
+    with np.load(tmp_path / "a" / state) as x, np.load(tmp_path / "b" / state) as y:
         assert sorted(x.files) == sorted(y.files)
         for name in x.files:
             np.testing.assert_array_equal(x[name], y[name])

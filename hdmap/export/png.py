@@ -118,7 +118,8 @@ def write_tiles(raster: MapRaster, folder: Path, georef: GeoReference | None, le
     shutil.rmtree(tmp, ignore_errors=True)
     rgba = colorize(raster)
     if georef:
-        lat = float(georef.city_to_wgs84(raster.cell_centers_city(raster.shape[0] // 2, raster.shape[1] // 2)[None])[0, 1])
+        centre = raster.cell_centers_city(raster.shape[0] // 2, raster.shape[1] // 2)[None]
+        lat = float(georef.city_to_wgs84(centre)[0, 1])
         z_max = web_zoom_for(raster.resolution_m, lat)
         canvas, x0, y0 = _xyz_canvas(raster, rgba, georef, z_max)
         index = {"scheme": "xyz", "crs": "EPSG:3857", "url": "{z}/{x}/{y}.png"}

@@ -14,7 +14,7 @@ from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
 from hdmap.mapping.fusion import Fuser, FusionConfig, confidence_weights
 from hdmap.mapping.tiles import TiledMap
-from hdmap.mapping.warp import city_SE3_bev, city_from_tile_pixel, city_to_tile_pixel, tile_of
+from hdmap.mapping.warp import city_from_tile_pixel, city_SE3_bev, city_to_tile_pixel, tile_of
 
 GRID = BevGrid()
 CAMERA = AV2_RING_FRONT_CENTER

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from hdmap.config import read_toml
-from hdmap.config import packaged_config
+from hdmap.config import packaged_config, read_toml
 from hdmap.errors import ConfigError
 from hdmap.model import FTVP, ModelConfig, load_model_config
 from hdmap.model.cross_view import CrossViewTransformer
