@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from hdmap.config import to_dict
 from hdmap.data import open_sequence
-from hdmap.data.groundtruth import DRIVABLE, GroundTruthRasterizer, class_set, labelled_frames
+from hdmap.data.groundtruth import DRIVABLE, GroundTruthRasterizer, class_set, labelled_frames, same_camera
 from hdmap.data.records import VectorMap
 from hdmap.errors import FormatError, HdmapError
 from hdmap.export import FORMATS, export_raster
@@ -201,7 +201,7 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
         fuser.add(probabilities, visible, frame.city_SE3_cam, frame.timestamp_ns)
         timings["fuse"] += time.perf_counter() - t
         if predictor is not None and vector_map is not None and drivable is not None:
-            if rasterizer is None or rasterizer.camera is not frame.camera:
+            if rasterizer is None or not same_camera(rasterizer.camera, frame.camera):
                 rasterizer = GroundTruthRasterizer(grid, frame.camera, class_set("default")[:1])
             truth = rasterizer(frame.city_SE3_ego, vector_map, None).masks[0]
             iou = _frame_iou(probabilities[drivable] > options.fusion.threshold, truth, visible)

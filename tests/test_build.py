@@ -296,3 +296,15 @@ def test_builds_are_deterministic(sim_log, tmp_path):
         assert sorted(x.files) == sorted(y.files)
         for name in x.files:
             np.testing.assert_array_equal(x[name], y[name])
+
+
+def test_argoverse1_log_builds_with_the_model(av1_log, tmp_path, grid_model_config):
+    torch.manual_seed(0)
+    weights = tmp_path / "w.pt"
+    save_checkpoint(weights, FTVP(grid_model_config), epoch=0, metrics={})
+    summary = build_sequence(av1_log, tmp_path / "map", BuildOptions(weights=weights, formats=("geotiff", "rrd")),
+                             progress=False)
+    assert summary["format"] == "argoverse1" and summary["frames"]["used"] == summary["frames"]["total"]
+    assert "accuracy" not in summary                      # Argoverse 1 logs carry no map
+    with rasterio.open(tmp_path / "map" / "map.tif") as src:
+        assert src.crs.to_epsg() == 32617                 # PIT

@@ -159,12 +159,12 @@ def labelled_frames(sequence: Sequence, classes: tuple[LayerClass, ...], grid: B
     rasterizer: GroundTruthRasterizer | None = None
     for frame in sequence.frames(every=every):
         cam = frame.camera
-        if rasterizer is None or not _same_camera(rasterizer.camera, cam):
+        if rasterizer is None or not same_camera(rasterizer.camera, cam):
             rasterizer = GroundTruthRasterizer(grid, cam, classes)
         cuboids = sequence.cuboids_at(frame.timestamp_ns, frame.city_SE3_ego)
         yield frame, rasterizer(frame.city_SE3_ego, vector_map, cuboids)
 
 
-def _same_camera(a: PinholeCamera, b: PinholeCamera) -> bool:
+def same_camera(a: PinholeCamera, b: PinholeCamera) -> bool:
     return (a is b or ((a.fx_px, a.fy_px, a.cx_px, a.cy_px, a.size) == (b.fx_px, b.fy_px, b.cx_px, b.cy_px, b.size)
                        and np.array_equal(a.ego_SE3_cam.as_matrix(), b.ego_SE3_cam.as_matrix())))
