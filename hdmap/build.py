@@ -181,7 +181,7 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
 
 def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map, options: BuildOptions,
          progress: bool, classes: tuple[str, ...]) -> dict[str, Any]:
-    timings = {"predict": 0.0, "fuse": 0.0, "record": 0.0}
+    timings = {"read_and_predict": 0.0, "fuse": 0.0, "per_frame_accuracy": 0.0, "record": 0.0}
     drivable = classes.index(DRIVABLE) if DRIVABLE in classes else None
     per_frame_iou: list[float] = []
     rasterizer: GroundTruthRasterizer | None = None
@@ -196,10 +196,11 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
     loop_start = time.perf_counter()
     t = time.perf_counter()
     for frame, probabilities, visible in pairs:
-        timings["predict"] += time.perf_counter() - t
+        timings["read_and_predict"] += time.perf_counter() - t
         t = time.perf_counter()
         fuser.add(probabilities, visible, frame.city_SE3_cam, frame.timestamp_ns)
         timings["fuse"] += time.perf_counter() - t
+        t = time.perf_counter()
         if predictor is not None and vector_map is not None and drivable is not None:
             if rasterizer is None or not same_camera(rasterizer.camera, frame.camera):
                 rasterizer = GroundTruthRasterizer(grid, frame.camera, class_set("default")[:1])
@@ -207,6 +208,7 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
             iou = _frame_iou(probabilities[drivable] > options.fusion.threshold, truth, visible)
             if iou is not None:
                 per_frame_iou.append(iou)
+        timings["per_frame_accuracy"] += time.perf_counter() - t
         t = time.perf_counter()
         if recorder is not None:
             recorder.frame(frame, probabilities, visible)

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from hdmap.data.records import CameraFrame
+from hdmap.errors import ConfigError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
 from hdmap.model.checkpoint import default_weights, load_model
@@ -108,7 +109,8 @@ class Predictor:
         self.batch_size = max(1, int(batch_size))
         self.grid = BevGrid()
         if self.config.output_size != self.grid.rows:
-            raise ValueError(f"{self.weights}: model output {self.config.output_size} != BevGrid {self.grid.shape}")
+            raise ConfigError(f"{self.weights}: model output is {self.config.output_size} cells a side; the map "
+                              f"builder needs the BevGrid's {self.grid.shape}")
         self.warp = InputWarp(self.config.input)
         if threads is not None:
             torch.set_num_threads(threads)
