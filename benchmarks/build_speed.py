@@ -44,7 +44,8 @@ def main() -> None:
         "batch_size": args.batch_size, "threads": args.threads,
         "loop_frames_per_s": round(summary["frames_per_s"], 1),
         "end_to_end_frames_per_s": round(used / t["total"], 1),
-        "ms_per_frame": {k: round(1e3 * t[k] / used, 2) for k in ("read_and_predict", "fuse", "per_frame_accuracy", "record")},
+        "ms_per_frame": {k: round(1e3 * t[k] / used, 2)
+                         for k in ("read_and_predict", "fuse", "per_frame_accuracy", "record")},
         "export_s": round(t["export"], 2), "total_s": round(t["total"], 2),
         "drivable_iou_fused": summary.get("accuracy", {}).get("drivable_iou"),
         "drivable_iou_per_frame_mean": summary.get("per_frame", {}).get("drivable_iou_mean"),
