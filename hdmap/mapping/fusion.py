@@ -83,6 +83,7 @@ class Fuser:
         self._prior_logit = logit(np.array(tiled_map.priors, dtype=np.float32))
         self._dynamic = tiled_map.dynamic_index
         self._weights: dict[bytes, np.ndarray] = {}
+        self._footprints: dict[bytes, np.ndarray] = {}
         self.frames = 0
 
     @classmethod
@@ -98,6 +99,22 @@ class Fuser:
         if w is None:
             w = self._weights[key] = confidence_weights(self.grid, visible, self.config)
         return w
+
+    def _footprint(self, visible: np.ndarray) -> np.ndarray:
+        """(K, 2) convex hull (row, col) of the visible cells: only its bounding box in
+        each tile is resampled."""
+        key = np.packbits(visible).tobytes()
+        hull = self._footprints.get(key)
+        if hull is None:
+            rows, cols = np.nonzero(visible)
+            if len(rows) == 0:
+                hull = np.zeros((0, 2))
+            else:
+                corners = np.concatenate([np.stack([rows + dr, cols + dc], axis=1)
+                                          for dr in (-0.5, 0.5) for dc in (-0.5, 0.5)]).astype(np.float32)
+                hull = cv2.convexHull(corners).reshape(-1, 2).astype(np.float64)
+            self._footprints[key] = hull
+        return hull
 
     def layers(self, probabilities: np.ndarray, visible: np.ndarray) -> np.ndarray:
         """(H, W, C + 1 + D) float32, laid out as `Tile.sums`: weighted evidence per class,
@@ -122,13 +139,14 @@ class Fuser:
         layers = self.layers(probabilities, visible)
         pose = city_SE3_bev(city_SE3_cam)
         threshold = self.config.observed_weight
-        for patch in warp_to_tiles([layers], self.grid, pose, self.map.tile_px, self.map.resolution_m):
+        footprint = self._footprint(visible)
+        for patch in warp_to_tiles([layers], self.grid, pose, self.map.tile_px, self.map.resolution_m, footprint):
             tile = self.map.tile(patch.key)
             values = patch.values[0]
             block = (patch.rows, patch.cols)
             tile.sums[block] += values
-            planes = cv2.split(values)         # contiguous planes for the per-cell logic
-            w = planes[c]
+            w = cv2.extractChannel(values, c)  # contiguous planes for the per-cell logic
+
             seen = w >= threshold
             tile.count[block] += seen
             if d:
@@ -138,6 +156,7 @@ class Fuser:
                 inverse_w = 1.0 / np.maximum(w, 1e-6)
                 latest = tile.latest[block]
                 for k in range(d):
-                    np.copyto(latest[:, :, k], np.minimum(planes[c + 1 + k] * inverse_w, 1.0), where=newer)
+                    p = cv2.extractChannel(values, c + 1 + k) * inverse_w
+                    np.copyto(latest[:, :, k], np.minimum(p, 1.0), where=newer)
         self.frames += 1
 

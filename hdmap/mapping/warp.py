@@ -58,14 +58,23 @@ class TilePatch:
 
 
 def warp_to_tiles(layers: list[np.ndarray], grid: BevGrid, city_SE3_bev_: SE3, tile_px: int,  # noqa: N803
-                  resolution_m: float) -> Iterator[TilePatch]:
+                  resolution_m: float, footprint: np.ndarray | None = None) -> Iterator[TilePatch]:
     """Resample float32 BEV layer groups ((H, W) or (H, W, K) each) bilinearly into every
-    tile they touch, only over the bounding box of the BEV footprint. Each group comes
-    back contiguous, so callers add whole blocks."""
+    tile they touch, only over the bounding box of `footprint` ((K, 2) (row, col) polygon
+    of the cells that matter; the whole grid by default). Each group comes back
+    contiguous, so callers add whole blocks."""
     h, w = grid.shape
     corners_cell = np.array([[-0.5, -0.5], [-0.5, w - 0.5], [h - 0.5, -0.5], [h - 0.5, w - 0.5]])  # (row, col)
+    if footprint is not None:
+        if len(footprint) == 0:
+            return
+        # One cell of margin: bilinear sampling reaches half a cell beyond the polygon.
+        centre = footprint.mean(axis=0)
+        direction = footprint - centre
+        corners_cell = footprint + np.sign(direction) * 1.0
     corners_bev = grid.cell_to_bev(corners_cell)
-    corners_city = city_SE3_bev_.transform_points(np.column_stack([corners_bev, np.zeros(4)]))[:, :2]
+    corners_city = city_SE3_bev_.transform_points(
+        np.column_stack([corners_bev, np.zeros(len(corners_bev))]))[:, :2]
     lo, hi = corners_city.min(0), corners_city.max(0)
     t_lo, t_hi = tile_of(lo, tile_px, resolution_m), tile_of(hi, tile_px, resolution_m)
     bev_SE3_city = city_SE3_bev_.inverse()
