@@ -67,7 +67,7 @@ class MapRaster:
         for (tx, ty), tile in tiled_map.tiles.items():
             r0, c0 = (ty1 - ty) * n, (tx - tx0) * n
             block = (slice(r0, r0 + n), slice(c0, c0 + n))
-            seen = tile.count > 0
+            seen = (tile.count > 0) & (tile.weight >= config.min_weight)
             lo = np.clip(tile.logodds, -config.clamp, config.clamp) + prior
             p = (1.0 / (1.0 + np.exp(-lo))).astype(np.float32)
             if dynamic:
@@ -78,7 +78,7 @@ class MapRaster:
                 p[:, :, dynamic] = np.minimum(tile.latest, mean)
             p[~seen] = np.nan
             probs[(slice(None), *block)] = p.transpose(2, 0, 1)
-            count[block] = tile.count
+            count[block] = np.where(seen, tile.count, 0)
         left = tx0 * tiled_map.tile_m
         top = (ty1 + 1) * tiled_map.tile_m
         raster = cls(probs, count, tiled_map.classes, tiled_map.resolution_m, left, top, config.threshold)

@@ -46,6 +46,10 @@ class FusionConfig:
             far_weight at the far edge of the BEV.
         observed_weight: a cell counts as observed by a frame when its resampled weight
             is at least this (cells on the border of the field of view are not).
+        min_weight: at export, a cell whose summed confidence is below this stays
+            unobserved (nodata): the evidence of about four full-confidence views is needed
+            before the map commits to a class (cells glimpsed only at the far edge or the
+            side of the view would otherwise carry the network's least reliable guesses).
         clamp: |L| is clamped to this at export.
         threshold: probability above which a cell is the class, at export.
     """
@@ -57,6 +61,7 @@ class FusionConfig:
     near_m: float = 10.0
     far_weight: float = 0.25
     observed_weight: float = 0.1
+    min_weight: float = 4.0
     clamp: float = 12.0
     threshold: float = 0.5
 

@@ -32,12 +32,13 @@ def empty_bev() -> np.ndarray:
 @given(st.floats(-np.pi, np.pi), st.floats(-500, 500), st.floats(-500, 500),
        st.integers(20, 230), st.integers(20, 230))
 def test_a_bev_cell_lands_on_the_map_cell_at_its_city_position(yaw, x, y, row, col):
-    fuser = Fuser.new_map(CLASSES, FusionConfig())
+    config = FusionConfig(min_weight=0.0)          # one frame is enough evidence here
+    fuser = Fuser.new_map(CLASSES, config)
     p = empty_bev()
     p[0, row - 2:row + 3, col - 2:col + 3] = 1.0      # a 5x5 block: its centre cell is exact
     pose = cam_pose(yaw, x, y)
     fuser.add(p, np.ones(GRID.shape, bool), pose, 0)
-    raster = MapRaster.from_map(fuser.map, FusionConfig())
+    raster = MapRaster.from_map(fuser.map, config)
     bev = GRID.cell_to_bev(np.array([[row, col]]))
     city = city_SE3_bev(pose).transform_points(np.c_[bev, [0.0]])[0, :2]
     # The map cell containing that city point is drivable (one frame: the evidence is
@@ -190,6 +191,24 @@ def test_map_state_round_trip_and_errors(tmp_path):
         loaded.merge(other)
 
 
+def test_cells_with_too_little_evidence_stay_unobserved():
+    config = FusionConfig(min_weight=2.5)
+    fuser = Fuser.new_map(CLASSES, config)
+    p = empty_bev()
+    p[0] = 1.0
+    vis = GRID.visibility_mask(CAMERA)
+    for i in range(3):
+        fuser.add(p, vis, cam_pose(0.0, 0.0, 0.0), i)
+    raster = MapRaster.from_map(fuser.map, config, crop=False)
+    near = GRID.cell_to_bev(np.array([[200, 128]]))        # weight 1 per frame: 3 >= 2.5
+    far = GRID.cell_to_bev(np.array([[10, 128]]))          # weight ~0.4 per frame: 1.2 < 2.5
+    for bev, seen in ((near, True), (far, False)):
+        city = city_SE3_bev(cam_pose(0.0, 0.0, 0.0)).transform_points(np.c_[bev, [0.0]])[0, :2]
+        c = int(np.floor((city[0] - raster.left_m) / raster.resolution_m))
+        r = int(np.floor((raster.top_m - city[1]) / raster.resolution_m))
+        assert raster.observed[r, c] == seen and np.isnan(raster.probabilities[0, r, c]) != seen
+
+
 def test_exported_probabilities_are_clamped_and_unobserved_is_nan():
     fuser = Fuser.new_map(CLASSES, FusionConfig(clamp=2.0))
     p = empty_bev()
@@ -201,3 +220,9 @@ def test_exported_probabilities_are_clamped_and_unobserved_is_nan():
     assert np.nanmax(raster.probabilities[0]) == pytest.approx(1 / (1 + np.exp(-2.0)), abs=1e-6)
     assert np.all(np.isnan(raster.probabilities[:, ~seen]))
     assert raster.count[seen].max() == 20
+
+
+def test_packaged_fusion_config_equals_the_defaults():
+    from hdmap.cli.build import load_fusion_config
+
+    assert load_fusion_config(None) == FusionConfig()
