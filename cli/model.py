@@ -65,7 +65,7 @@ def pack_command(checkpoint: Path, out: Path, full: bool) -> None:
     model, payload = load_model(checkpoint)
     keep = {k: payload[k] for k in ("train_config", "class_frequencies", "train_logs", "val_logs") if k in payload}
     if "history" in payload:
-        keep["history"] = [{"epoch": h["epoch"], "loss": h["loss"]["total"],
+        keep["history"] = [{"epoch": h["epoch"], "loss": h["loss"].get("total"),
                             "val_iou": {c: v["iou"] for c, v in h["val"]["classes"].items()}}
                            for h in payload["history"]]
     save_checkpoint(out, model, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=keep,

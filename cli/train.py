@@ -24,7 +24,9 @@ from hdmap.train import load_train_config, train
 @click.option("--every", type=int, default=None, help="Use every n-th frame.")
 @click.option("--threads", type=int, default=None)
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
-def train_command(logs, val_logs, out, config_name, epochs, batch_size, seed, every, threads, resume) -> None:
+@click.option("--init", type=click.Path(path_type=Path), default=None,
+              help="Start from the weights of this checkpoint (same config): fine-tuning.")
+def train_command(logs, val_logs, out, config_name, epochs, batch_size, seed, every, threads, resume, init) -> None:
     """Train on LOGS (log folders, or folders of logs) with ground truth from their maps
     and annotations; validate on --val each epoch."""
     model_config = load_model_config(config_name)
@@ -32,6 +34,6 @@ def train_command(logs, val_logs, out, config_name, epochs, batch_size, seed, ev
                                      every=every, threads=threads)
     train_paths, val_paths = expand_logs(list(logs)), expand_logs(list(val_logs))
     click.echo(f"training {model_config.name} on {len(train_paths)} logs, validating on {len(val_paths)}")
-    last = train(train_paths, val_paths, out, model_config, train_config, resume=resume)
+    last = train(train_paths, val_paths, out, model_config, train_config, resume=resume, init=init)
     if last:
         click.echo(f"done: {out / 'best.pt'} (best), {out / 'last.pt'}, {out / 'curves.png'}")

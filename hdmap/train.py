@@ -27,7 +27,7 @@ from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.errors import ConfigError, FormatError
 from hdmap.geometry.grid import BevGrid
 from hdmap.metrics import SegmentationMetrics
-from hdmap.model.checkpoint import load_checkpoint, save_checkpoint
+from hdmap.model.checkpoint import load_checkpoint, load_model, save_checkpoint
 from hdmap.model.config import ModelConfig, load_model_config
 from hdmap.model.ftvp import FTVP
 from hdmap.model.losses import ftvp_loss, positive_weights
@@ -164,9 +164,11 @@ def validate(model: FTVP, frames: FrameSet, batch_size: int = 8) -> dict[str, An
 
 
 def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config: ModelConfig,
-          train_config: TrainConfig, resume: bool = False, max_steps: int | None = None) -> dict[str, Any]:
+          train_config: TrainConfig, resume: bool = False, max_steps: int | None = None,
+          init: Path | None = None) -> dict[str, Any]:
     """Train and write `out/last.pt` (resumable), `out/best.pt` (best mean validation
-    IoU), `out/history.json` and `out/curves.png`. Returns the final history entry."""
+    IoU), `out/history.json` and `out/curves.png`. Returns the final history entry.
+    `init` starts from the weights of a checkpoint of the same config (fine-tuning)."""
     cfg = train_config
     out = Path(out)
     torch.set_num_threads(cfg.threads)
@@ -176,6 +178,8 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
     history: list[dict[str, Any]] = []
     first_epoch, best = 0, -math.inf
     last = out / "last.pt"
+    if init is not None and not resume:
+        model.load_state_dict(load_model(init, expected=model_config)[0].state_dict(), strict=True)
     if resume:
         payload = load_checkpoint(last)
         if payload["config"] != to_dict(model_config):
@@ -237,7 +241,7 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
             best = mean_iou
             save_checkpoint(out / "best.pt", model, epoch=epoch, metrics=metrics, extra=extra)
         _write_history(out, history)
-        print(f"epoch {epoch + 1}: loss {entry['loss']['total']:.4f}, val IoU "
+        print(f"epoch {epoch + 1}: loss {entry['loss'].get('total', float('nan')):.4f}, val IoU "
               + ", ".join(f"{c} {v['iou']:.3f}" for c, v in val["classes"].items())
               + f", {entry['frames_per_s']:.1f} frames/s", flush=True)
     return history[-1] if history else {}
@@ -247,7 +251,7 @@ def _write_history(out: Path, history: list[dict[str, Any]]) -> None:
     tmp = out / ".history.json.partial"
     tmp.write_text(json.dumps(history, indent=1))
     os.replace(tmp, out / "history.json")
-    loss = plot_curves({"train loss": [h["loss"]["total"] for h in history]}, "training loss")
+    loss = plot_curves({"train loss": [h["loss"].get("total", float("nan")) for h in history]}, "training loss")
     classes = history[-1]["val"]["classes"]
     iou = plot_curves({f"val IoU {c}": [h["val"]["classes"][c]["iou"] for h in history] for c in classes},
                       "validation IoU (dataset-level, valid cells)")

@@ -82,6 +82,17 @@ def test_train_writes_checkpoints_curves_and_resumes(tmp_path, sim_log, tiny_mod
     assert set(history[-1]["val"]["classes"]) == {"drivable", "vehicle"}
 
 
+def test_train_can_start_from_a_checkpoint(tmp_path, sim_log, tiny_model_config):
+    cfg = TrainConfig(epochs=1, batch_size=4, lr=1e-3, every=8, threads=1)
+    train([sim_log], [sim_log], tmp_path / "a", tiny_model_config, cfg)
+    start = load_checkpoint(tmp_path / "a" / "last.pt")["model"]
+    # Zero steps of fine-tuning leave the starting weights as they were.
+    train([sim_log], [sim_log], tmp_path / "b", tiny_model_config, cfg, max_steps=0, init=tmp_path / "a" / "last.pt")
+    tuned = load_checkpoint(tmp_path / "b" / "last.pt")["model"]
+    assert all(torch.equal(start[k], tuned[k]) for k in start if start[k].is_floating_point()
+               and "running" not in k)
+
+
 def test_train_config_of_the_cpu_default():
     cfg = load_train_config("cpu_default")
     assert (cfg.lr, cfg.poly_power) == (1e-4, 0.9)
