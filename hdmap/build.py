@@ -19,7 +19,7 @@ import numpy as np
 from rasterio import features
 from tqdm import tqdm
 
-from hdmap.config import to_dict
+from hdmap.config import from_dict, to_dict
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import DRIVABLE, GroundTruthRasterizer, class_set, labelled_frames, same_camera
 from hdmap.data.records import VectorMap
@@ -258,7 +258,7 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
         raise FormatError("no map state given")
     merged, meta = load_state(states[0])
     georef = georef_from_dict(meta.get("georeference"))
-    fusion = FusionConfig(**{**meta.get("fusion", {})}) if meta.get("fusion") else FusionConfig()
+    fusion = from_dict(FusionConfig, meta.get("fusion") or {}, f"{states[0]} (fusion)")
     for path in states[1:]:
         other, other_meta = load_state(path)
         if other_meta.get("georeference") != meta.get("georeference") and origin is None:

@@ -26,6 +26,12 @@ def packaged_config(name: str) -> Path:
     return path
 
 
+def config_path(name_or_path: str | Path) -> Path:
+    """A TOML path as given, or the packaged config of that name."""
+    path = Path(name_or_path)
+    return path if path.suffix == ".toml" else packaged_config(str(name_or_path))
+
+
 def read_toml(path: Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():

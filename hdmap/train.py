@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from hdmap.config import from_dict, read_toml, to_dict
+from hdmap.config import config_path, from_dict, read_toml, to_dict
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.errors import ConfigError, FormatError
@@ -62,10 +62,7 @@ class TrainConfig:
 
 def load_train_config(name_or_path: str | Path, **overrides: Any) -> TrainConfig:
     """The [train] table of a model config file (defaults where absent)."""
-    path = Path(name_or_path)
-    if path.suffix != ".toml":
-        from hdmap.config import packaged_config
-        path = packaged_config(str(name_or_path))
+    path = config_path(name_or_path)
     return from_dict(TrainConfig, read_toml(path).get("train", {}), f"{path} [train]", **overrides)
 
 

@@ -37,8 +37,13 @@ def city_from_tile_pixel(tile: tuple[int, int], tile_px: int, resolution_m: floa
 
 
 def city_to_tile_pixel(xy: np.ndarray, tile: tuple[int, int], tile_px: int, resolution_m: float) -> np.ndarray:
-    m = np.linalg.inv(city_from_tile_pixel(tile, tile_px, resolution_m))
-    return xy @ m[:2, :2].T + m[:2, 2]
+    """(N, 2) city x/y -> (N, 2) tile pixel (col, row): the inverse of
+    `city_from_tile_pixel`, written out (it runs for every tile of every frame)."""
+    tx, ty = tile
+    xy = np.asarray(xy, dtype=np.float64)
+    col = xy[..., 0] / resolution_m - 0.5 - tx * tile_px
+    row = (ty + 1) * tile_px - 0.5 - xy[..., 1] / resolution_m
+    return np.stack([col, row], axis=-1)
 
 
 def tile_of(xy: np.ndarray, tile_px: int, resolution_m: float) -> np.ndarray:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hdmap.config import from_dict, packaged_config, read_toml
+from hdmap.config import config_path, from_dict, read_toml
 from hdmap.errors import ConfigError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.se3 import SE3
@@ -87,9 +87,7 @@ class ModelConfig:
 
 def load_model_config(name_or_path: str | Path) -> ModelConfig:
     """A packaged config by name ("cpu_default", "ftvp_paper") or a TOML file path."""
-    path = Path(name_or_path)
-    if path.suffix != ".toml":
-        path = packaged_config(str(name_or_path))
+    path = config_path(name_or_path)
     data = read_toml(path)
     unknown = sorted(set(data) - {"model", "train"})
     if unknown or "model" not in data:
