@@ -102,31 +102,43 @@ class FrameSet:
 
 
 def build_frameset(logs: list[Path], config: ModelConfig, every: int = 1, desc: str = "loading") -> FrameSet:
-    """Load and label every `every`-th frame of each log."""
+    """Load and label every `every`-th frame of each log.
+
+    The arrays are allocated once for the frame count the logs announce and filled in
+    place: stacking lists at the end would need twice the memory of the set at its peak
+    (~11 GB for 300 simulated worlds on the CPU default).
+    """
     classes = class_set(config.classes)
     grid = BevGrid()
     warp = InputWarp(config.input)
-    images, masks, vis_index, visible = [], [], [], []
-    keys: dict[bytes, int] = {}
-    bar = tqdm(total=None, desc=desc, unit="frame", leave=False)
-    for path in logs:
-        sequence = open_sequence(path)
+    sequences = [open_sequence(path) for path in logs]
+    for path, sequence in zip(logs, sequences, strict=True):
         if sequence.vector_map is None and sequence.annotations is None:
             raise FormatError(f"{path}: training needs a log with a map and/or annotations")
+    capacity = sum(-(-len(sequence) // every) for sequence in sequences)
+    images = np.empty((capacity, config.input.height_px, config.input.width_px, 3), np.uint8)
+    masks = np.empty((capacity, len(classes), *grid.shape), np.uint8)
+    vis_index = np.empty(capacity, np.int64)
+    visible: list[np.ndarray] = []
+    keys: dict[bytes, int] = {}
+    n = 0
+    bar = tqdm(total=capacity, desc=desc, unit="frame", leave=False)
+    for sequence in sequences:
         for frame, labels in labelled_frames(sequence, classes, grid, every=every):
-            images.append(warp(frame.image, frame.camera))
-            masks.append(labels.masks.astype(np.uint8))
+            images[n] = warp(frame.image, frame.camera)
+            masks[n] = labels.masks
             vis = labels.visible & warp.visible(grid, frame.camera)
             key = np.packbits(vis).tobytes()
             if key not in keys:
                 keys[key] = len(visible)
                 visible.append(vis)
-            vis_index.append(keys[key])
+            vis_index[n] = keys[key]
+            n += 1
             bar.update()
     bar.close()
-    if not images:
+    if n == 0:
         raise FormatError(f"no usable frames in {[str(p) for p in logs]}")
-    return FrameSet(np.stack(images), np.stack(masks), np.stack(visible), np.array(vis_index),
+    return FrameSet(images[:n], masks[:n], np.stack(visible), vis_index[:n],
                     tuple(c.name for c in classes))
 
 
