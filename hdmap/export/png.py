@@ -89,8 +89,8 @@ def _xyz_canvas(raster: MapRaster, rgba: np.ndarray, georef: GeoReference,
 
     src_transform = utm_transform(raster, georef)
     h, w = raster.shape
-    left, bottom = src_transform * (0, h)
-    right, top = src_transform * (w, 0)
+    left, bottom = src_transform @ (0, h)
+    right, top = src_transform @ (w, 0)
     mx0, my0, mx1, my1 = transform_bounds(f"EPSG:{georef.epsg}", "EPSG:3857", left, bottom, right, top)
     tile_m = 2 * WEB_MERCATOR_HALF / 2 ** zoom
     x0 = int(math.floor((mx0 + WEB_MERCATOR_HALF) / tile_m))
