@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -96,3 +97,15 @@ def test_train_can_start_from_a_checkpoint(tmp_path, sim_log, tiny_model_config)
 def test_train_config_of_the_cpu_default():
     cfg = load_train_config("cpu_default")
     assert (cfg.lr, cfg.poly_power) == (1e-4, 0.9)
+
+
+def test_frameset_skips_a_corrupt_frame_and_keeps_its_arrays_aligned(sim_log, tiny_model_config, tmp_path, frames):
+    log = tmp_path / "sim-5"
+    shutil.copytree(sim_log, log)
+    first = sorted(log.glob("sensors/cameras/*/*.jpg"))[0]
+    first.write_bytes(b"not a jpeg")
+    damaged = build_frameset([log], tiny_model_config, every=4)
+    assert len(damaged) == len(damaged.masks) == len(damaged.visible_index) == len(frames) - 1
+    # The frames after the damaged one are the same frames, in the same slots shifted by one.
+    np.testing.assert_array_equal(damaged.images, frames.images[1:])
+    np.testing.assert_array_equal(damaged.masks, frames.masks[1:])
