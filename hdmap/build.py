@@ -185,7 +185,7 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
     drivable = classes.index(DRIVABLE) if DRIVABLE in classes else None
     per_frame_iou: list[float] = []
     rasterizer: GroundTruthRasterizer | None = None
-    total = len(range(0, len(sequence), options.every))
+    total = sequence.count(options.every)
     if predictor is not None:
         stream = predictor.predict(sequence.frames(every=options.every))
         pairs = ((f, p.probabilities, p.visible) for f, p in stream)

@@ -40,7 +40,7 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
         sequence = open_sequence(path)
         if sequence.vector_map is None and sequence.annotations is None:
             raise FormatError(f"{path}: evaluation needs a log with a map and/or annotations")
-        n = len(range(0, len(sequence), every))
+        n = sequence.count(every)
         chosen = set(np.linspace(0, n - 1, min(pictures, n)).round().astype(int).tolist()) if out else set()
         labelled = labelled_frames(sequence, classes, predictor.grid, every=every)
         predictions = predictor.predict_with(labelled)

@@ -106,7 +106,7 @@ def build_frameset(logs: list[Path], config: ModelConfig, every: int = 1, desc: 
 
     The arrays are allocated once for the frame count the logs announce and filled in
     place: stacking lists at the end would need twice the memory of the set at its peak
-    (~11 GB for 300 simulated worlds on the CPU default).
+    (9.4 GB of arrays for the 240 worlds of the shipped weights' last step).
     """
     classes = class_set(config.classes)
     grid = BevGrid()
@@ -115,7 +115,7 @@ def build_frameset(logs: list[Path], config: ModelConfig, every: int = 1, desc: 
     for path, sequence in zip(logs, sequences, strict=True):
         if sequence.vector_map is None and sequence.annotations is None:
             raise FormatError(f"{path}: training needs a log with a map and/or annotations")
-    capacity = sum(-(-len(sequence) // every) for sequence in sequences)
+    capacity = sum(sequence.count(every) for sequence in sequences)
     images = np.empty((capacity, config.input.height_px, config.input.width_px, 3), np.uint8)
     masks = np.empty((capacity, len(classes), *grid.shape), np.uint8)
     vis_index = np.empty(capacity, np.int64)

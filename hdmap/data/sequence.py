@@ -74,6 +74,10 @@ class Sequence:
     def __len__(self) -> int:
         return len(self.image_paths)
 
+    def count(self, every: int = 1) -> int:
+        """How many frames `frames(every=every)` visits (before any bad one is skipped)."""
+        return len(range(0, len(self), every))
+
     @cached_property
     def vector_map(self) -> VectorMap | None:
         return self.load_vector_map() if self.load_vector_map else None
