@@ -43,6 +43,11 @@ origin_option = click.option("--origin", default=None, metavar="LAT,LON",
 
 
 def print_report(summary: dict, out: Path) -> None:
+    """Print a build, export or merge summary for people (an absent IoU, of cells where
+    neither the map nor the truth has any drivable area, reads "n/a")."""
+    def _iou_text(iou: float | None) -> str:
+        return "n/a" if iou is None else f"{iou:.3f}"
+
     f = summary.get("frames", {})
     m = summary["map"]
     if f:
@@ -52,9 +57,9 @@ def print_report(summary: dict, out: Path) -> None:
     click.echo(f"  mapped {m['observed_area_m2']:.0f} m2: "
                + ", ".join(f"{c} {a:.0f} m2" for c, a in m["class_area_m2"].items()))
     if "accuracy" in summary:
-        click.echo(f"  drivable IoU against the log's map: {summary['accuracy']['drivable_iou']:.3f}"
-                   + (f" (mean per-frame {summary['per_frame']['drivable_iou_mean']:.3f})"
-                      if "per_frame" in summary else ""))
+        per_frame = summary.get("per_frame")
+        click.echo(f"  drivable IoU against the log's map: {_iou_text(summary['accuracy']['drivable_iou'])}"
+                   + (f" (mean per-frame {_iou_text(per_frame['drivable_iou_mean'])})" if per_frame else ""))
     click.echo(f"  outputs in {out}/: " + ", ".join(sorted(k for k in summary["outputs"])))
 
 
@@ -121,20 +126,36 @@ def merge_command(states, out, formats, origin) -> None:
 @click.command("view")
 @click.argument("folder", type=click.Path(path_type=Path))
 def view_command(folder) -> None:
-    """Open FOLDER/map.rrd in the Rerun viewer."""
-    rrd = Path(folder) / "map.rrd" if Path(folder).is_dir() else Path(folder)
+    """Open FOLDER/map.rrd (or a .rrd file) in the Rerun viewer."""
+    path = Path(folder)
+    if not path.exists():
+        raise MissingFileError(f"{path}: does not exist; pass a map output folder (e.g. hdmap-out/<log>)")
+    rrd = path / "map.rrd" if path.is_dir() else path
     if not rrd.is_file():
-        raise MissingFileError(f"{rrd}: no recording; build with --formats including rrd")
-    viewer = shutil.which("rerun")
+        how = (f"hdmap export {path} --formats rrd --out {path}-rrd" if (path / "map_state").is_dir()
+               else "hdmap build sequence LOG --out DIR (rrd is among the default --formats)")
+        raise MissingFileError(f"{path}: no recording (map.rrd) in this folder; make one with: {how}")
+    import sys
+
+    import rerun as rr
+
+    # The rerun-sdk package ships the viewer: its `rerun` script, or the module itself
+    # where the script's folder is not on PATH.
+    script = shutil.which("rerun")
+    viewer = [script] if script else [sys.executable, "-m", "rerun"]
     has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
                        or os.name == "nt" or os.uname().sysname == "Darwin")
-    if viewer and has_display:
-        subprocess.run([viewer, str(rrd)], check=False)
+    if has_display:
+        subprocess.run([*viewer, str(rrd)], check=False)
         return
-    why = "no display here" if viewer else "the `rerun` viewer is not on PATH"
-    click.echo(f"{why}. Open the recording on a machine with a screen:\n"
-               f"  pip install rerun-sdk==0.41.*  &&  rerun {rrd}\n"
-               f"or drop the file onto the web viewer at https://app.rerun.io/version/0.41.0/")
+    shown = "rerun" if script else "python -m rerun"
+    click.echo(f"no display here (DISPLAY and WAYLAND_DISPLAY are unset), and the Rerun viewer "
+               f"(`{shown}`, from the installed rerun-sdk {rr.__version__}) needs one. To see {rrd}:\n"
+               f"  - in a browser: run `{shown} {rrd} --web-viewer` here and open the address it prints "
+               f"(from another machine, forward its ports 9090 and 9876 with ssh -L);\n"
+               f"  - on a machine with a screen: copy the file, `pip install rerun-sdk=={rr.__version__}` "
+               f"and run `rerun map.rrd`;\n"
+               f"  - or drop the file onto https://app.rerun.io/version/{rr.__version__}/")
 
 
 @click.command("demo")
@@ -144,18 +165,19 @@ def view_command(folder) -> None:
 def demo_command(out, seed, frames) -> None:
     """Simulate a log and build its map with the shipped weights."""
     from hdmap.data.simulate.log import SimulationConfig, simulate_log
+    from hdmap.outputs import OutputFolder
 
     out = Path(out)
-    log_dir = out / f"sim-{seed}"
-    if log_dir.exists():
-        shutil.rmtree(log_dir)
-    out.mkdir(parents=True, exist_ok=True)
     cfg = from_dict(SimulationConfig, read_toml(packaged_config("simulation")), "simulation.toml",
                     seed=seed, frames=frames)
-    click.echo(f"simulating {frames} frames (seed {seed}) into {log_dir}")
-    simulate_log(log_dir, cfg)
+    # The demo's folder (log and map) is one hdmap output: it replaces only an earlier demo.
+    with OutputFolder(out, kind="demo") as output:
+        log_dir = output.staging / f"sim-{seed}"
+        click.echo(f"simulating {frames} frames (seed {seed})")
+        simulate_log(log_dir, cfg)
+        options = BuildOptions(origin=DEMO_ORIGIN, fusion=load_fusion_config(None))
+        summary = build_sequence(log_dir, output.staging / "map", options)
+        output.publish({"log": log_dir.name, "map": "map", "seed": seed, "frames": frames})
     map_dir = out / "map"
-    options = BuildOptions(origin=DEMO_ORIGIN, fusion=load_fusion_config(None))
-    summary = build_sequence(log_dir, map_dir, options)
     print_report(summary, map_dir)
     click.echo(f"view it: hdmap view {map_dir}   (or open {map_dir / 'map.png'})")

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import signal
+import sys
 
 import click
 
@@ -49,5 +51,20 @@ for command in (build_group, export_command, merge_command, view_command, demo_c
     cli.add_command(command)
 
 
+class Terminated(BaseException):
+    """SIGTERM (sent by `timeout`, CI, systemd) as an exception, so that a run cleans up
+    its staging folder and lock exactly as it does on Ctrl-C."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM ends the process at once
+    raise Terminated
+
+
 def main() -> None:
-    cli(obj={})
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        cli(obj={})
+    except Terminated:
+        click.echo("hdmap: terminated (SIGTERM); nothing half-written was left behind", err=True)
+        sys.exit(128 + signal.SIGTERM)

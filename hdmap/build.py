@@ -1,15 +1,14 @@
 """`build sequence`: one log -> fused map -> exports. The product's main job.
 
 Outputs are staged in a hidden sibling folder and renamed into place at the end, so a
-failed or interrupted build never leaves a half-written output folder.
+failed or interrupted build never leaves a half-written output folder; `hdmap.outputs`
+says what may be replaced and how.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,14 +22,15 @@ from hdmap.config import from_dict, to_dict
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import DRIVABLE, GroundTruthRasterizer, class_set, labelled_frames, same_camera
 from hdmap.data.records import VectorMap
-from hdmap.errors import FormatError, HdmapError
+from hdmap.errors import ConfigError, FormatError, HdmapError, OutputError
 from hdmap.export import FORMATS, export_raster
 from hdmap.export.raster import MapRaster
 from hdmap.export.rerun import RerunRecorder
 from hdmap.geometry.geo import GeoReference
 from hdmap.geometry.grid import BevGrid
-from hdmap.mapping.fusion import Fuser, FusionConfig
+from hdmap.mapping.fusion import DYNAMIC_CLASSES, Fuser, FusionConfig
 from hdmap.mapping.tiles import TiledMap
+from hdmap.outputs import OutputFolder, as_output_error
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +59,18 @@ class BuildOptions:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     batch_size: int = 1
 
+    def __post_init__(self) -> None:
+        # Checked here, before any work: a bad option found after all frames wastes the run.
+        if not isinstance(self.every, int) or self.every < 1:
+            raise ConfigError(f"--every {self.every}: expected a whole number of frames >= 1")
+        if not isinstance(self.batch_size, int) or self.batch_size < 1:
+            raise ConfigError(f"--batch-size {self.batch_size}: expected a whole number of frames >= 1")
+        if self.bev_source not in ("model", "groundtruth"):
+            raise ConfigError(f"bev source {self.bev_source!r}; expected 'model' or 'groundtruth'")
+        unknown = [f for f in self.formats if f not in FORMATS]
+        if unknown or not self.formats:
+            raise ConfigError(f"formats {unknown or list(self.formats)}: expected a non-empty subset of {FORMATS}")
+
 
 def georeference_for(city: str, origin: tuple[float, float] | None) -> GeoReference | None:
     if origin is not None:
@@ -79,9 +91,19 @@ def georef_from_dict(data: dict[str, Any] | None) -> GeoReference | None:
     return GeoReference(data["origin_lat_deg"], data["origin_lon_deg"], data["utm_zone"])
 
 
-def drivable_accuracy(raster: MapRaster, vector_map: VectorMap) -> dict[str, float]:
+def drivable_accuracy(raster: MapRaster, vector_map: VectorMap) -> dict[str, float | int | None]:
     """IoU of the fused drivable layer against the map's drivable areas rasterised on the
-    raster's grid (cell centres inside), on observed cells."""
+    raster's grid (cell centres inside), on observed cells.
+
+    Args:
+        raster: the exported map.
+        vector_map: the log's map.
+
+    Returns:
+        `drivable_iou` (None where no observed cell is drivable in either: an IoU of
+        nothing is undefined, neither 0 nor 1), `observed_cells`, and the `tp`, `fp`,
+        `fn` cell counts.
+    """
     shapes = [({"type": "Polygon", "coordinates": [area[:, :2].tolist()]}, 1)
               for area in vector_map.drivable_areas if len(area) >= 3]
     truth = features.rasterize(shapes, out_shape=raster.shape, transform=raster.city_transform(), fill=0,
@@ -91,7 +113,9 @@ def drivable_accuracy(raster: MapRaster, vector_map: VectorMap) -> dict[str, flo
     tp = int(np.count_nonzero(pred & truth & obs))
     fp = int(np.count_nonzero(pred & ~truth & obs))
     fn = int(np.count_nonzero(~pred & truth & obs))
-    return {"drivable_iou": tp / max(tp + fp + fn, 1), "observed_cells": int(obs.sum()), "tp": tp, "fp": fp, "fn": fn}
+    union = tp + fp + fn
+    return {"drivable_iou": tp / union if union else None, "observed_cells": int(obs.sum()),
+            "tp": tp, "fp": fp, "fn": fn}
 
 
 def _frame_iou(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> float | None:
@@ -100,30 +124,42 @@ def _frame_iou(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> float 
     return None if union == 0 else np.count_nonzero(p & t) / union
 
 
-def stage(out: Path) -> Path:
-    tmp = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    return tmp
+def expected_output_bytes(sequence, classes: tuple[str, ...], options: BuildOptions) -> int:
+    """A rough lower estimate of what a build of `sequence` writes: the map state (tiles
+    along the path; a 40 m view touches about three 40 m tiles across), the raster exports
+    beside it, and in the recording one JPEG and one BEV a frame. Used to refuse a build
+    that cannot fit before it starts; a disk that fills anyway still ends in OutputError."""
+    fusion = options.fusion
+    tile_m = fusion.tile_px * fusion.resolution_m
+    t = sequence.timestamps_ns
+    path_m = sequence.trajectory.path_length_m(int(t[0]), int(t[-1])) if len(t) > 1 else 0.0
+    tiles = 3 * (path_m / tile_m + 1)
+    dynamic = sum(c in DYNAMIC_CLASSES for c in classes)
+    tile_bytes = fusion.tile_px ** 2 * (4 * (len(classes) + 1 + dynamic) + 4 + 8 + 4 * dynamic)
+    total = 2 * tiles * tile_bytes
+    if "rrd" in options.formats:
+        sizes = [p.stat().st_size for p in sequence.image_paths[:5] if p.is_file()]
+        per_frame = (float(np.mean(sizes)) if sizes else 0.0) + BevGrid().rows * BevGrid().cols
+        total += sequence.count(options.every) * per_frame
+    return int(total)
 
 
-def publish(tmp: Path, out: Path) -> None:
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
-
-
-def write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.partial")
-    tmp.write_text(json.dumps(data, indent=2, default=str))
-    os.replace(tmp, path)
+def _output_error(err: BaseException, out: Path) -> BaseException:
+    """File-system failures while writing (disk full, read-only...) as one OutputError."""
+    if isinstance(err, OSError):
+        converted = as_output_error(err, out)
+        if converted is not None:
+            return converted
+        if "No space left" in str(err):  # GDAL reports ENOSPC in its message only
+            return OutputError(f"{out}: cannot write the output (no space left on the device)")
+    return err
 
 
 def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bool = True) -> dict[str, Any]:
     """Build the map of one log into `out` and return the summary (also in summary.json)."""
     started = time.perf_counter()
-    if options.bev_source not in ("model", "groundtruth"):
-        raise FormatError(f"bev source {options.bev_source!r}; expected 'model' or 'groundtruth'")
+    output = OutputFolder(out, [log_dir, *([options.weights] if options.weights else [])], "build")
+    output.check()
     sequence = open_sequence(log_dir, options.camera)
     if len(sequence) == 0:
         raise FormatError(f"{log_dir}: the log has no images for camera {sequence.camera.name}")
@@ -144,9 +180,12 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
     fuser.map.logs.append(sequence.log_id)
 
     out = Path(out)
-    tmp = stage(out)
-    recorder = RerunRecorder(tmp / "map.rrd", classes, georef, sequence.log_id) if "rrd" in options.formats else None
+    tmp = output.open()
+    recorder = None
     try:
+        output.require_space(expected_output_bytes(sequence, classes, options))
+        if "rrd" in options.formats:
+            recorder = RerunRecorder(tmp / "map.rrd", classes, georef, sequence.log_id)
         summary = _run(sequence, predictor, fuser, recorder, grid, vector_map, options, progress, classes)
         if fuser.frames == 0:
             raise FormatError(f"{log_dir}: no frame could be used ({len(sequence.skipped)} skipped: "
@@ -169,14 +208,17 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
                              "model": to_dict(predictor.config) if predictor else None,
                              "weights": str(predictor.weights) if predictor else None}
         summary["timings_s"]["total"] = time.perf_counter() - started
-        write_json(tmp / "summary.json", summary)
-        publish(tmp, out)
+        output.publish(summary)
         return summary
-    except BaseException:
+    except BaseException as err:
         if recorder is not None:
             recorder.abort()
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        converted = _output_error(err, out)
+        if converted is err:
+            raise
+        raise converted from err
+    finally:
+        output.close()
 
 
 def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map, options: BuildOptions,
@@ -256,6 +298,9 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
     """Merge one or more saved states (one: just re-export) and export into `out`."""
     if not states:
         raise FormatError("no map state given")
+    out = Path(out)
+    output = OutputFolder(out, states, "merge" if len(states) > 1 else "export")
+    output.check()
     merged, meta = load_state(states[0])
     georef = georef_from_dict(meta.get("georeference"))
     fusion = from_dict(FusionConfig, meta.get("fusion") or {}, f"{states[0]} (fusion)")
@@ -266,8 +311,7 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
         merged.merge(other)
     if origin is not None:
         georef = GeoReference.from_origin(*origin)
-    out = Path(out)
-    tmp = stage(out)
+    tmp = output.open()
     try:
         merged.save(tmp / STATE_DIR, extra={"georeference": georef_dict(georef), "fusion": to_dict(fusion)})
         raster = MapRaster.from_map(merged, fusion)
@@ -278,12 +322,15 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
             written["rrd"] = "map.rrd"
         summary = {"states": [str(s) for s in states], "logs": merged.logs, **_map_summary(raster, merged),
                    "outputs": {**written, "map_state": STATE_DIR}, "georeference": georef_dict(georef)}
-        write_json(tmp / "summary.json", summary)
-        publish(tmp, out)
+        output.publish(summary)
         return summary
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    except BaseException as err:
+        converted = _output_error(err, out)
+        if converted is err:
+            raise
+        raise converted from err
+    finally:
+        output.close()
 
 
 __all__ = ["BuildOptions", "HdmapError", "build_sequence", "export_states", "load_state"]

@@ -30,3 +30,7 @@ class PoseError(HdmapError, ValueError):
 
 class ConfigError(HdmapError, ValueError):
     """A configuration value or file is invalid."""
+
+
+class OutputError(HdmapError, OSError):
+    """An output cannot be written where asked (not hdmap's folder, locked, full, read-only)."""

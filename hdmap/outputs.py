@@ -1,0 +1,250 @@
+"""Output folders that hdmap owns: refuse what it did not write, lock, stage, replace by renames.
+
+Every command that writes a folder (`build sequence`, `export`, `merge`, `demo`) goes through
+`OutputFolder`, which guarantees:
+
+- Only an earlier hdmap output is ever replaced. hdmap recognises its own outputs by their
+  `summary.json`, which carries the tag `"output_format": "hdmap-output/1"` (outputs written
+  before the tag existed by a `summary.json` with `outputs` and `map` beside
+  `map_state/map.json`). A non-empty folder without it, a file, an input of
+  the run, or a folder that contains an input is refused before any work starts.
+- One run at a time per output: a lock file `.NAME.lock` beside the output (flock, released
+  by the kernel when the process dies) makes a second run fail at once.
+- Work is staged in `.NAME.partial` beside the output and published by renames: the earlier
+  output is moved aside to `.NAME.old`, the staging folder renamed to NAME, then the old
+  output deleted. A run that dies between the two renames leaves `.NAME.old` and no NAME;
+  the next run puts it back before it does anything else, and says so. A staging folder left
+  by a killed run is removed by the next run (which holds the lock, so it is stale), and it
+  says so too.
+- Errors of the file system (disk full, read-only, not a folder, permission denied) become
+  one `OutputError` naming the path.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import logging
+import os
+import shutil
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from hdmap.errors import OutputError
+
+log = logging.getLogger(__name__)
+
+SUMMARY = "summary.json"
+OUTPUT_FORMAT = "hdmap-output/1"
+
+# errno values that mean "the output cannot be written here" rather than a bug.
+_OUTPUT_ERRNOS = {errno.ENOSPC: "no space left on the device", errno.EROFS: "read-only file system",
+                  errno.ENOTDIR: "a path component is not a folder", errno.EACCES: "permission denied",
+                  errno.EPERM: "operation not permitted", errno.EDQUOT: "disk quota exceeded",
+                  errno.EISDIR: "is a folder", errno.ENAMETOOLONG: "name too long"}
+
+
+def as_output_error(err: OSError, path: Path | str) -> OutputError | None:
+    """The one-line `OutputError` for a file-system error while writing under `path`, or
+    None if `err` is not one of those (a bug, to be raised as it is)."""
+    why = _OUTPUT_ERRNOS.get(err.errno or -1)
+    if why is None:
+        return None
+    where = err.filename or path
+    return OutputError(f"{where}: cannot write the output ({why})")
+
+
+def is_hdmap_output(folder: Path) -> bool:
+    """Whether `folder` was written by hdmap (and may be replaced by a later run)."""
+    try:
+        data = json.loads((folder / SUMMARY).read_text())
+    except (OSError, ValueError):
+        return False
+    if not isinstance(data, dict):
+        return False
+    if str(data.get("output_format", "")).startswith("hdmap-output/"):
+        return True
+    # Outputs of hdmap from before the format tag: a build/export summary beside a map state.
+    return "outputs" in data and "map" in data and (folder / "map_state" / "map.json").is_file()
+
+
+def _contains(folder: Path, path: Path) -> bool:
+    return folder == path or folder in path.parents
+
+
+def free_bytes(folder: Path) -> int:
+    """Free bytes on the file system that holds `folder` (or its nearest existing parent)."""
+    while not folder.exists():
+        folder = folder.parent
+    return shutil.disk_usage(folder).free
+
+
+class OutputFolder:
+    """The output folder of one run: checked, locked and staged by `open`, published by
+    `publish`, cleaned by `close` (a context manager does both).
+
+    Args:
+        out: the folder to write.
+        inputs: files and folders the run reads; `out` may be none of them and contain none.
+        kind: what writes it ("build", "export", "merge", ...), recorded in the marker.
+    """
+
+    def __init__(self, out: Path, inputs: Iterable[Path] = (), kind: str = "build"):
+        self.out = Path(out).absolute()
+        self.inputs = [Path(p).absolute() for p in inputs]
+        self.kind = kind
+        name = self.out.name
+        self.staging = self.out.with_name(f".{name}.partial")
+        self.aside = self.out.with_name(f".{name}.old")
+        self.lock_path = self.out.with_name(f".{name}.lock")
+        self._lock_fd: int | None = None
+        self._staged = False  # the staging folder is this run's (never touch another run's)
+        self.published = False
+
+    # -- before the work -----------------------------------------------------------------
+    def check(self) -> None:
+        """Refuse an `out` that hdmap may not write, with one line naming it."""
+        out = self.out
+        if not out.name or out == Path(out.anchor):
+            raise OutputError(f"{out}: not a usable output folder")
+        for path in self.inputs:
+            resolved, target = path.resolve(), out.resolve()
+            if _contains(target, resolved):
+                what = "is" if resolved == target else "contains"
+                raise OutputError(f"--out {out} {what} an input of this run ({path}); choose another folder")
+        if out.is_symlink():
+            raise OutputError(f"--out {out} is a symbolic link; hdmap replaces only folders it wrote")
+        if out.exists() and not out.is_dir():
+            raise OutputError(f"--out {out} is a file, not a folder; hdmap writes a folder there")
+        if out.is_dir() and any(out.iterdir()) and not is_hdmap_output(out):
+            raise OutputError(f"--out {out} is a folder that hdmap did not write; it replaces only its own "
+                              f"outputs (tagged in their {SUMMARY}): choose a new or empty folder")
+        parent = out.parent
+        for p in (parent, *parent.parents):
+            if p.exists():
+                if not p.is_dir():
+                    raise OutputError(f"{p}: is a file, so --out {out} cannot be made under it")
+                break
+
+    def require_space(self, expected_bytes: int) -> None:
+        """Refuse to start when the output's file system has less free space than expected."""
+        free = free_bytes(self.out.parent)
+        if free < expected_bytes:
+            raise OutputError(f"{self.out.parent}: {free / 1e6:.1f} MB free, the output needs about "
+                              f"{expected_bytes / 1e6:.1f} MB; free some space or choose another --out")
+
+    def open(self) -> Path:
+        """Check, lock, recover what a killed run left, and create the staging folder."""
+        self.check()
+        try:
+            self.out.parent.mkdir(parents=True, exist_ok=True)
+            self._lock()
+            self._recover()
+            self.staging.mkdir()
+            self._staged = True
+        except OutputError:
+            self.close()
+            raise
+        except OSError as err:
+            self.close()
+            converted = as_output_error(err, self.out)
+            if converted is None:
+                raise
+            raise converted from err
+        return self.staging
+
+    def _lock(self) -> None:
+        # flock on a file beside the output; the file is unlinked on release, so after
+        # locking, check that the path still names the file we hold (else a releasing run
+        # unlinked it between our open and our lock: take the new one).
+        while True:
+            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process"
+                os.close(fd)
+                raise OutputError(f"{self.out}: another hdmap run is writing it (pid {holder}); "
+                                  f"wait for it or choose another --out") from None
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.lock_path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, str(os.getpid()).encode(), 0)
+                self._lock_fd = fd
+                return
+            os.close(fd)
+
+    def _recover(self) -> None:
+        if self.aside.exists():
+            if self.out.exists():
+                # The new output was renamed in; only deleting the old one was left to do.
+                shutil.rmtree(self.aside)
+            else:
+                os.replace(self.aside, self.out)
+                log.warning("%s: restored the previous output, which a run that died while "
+                            "replacing it had moved aside", self.out)
+        if self.staging.exists():
+            shutil.rmtree(self.staging)
+            log.warning("%s: removed the staging folder %s left by a run that was killed",
+                        self.out, self.staging.name)
+
+    # -- after the work ------------------------------------------------------------------
+    def publish(self, summary: dict[str, Any]) -> None:
+        """Write `summary.json` (tagged as hdmap's) and rename the staged output into place,
+        replacing an earlier hdmap output (checked again now: it may have changed meanwhile)."""
+        tag = {"output_format": OUTPUT_FORMAT, "output_kind": self.kind,
+               "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        try:
+            write_json(self.staging / SUMMARY, {**tag, **summary})
+            if self.out.exists():
+                if self.out.is_dir() and not any(self.out.iterdir()):
+                    self.out.rmdir()
+                elif self.out.is_dir() and is_hdmap_output(self.out):
+                    os.replace(self.out, self.aside)
+                else:
+                    raise OutputError(f"--out {self.out} changed during the run and is no longer an hdmap "
+                                      f"output; the new one is left in {self.staging}")
+            os.replace(self.staging, self.out)
+            self.published = True
+            if self.aside.exists():
+                shutil.rmtree(self.aside)
+        except OSError as err:
+            converted = as_output_error(err, self.out)
+            if converted is None:
+                raise
+            raise converted from err
+
+    def close(self) -> None:
+        """Remove the staging folder unless published, and release the lock."""
+        if self._staged and not self.published:
+            shutil.rmtree(self.staging, ignore_errors=True)
+        if self._lock_fd is not None:
+            try:
+                os.unlink(self.lock_path)
+            except FileNotFoundError:
+                pass
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def __enter__(self) -> OutputFolder:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write JSON atomically (temporary file, then rename)."""
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+__all__ = ["OUTPUT_FORMAT", "SUMMARY", "OutputFolder", "as_output_error", "free_bytes", "is_hdmap_output", "write_json"]
