@@ -82,6 +82,63 @@ def free_bytes(folder: Path) -> int:
     return shutil.disk_usage(folder).free
 
 
+class FileLock:
+    """An exclusive, non-blocking lock on `path` (flock: the kernel releases it when the
+    process dies, so a killed run never leaves a lock that blocks the next one).
+
+    Args:
+        path: the lock file (created; removed on release).
+        what: what the lock protects, for the message when it is held.
+    """
+
+    def __init__(self, path: Path, what: str):
+        self.path = Path(path)
+        self.what = what
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        """Take the lock, or raise OutputError at once naming the holder's pid."""
+        # The file is unlinked on release, so after locking check that the path still
+        # names the file we hold (else a releasing run unlinked it between our open and
+        # our lock: take the new one).
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+                os.close(fd)
+                raise OutputError(f"{self.what}: another hdmap run is writing it (pid {holder}); "
+                                  f"wait for it or choose another folder") from None
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, str(os.getpid()).encode(), 0)
+                self._fd = fd
+                return
+            os.close(fd)
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            os.unlink(self.path)
+        except FileNotFoundError:
+            pass
+        os.close(self._fd)
+        self._fd = None
+
+    def __enter__(self) -> FileLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
 class OutputFolder:
     """The output folder of one run: checked, locked and staged by `open`, published by
     `publish`, cleaned by `close` (a context manager does both).
@@ -100,7 +157,7 @@ class OutputFolder:
         self.staging = self.out.with_name(f".{name}.partial")
         self.aside = self.out.with_name(f".{name}.old")
         self.lock_path = self.out.with_name(f".{name}.lock")
-        self._lock_fd: int | None = None
+        self._lock: FileLock | None = None
         self._staged = False  # the staging folder is this run's (never touch another run's)
         self.published = False
 
@@ -141,7 +198,8 @@ class OutputFolder:
         self.check()
         try:
             self.out.parent.mkdir(parents=True, exist_ok=True)
-            self._lock()
+            self._lock = FileLock(self.lock_path, what=str(self.out))
+            self._lock.acquire()
             self._recover()
             self.staging.mkdir()
             self._staged = True
@@ -155,30 +213,6 @@ class OutputFolder:
                 raise
             raise converted from err
         return self.staging
-
-    def _lock(self) -> None:
-        # flock on a file beside the output; the file is unlinked on release, so after
-        # locking, check that the path still names the file we hold (else a releasing run
-        # unlinked it between our open and our lock: take the new one).
-        while True:
-            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process"
-                os.close(fd)
-                raise OutputError(f"{self.out}: another hdmap run is writing it (pid {holder}); "
-                                  f"wait for it or choose another --out") from None
-            try:
-                same = os.fstat(fd).st_ino == os.stat(self.lock_path).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                os.ftruncate(fd, 0)
-                os.pwrite(fd, str(os.getpid()).encode(), 0)
-                self._lock_fd = fd
-                return
-            os.close(fd)
 
     def _recover(self) -> None:
         if self.aside.exists():
@@ -224,13 +258,9 @@ class OutputFolder:
         """Remove the staging folder unless published, and release the lock."""
         if self._staged and not self.published:
             shutil.rmtree(self.staging, ignore_errors=True)
-        if self._lock_fd is not None:
-            try:
-                os.unlink(self.lock_path)
-            except FileNotFoundError:
-                pass
-            os.close(self._lock_fd)
-            self._lock_fd = None
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
     def __enter__(self) -> OutputFolder:
         self.open()
@@ -247,4 +277,5 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-__all__ = ["OUTPUT_FORMAT", "SUMMARY", "OutputFolder", "as_output_error", "free_bytes", "is_hdmap_output", "write_json"]
+__all__ = ["OUTPUT_FORMAT", "SUMMARY", "FileLock", "OutputFolder", "as_output_error", "free_bytes", "is_hdmap_output",
+           "write_json"]

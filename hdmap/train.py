@@ -31,6 +31,7 @@ from hdmap.model.checkpoint import load_checkpoint, load_model, save_checkpoint
 from hdmap.model.config import ModelConfig, load_model_config
 from hdmap.model.ftvp import FTVP
 from hdmap.model.losses import ftvp_loss, positive_weights
+from hdmap.outputs import FileLock
 from hdmap.predict import InputWarp, images_to_tensor
 from hdmap.visualize import plot_curves
 
@@ -46,6 +47,8 @@ class TrainConfig:
         every: use every n-th frame of each log.
         brightness, contrast, saturation: colour-jitter ranges (factor in [1 - r, 1 + r]).
         threads: torch threads.
+        checkpoint_minutes: `last.pt` is also written inside an epoch this often, so a
+            killed run resumes at the step it reached (an epoch over many logs takes hours).
     """
 
     epochs: int = 12
@@ -58,6 +61,7 @@ class TrainConfig:
     contrast: float = 0.3
     saturation: float = 0.3
     threads: int = 2
+    checkpoint_minutes: float = 10.0
 
 
 def load_train_config(name_or_path: str | Path, **overrides: Any) -> TrainConfig:
@@ -178,14 +182,26 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
     """Train and write `out/last.pt` (resumable), `out/best.pt` (best mean validation
     IoU), `out/history.json` and `out/curves.png`. Returns the final history entry.
     `init` starts from the weights of a checkpoint of the same config (fine-tuning)."""
-    cfg = train_config
     out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    # One run per folder: a second one would interleave checkpoints with the first's.
+    with FileLock(out / ".train.lock", what=str(out)):
+        for stale in sorted(out.glob(".*.partial")):
+            stale.unlink()
+            log.warning("%s: removed %s, left by a run killed while saving", out, stale.name)
+        return _train(train_logs, val_logs, out, model_config, train_config, resume, max_steps, init)
+
+
+def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config: ModelConfig,
+           train_config: TrainConfig, resume: bool, max_steps: int | None, init: Path | None) -> dict[str, Any]:
+    cfg = train_config
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     model = FTVP(model_config)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     history: list[dict[str, Any]] = []
-    first_epoch, best = 0, -math.inf
+    first_epoch, first_step, best = 0, 0, -math.inf
+    partial: dict[str, Any] = {}  # the interrupted epoch's state, when resuming inside one
     last = out / "last.pt"
     if init is not None and not resume:
         model.load_state_dict(load_model(init, expected=model_config)[0].state_dict(), strict=True)
@@ -197,9 +213,11 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
         model.load_state_dict(payload["model"], strict=True)
         optimizer.load_state_dict(payload["optimizer"])
         history = list(payload["history"])
-        first_epoch = payload["epoch"] + 1
+        partial = payload.get("partial_epoch") or {}
+        first_epoch = partial.get("epoch", payload["epoch"] + 1)
+        first_step = partial.get("step", 0)
         best = max((h["val"]["mean"]["iou"] for h in history), default=-math.inf)
-        log.info("resuming %s after epoch %d", last, payload["epoch"] + 1)
+        log.info("resuming %s at epoch %d, step %d", last, first_epoch + 1, first_step)
 
     train_set = build_frameset(train_logs, model_config, cfg.every, "loading training frames")
     val_set = build_frameset(val_logs, model_config, cfg.every, "loading validation frames")
@@ -212,15 +230,24 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
     def lr_at(step: int) -> float:
         return cfg.lr * max(0.0, 1 - step / total_steps) ** cfg.poly_power
 
-    out.mkdir(parents=True, exist_ok=True)
+    extra = {"train_config": to_dict(cfg), "class_frequencies": freq.tolist(),
+             "train_logs": [str(p) for p in train_logs], "val_logs": [str(p) for p in val_logs]}
     for epoch in range(first_epoch, cfg.epochs):
         model.train()
         generator = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
         order = torch.randperm(len(train_set), generator=generator).numpy()
         sums: dict[str, float] = {}
-        started = time.perf_counter()
+        done_s, start_step = 0.0, 0
+        if partial and partial["epoch"] == epoch:
+            # The batch order comes from the epoch's seed; the augmentation draws continue
+            # from the generator's saved state: the resumed run computes the same steps.
+            generator.set_state(partial["generator"])
+            sums, done_s, start_step = dict(partial["sums"]), partial["seconds"], first_step
+        started = time.perf_counter() - done_s
+        saved_at = time.perf_counter()
         steps = steps_per_epoch if max_steps is None else min(steps_per_epoch, max_steps)
-        bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step")
+        bar = tqdm(range(start_step, steps), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
+                   initial=start_step, total=steps)
         for step in bar:
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(epoch * steps_per_epoch + step)
@@ -234,6 +261,13 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
                 sums[k] = sums.get(k, 0.0) + v
             rate = (step + 1) * cfg.batch_size / (time.perf_counter() - started)
             bar.set_postfix(loss=f"{sums['total'] / (step + 1):.4f}", fps=f"{rate:.1f}")
+            if step + 1 < steps and time.perf_counter() - saved_at >= cfg.checkpoint_minutes * 60:
+                position = {"epoch": epoch, "step": step + 1, "generator": generator.get_state(), "sums": sums,
+                            "seconds": time.perf_counter() - started}
+                save_checkpoint(last, model, epoch=epoch - 1, metrics={},
+                                extra={**extra, "history": history, "optimizer": optimizer.state_dict(),
+                                       "partial_epoch": position})
+                saved_at = time.perf_counter()
         bar.close()
         seconds = time.perf_counter() - started
         val = validate(model, val_set)
@@ -243,12 +277,11 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
         history.append(entry)
         mean_iou = val["mean"]["iou"]
         metrics = {"val_mean_iou": mean_iou, **{f"val_{c}_iou": v["iou"] for c, v in val["classes"].items()}}
-        extra = {"history": history, "train_config": to_dict(cfg), "class_frequencies": freq.tolist(),
-                 "train_logs": [str(p) for p in train_logs], "val_logs": [str(p) for p in val_logs]}
-        save_checkpoint(last, model, epoch=epoch, metrics=metrics, extra={**extra, "optimizer": optimizer.state_dict()})
+        save_checkpoint(last, model, epoch=epoch, metrics=metrics,
+                        extra={**extra, "history": history, "optimizer": optimizer.state_dict()})
         if mean_iou > best:
             best = mean_iou
-            save_checkpoint(out / "best.pt", model, epoch=epoch, metrics=metrics, extra=extra)
+            save_checkpoint(out / "best.pt", model, epoch=epoch, metrics=metrics, extra={**extra, "history": history})
         _write_history(out, history)
         print(f"epoch {epoch + 1}: loss {entry['loss'].get('total', float('nan')):.4f}, val IoU "
               + ", ".join(f"{c} {v['iou']:.3f}" for c, v in val["classes"].items())

@@ -109,3 +109,53 @@ def test_frameset_skips_a_corrupt_frame_and_keeps_its_arrays_aligned(sim_log, ti
     # The frames after the damaged one are the same frames, in the same slots shifted by one.
     np.testing.assert_array_equal(damaged.images, frames.images[1:])
     np.testing.assert_array_equal(damaged.masks, frames.masks[1:])
+
+
+def _weights(path):
+    return load_checkpoint(path)["model"]
+
+
+def test_a_run_killed_inside_an_epoch_resumes_at_its_step_with_identical_weights(tmp_path, sim_log,
+                                                                                   tiny_model_config, monkeypatch):
+    import hdmap.train
+
+    cfg = TrainConfig(epochs=2, batch_size=2, lr=1e-3, every=8, threads=1, checkpoint_minutes=0.0)
+    train([sim_log], [sim_log], tmp_path / "whole", tiny_model_config, cfg)
+
+    calls = {"n": 0}
+    real_loss = hdmap.train.ftvp_loss
+
+    def dying_loss(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 4:                       # step 2 of epoch 2 (5 frames: 2 steps an epoch)
+            raise KeyboardInterrupt
+        return real_loss(*args, **kwargs)
+
+    monkeypatch.setattr(hdmap.train, "ftvp_loss", dying_loss)
+    with pytest.raises(KeyboardInterrupt):
+        train([sim_log], [sim_log], tmp_path / "killed", tiny_model_config, cfg)
+    saved = load_checkpoint(tmp_path / "killed" / "last.pt")
+    assert saved["partial_epoch"]["step"] > 0    # a checkpoint from inside the epoch
+    monkeypatch.setattr(hdmap.train, "ftvp_loss", real_loss)
+    train([sim_log], [sim_log], tmp_path / "killed", tiny_model_config, cfg, resume=True)
+    whole, resumed = _weights(tmp_path / "whole" / "last.pt"), _weights(tmp_path / "killed" / "last.pt")
+    assert all(torch.equal(whole[k], resumed[k]) for k in whole)
+    history = json.loads((tmp_path / "killed" / "history.json").read_text())
+    assert [h["epoch"] for h in history] == [1, 2]
+
+
+def test_a_second_run_in_the_same_folder_is_refused_and_stale_partials_removed(tmp_path, sim_log,
+                                                                                 tiny_model_config, caplog):
+    from hdmap.errors import OutputError
+    from hdmap.outputs import FileLock
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / ".last.pt.partial").write_bytes(b"")   # what a kill during a save leaves
+    cfg = TrainConfig(epochs=1, batch_size=4, lr=1e-3, every=8, threads=1)
+    with FileLock(out / ".train.lock", what=str(out)):
+        with pytest.raises(OutputError, match="another hdmap run"):
+            train([sim_log], [sim_log], out, tiny_model_config, cfg)
+    assert (out / ".last.pt.partial").exists()    # not touched while another run holds the folder
+    train([sim_log], [sim_log], out, tiny_model_config, cfg)
+    assert not (out / ".last.pt.partial").exists() and "left by a run killed while saving" in caplog.text
