@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import click
 
 from hdmap.cli.options import camera_option, echo_record, json_option
@@ -13,5 +15,22 @@ from hdmap.data import open_sequence
 @camera_option
 @json_option
 def inspect_command(log: str, camera: str | None, as_json: bool) -> None:
-    """Print the summary of LOG: format, city, camera, frames, duration, path length."""
-    echo_record(open_sequence(log, camera).info(), as_json, f"log {log}")
+    """Print the summary of LOG: format, city, camera, frames, poses, map, annotations.
+
+    A log without images (such as a real Argoverse 2 log before `hdmap simulate
+    --from-log` renders them) is summarised too, with a note that it has no frames.
+    """
+    info = open_sequence(log, camera, require_images=False).info()
+    data = dataclasses.asdict(info)
+    hint = None
+    if not info.has_images:
+        hint = f"{log} has no images for camera {info.camera}; it cannot be built into a map as is."
+        if info.format == "argoverse2":
+            hint += f" Render them with: hdmap simulate OUT --from-log {log}"
+        data["hint"] = hint
+    if not as_json:
+        data["calibrated_cameras"] = ", ".join(info.calibrated_cameras)
+        data.pop("hint", None)
+    echo_record(data, as_json, f"log {log}")
+    if hint and not as_json:
+        click.echo(f"no images: {hint}")

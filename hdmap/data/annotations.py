@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from hdmap.data.records import Cuboids
+from hdmap.errors import FormatError, PoseError
 from hdmap.geometry.se3 import SE3
 
 # A sweep further than this from the query time is not used (two 10 Hz periods).
@@ -37,9 +38,20 @@ class Annotations:
 
     @classmethod
     def from_rows(cls, timestamps_ns: np.ndarray, cuboids_ego: Cuboids,
-                  city_SE3_ego_at: Callable[[int], SE3]) -> Annotations:  # noqa: N803
+                  city_SE3_ego_at: Callable[[int], SE3], source: str | None = None) -> Annotations:  # noqa: N803
         """Group rows by timestamp and move each sweep into the city frame with
-        `city_SE3_ego_at(timestamp_ns) -> SE3`."""
+        `city_SE3_ego_at(timestamp_ns) -> SE3`.
+
+        Args:
+            timestamps_ns: (N,) sweep time of each row.
+            cuboids_ego: the N rows, each in the ego frame of its sweep.
+            city_SE3_ego_at: the ego pose at a time; raises PoseError where it has none.
+            source: the annotation file; given, a sweep without a pose is a FormatError
+                naming it (the sweep times are what is wrong, not the poses).
+
+        Raises:
+            PoseError, FormatError: a sweep has no ego pose.
+        """
         order = np.argsort(timestamps_ns, kind="stable")
         ts = np.asarray(timestamps_ns, dtype=np.int64)[order]
         rows = cuboids_ego.select(order)
@@ -49,7 +61,12 @@ class Annotations:
         rotations = np.empty_like(rows.rotations)
         for i, t in enumerate(sweeps):
             sl = slice(starts[i], starts[i + 1])
-            pose = city_SE3_ego_at(int(t))
+            try:
+                pose = city_SE3_ego_at(int(t))
+            except PoseError as err:
+                if source is None:
+                    raise
+                raise FormatError(f"{source}: cuboid sweep at {int(t)} ns has no ego pose ({err})") from err
             centers[sl] = pose.transform_points(rows.centers_m[sl])
             rotations[sl] = np.einsum("ij,njk->nik", pose.rotation, rows.rotations[sl])
         city = Cuboids(rows.categories, rows.track_ids, rows.sizes_m, centers, rotations)

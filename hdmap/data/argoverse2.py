@@ -20,7 +20,7 @@ import numpy as np
 
 from hdmap.data.annotations import Annotations
 from hdmap.data.feather import read_table, write_table
-from hdmap.data.records import Cuboids, LaneSegment, VectorMap
+from hdmap.data.records import Cuboids, LaneSegment, VectorMap, check_boxes, check_unit_quaternions
 from hdmap.data.sequence import Sequence
 from hdmap.errors import CorruptFileError, FormatError, MissingFileError
 from hdmap.geometry.camera import PinholeCamera
@@ -34,7 +34,10 @@ INTRINSICS_FILE = Path("calibration/intrinsics.feather")
 EXTRINSICS_FILE = Path("calibration/egovehicle_SE3_sensor.feather")
 ANNOTATIONS_FILE = "annotations.feather"
 CAMERAS_DIR = Path("sensors/cameras")
-_MAP_NAME = re.compile(r"log_map_archive_(?P<log>.+)____(?P<city>[A-Z]+)_city_(?P<n>\d+)\.json$")
+# JPEG's limit; larger calibrated sizes are damaged values.
+MAX_IMAGE_SIDE_PX = 65535
+# Argoverse cities are letters ("PIT"); simulated worlds add a seed ("SIM-42").
+_MAP_NAME = re.compile(r"log_map_archive_(?P<log>.+)____(?P<city>[A-Z][A-Z0-9-]*)_city_(?P<n>\d+)\.json$")
 
 _POSE_COLUMNS = {"timestamp_ns": "int", "qw": "float", "qx": "float", "qy": "float",
                  "qz": "float", "tx_m": "float", "ty_m": "float", "tz_m": "float"}
@@ -53,46 +56,80 @@ def is_argoverse2_log(root: Path) -> bool:
 
 
 def read_trajectory(root: Path) -> Trajectory:
+    """The ego poses `city_SE3_ego` of city_SE3_egovehicle.feather.
+
+    Raises:
+        MissingFileError, CorruptFileError: the file is absent or unreadable.
+        FormatError: columns missing, values not finite, quaternions not unit, timestamps
+            not strictly increasing.
+    """
     path = root / POSES_FILE
     t = read_table(path, _POSE_COLUMNS)
-    quats = np.column_stack([t["qw"], t["qx"], t["qy"], t["qz"]])
+    quats = check_unit_quaternions(np.column_stack([t["qw"], t["qx"], t["qy"], t["qz"]]), str(path))
     trans = np.column_stack([t["tx_m"], t["ty_m"], t["tz_m"]])
     return Trajectory(t["timestamp_ns"], quats, trans, source=str(path))
 
 
 def read_cameras(root: Path) -> dict[str, PinholeCamera]:
-    """All cameras of the log's calibration, by sensor name."""
-    intr = read_table(root / INTRINSICS_FILE, _INTRINSIC_COLUMNS)
+    """All cameras of the log's calibration, by sensor name.
+
+    Raises:
+        MissingFileError, CorruptFileError: a calibration file is absent or unreadable.
+        FormatError: a camera lacks extrinsics, is listed twice, or has invalid values.
+    """
+    intr_path = root / INTRINSICS_FILE
+    intr = read_table(intr_path, _INTRINSIC_COLUMNS)
     extr_path = root / EXTRINSICS_FILE
     extr = read_table(extr_path, _EXTRINSIC_COLUMNS)
+    quats = check_unit_quaternions(np.column_stack([extr["qw"], extr["qx"], extr["qy"], extr["qz"]]),
+                                   str(extr_path))
+    translations = np.column_stack([extr["tx_m"], extr["ty_m"], extr["tz_m"]])
     poses = {}
     for i, name in enumerate(extr["sensor_name"]):
-        q = [extr["qw"][i], extr["qx"][i], extr["qy"][i], extr["qz"][i]]
-        poses[name] = SE3.from_quat_wxyz(q, [extr["tx_m"][i], extr["ty_m"][i], extr["tz_m"][i]])
+        if name in poses:
+            raise FormatError(f"{extr_path}: sensor {name!r} is listed twice")
+        if not np.isfinite(translations[i]).all():
+            raise FormatError(f"{extr_path}: sensor {name!r} has translation {translations[i].tolist()}; "
+                              "expected finite tx_m, ty_m, tz_m")
+        poses[name] = SE3.from_quat_wxyz(quats[i], translations[i])
     cameras = {}
     for i, name in enumerate(intr["sensor_name"]):
         if name not in poses:
             raise FormatError(f"{extr_path}: no extrinsics for camera {name!r}")
-        cameras[name] = PinholeCamera(
-            name=name, fx_px=intr["fx_px"][i], fy_px=intr["fy_px"][i], cx_px=intr["cx_px"][i],
-            cy_px=intr["cy_px"][i], width_px=int(intr["width_px"][i]),
-            height_px=int(intr["height_px"][i]), ego_SE3_cam=poses[name],
-            distortion=(intr["k1"][i], intr["k2"][i], intr["k3"][i]))
+        if name in cameras:
+            raise FormatError(f"{intr_path}: camera {name!r} is listed twice")
+        width, height = int(intr["width_px"][i]), int(intr["height_px"][i])
+        distortion = (intr["k1"][i], intr["k2"][i], intr["k3"][i])
+        if not np.isfinite(distortion).all():
+            raise FormatError(f"{intr_path}: camera {name!r} has distortion {distortion}; expected finite k1..k3")
+        if not (0 < width <= MAX_IMAGE_SIDE_PX and 0 < height <= MAX_IMAGE_SIDE_PX):
+            raise FormatError(f"{intr_path}: camera {name!r} is {width}x{height} px; "
+                              f"expected 1..{MAX_IMAGE_SIDE_PX} px a side")
+        try:
+            cameras[name] = PinholeCamera(
+                name=name, fx_px=intr["fx_px"][i], fy_px=intr["fy_px"][i], cx_px=intr["cx_px"][i],
+                cy_px=intr["cy_px"][i], width_px=width, height_px=height, ego_SE3_cam=poses[name],
+                distortion=distortion)
+        except FormatError as err:
+            raise FormatError(f"{intr_path}: {err}") from err
     return cameras
 
 
 def read_cuboid_rows(path: Path) -> tuple[np.ndarray, Cuboids]:
-    """(timestamps (N,), cuboids in the ego frame of their sweep) of annotations.feather."""
+    """(timestamps (N,), cuboids in the ego frame of their sweep) of annotations.feather.
+
+    Raises:
+        MissingFileError, CorruptFileError: the file is absent or unreadable.
+        FormatError: columns missing, values not finite, sizes negative, quaternions not unit.
+    """
     t = read_table(path, _ANNOTATION_COLUMNS)
-    quats = np.column_stack([t["qw"], t["qx"], t["qy"], t["qz"]])
-    if not np.isfinite(quats).all() or (np.linalg.norm(quats, axis=1) < 1e-9).any():
-        raise FormatError(f"{path}: cuboid quaternions must be finite and non-zero")
-    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    quats = check_unit_quaternions(np.column_stack([t["qw"], t["qx"], t["qy"], t["qz"]]), str(path))
+    sizes = np.column_stack([t["length_m"], t["width_m"], t["height_m"]])
+    centers = np.column_stack([t["tx_m"], t["ty_m"], t["tz_m"]])
+    check_boxes(sizes, centers, str(path))
     cuboids = Cuboids(
         categories=t["category"], track_ids=t["track_uuid"],
-        sizes_m=np.column_stack([t["length_m"], t["width_m"], t["height_m"]]),
-        centers_m=np.column_stack([t["tx_m"], t["ty_m"], t["tz_m"]]),
-        rotations=quat_wxyz_to_matrix(quats).reshape(-1, 3, 3))
+        sizes_m=sizes, centers_m=centers, rotations=quat_wxyz_to_matrix(quats).reshape(-1, 3, 3))
     return t["timestamp_ns"], cuboids
 
 
@@ -102,34 +139,60 @@ def find_map_file(root: Path) -> Path | None:
 
 
 def read_vector_map(path: Path) -> VectorMap:
+    """The vector map of a map archive JSON (drivable areas, lane segments, crossings).
+
+    Raises:
+        CorruptFileError: not readable JSON.
+        FormatError: not a map archive, or an element lacks a key or has a bad value.
+    """
     try:
         data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
         raise CorruptFileError(f"{path}: not a readable JSON map archive ({err})") from err
     if not isinstance(data, dict) or "drivable_areas" not in data:
         raise FormatError(f"{path}: expected a map archive with 'drivable_areas'")
     try:
         areas = [_xyz(a["area_boundary"]) for a in data["drivable_areas"].values()]
         lanes = [
-            LaneSegment(int(s["id"]), _xyz(s["left_lane_boundary"]), _xyz(s["right_lane_boundary"]),
-                        s.get("left_lane_mark_type", "NONE"), s.get("right_lane_mark_type", "NONE"),
-                        bool(s.get("is_intersection", False)), s.get("lane_type", "VEHICLE"))
-            for s in data.get("lane_segments", {}).values()]
+            LaneSegment(_typed(s["id"], int), _xyz(s["left_lane_boundary"]), _xyz(s["right_lane_boundary"]),
+                        _typed(s.get("left_lane_mark_type", "NONE"), str),
+                        _typed(s.get("right_lane_mark_type", "NONE"), str),
+                        _typed(s.get("is_intersection", False), bool), _typed(s.get("lane_type", "VEHICLE"), str))
+            for s in (data.get("lane_segments") or {}).values()]
         crossings = [(_xyz(c["edge1"]), _xyz(c["edge2"]))
-                     for c in data.get("pedestrian_crossings", {}).values()]
-    except (KeyError, TypeError, ValueError, AttributeError) as err:
+                     for c in (data.get("pedestrian_crossings") or {}).values()]
+    except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as err:
         raise FormatError(f"{path}: malformed map element ({err!r})") from err
     return VectorMap(areas, lanes, crossings, source=str(path))
 
 
+def _typed(value: object, kind: type) -> object:
+    # bool is an int subclass in Python; an id of `true` is as damaged as one of "7".
+    if not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
+        raise TypeError(f"expected {kind.__name__}, got {value!r}")
+    if kind is int and not -(2**63) <= value < 2**63:  # ids end up in int64 arrays
+        raise ValueError(f"id {value} does not fit 64 bits")
+    return value
+
+
 def _xyz(points: list[dict]) -> np.ndarray:
-    arr = np.array([[p["x"], p["y"], p.get("z", 0.0)] for p in points], dtype=np.float64)
-    if arr.ndim != 2 or len(arr) < 2 or not np.isfinite(arr).all():
+    rows = [[p["x"], p["y"], p.get("z", 0.0)] for p in points]
+    # np.array would turn numeric strings and booleans into numbers silently.
+    if any(isinstance(v, bool) or not isinstance(v, int | float) for row in rows for v in row):
+        raise TypeError("polyline coordinates must be numbers")
+    arr = np.array(rows, dtype=np.float64).reshape(-1, 3)
+    if len(arr) < 2 or not np.isfinite(arr).all():
         raise ValueError(f"polyline needs >= 2 finite points, got {len(arr)}")
     return arr
 
 
 def list_images(root: Path, camera: str) -> tuple[list[Path], np.ndarray]:
+    """The camera's image paths and their timestamps (the file names), sorted.
+
+    Raises:
+        MissingFileError: the camera has no image folder.
+        FormatError: an image is not named by its timestamp.
+    """
     folder = root / CAMERAS_DIR / camera
     if not folder.is_dir():
         raise MissingFileError(f"{folder}: no images for camera {camera!r}")
@@ -144,26 +207,41 @@ def list_images(root: Path, camera: str) -> tuple[list[Path], np.ndarray]:
     return [p for _, p in stamped], np.array([t for t, _ in stamped], dtype=np.int64)
 
 
-def load(root: Path, camera: str = DEFAULT_CAMERA) -> Sequence:
-    """Open an Argoverse 2 sensor log for one camera."""
+def load(root: Path, camera: str = DEFAULT_CAMERA, *, require_images: bool = True) -> Sequence:
+    """Open an Argoverse 2 sensor log for one camera.
+
+    Args:
+        root: the log folder.
+        camera: sensor name of the camera.
+        require_images: when False, a log without the camera's image folder opens with no
+            frames (for `hdmap inspect`: poses, map and annotations are still useful).
+
+    Raises:
+        MissingFileError, CorruptFileError, FormatError: see the `read_*` functions; also an
+            unknown camera, or (with `require_images`) no image folder for it.
+    """
     root = Path(root)
     trajectory = read_trajectory(root)
     cameras = read_cameras(root)
     if camera not in cameras:
         raise FormatError(f"{root / INTRINSICS_FILE}: no camera {camera!r}; "
                           f"the log has {sorted(cameras)}")
-    paths, stamps = list_images(root, camera)
+    if require_images or (root / CAMERAS_DIR / camera).is_dir():
+        paths, stamps = list_images(root, camera)
+    else:
+        paths, stamps = [], np.zeros(0, dtype=np.int64)
     annotations = None
     if (root / ANNOTATIONS_FILE).is_file():
         ts, rows = read_cuboid_rows(root / ANNOTATIONS_FILE)
-        annotations = Annotations.from_rows(ts, rows, trajectory.at)
+        annotations = Annotations.from_rows(ts, rows, trajectory.at, source=str(root / ANNOTATIONS_FILE))
     map_file = find_map_file(root)
     match = _MAP_NAME.search(map_file.name) if map_file else None
     city = match.group("city") if match else "UNKNOWN"
     return Sequence(
         root=root, format=FORMAT, log_id=match.group("log") if match else root.name, city=city, camera=cameras[camera],
         image_paths=paths, timestamps_ns=stamps, trajectory=trajectory, annotations=annotations,
-        load_vector_map=(lambda: read_vector_map(map_file)) if map_file else None)
+        load_vector_map=(lambda: read_vector_map(map_file)) if map_file else None,
+        calibrated_cameras=tuple(sorted(cameras)))
 
 
 # --- writing (used by the simulator) -------------------------------------------------

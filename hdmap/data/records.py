@@ -1,4 +1,5 @@
-"""Typed records passed between the data layer and the rest of hdmap."""
+"""Typed records passed between the data layer and the rest of hdmap, and the value checks
+the readers share before building them."""
 
 from __future__ import annotations
 
@@ -6,8 +7,40 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hdmap.errors import FormatError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.se3 import SE3
+
+# Stored rotations are unit quaternions up to float rounding; a norm further off means a
+# damaged value (e.g. a flipped exponent bit), which normalising would hide.
+UNIT_QUATERNION_TOLERANCE = 1e-3
+
+
+def check_unit_quaternions(quats_wxyz: np.ndarray, source: str) -> np.ndarray:
+    """(N, 4) quaternions as stored -> the same, normalised, float64.
+
+    Raises:
+        FormatError: a quaternion is not finite or its norm is not 1 (within
+            `UNIT_QUATERNION_TOLERANCE`); the message names `source` and the first bad rows.
+    """
+    q = np.asarray(quats_wxyz, dtype=np.float64).reshape(-1, 4)
+    with np.errstate(over="ignore", invalid="ignore"):
+        norms = np.linalg.norm(q, axis=1)
+        bad = ~(np.isfinite(q).all(axis=1) & (np.abs(norms - 1.0) <= UNIT_QUATERNION_TOLERANCE))
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        raise FormatError(f"{source}: rows {rows[:5].tolist()} hold quaternions {q[rows[0]].tolist()} "
+                          f"(norm {norms[rows[0]]:.6g}); expected finite unit quaternions (w, x, y, z)")
+    return q / norms[:, None]
+
+
+def check_boxes(sizes_m: np.ndarray, centers_m: np.ndarray, source: str) -> None:
+    """Refuse cuboid rows with non-finite values or negative sizes (FormatError naming `source`)."""
+    bad = ~(np.isfinite(sizes_m).all(axis=1) & np.isfinite(centers_m).all(axis=1) & (sizes_m >= 0).all(axis=1))
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        raise FormatError(f"{source}: cuboid rows {rows[:5].tolist()} have size {sizes_m[rows[0]].tolist()} "
+                          f"at {centers_m[rows[0]].tolist()}; expected finite centres and sizes >= 0")
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,7 +167,9 @@ class SequenceInfo:
 
     `image_size` is the (width, height) of the stored images (read from the first one
     that decodes; None without images), `calibrated_size` the size the calibration
-    describes. They differ when images were stored resized.
+    describes. They differ when images were stored resized. `duration_s` and
+    `path_length_m` span the camera's frames (0 without images); the `poses_*` fields span
+    every pose of the log. Map and annotation counts are None when the log has none.
     """
 
     path: str
@@ -150,3 +185,13 @@ class SequenceInfo:
     has_map: bool
     has_annotations: bool
     georeferenced: bool
+    has_images: bool = True
+    calibrated_cameras: tuple[str, ...] = ()
+    num_poses: int = 0
+    poses_duration_s: float = 0.0
+    poses_path_length_m: float = 0.0
+    map_drivable_areas: int | None = None
+    map_lane_segments: int | None = None
+    map_pedestrian_crossings: int | None = None
+    annotation_sweeps: int | None = None
+    annotation_cuboids: int | None = None

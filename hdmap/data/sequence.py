@@ -13,7 +13,7 @@ import numpy as np
 
 from hdmap.data.annotations import Annotations
 from hdmap.data.records import CameraFrame, Cuboids, SequenceInfo, VectorMap
-from hdmap.errors import CorruptFileError, FormatError, HdmapError
+from hdmap.errors import CorruptFileError, FormatError, HdmapError, MissingFileError, PoseError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.geo import GeoReference
 from hdmap.geometry.se3 import SE3
@@ -22,11 +22,93 @@ from hdmap.geometry.trajectory import DEFAULT_TOLERANCE_NS, Trajectory
 log = logging.getLogger(__name__)
 
 
+_JPEG_SOI = b"\xff\xd8\xff"  # start-of-image marker followed by the first segment's marker
+_JPEG_EOI = b"\xff\xd9"
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"IEND\xaeB`\x82"  # the last chunk's type and CRC
+
+# SkippedFrame.kind values, so summaries can count skips by cause.
+SKIP_KINDS = ("pose", "missing_image", "truncated_image", "corrupt_image", "image_size", "other")
+
+
+class TruncatedImageError(CorruptFileError):
+    """An image file ends before its end marker (an interrupted copy or write)."""
+
+
+class ImageSizeError(CorruptFileError):
+    """An image decodes but its size does not fit the camera's calibration."""
+
+
 @dataclass(frozen=True)
 class SkippedFrame:
+    """A frame `Sequence.frames()` could not use.
+
+    Attributes:
+        index: position of the frame in its sequence.
+        path: its image file.
+        reason: the error message, for people.
+        kind: the cause, one of `SKIP_KINDS`, for counting.
+    """
+
     index: int
     path: str
     reason: str
+    kind: str = "other"
+
+
+def skip_kind(err: HdmapError) -> str:
+    """The `SKIP_KINDS` entry for an error `Sequence.frame` raised."""
+    if isinstance(err, PoseError):
+        return "pose"
+    if isinstance(err, MissingFileError):
+        return "missing_image"
+    if isinstance(err, TruncatedImageError):
+        return "truncated_image"
+    if isinstance(err, ImageSizeError):
+        return "image_size"
+    if isinstance(err, CorruptFileError):
+        return "corrupt_image"
+    return "other"
+
+
+def read_image(path: Path) -> np.ndarray:
+    """Read and decode one image file, refusing truncated ones.
+
+    OpenCV's `imread` decodes a JPEG cut off mid-file as if whole (libjpeg only warns and
+    fills the rest grey), so the file's end marker is checked before decoding.
+
+    Returns:
+        (H, W, 3) uint8 BGR.
+
+    Raises:
+        MissingFileError: the file is gone or cannot be read.
+        TruncatedImageError: a JPEG without its end-of-image marker, or a PNG without IEND.
+        CorruptFileError: the bytes do not decode as an image.
+    """
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError as err:
+        raise MissingFileError(f"{path}: image file not found") from err
+    except OSError as err:
+        raise MissingFileError(f"{path}: cannot read the image ({err.strerror or err})") from err
+    if not data:
+        raise CorruptFileError(f"{path}: empty image file; expected a JPEG/PNG file")
+    # Some writers pad files with zero bytes after the end marker; that is not truncation.
+    tail = data.rstrip(b"\x00")
+    if data.startswith(_JPEG_SOI) and not tail.endswith(_JPEG_EOI):
+        raise TruncatedImageError(f"{path}: truncated JPEG ({len(data)} bytes, no end-of-image marker "
+                                  "FFD9); expected a complete JPEG file")
+    if data.startswith(_PNG_SIGNATURE) and not tail.endswith(_PNG_IEND):
+        raise TruncatedImageError(f"{path}: truncated PNG ({len(data)} bytes, no IEND chunk); "
+                                  "expected a complete PNG file")
+    try:
+        bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error as err:  # e.g. a header declaring more pixels than OpenCV allows
+        raise CorruptFileError(f"{path}: cannot decode the image ({str(err).strip().splitlines()[-1]}); "
+                               "expected a JPEG/PNG file") from err
+    if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
+        raise CorruptFileError(f"{path}: cannot decode the image; expected a JPEG/PNG file")
+    return bgr
 
 
 @dataclass(eq=False)
@@ -41,11 +123,13 @@ class Sequence:
         format: "argoverse2" or "argoverse1".
         log_id, city: from the log.
         camera: calibration of the camera as stored (full size, possibly distorted).
-        image_paths: (N,) paths of the camera's images, by timestamp.
+        image_paths: (N,) paths of the camera's images, by timestamp; empty for a log opened
+            with `require_images=False` that has none.
         timestamps_ns: (N,) int64 strictly increasing image timestamps.
         trajectory: ego poses `city_SE3_ego`.
         annotations: cuboids, if the log has them.
         load_vector_map: returns the log's vector map, if it has one.
+        calibrated_cameras: names of every camera the log's calibration describes.
         skipped: frames the latest `frames()` pass had to skip, with the reason.
     """
 
@@ -60,6 +144,7 @@ class Sequence:
     annotations: Annotations | None = None
     load_vector_map: Callable[[], VectorMap | None] | None = None
     pose_tolerance_ns: int = DEFAULT_TOLERANCE_NS
+    calibrated_cameras: tuple[str, ...] = ()
     skipped: list[SkippedFrame] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -90,15 +175,15 @@ class Sequence:
         """Load frame `index`.
 
         Raises:
-            CorruptFileError: the image cannot be decoded or has the wrong shape.
+            MissingFileError: the image file is gone or unreadable.
+            CorruptFileError: the image is truncated (`TruncatedImageError`), cannot be decoded,
+                or has the wrong shape (`ImageSizeError`).
             PoseError: no pose near the image's timestamp.
         """
         path = self.image_paths[index]
         t = int(self.timestamps_ns[index])
         city_SE3_ego = self.trajectory.at(t, self.pose_tolerance_ns)
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise CorruptFileError(f"{path}: cannot decode the image; expected a JPEG/PNG file")
+        bgr = read_image(path)
         camera = self._camera_for(bgr.shape[1], bgr.shape[0], path)
         if camera.is_distorted:
             map1, map2 = self._undistort_maps(camera)
@@ -109,8 +194,8 @@ class Sequence:
 
     def frames(self, every: int = 1, start: int = 0, stop: int | None = None) -> Iterator[CameraFrame]:
         """Frames `start:stop:every`, loaded one at a time. A frame whose image or pose is
-        bad is skipped with a warning and recorded in `skipped` (which each call resets,
-        so it always describes the latest pass)."""
+        bad is skipped with a warning and recorded in `skipped` with its `kind` (which
+        each call resets, so it always describes the latest pass)."""
         if every < 1:
             raise FormatError(f"every must be >= 1, got {every}")
         self.skipped.clear()
@@ -118,7 +203,7 @@ class Sequence:
             try:
                 yield self.frame(i)
             except HdmapError as err:
-                self.skipped.append(SkippedFrame(i, str(self.image_paths[i]), str(err)))
+                self.skipped.append(SkippedFrame(i, str(self.image_paths[i]), str(err), skip_kind(err)))
                 log.warning("skipping frame %d: %s", i, err)
 
     def cuboids_at(self, timestamp_ns: int, city_SE3_ego: SE3 | None = None) -> Cuboids | None:  # noqa: N803
@@ -130,22 +215,40 @@ class Sequence:
         return self.annotations.ego_cuboids_at(timestamp_ns, pose)
 
     def info(self) -> SequenceInfo:
+        """The log's summary (reads the vector map and up to five images).
+
+        Raises:
+            CorruptFileError, FormatError: the vector map is unreadable or malformed.
+        """
         t = self.timestamps_ns
         duration = float((t[-1] - t[0]) / 1e9) if len(t) > 1 else 0.0
-        start, end = (int(t[0]), int(t[-1])) if len(t) else (None, None)
+        length = self.trajectory.path_length_m(int(t[0]), int(t[-1])) if len(t) else 0.0
+        traj = self.trajectory
+        vector_map = self.vector_map
+        ann = self.annotations
         return SequenceInfo(
             path=str(self.root), format=self.format, log_id=self.log_id, city=self.city,
             camera=self.camera.name, image_size=self._stored_image_size(),
             calibrated_size=self.camera.size, num_frames=len(self),
-            duration_s=duration, path_length_m=self.trajectory.path_length_m(start, end),
-            has_map=self.vector_map is not None, has_annotations=self.annotations is not None,
-            georeferenced=self.georeference is not None)
+            duration_s=duration, path_length_m=length,
+            has_map=vector_map is not None, has_annotations=ann is not None,
+            georeferenced=self.georeference is not None, has_images=len(self) > 0,
+            calibrated_cameras=self.calibrated_cameras or (self.camera.name,),
+            num_poses=len(traj), poses_duration_s=(traj.end_ns - traj.start_ns) / 1e9,
+            poses_path_length_m=traj.path_length_m(),
+            map_drivable_areas=len(vector_map.drivable_areas) if vector_map else None,
+            map_lane_segments=len(vector_map.lane_segments) if vector_map else None,
+            map_pedestrian_crossings=len(vector_map.pedestrian_crossings) if vector_map else None,
+            annotation_sweeps=len(ann) if ann is not None else None,
+            annotation_cuboids=len(ann.cuboids_city) if ann is not None else None)
 
     def _stored_image_size(self) -> tuple[int, int] | None:
         for path in self.image_paths[:5]:
-            bgr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-            if bgr is not None:
-                return bgr.shape[1], bgr.shape[0]
+            try:
+                bgr = read_image(path)
+            except HdmapError:
+                continue
+            return bgr.shape[1], bgr.shape[0]
         return None
 
     def _camera_for(self, width: int, height: int, path: Path) -> PinholeCamera:
@@ -154,7 +257,7 @@ class Sequence:
         if (width, height) == cam.size:
             return cam
         if abs(width / height - cam.width_px / cam.height_px) > 0.01:
-            raise CorruptFileError(
+            raise ImageSizeError(
                 f"{path}: image is {width}x{height}, expected {cam.width_px}x{cam.height_px} "
                 f"(or the same aspect ratio) for camera {cam.name}")
         return cam.resized(width, height)

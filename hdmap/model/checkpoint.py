@@ -4,6 +4,7 @@ untrusted input (weights_only=True, strict loading)."""
 from __future__ import annotations
 
 import os
+import re
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -40,20 +41,56 @@ def save_checkpoint(path: Path, model: FTVP, *, epoch: int, metrics: dict[str, A
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    """The checkpoint's payload, checked for its format."""
+    """The checkpoint's payload, checked for its format and for finite weights.
+
+    The file is untrusted input: `weights_only=True` unpickles only tensors and plain
+    values, so a pickle that would call code (via `__reduce__`) is refused unrun.
+
+    Raises:
+        MissingFileError: no such file.
+        CorruptFileError: not a PyTorch checkpoint, one that pickles code or foreign
+            objects, not hdmap's format, or a weight tensor holds NaN or infinity.
+    """
     path = Path(path)
     if not path.is_file():
         raise MissingFileError(f"{path}: weights file not found")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types for a damaged or foreign file
-        raise CorruptFileError(f"{path}: not a readable PyTorch checkpoint ({type(err).__name__}: {err})") from err
+        reason = _torch_reason(err)
+        if "Unsupported global" in reason:
+            raise CorruptFileError(
+                f"{path}: refused to unpickle it ({reason}); an hdmap checkpoint holds only tensors "
+                "and plain values, and this one would create objects or run code") from err
+        raise CorruptFileError(f"{path}: not a readable PyTorch checkpoint ({reason})") from err
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CorruptFileError(f"{path}: not an hdmap FTVP checkpoint (expected format {FORMAT!r})")
     for key in ("model", "config", "epoch"):
         if key not in payload:
             raise CorruptFileError(f"{path}: checkpoint lacks {key!r}")
+    state = payload["model"]
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                              for k, v in state.items()):
+        raise CorruptFileError(f"{path}: 'model' must map parameter names to tensors")
+    if not isinstance(payload["config"], dict):
+        raise CorruptFileError(f"{path}: 'config' must be a table of model settings")
+    for name, tensor in state.items():
+        # One NaN weight turns every prediction into NaN, which fusion would then spread.
+        if (tensor.is_floating_point() or tensor.is_complex()) and not bool(torch.isfinite(tensor).all()):
+            bad = int((~torch.isfinite(tensor)).sum())
+            raise CorruptFileError(f"{path}: tensor {name!r} has {bad} NaN or infinite values; "
+                                   "expected finite weights")
     return payload
+
+
+def _torch_reason(err: Exception) -> str:
+    """The useful line of a torch.load error (its weights-only messages run to a page)."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(err))
+    found = re.search(r"WeightsUnpickler error:(.*?)(?:\. Please|Check the documentation|$)", text, re.S)
+    detail = " ".join((found.group(1) if found else text).split())
+    if isinstance(err, EOFError) and not detail:
+        detail = "the file ends early (empty or truncated)"
+    return f"{type(err).__name__}: {detail}" if detail else type(err).__name__
 
 
 def checkpoint_config(payload: dict[str, Any], path: Path) -> ModelConfig:

@@ -249,3 +249,101 @@ def test_unknown_label_class_maps_to_other(av1_copy):
     path.write_text(json.dumps(labels))
     cub = argoverse1.load(av1_copy).cuboids_at(0)
     assert sorted(cub.categories) == ["OTHER", "PEDESTRIAN"]
+
+
+# --- the fault matrix: values a damaged file can hold ----------------------------------
+
+
+def _edit_json(path, edit) -> None:
+    data = json.loads(path.read_text())
+    edit(data)
+    path.write_text(json.dumps(data))  # NaN is written as NaN, which json reads back
+
+
+@pytest.mark.parametrize("pose", [
+    {"rotation": [1, 0, 0, 0], "translation": [float("nan"), 0, 0]},
+    {"rotation": [float("nan"), 0, 0, 0], "translation": [0, 0, 0]},
+    {"rotation": [2, 0, 0, 0], "translation": [0, 0, 0]},
+], ids=["nan translation", "nan rotation", "non-unit rotation"])
+def test_bad_pose_values(av1_copy, pose):
+    path = av1_copy / "poses" / "city_SE3_egovehicle_1.json"
+    path.write_text(json.dumps(pose))
+    with pytest.raises(FormatError) as err:
+        argoverse1.load(av1_copy)
+    assert str(av1_copy / "poses") in str(err.value)
+
+
+def test_pose_values_as_text(av1_copy):
+    # np.asarray(..., float) would parse these silently.
+    path = av1_copy / "poses" / "city_SE3_egovehicle_1.json"
+    path.write_text(json.dumps({"rotation": ["1", "0", "0", "0"], "translation": [2, 0, 0]}))
+    with pytest.raises(FormatError, match="expected a number") as err:
+        argoverse1.load(av1_copy)
+    assert str(path) in str(err.value)
+
+
+def test_city_name_of_the_wrong_type(av1_copy):
+    path = av1_copy / "city_info.json"
+    path.write_text(json.dumps({"city_name": ["PIT"]}))
+    with pytest.raises(FormatError) as err:
+        argoverse1.load(av1_copy)
+    assert str(path) in str(err.value)
+
+
+@pytest.mark.parametrize("edit", [
+    lambda v: v.update(focal_length_x_px_="1392.1"),
+    lambda v: v.update(distortion_coefficients_=[float("nan"), 0, 0]),
+    lambda v: v["vehicle_SE3_camera_"].update(translation=[0, float("inf"), 0]),
+    lambda v: v["vehicle_SE3_camera_"]["rotation"].update(coefficients=[0, 0, 0, 0]),
+], ids=["text focal length", "nan distortion", "inf translation", "zero rotation"])
+def test_bad_calibration_values(av1_copy, edit):
+    path = av1_copy / "vehicle_calibration_info.json"
+    _edit_json(path, lambda d: edit(d["camera_data_"][0]["value"]))
+    with pytest.raises(FormatError) as err:
+        argoverse1.load(av1_copy, camera=json.loads(path.read_text())["camera_data_"][0]["key"][10:])
+    assert str(path) in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("edit", [
+    lambda o: o.update(length=float("nan")), lambda o: o.update(width=-2),
+    lambda o: o.update(height="2"), lambda o: o["rotation"].update(w=5.0),
+    lambda o: o.update(track_label_uuid=7),
+], ids=["nan size", "negative size", "text size", "non-unit rotation", "numeric track id"])
+def test_bad_label_values(av1_copy, edit):
+    path = av1_copy / "per_sweep_annotations_amodal" / "tracked_object_labels_1.json"
+    _edit_json(path, lambda labels: edit(labels[0]))
+    with pytest.raises(FormatError) as err:
+        argoverse1.load(av1_copy)
+    assert str(path) in str(err.value)
+
+
+def test_label_file_that_is_not_a_list(av1_copy):
+    path = av1_copy / "per_sweep_annotations_amodal" / "tracked_object_labels_0.json"
+    path.write_text(json.dumps({"label_class": "VEHICLE"}))
+    with pytest.raises(FormatError, match="list of object labels") as err:
+        argoverse1.load(av1_copy)
+    assert str(path) in str(err.value)
+
+
+def test_truncated_jpeg_is_skipped(av1_copy):
+    bad = av1_copy / "ring_front_center" / "ring_front_center_1.jpg"
+    data = bad.read_bytes()
+    bad.write_bytes(data[: len(data) // 2])
+    seq = argoverse1.load(av1_copy)
+    assert [f.index for f in seq.frames()] == [0, 2, 3]
+    assert [(s.index, s.kind) for s in seq.skipped] == [(1, "truncated_image")]
+
+
+def test_log_without_images_opens_when_allowed(av1_copy):
+    for f in (av1_copy / "ring_front_center").iterdir():
+        f.unlink()
+    (av1_copy / "ring_front_center").rmdir()
+    with pytest.raises(MissingFileError):
+        argoverse1.load(av1_copy)
+    seq = argoverse1.load(av1_copy, require_images=False)
+    assert len(seq) == 0 and list(seq.frames()) == []
+    info = seq.info()
+    assert not info.has_images and info.num_frames == 0 and info.image_size is None
+    assert info.num_poses == 3 and info.poses_path_length_m == pytest.approx(2.0)
+    assert info.annotation_sweeps == 3 and info.annotation_cuboids == 6
+    assert info.map_drivable_areas is None

@@ -10,6 +10,7 @@ import json
 import logging
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.feather as feather
@@ -18,6 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from hdmap.data import argoverse2
 from hdmap.data.records import Cuboids, LaneSegment, VectorMap
+from hdmap.data.sequence import SKIP_KINDS, TruncatedImageError
 from hdmap.errors import CorruptFileError, FormatError, MissingFileError, PoseError
 from hdmap.geometry.geo import GeoReference
 from hdmap.geometry.se3 import SE3
@@ -501,3 +503,236 @@ def test_write_read_round_trip(tmp_path, av2_cameras, av2_vector_map):
     assert (len(vm.drivable_areas), len(vm.lane_segments), len(vm.pedestrian_crossings)) == (2, 3, 1)
     np.testing.assert_allclose(vm.drivable_areas[1], small.drivable_areas[1], atol=1e-4)
     assert vm.lane_segments[2].id == small.lane_segments[2].id
+
+
+# --- the fault matrix: values a damaged file can hold ----------------------------------
+
+
+def _set(column: str, row: int, value):
+    def edit(c):
+        c[column] = c[column].astype(type(value)) if isinstance(value, float) else c[column].copy()
+        c[column][row] = value
+        return c
+    return edit
+
+
+def test_nan_pose_quaternion(av2_copy):
+    path = av2_copy.root / "city_SE3_egovehicle.feather"
+    rewrite(path, _set("qx", 7, np.nan))
+    with pytest.raises(FormatError, match=r"rows \[7\].*unit quaternions") as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value)
+
+
+def test_non_unit_pose_quaternion(av2_copy):
+    # A flipped exponent bit: a valid float, but no longer a rotation as stored.
+    path = av2_copy.root / "city_SE3_egovehicle.feather"
+    rewrite(path, _set("qw", 3, 1e8))
+    with pytest.raises(FormatError, match=r"rows \[3\]") as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value)
+
+
+def test_repeated_pose_timestamp(av2_copy):
+    path = av2_copy.root / "city_SE3_egovehicle.feather"
+
+    def edit(c):
+        c["timestamp_ns"] = c["timestamp_ns"].copy()
+        c["timestamp_ns"][20] = c["timestamp_ns"][19]
+        return c
+
+    rewrite(path, edit)
+    with pytest.raises(FormatError, match="row 20") as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value)
+
+
+def test_pose_file_without_timestamps(av2_copy):
+    path = av2_copy.root / "city_SE3_egovehicle.feather"
+    rewrite(path, lambda c: {k: v for k, v in c.items() if k != "timestamp_ns"})
+    with pytest.raises(FormatError, match="timestamp_ns") as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value)
+
+
+def test_missing_timestamp_values(av2_copy):
+    path = av2_copy.root / "city_SE3_egovehicle.feather"
+    table = feather.read_table(path)
+    ts = table.column("timestamp_ns").to_pylist()
+    ts[0] = None
+    feather.write_feather(table.set_column(0, "timestamp_ns", pa.array(ts, pa.int64())), path)
+    with pytest.raises(FormatError, match="'timestamp_ns' has 1 missing values") as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value)
+
+
+@pytest.mark.parametrize("values", [lambda t: t.astype(np.float64), lambda t: t.astype(str)],
+                         ids=["float", "text"])
+def test_timestamps_of_the_wrong_type(av2_copy, values):
+    # float64 cannot hold nanosecond timestamps exactly; text would be parsed silently.
+    path = av2_copy.root / "city_SE3_egovehicle.feather"
+    rewrite(path, lambda c: {**c, "timestamp_ns": values(c["timestamp_ns"])})
+    with pytest.raises(FormatError, match="'timestamp_ns'.*is not int") as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value)
+
+
+def test_repeated_column(av2_copy):
+    path = av2_copy.root / "city_SE3_egovehicle.feather"
+    table = feather.read_table(path)
+    feather.write_feather(table.append_column("qw", table.column("qx")), path)
+    with pytest.raises(FormatError, match=r"\['qw'\] appear more than once") as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value)
+
+
+def test_empty_feather_file(av2_copy):
+    path = av2_copy.root / "calibration" / "intrinsics.feather"
+    path.write_bytes(b"")
+    with pytest.raises(CorruptFileError) as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value)
+
+
+@pytest.mark.parametrize("column, value, match", [
+    ("fx_px", np.nan, "invalid intrinsics"), ("k2", np.inf, "expected finite k1..k3"),
+    ("width_px", 0, "0x2048 px"), ("height_px", 70000, "1550x70000 px"),
+])
+def test_bad_intrinsics(av2_copy, column, value, match):
+    path = av2_copy.root / "calibration" / "intrinsics.feather"
+
+    def edit(c):
+        c[column] = c[column].astype(np.float64 if isinstance(value, float) else np.int64)
+        c[column][list(c["sensor_name"]).index("ring_front_center")] = value
+        return c
+
+    rewrite(path, edit)
+    with pytest.raises(FormatError, match=match) as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value)
+
+
+@pytest.mark.parametrize("column, value", [("qz", 0.7), ("ty_m", np.nan)])
+def test_bad_extrinsics(av2_copy, column, value):
+    path = av2_copy.root / "calibration" / "egovehicle_SE3_sensor.feather"
+    rewrite(path, _set(column, 0, value))
+    with pytest.raises(FormatError) as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_camera_listed_twice(av2_copy):
+    path = av2_copy.root / "calibration" / "intrinsics.feather"
+    rewrite(path, lambda c: {k: np.concatenate([v, v[:1]]) for k, v in c.items()})
+    with pytest.raises(FormatError, match="listed twice") as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value)
+
+
+@pytest.mark.parametrize("column, value", [("length_m", np.nan), ("width_m", -1.0), ("tx_m", np.inf)])
+def test_bad_cuboid_values(av2_copy, column, value):
+    path = av2_copy.root / "annotations.feather"
+    rewrite(path, _set(column, 12, value))
+    with pytest.raises(FormatError, match=r"cuboid rows \[12\]") as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value)
+
+
+def test_cuboid_sweep_outside_the_poses(av2_copy, av2_pose_timestamps):
+    path = av2_copy.root / "annotations.feather"
+    late = int(av2_pose_timestamps[-1]) + 10**9
+    rewrite(path, _set("timestamp_ns", 0, late))
+    with pytest.raises(FormatError, match=f"sweep at {late} ns has no ego pose") as err:
+        argoverse2.load(av2_copy.root)
+    assert str(path) in str(err.value)
+
+
+@pytest.mark.parametrize("edit", [
+    lambda s: s.update(id=True), lambda s: s.update(id=10**400), lambda s: s.update(left_lane_mark_type=3),
+    lambda s: s["left_lane_boundary"][0].update(x="5100.0"), lambda s: s.update(is_intersection="no"),
+], ids=["bool id", "huge id", "mark type", "text coordinate", "text flag"])
+def test_map_element_of_the_wrong_type(av2_copy, edit):
+    path = argoverse2.find_map_file(av2_copy.root)
+    data = json.loads(path.read_text())
+    edit(next(iter(data["lane_segments"].values())))
+    path.write_text(json.dumps(data))
+    with pytest.raises(FormatError, match="malformed map element") as err:
+        argoverse2.read_vector_map(path)
+    assert str(path) in str(err.value)
+
+
+def test_map_with_nan_coordinate(av2_copy):
+    path = argoverse2.find_map_file(av2_copy.root)
+    data = json.loads(path.read_text())
+    next(iter(data["drivable_areas"].values()))["area_boundary"][2]["y"] = float("nan")
+    path.write_text(json.dumps(data))  # written as NaN, which Python's json reads back
+    with pytest.raises(FormatError, match="finite") as err:
+        argoverse2.read_vector_map(path)
+    assert str(path) in str(err.value)
+
+
+def test_repeated_image_timestamp(av2_copy, make_jpeg):
+    # 0<t>.jpg and <t>.jpg name the same timestamp.
+    t = av2_copy.image_timestamps_ns[1]
+    make_jpeg(av2_copy.image_dir / f"0{t}.jpg", *av2_copy.image_size)
+    with pytest.raises(FormatError, match="unique and sorted"):
+        argoverse2.load(av2_copy.root)
+
+
+# --- skipped frames and their kinds -----------------------------------------------------
+
+
+def _textured_jpeg(path: Path, size) -> bytes:
+    rng = np.random.default_rng(1)
+    bgr = (rng.random((size[1], size[0], 3)) * 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", bgr)
+    assert ok
+    path.write_bytes(buf.tobytes())
+    return buf.tobytes()
+
+
+def test_half_truncated_jpeg_is_skipped(av2_copy):
+    bad = av2_copy.image_path(1)
+    data = _textured_jpeg(bad, av2_copy.image_size)
+    bad.write_bytes(data[: len(data) // 2])
+    seq = argoverse2.load(av2_copy.root)
+    assert [f.index for f in seq.frames()] == [0, 2]
+    (skipped,) = seq.skipped
+    assert skipped.kind == "truncated_image" and skipped.path == str(bad)
+    assert "truncated JPEG" in skipped.reason and str(bad) in skipped.reason
+    with pytest.raises(TruncatedImageError):
+        seq.frame(1)
+
+
+def test_jpeg_padded_after_its_end_marker_is_read(av2_copy):
+    path = av2_copy.image_path(0)
+    data = _textured_jpeg(path, av2_copy.image_size)
+    path.write_bytes(data + b"\x00" * 100)
+    frame = argoverse2.load(av2_copy.root).frame(0)
+    assert frame.image.shape == (av2_copy.image_size[1], av2_copy.image_size[0], 3)
+
+
+def test_truncated_png_is_skipped(av2_copy):
+    path = av2_copy.image_dir / f"{av2_copy.image_timestamps_ns[2]}.jpg"
+    path.unlink()
+    png = path.with_suffix(".png")
+    bgr = (np.random.default_rng(2).random((256, 194, 3)) * 255).astype(np.uint8)
+    assert cv2.imwrite(str(png), bgr)
+    png.write_bytes(png.read_bytes()[:-20])
+    seq = argoverse2.load(av2_copy.root)
+    assert [f.index for f in seq.frames()] == [0, 1]
+    assert seq.skipped[0].kind == "truncated_image" and "truncated PNG" in seq.skipped[0].reason
+
+
+def test_skip_kinds(av2_copy, make_jpeg, av2_pose_timestamps):
+    late = int(av2_pose_timestamps[-1]) + 10**9
+    make_jpeg(av2_copy.image_dir / f"{late}.jpg", *av2_copy.image_size)  # frame 3: no pose
+    seq = argoverse2.load(av2_copy.root)
+    av2_copy.image_path(0).unlink()  # gone after the log was opened
+    av2_copy.image_path(1).write_bytes(b"\xff\xd8\xff\xe0 not a JPEG \xff\xd9")
+    make_jpeg(av2_copy.image_path(2), 256, 256)
+    assert list(seq.frames()) == []
+    assert [(s.index, s.kind) for s in seq.skipped] == [
+        (0, "missing_image"), (1, "corrupt_image"), (2, "image_size"), (3, "pose")]
+    assert all(s.kind in SKIP_KINDS for s in seq.skipped)
+    assert str(av2_copy.image_path(0)) in seq.skipped[0].reason

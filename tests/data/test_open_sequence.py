@@ -81,3 +81,21 @@ def test_skipped_describes_the_latest_pass_only(av2_copy):
     for _ in range(2):
         assert len(list(seq.frames())) == len(images) - 1
         assert [s.index for s in seq.skipped] == [1]
+
+
+def test_shared_av2_log_opens_without_images_when_allowed(av2_log):
+    seq = open_sequence(av2_log, require_images=False)
+    assert len(seq) == 0 and list(seq.frames()) == [] and seq.skipped == []
+    info = seq.info()
+    assert info.format == "argoverse2" and info.city == "PIT" and not info.has_images
+    assert info.num_frames == 0 and info.duration_s == 0.0 and info.path_length_m == 0.0
+    assert info.num_poses == 2706 and info.poses_duration_s == pytest.approx(15.95, abs=0.01)
+    assert info.poses_path_length_m == pytest.approx(seq.trajectory.path_length_m()) and info.poses_path_length_m > 50
+    assert (info.map_drivable_areas, info.map_lane_segments, info.map_pedestrian_crossings) == (13, 183, 11)
+    assert (info.annotation_sweeps, info.annotation_cuboids) == (156, 11364)
+    assert "ring_front_center" in info.calibrated_cameras and len(info.calibrated_cameras) == 9
+
+
+def test_unknown_camera_is_an_error_even_without_images(av2_log):
+    with pytest.raises(HdmapError, match="fisheye"):
+        open_sequence(av2_log, "fisheye", require_images=False)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import builtins
 import dataclasses
 
 import pytest
@@ -75,14 +76,79 @@ def test_unreadable_and_foreign_files(tmp_path):
         load_checkpoint(foreign)
 
 
-def test_checkpoints_are_loaded_without_pickled_code(tmp_path, model):
-    class Evil:
-        def __reduce__(self):
-            return (print, ("ran code",))
+class _WritesMarker:
+    """Unpickling this runs `exec`, which writes a marker file: what a malicious checkpoint does."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (builtins.exec, (f"open({str(self.marker)!r}, 'w').write('ran')",))
+
+
+def test_malicious_pickle_is_refused_without_running_its_code(tmp_path, model):
+    marker = tmp_path / "marker.txt"
     path = tmp_path / "evil.pt"
-    torch.save({"format": "hdmap-ftvp-1", "model": Evil(), "config": {}, "epoch": 0}, path)
-    with pytest.raises(CorruptFileError):
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    torch.save({"format": "hdmap-ftvp-1", "model": state, "config": {}, "epoch": 0,
+                "metrics": _WritesMarker(marker)}, path)
+    with pytest.raises(CorruptFileError) as err:
         load_checkpoint(path)
+    message = str(err.value)
+    assert "evil.pt" in message and "refused" in message and "exec" in message
+    assert "\n" not in message and "\x1b" not in message  # one clean line, not torch's page
+    assert not marker.exists()
+    with pytest.raises(CorruptFileError):
+        load_model(path)
+    assert not marker.exists()
+    # The file really is malicious: an unsafe load runs its code.
+    torch.load(path, weights_only=False)
+    assert marker.read_text() == "ran"
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_weights_are_refused(tmp_path, model, bad):
+    path = tmp_path / "ckpt.pt"
+    save_checkpoint(path, model, epoch=0, metrics={})
+    payload = load_checkpoint(path)
+    names = [k for k, v in payload["model"].items() if v.is_floating_point()]
+    payload["model"][names[3]].view(-1)[0] = bad
+    broken = tmp_path / "nonfinite.pt"
+    torch.save(payload, broken)
+    with pytest.raises(CorruptFileError, match="NaN or infinite") as err:
+        load_model(broken)
+    assert "nonfinite.pt" in str(err.value) and repr(names[3]) in str(err.value)
+
+
+def test_half_precision_overflow_is_refused(tmp_path, model):
+    # A float32 weight beyond float16's range becomes inf when saved with half=True.
+    with torch.no_grad():
+        next(model.parameters()).view(-1)[0] = 1e6
+    path = tmp_path / "half.pt"
+    save_checkpoint(path, model, epoch=0, metrics={}, half=True)
+    with pytest.raises(CorruptFileError, match="NaN or infinite"):
+        load_checkpoint(path)
+
+
+def test_model_entry_must_hold_tensors(tmp_path):
+    path = tmp_path / "odd.pt"
+    torch.save({"format": "hdmap-ftvp-1", "model": {"w": [1.0, 2.0]}, "config": {}, "epoch": 0}, path)
+    with pytest.raises(CorruptFileError, match="odd.pt: 'model' must map parameter names to tensors"):
+        load_checkpoint(path)
+    torch.save({"format": "hdmap-ftvp-1", "model": {}, "config": 3, "epoch": 0}, path)
+    with pytest.raises(CorruptFileError, match="'config'"):
+        load_checkpoint(path)
+
+
+def test_truncated_checkpoint(tmp_path, model):
+    path = tmp_path / "ckpt.pt"
+    save_checkpoint(path, model, epoch=0, metrics={})
+    data = path.read_bytes()
+    for cut in (0, len(data) // 2):
+        path.write_bytes(data[:cut])
+        with pytest.raises(CorruptFileError, match="ckpt.pt: not a readable PyTorch checkpoint") as err:
+            load_checkpoint(path)
+        assert "\n" not in str(err.value)
 
 
 def test_shipped_weights_are_small_and_load():
