@@ -1,0 +1,143 @@
+"""Overlapping the stages of a build: a producer thread ahead of the network, a consumer
+thread behind it, bounded queues between them.
+
+Reading a JPEG, decoding and resampling it (OpenCV), the network (torch or ONNX Runtime)
+and fusing and recording (numpy, OpenCV, Rerun) all release the GIL for most of their
+time, so plain threads overlap them. Queues are bounded, so memory stays a few frames
+deep whatever the log's length. An exception in a worker thread is raised in the caller's
+thread, at the next item (reading) or at `close` (writing), and a caller that stops early
+stops the workers.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Callable, Iterable, Iterator
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
+
+_DONE = object()
+_POLL_S = 0.1
+
+
+class _Failure:
+    def __init__(self, error: BaseException):
+        self.error = error
+
+
+def prefetch(items: Iterable[T], depth: int = 4, name: str = "hdmap-reader") -> Iterator[T]:
+    """`items`, produced by a background thread at most `depth` items ahead.
+
+    Args:
+        items: any iterable; it is consumed in the background thread only.
+        depth: how many items may wait in the queue.
+        name: the thread's name (shown by debuggers and profilers).
+    """
+    q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+
+    def put(item: object) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=_POLL_S)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for item in items:
+                if not put(item):
+                    return
+        except BaseException as err:  # handed to the consumer, raised there
+            put(_Failure(err))
+            return
+        put(_DONE)
+
+    thread = threading.Thread(target=produce, name=name, daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = q.get()
+            if item is _DONE:
+                return
+            if isinstance(item, _Failure):
+                raise item.error
+            yield item
+    finally:
+        stop.set()
+        thread.join()
+
+
+class Worker(Generic[T]):
+    """Runs `handle(item)` for each submitted item in a background thread, in order.
+
+    `submit` blocks while `depth` items wait (back-pressure); `close` waits for the
+    queue to drain and raises the first error `handle` raised, if any (after an error,
+    later items are dropped and `submit` raises at once).
+    """
+
+    def __init__(self, handle: Callable[[T], None], depth: int = 4, name: str = "hdmap-writer"):
+        self._handle = handle
+        self._queue: queue.Queue = queue.Queue(maxsize=max(1, depth))
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is _DONE:
+                return
+            if self._error is None:
+                try:
+                    self._handle(item)
+                except BaseException as err:  # raised in the caller's thread by submit/close
+                    self._error = err
+
+    def submit(self, item: T) -> None:
+        if self._error is not None:
+            self._raise()
+        while True:
+            try:
+                self._queue.put(item, timeout=_POLL_S)
+                return
+            except queue.Full:
+                if self._error is not None or not self._thread.is_alive():
+                    self._raise()
+
+    def close(self) -> None:
+        """Wait until every submitted item is handled; raise the first error."""
+        if self._thread.is_alive():
+            self._queue.put(_DONE)
+            self._thread.join()
+        if self._error is not None:
+            self._raise()
+
+    def abort(self) -> None:
+        """Stop without handling what still waits (after an error in the caller)."""
+        self._error = self._error or _Aborted()
+        try:
+            while True:
+                self._queue.get_nowait()
+        except queue.Empty:
+            pass
+        if self._thread.is_alive():
+            self._queue.put(_DONE)
+            self._thread.join()
+
+    def _raise(self) -> None:
+        error = self._error
+        if isinstance(error, _Aborted) or error is None:
+            raise RuntimeError("the worker was aborted")
+        raise error
+
+
+class _Aborted(Exception):
+    pass
+
+
+__all__ = ["Worker", "prefetch"]
