@@ -12,7 +12,7 @@ from tqdm import tqdm
 
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import class_set, labelled_frames
-from hdmap.errors import FormatError
+from hdmap.errors import ConfigError, FormatError
 from hdmap.metrics import SegmentationMetrics
 from hdmap.predict import Predictor
 from hdmap.visualize import bev_to_rgb
@@ -29,10 +29,39 @@ def side_by_side(image: np.ndarray, probabilities: np.ndarray, masks: np.ndarray
     return np.concatenate([img, gap, pred, gap, gt], axis=1)
 
 
+def picture_name(log_id: str, frame_index: int) -> str:
+    """File name of the picture of one frame: prefixed, so it cannot be mistaken for (or
+    overwrite) a file eval did not write."""
+    return f"hdmap-eval_{log_id}_{frame_index:05d}.png"
+
+
 def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: int = 4,
              out: Path | None = None) -> dict[str, Any]:
     """Metrics of `predictor` on the frames of `logs`; with `out`, writes `pictures`
-    evenly spaced side-by-side PNGs per log there."""
+    evenly spaced side-by-side PNGs per log there.
+
+    The pictures are named `picture_name(log_id, frame_index)`: eval overwrites only its
+    own pictures of an earlier run, never another file in `out`.
+
+    Args:
+        logs: log folders.
+        predictor: the network to evaluate.
+        every: use every n-th frame.
+        pictures: pictures per log (0: none).
+        out: folder for the pictures, created when the first one is written.
+
+    Returns:
+        The metrics (`SegmentationMetrics.summary`) plus `weights`, `config`, `logs`,
+        `pictures` (the paths written) and `pictures_dir` (absolute; None without pictures).
+
+    Raises:
+        ConfigError: `out` exists and is not a folder, or `pictures` is negative.
+        FormatError: a log has neither a map nor annotations.
+    """
+    if pictures < 0:
+        raise ConfigError(f"pictures per log: {pictures}; expected 0 or more")
+    if out is not None and out.exists() and not out.is_dir():
+        raise ConfigError(f"{out}: exists and is not a folder; the pictures need a folder (--out)")
     classes = class_set(predictor.config.classes)
     metrics = SegmentationMetrics(tuple(c.name for c in classes))
     written: list[str] = []
@@ -52,7 +81,7 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
                 picture = side_by_side(frame.image, prediction.probabilities, labels.masks, visible,
                                        metrics.classes)
                 out.mkdir(parents=True, exist_ok=True)
-                target = out / f"{sequence.log_id}_{frame.index:05d}.png"
+                target = out / picture_name(sequence.log_id, frame.index)
                 tmp = target.with_name(f".{target.name}.partial.png")
                 cv2.imwrite(str(tmp), picture[:, :, ::-1])
                 os.replace(tmp, target)
@@ -62,4 +91,5 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
     summary["config"] = predictor.config.name
     summary["logs"] = [str(p) for p in logs]
     summary["pictures"] = written
+    summary["pictures_dir"] = str(Path(out).resolve()) if written else None
     return summary

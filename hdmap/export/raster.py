@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 from rasterio.transform import Affine
 
-from hdmap.mapping.fusion import FusionConfig, logit
+from hdmap.errors import FormatError
+from hdmap.mapping.fusion import FusionConfig, enough_evidence, logit
 from hdmap.mapping.tiles import TiledMap
 
 
@@ -54,8 +55,17 @@ class MapRaster:
 
     @classmethod
     def from_map(cls, tiled_map: TiledMap, config: FusionConfig, crop: bool = True) -> MapRaster:
-        """Clamp and convert the sums to probabilities (static classes), or combine the
-        latest and the mean layers (dynamic classes); crop to the observed cells."""
+        """The exported map of `tiled_map`: build, export and merge all make it here.
+
+        Clamps and converts the sums to probabilities (static classes), or combines the
+        latest and the mean layers (dynamic classes); cells without enough evidence
+        (`hdmap.mapping.fusion.enough_evidence`) are unobserved (NaN); crops to the
+        observed cells.
+
+        Raises:
+            FormatError: the map has no tile, a tile holds non-finite sums, or no cell
+                received enough evidence (an empty map is never exported).
+        """
         tx0, ty0, tx1, ty1 = tiled_map.bounds_tiles()
         n = tiled_map.tile_px
         h, w = (ty1 - ty0 + 1) * n, (tx1 - tx0 + 1) * n
@@ -65,9 +75,12 @@ class MapRaster:
         prior = logit(np.array(tiled_map.priors, dtype=np.float32))
         dynamic = tiled_map.dynamic_index
         for (tx, ty), tile in tiled_map.tiles.items():
+            if not np.isfinite(tile.sums).all():
+                # Fuser.add refuses such frames; a state saved before it did may hold them.
+                raise FormatError(f"map tile {(tx, ty)} holds NaN or infinite sums; rebuild the map")
             r0, c0 = (ty1 - ty) * n, (tx - tx0) * n
             block = (slice(r0, r0 + n), slice(c0, c0 + n))
-            seen = (tile.count > 0) & (tile.weight >= config.min_weight)
+            seen = enough_evidence(tile.weight, tile.count, config)
             lo = np.clip(tile.logodds, -config.clamp, config.clamp) + prior
             p = (1.0 / (1.0 + np.exp(-lo))).astype(np.float32)
             if dynamic:
@@ -79,6 +92,8 @@ class MapRaster:
             p[~seen] = np.nan
             probs[(slice(None), *block)] = p.transpose(2, 0, 1)
             count[block] = np.where(seen, tile.count, 0)
+        if not count.any():
+            raise FormatError(no_evidence_message(tiled_map, config))
         left = tx0 * tiled_map.tile_m
         top = (ty1 + 1) * tiled_map.tile_m
         raster = cls(probs, count, tiled_map.classes, tiled_map.resolution_m, left, top, config.threshold)
@@ -94,3 +109,19 @@ class MapRaster:
         r = self.resolution_m
         return MapRaster(self.probabilities[:, r0:r1, c0:c1].copy(), self.count[r0:r1, c0:c1].copy(),
                          self.classes, r, self.left_m + c0 * r, self.top_m - r0 * r, self.threshold)
+
+
+def no_evidence_message(tiled_map: TiledMap, config: FusionConfig) -> str:
+    """Why no cell of `tiled_map` made it into the exported map, in numbers."""
+    views = max((int(t.count.max()) for t in tiled_map.tiles.values()), default=0)
+    cells = tiled_map.observed_cells()
+    best = max((float(np.max(np.divide(t.weight, t.count, out=np.zeros(t.weight.shape, np.float32),
+                                       where=t.count > 0)))
+                for t in tiled_map.tiles.values()), default=0.0)
+    total = max((float(t.weight.max()) for t in tiled_map.tiles.values()), default=0.0)
+    why = (f"the best mean confidence per view is {best:.2f} (min_mean_weight {config.min_mean_weight})"
+           if best < config.min_mean_weight else
+           f"the largest summed confidence is {total:.2f} (min_weight {config.min_weight})")
+    return (f"no cell of the map received enough evidence: {cells} cells in {len(tiled_map.tiles)} tiles "
+            f"seen by at most {views} frames each, and {why}; fuse more frames (a smaller --every) "
+            f"or lower the minimum in the fusion config")

@@ -6,7 +6,8 @@ Entities:
     world                      city frame, z up
     world/ego                  ego pose per frame (Transform3D)
     world/ego/camera           extrinsics (static), pinhole, image per frame
-    world/map                  the stitched map as a textured quad on the ground
+    world/map                  the stitched map as a textured mesh on the ground under the
+                               trajectory (heights from the ego poses, see `ground_heights`)
     world/trajectory           ego path (line strip)
     bev                        per-frame BEV as a segmentation image
     map                        the stitched map as a segmentation image (2D view)
@@ -23,8 +24,10 @@ import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from scipy.spatial import cKDTree
 
 from hdmap.data.records import CameraFrame
+from hdmap.errors import OutputError
 from hdmap.export.png import colorize
 from hdmap.export.raster import MapRaster
 from hdmap.geometry.geo import GeoReference
@@ -32,6 +35,8 @@ from hdmap.geometry.se3 import SE3
 from hdmap.visualize import CLASS_COLORS
 
 UNOBSERVED_ID = 255
+MAP_BELOW_GROUND_M = 0.02  # the map sits just under the ego's wheels: the trajectory stays visible
+FLUSH_TIMEOUT_S = 120.0
 
 
 def class_ids(layers: np.ndarray, classes: tuple[str, ...], observed: np.ndarray | None,
@@ -66,6 +71,57 @@ def blueprint(georeferenced: bool) -> rrb.Blueprint:
             rrb.Vertical(*right),
             column_shares=[3, 2, 2]),
         collapse_panels=True)
+
+
+def ground_heights(xy: np.ndarray, positions: np.ndarray, neighbours: int = 4) -> np.ndarray:
+    """Ground height at map points, from the ego trajectory.
+
+    The ego origin (rear axle) is on the ground, so the poses sample the road surface:
+    each point takes the inverse-distance mean height of its nearest poses. City heights
+    are arbitrary (Argoverse cities sit at tens of metres) and logs climb hills, so one
+    constant would leave the car floating above, or sunk into, its map.
+
+    Args:
+        xy: (N, 2) city x, y of the points.
+        positions: (P, 3) ego positions in the city frame; none gives height 0.
+        neighbours: poses averaged per point.
+
+    Returns:
+        (N,) float64 city z of the ground at each point.
+    """
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    if len(positions) == 0:
+        return np.zeros(len(xy))
+    k = min(neighbours, len(positions))
+    distance, index = cKDTree(positions[:, :2]).query(xy, k=k)
+    distance, index = distance.reshape(len(xy), k), index.reshape(len(xy), k)
+    weight = 1.0 / (distance + 1.0) ** 2       # +1 m: poses metres apart weigh alike
+    return (weight * positions[index, 2]).sum(axis=1) / weight.sum(axis=1)
+
+
+def ground_mesh(left_m: float, top_m: float, right_m: float, bottom_m: float, positions: np.ndarray,
+                spacing_m: float = 5.0, max_side: int = 128) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A grid mesh over the map's extent, draped on the ground under the trajectory.
+
+    Args:
+        left_m, top_m, right_m, bottom_m: the map's edges in the city frame.
+        positions: (P, 3) ego positions (see `ground_heights`).
+        spacing_m: vertex spacing (wider where `max_side` vertices per side do not cover it).
+        max_side: most vertices per side.
+
+    Returns:
+        (V, 3) vertex positions, (T, 3) triangle indices and (V, 2) texture coordinates
+        (u right, v down: texture row 0 is the map's north edge).
+    """
+    nx = int(np.clip(np.ceil((right_m - left_m) / spacing_m), 1, max_side - 1)) + 1
+    ny = int(np.clip(np.ceil((top_m - bottom_m) / spacing_m), 1, max_side - 1)) + 1
+    u, v = np.meshgrid(np.linspace(0.0, 1.0, nx), np.linspace(0.0, 1.0, ny))
+    xy = np.stack([left_m + u * (right_m - left_m), top_m - v * (top_m - bottom_m)], axis=-1).reshape(-1, 2)
+    z = ground_heights(xy, positions) - MAP_BELOW_GROUND_M
+    i = np.arange(ny * nx).reshape(ny, nx)[:-1, :-1].ravel()
+    triangles = np.concatenate([np.stack([i, i + 1, i + nx + 1], axis=1), np.stack([i, i + nx + 1, i + nx], axis=1)])
+    return np.column_stack([xy, z]), triangles, np.column_stack([u.ravel(), v.ravel()])
 
 
 def _transform(pose: SE3) -> rr.Transform3D:
@@ -134,13 +190,20 @@ class RerunRecorder:
             rgba = colorize(raster)[::step, ::step]
             h, w = raster.shape
             left, top, r = raster.left_m, raster.top_m, raster.resolution_m
-            right, bottom = left + w * r, top - h * r
-            z = -0.02  # just under the ego's ground plane, so trajectory and boxes stay visible
-            corners = np.array([[left, top, z], [right, top, z], [right, bottom, z], [left, bottom, z]])
-            rec.log("world/map", rr.Mesh3D(vertex_positions=corners, triangle_indices=[[0, 1, 2], [0, 2, 3]],
-                                           vertex_texcoords=[[0, 0], [1, 0], [1, 1], [0, 1]],
-                                           albedo_texture=rgba, vertex_normals=[[0, 0, 1]] * 4), static=True)
-        rec.flush()
+            vertices, triangles, texcoords = ground_mesh(left, top, left + w * r, top - h * r,
+                                                         np.array(self.positions).reshape(-1, 3))
+            rec.log("world/map", rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles,
+                                           vertex_texcoords=texcoords, albedo_texture=rgba,
+                                           vertex_normals=np.tile([0.0, 0.0, 1.0], (len(vertices), 1))),
+                    static=True)
+        # Bounded: on a full or failing disk the file writer stops, and an unbounded flush
+        # could wait for it forever (deaf to Ctrl-C).
+        try:
+            rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except RuntimeError as err:
+            self.abort()
+            raise OutputError(f"{self.path}: the Rerun recording could not be written ({err}); "
+                              f"is the disk full?") from err
         rec.disconnect()
         os.replace(self.tmp, self.path)
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from hdmap.errors import ConfigError, FormatError
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
 from hdmap.mapping.tiles import TiledMap
@@ -46,10 +47,17 @@ class FusionConfig:
             far_weight at the far edge of the BEV.
         observed_weight: a cell counts as observed by a frame when its resampled weight
             is at least this (cells on the border of the field of view are not).
-        min_weight: at export, a cell whose summed confidence is below this stays
-            unobserved (nodata): the evidence of about four full-confidence views is needed
-            before the map commits to a class (cells glimpsed only at the far edge or the
-            side of the view would otherwise carry the network's least reliable guesses).
+        min_mean_weight: at export, a cell stays unobserved (nodata) unless the mean
+            confidence of the views that observed it (summed weight / count) is at least
+            this. The mean measures how well the cell was seen, not how often, so the rule
+            does not depend on frame rate, speed or `--every`: 0.5 keeps cells seen on
+            average from within about 33 m (the near cells and the road the ego drives)
+            and drops those only glimpsed at the far edge or the side of the views (side
+            streets at junctions, the end of the log), where the network guesses worst.
+        min_weight: an optional floor on the summed confidence as well (0: off). A sum
+            grows with the number of frames, so it empties the map of a log sampled
+            sparsely (`--every 10` left nothing of the example with 4); kept so that map
+            states saved with it still load.
         clamp: |L| is clamped to this at export.
         threshold: probability above which a cell is the class, at export.
     """
@@ -61,9 +69,31 @@ class FusionConfig:
     near_m: float = 10.0
     far_weight: float = 0.25
     observed_weight: float = 0.1
-    min_weight: float = 4.0
+    min_mean_weight: float = 0.5
+    min_weight: float = 0.0
     clamp: float = 12.0
     threshold: float = 0.5
+
+    def __post_init__(self) -> None:
+        # Bad values would otherwise surface far away (an empty map, NaN log-odds).
+        checks = {
+            "resolution_m": (self.resolution_m > 0, "> 0"),
+            "tile_px": (isinstance(self.tile_px, int) and self.tile_px >= 1, "an integer >= 1"),
+            "eps": (0 < self.eps < 0.5, "in (0, 0.5)"),
+            "near_m": (self.near_m >= 0, ">= 0"),
+            "far_weight": (0 <= self.far_weight <= 1, "in [0, 1]"),
+            "observed_weight": (0 <= self.observed_weight <= 1, "in [0, 1]"),
+            "min_mean_weight": (0 <= self.min_mean_weight <= 1, "in [0, 1] (a view weighs at most 1)"),
+            "min_weight": (self.min_weight >= 0, ">= 0"),
+            "clamp": (self.clamp > 0, "> 0"),
+            "threshold": (0 < self.threshold < 1, "in (0, 1)"),
+        }
+        for name, (ok, expected) in checks.items():
+            if not ok:
+                raise ConfigError(f"fusion config: {name} = {getattr(self, name)!r}; expected {expected}")
+        for name, p in self.priors.items():
+            if not 0 < p < 1:
+                raise ConfigError(f"fusion config: priors.{name} = {p!r}; expected in (0, 1)")
 
     def prior(self, name: str) -> float:
         return float(self.priors.get(name, 0.5))
@@ -76,6 +106,23 @@ def confidence_weights(grid: BevGrid, visible: np.ndarray, config: FusionConfig)
     fall = np.clip((distance - config.near_m) / max(far - config.near_m, 1e-6), 0.0, 1.0)
     w = 1.0 - (1.0 - config.far_weight) * fall
     return (w * visible).astype(np.float32)
+
+
+def enough_evidence(weight: np.ndarray, count: np.ndarray, config: FusionConfig) -> np.ndarray:
+    """Cells the map commits to at export (see `FusionConfig.min_mean_weight`).
+
+    Args:
+        weight: (...) summed confidence of each cell (`Tile.weight`).
+        count: (...) frames that observed each cell (`Tile.count`), same shape.
+        config: the fusion parameters.
+
+    Returns:
+        (...) bool: observed, with a mean confidence per view of at least
+        `min_mean_weight` and a summed confidence of at least `min_weight`.
+    """
+    seen = count > 0
+    mean = np.divide(weight, count, out=np.zeros(weight.shape, np.float32), where=seen)
+    return seen & (mean >= config.min_mean_weight) & (weight >= config.min_weight)
 
 
 class Fuser:
@@ -137,10 +184,21 @@ class Fuser:
     def add(self, probabilities: np.ndarray, visible: np.ndarray, city_SE3_cam: SE3,  # noqa: N803
             timestamp_ns: int) -> None:
         """Fuse one frame: (C, H, W) probabilities on the BevGrid of a camera at
-        `city_SE3_cam`, with its (H, W) visibility mask."""
+        `city_SE3_cam`, with its (H, W) visibility mask.
+
+        Raises:
+            FormatError: the layers do not match the map's classes, or some probability
+                is NaN or infinite.
+        """
         c, d = len(self.map.classes), len(self._dynamic)
         if probabilities.shape[0] != c:
-            raise ValueError(f"{probabilities.shape[0]} layers for map classes {self.map.classes}")
+            raise FormatError(f"{probabilities.shape[0]} layers for map classes {self.map.classes}")
+        # Clipping keeps NaN, and the unclamped sums would carry it into every later frame
+        # and every merge: refuse it here (about 20 us per 2 x 256 x 256 frame).
+        if not np.isfinite(probabilities).all():
+            bad = probabilities.size - int(np.count_nonzero(np.isfinite(probabilities)))
+            raise FormatError(f"frame at {timestamp_ns} ns: {bad} of {probabilities.size} BEV probabilities "
+                              f"are NaN or infinite (a broken checkpoint?); expected values in [0, 1]")
         layers = self.layers(probabilities, visible)
         pose = city_SE3_bev(city_SE3_cam)
         threshold = self.config.observed_weight
