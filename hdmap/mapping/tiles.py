@@ -8,15 +8,22 @@ Each tile keeps, for its N x N cells (north-up, see `hdmap.mapping.warp`):
   latest confident observation, for the dynamic classes (vehicles, see fusion.py).
 Class layers are the last axis, the layout the warp produces, so fusing a frame adds
 contiguous blocks.
-Sums merge by addition and `latest` by the later time, so maps of several logs or of
-parts of one log combine in any order. Memory grows with the visited area only.
+Sums merge by addition and `latest` by the later time (on equal times, the larger
+probability), so maps of several logs or of parts of one log combine in any order.
+Memory grows with the visited area only.
+
+A saved state (`map.json` + `tiles.npz`) is validated as a whole on load: a corrupt or
+hand-edited state is refused with the file and field at fault, before any of it is used.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +34,9 @@ from hdmap.errors import CorruptFileError, FormatError, MissingFileError
 
 STATE_VERSION = 2
 NEVER = np.iinfo(np.int64).min
+TILE_ARRAYS = ("sums", "count", "latest_t", "latest")
+# What reading a damaged npz raises: zip structure, CRC, deflate stream, truncation, header.
+_NPZ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError)
 
 
 @dataclass(eq=False)
@@ -70,11 +80,17 @@ class Tile:
         return Tile(*(a.copy() for a in self.arrays().values()))
 
     def merge(self, other: Tile) -> None:
+        """Add `other` into this tile. `latest` keeps the later observation; on equal
+        times (simulated logs all start at the same timestamp) the element-wise larger
+        probability, so that merging is commutative and associative, bit for bit, in
+        every layer but the float sums (whose additions round)."""
         self.sums += other.sums
         self.count += other.count
-        newer = other.latest_t > self.latest_t
-        self.latest_t = np.where(newer, other.latest_t, self.latest_t)
-        self.latest = np.where(newer[:, :, None], other.latest, self.latest)
+        newer = (other.latest_t > self.latest_t)[:, :, None]
+        tied = (other.latest_t == self.latest_t)[:, :, None]
+        self.latest = np.where(newer, other.latest, np.where(tied, np.maximum(self.latest, other.latest),
+                                                             self.latest))
+        self.latest_t = np.maximum(self.latest_t, other.latest_t)
 
 
 @dataclass(eq=False)
@@ -101,6 +117,13 @@ class TiledMap:
             raise FormatError(f"dynamic classes {self.dynamic} are not among {self.classes}")
         if len(self.priors) != len(self.classes):
             raise FormatError(f"{len(self.priors)} priors for {len(self.classes)} classes")
+        # The same contract as a loaded state's (see `_read_meta`), for maps made in memory.
+        if not all(_is_number(p) and 0.0 < p < 1.0 for p in self.priors):
+            raise FormatError(f"priors {self.priors}: expected probabilities strictly between 0 and 1")
+        if not _is_number(self.resolution_m) or not self.resolution_m > 0:
+            raise FormatError(f"resolution_m {self.resolution_m}: expected a positive number of metres")
+        if not _is_int(self.tile_px) or self.tile_px <= 0:
+            raise FormatError(f"tile_px {self.tile_px}: expected a positive integer number of cells")
 
     @property
     def tile_m(self) -> float:
@@ -130,16 +153,27 @@ class TiledMap:
         return None
 
     def merge(self, other: TiledMap) -> None:
-        """Add `other` into this map (tile-wise sums, latest-wins by time)."""
+        """Add `other` into this map (tile-wise sums, latest-wins by time).
+
+        Raises:
+            FormatError: the maps differ in layout or city, or share a log (its
+                evidence would be counted twice).
+        """
+        if other is self:
+            raise FormatError("cannot merge a map into itself: its evidence would count twice")
         reason = self.compatible(other)
         if reason:
             raise FormatError(f"cannot merge maps: {reason}")
+        shared = sorted(set(self.logs) & set(other.logs))
+        if shared:
+            raise FormatError(f"cannot merge maps: both contain log(s) {', '.join(shared)}; "
+                              "their evidence would count twice")
         for key, tile in other.tiles.items():
             if key in self.tiles:
                 self.tiles[key].merge(tile)
             else:
                 self.tiles[key] = tile.copy()
-        self.logs.extend(x for x in other.logs if x not in self.logs)
+        self.logs.extend(other.logs)
 
     def observed_cells(self) -> int:
         return int(sum(np.count_nonzero(t.count) for t in self.tiles.values()))
@@ -175,21 +209,127 @@ class TiledMap:
 
     @classmethod
     def load(cls, folder: Path) -> TiledMap:
+        """Read and validate a state written by `save`.
+
+        Raises:
+            MissingFileError: `map.json` or `tiles.npz` is absent.
+            CorruptFileError: either file is damaged or inconsistent; the message names
+                the file and the field (or array) at fault.
+        """
         folder = Path(folder)
         meta_path, tiles_path = folder / "map.json", folder / "tiles.npz"
         for p in (meta_path, tiles_path):
             if not p.is_file():
                 raise MissingFileError(f"{p}: not found; expected a map state folder written by hdmap build")
+        meta = _read_meta(meta_path)
+        m = cls(tuple(meta["classes"]), tuple(meta["dynamic"]), tuple(float(p) for p in meta["priors"]),
+                float(meta["resolution_m"]), meta["tile_px"], meta["city"], list(meta["logs"]))
+        keys = [(tx, ty) for tx, ty in meta["tiles"]]
+        n, c, d = m.tile_px, len(m.classes), len(m.dynamic)
+        expected = {"sums": ((n, n, c + 1 + d), np.float32), "count": ((n, n), np.int32),
+                    "latest_t": ((n, n), np.int64), "latest": ((n, n, d), np.float32)}
         try:
-            meta = json.loads(meta_path.read_text())
-            m = cls(tuple(meta["classes"]), tuple(meta["dynamic"]), tuple(meta["priors"]),
-                    float(meta["resolution_m"]), int(meta["tile_px"]), meta["city"], list(meta["logs"]))
-            if meta.get("version") != STATE_VERSION:
-                raise CorruptFileError(f"{meta_path}: state version {meta.get('version')}, expected {STATE_VERSION}")
+            # np.load would hand back a bare array for an .npy file put in its place.
+            if not zipfile.is_zipfile(tiles_path):
+                raise zipfile.BadZipFile("not a zip archive (truncated, or not an npz)")
             with np.load(tiles_path, allow_pickle=False) as data:
-                for tx, ty in meta["tiles"]:
-                    parts = [data[f"{tx}_{ty}_{name}"] for name in ("sums", "count", "latest_t", "latest")]
-                    m.tiles[(int(tx), int(ty))] = Tile(*parts)
-        except (KeyError, ValueError, OSError, json.JSONDecodeError) as err:
-            raise CorruptFileError(f"{folder}: unreadable map state ({type(err).__name__}: {err})") from err
+                names = {f"{tx}_{ty}_{name}" for tx, ty in keys for name in TILE_ARRAYS}
+                unlisted = sorted(set(data.files) - names)
+                if unlisted:
+                    raise CorruptFileError(f"{tiles_path}: array {unlisted[0]!r} belongs to no tile listed in "
+                                           f"{meta_path} ('tiles'); expected only the listed tiles' arrays")
+                for key in keys:
+                    m.tiles[key] = Tile(*(_tile_array(data, tiles_path, key, kind, *expected[kind])
+                                          for kind in TILE_ARRAYS))
+        except CorruptFileError:
+            raise
+        except _NPZ_ERRORS as err:
+            raise CorruptFileError(f"{tiles_path}: unreadable map state ({_error_name(err)}: {err}); "
+                                   "expected the npz archive written by hdmap build") from err
         return m
+
+
+def _read_meta(path: Path) -> dict[str, Any]:
+    """`map.json`, every field checked; raises CorruptFileError naming the field."""
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise CorruptFileError(f"{path}: unreadable map state ({type(err).__name__}: {err})") from err
+    if not isinstance(meta, dict):
+        raise CorruptFileError(f"{path}: holds a {type(meta).__name__}; expected a JSON object")
+
+    def bad(name: str, expected: str) -> CorruptFileError:
+        return CorruptFileError(f"{path}: field {name!r} is {meta[name]!r}; expected {expected}")
+
+    for name in ("version", "classes", "dynamic", "priors", "resolution_m", "tile_px", "city", "logs", "tiles"):
+        if name not in meta:
+            raise CorruptFileError(f"{path}: field {name!r} is missing; expected a map state written by hdmap build")
+    # The version first: any other field may legitimately differ between versions.
+    if not _is_int(meta["version"]) or meta["version"] != STATE_VERSION:
+        raise bad("version", f"{STATE_VERSION} (a state written by this version of hdmap)")
+    classes, dynamic, priors = meta["classes"], meta["dynamic"], meta["priors"]
+    if not _is_str_list(classes) or not classes or len(set(classes)) != len(classes):
+        raise bad("classes", "a non-empty list of distinct class names")
+    if not _is_str_list(dynamic) or len(set(dynamic)) != len(dynamic) or not set(dynamic) <= set(classes):
+        raise bad("dynamic", f"a list of distinct names among the classes {classes}")
+    if not isinstance(priors, list) or len(priors) != len(classes):
+        raise bad("priors", f"a list of {len(classes)} probabilities, one per class")
+    if not all(_is_number(p) and 0.0 < p < 1.0 for p in priors):
+        raise bad("priors", "probabilities strictly between 0 and 1")
+    if not _is_number(meta["resolution_m"]) or not meta["resolution_m"] > 0:
+        raise bad("resolution_m", "a positive number of metres")
+    if not _is_int(meta["tile_px"]) or meta["tile_px"] <= 0:
+        raise bad("tile_px", "a positive integer number of cells")
+    if not isinstance(meta["city"], str):
+        raise bad("city", "a city code string")
+    logs = meta["logs"]
+    if not _is_str_list(logs) or len(set(logs)) != len(logs):
+        raise bad("logs", "a list of distinct log id strings")
+    tiles = meta["tiles"]
+    if not isinstance(tiles, list) or not all(isinstance(k, list) and len(k) == 2 and all(map(_is_int, k))
+                                              for k in tiles):
+        raise CorruptFileError(f"{path}: field 'tiles' is not a list of [ix, iy] integer pairs")
+    seen: set[tuple[int, int]] = set()
+    for k in tiles:
+        if tuple(k) in seen:
+            raise CorruptFileError(f"{path}: field 'tiles' lists tile {k} twice; expected each tile once")
+        seen.add(tuple(k))
+    return meta
+
+
+def _tile_array(data: Any, path: Path, key: tuple[int, int], kind: str, shape: tuple[int, ...],
+                dtype: type) -> np.ndarray:
+    """One array of a tile from the open npz, checked for presence, shape, dtype and values."""
+    name = f"{key[0]}_{key[1]}_{kind}"
+    if name not in data.files:
+        raise CorruptFileError(f"{path}: array {name!r} is missing; map.json lists tile {list(key)}")
+    array = data[name]
+    if array.shape != shape or array.dtype != dtype:
+        raise CorruptFileError(f"{path}: array {name!r} is {array.dtype} {array.shape}; expected "
+                               f"{np.dtype(dtype)} {shape} (from map.json's tile_px, classes and dynamic)")
+    if kind in ("sums", "latest") and not np.isfinite(array).all():
+        raise CorruptFileError(f"{path}: array {name!r} holds NaN or infinite values; expected finite values")
+    # Merging takes maxima of `latest`, so a value outside [0, 1] would spread to other maps.
+    if kind == "latest" and not ((array >= 0) & (array <= 1)).all():
+        raise CorruptFileError(f"{path}: array {name!r} holds values outside [0, 1]; expected probabilities")
+    if kind == "count" and (array < 0).any():
+        raise CorruptFileError(f"{path}: array {name!r} holds negative counts; expected counts >= 0")
+    return array
+
+
+def _error_name(err: Exception) -> str:
+    """`zlib.error`, `zipfile.BadZipFile`, `EOFError`: the bare name of zlib's is just "error"."""
+    kind = type(err)
+    return kind.__qualname__ if kind.__module__ == "builtins" else f"{kind.__module__}.{kind.__qualname__}"
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int | np.integer) and not isinstance(x, bool)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float | np.integer | np.floating) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _is_str_list(x: Any) -> bool:
+    return isinstance(x, list) and all(isinstance(v, str) for v in x)

@@ -8,11 +8,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER
-from hdmap.errors import CorruptFileError, FormatError, MissingFileError
+from hdmap.errors import ConfigError, CorruptFileError, FormatError, MissingFileError
 from hdmap.export.raster import MapRaster
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
-from hdmap.mapping.fusion import Fuser, FusionConfig, confidence_weights
+from hdmap.mapping.fusion import Fuser, FusionConfig, confidence_weights, enough_evidence
 from hdmap.mapping.tiles import TiledMap
 from hdmap.mapping.warp import city_from_tile_pixel, city_SE3_bev, city_to_tile_pixel, tile_of
 
@@ -32,7 +32,7 @@ def empty_bev() -> np.ndarray:
 @given(st.floats(-np.pi, np.pi), st.floats(-500, 500), st.floats(-500, 500),
        st.integers(20, 230), st.integers(20, 230))
 def test_a_bev_cell_lands_on_the_map_cell_at_its_city_position(yaw, x, y, row, col):
-    config = FusionConfig(min_weight=0.0)          # one frame is enough evidence here
+    config = FusionConfig(min_mean_weight=0.0)     # one far glimpse is enough evidence here
     fuser = Fuser.new_map(CLASSES, config)
     p = empty_bev()
     p[0, row - 2:row + 3, col - 2:col + 3] = 1.0      # a 5x5 block: its centre cell is exact
@@ -226,3 +226,105 @@ def test_packaged_fusion_config_equals_the_defaults():
     from hdmap.cli.build import load_fusion_config
 
     assert load_fusion_config(None) == FusionConfig()
+
+
+def city_cell(raster: MapRaster, pose: SE3, cell: tuple[int, int]) -> tuple[int, int]:
+    """(row, col) of the raster cell under BEV cell `cell` of a camera at `pose`."""
+    bev = GRID.cell_to_bev(np.array([cell]))
+    city = city_SE3_bev(pose).transform_points(np.c_[bev, [0.0]])[0, :2]
+    return (int(np.floor((raster.top_m - city[1]) / raster.resolution_m)),
+            int(np.floor((city[0] - raster.left_m) / raster.resolution_m)))
+
+
+def drive(every: int, config: FusionConfig, frames: int = 200, step_m: float = 2.0) -> Fuser:
+    """A straight drive along x at `step_m` per frame, every `every`-th frame fused."""
+    fuser = Fuser.new_map(CLASSES, config)
+    p = empty_bev()
+    p[0] = 1.0
+    vis = GRID.visibility_mask(CAMERA)
+    for i in range(0, frames, every):
+        fuser.add(p, vis, cam_pose(0.0, step_m * i, 0.0), i)
+    return fuser
+
+
+def test_the_evidence_rule_does_not_depend_on_frame_spacing():
+    areas = {}
+    for every in (1, 5, 10):
+        raster = MapRaster.from_map(drive(every, FusionConfig()).map, FusionConfig())
+        areas[every] = raster.observed.sum() * raster.resolution_m ** 2
+    assert areas[1] > 8000                                   # 400 m of road, about 30 m wide
+    assert areas[5] == pytest.approx(areas[1], rel=0.05)
+    assert areas[10] == pytest.approx(areas[1], rel=0.1)     # 20 m between frames
+    # A minimum on the summed weight instead (the former rule) empties the sparse map.
+    summed = FusionConfig(min_mean_weight=0.0, min_weight=4.0)
+    with pytest.raises(FormatError, match="no cell of the map received enough evidence"):
+        MapRaster.from_map(drive(10, summed).map, summed)
+
+
+def test_repeated_far_glimpses_do_not_make_a_cell_observed():
+    """One frame commits the near cells; twenty from the same spot still leave a cell seen
+    only at the far edge (mean confidence about 0.4) unobserved."""
+    pose = cam_pose(0.0, 0.0, 0.0)
+    p = empty_bev()
+    p[0] = 1.0
+    vis = GRID.visibility_mask(CAMERA)
+    for n in (1, 20):
+        fuser = Fuser.new_map(CLASSES, FusionConfig())
+        for i in range(n):
+            fuser.add(p, vis, pose, i)
+        raster = MapRaster.from_map(fuser.map, FusionConfig(), crop=False)
+        assert raster.observed[city_cell(raster, pose, (200, 128))]
+        assert not raster.observed[city_cell(raster, pose, (10, 128))]
+        assert np.isnan(raster.probabilities[0][city_cell(raster, pose, (10, 128))])
+
+
+def test_enough_evidence_needs_both_the_mean_and_the_sum():
+    weight = np.array([0.0, 0.45, 0.6, 3.0, 6.0], np.float32)
+    count = np.array([0, 1, 1, 10, 10], np.int32)
+    np.testing.assert_array_equal(enough_evidence(weight, count, FusionConfig()), [False, False, True, False, True])
+    np.testing.assert_array_equal(enough_evidence(weight, count, FusionConfig(min_weight=1.0)),
+                                  [False, False, False, False, True])
+
+
+def test_a_map_without_enough_evidence_is_an_error_not_an_empty_export():
+    fuser = Fuser.new_map(CLASSES, FusionConfig())
+    vis = np.zeros(GRID.shape, bool)
+    vis[:20, 100:156] = True                                 # only the far edge of the view
+    fuser.add(empty_bev(), vis, cam_pose(0.0, 0.0, 0.0), 0)
+    with pytest.raises(FormatError, match=r"no cell of the map received enough evidence: \d+ cells .* "
+                                          r"seen by at most 1 frames each, and the best mean confidence"):
+        MapRaster.from_map(fuser.map, FusionConfig())
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_probabilities_are_refused(bad):
+    fuser = Fuser.new_map(CLASSES, FusionConfig())
+    p = empty_bev()
+    p[1, 40, 17] = bad
+    with pytest.raises(FormatError, match="1 of 131072 BEV probabilities are NaN or infinite"):
+        fuser.add(p, GRID.visibility_mask(CAMERA), cam_pose(0.0, 0.0, 0.0), 0)
+    assert not fuser.map.tiles and fuser.frames == 0          # nothing was written
+
+
+def test_a_state_with_non_finite_sums_does_not_export():
+    fuser = drive(10, FusionConfig(), frames=20)
+    tile = next(iter(fuser.map.tiles.values()))
+    tile.sums[3, 3, 0] = np.nan
+    with pytest.raises(FormatError, match="NaN or infinite sums"):
+        MapRaster.from_map(fuser.map, FusionConfig())
+
+
+def test_layers_that_do_not_match_the_classes_are_refused():
+    fuser = Fuser.new_map(CLASSES, FusionConfig())
+    with pytest.raises(FormatError, match="3 layers for map classes"):
+        fuser.add(np.zeros((3, *GRID.shape), np.float32), GRID.visibility_mask(CAMERA), cam_pose(0.0, 0.0, 0.0), 0)
+
+
+@pytest.mark.parametrize(("key", "value"), [("resolution_m", -0.1), ("tile_px", 0), ("eps", 0.0),
+                                            ("far_weight", 1.5), ("min_mean_weight", 1.2), ("min_weight", -1.0),
+                                            ("clamp", 0.0), ("threshold", 1.0)])
+def test_bad_fusion_values_are_refused_by_name(key, value):
+    with pytest.raises(ConfigError, match=f"fusion config: {key} = "):
+        FusionConfig(**{key: value})
+    with pytest.raises(ConfigError, match="priors.drivable"):
+        FusionConfig(priors={"drivable": 1.0})

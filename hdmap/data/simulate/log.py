@@ -25,7 +25,7 @@ from hdmap.data.groundtruth import GroundTruthRasterizer, class_set
 from hdmap.data.records import Cuboids
 from hdmap.data.simulate.motion import add_traffic, drive, ego_trajectory, random_route
 from hdmap.data.simulate.render import Palette, Renderer, Scene
-from hdmap.data.simulate.world import World, WorldConfig, generate_world
+from hdmap.data.simulate.world import World, WorldConfig, generate_world, simulated_city
 from hdmap.errors import ConfigError, HdmapError, MissingFileError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
@@ -173,7 +173,8 @@ def simulate_log(out: Path, config: SimulationConfig | None = None, preview: boo
     cfg = config or SimulationConfig()
     out = Path(out)
     rng = np.random.default_rng(cfg.seed)
-    world = generate_world(int(rng.integers(2**31)), cfg.world)
+    # The city is named from the log's seed (the one a user gives), not the derived world seed.
+    world = generate_world(int(rng.integers(2**31)), cfg.world, city=simulated_city(cfg.seed))
     duration_s = (cfg.frames - 1) / cfg.fps
     ego_drive = drive(random_route(world, rng, cfg.speed_mps * duration_s + 50.0), cfg.speed_mps)
     # Poses run a little past the last frame so that every frame has a pose to both sides.

@@ -126,8 +126,8 @@ class World:
         lanes: lane segments with their boundaries and marking types.
         crossings: pedestrian crossings as (edge1, edge2) (N, 2) polylines.
         buildings: roadside structures.
+        city: city code written into the log, `SIM-<seed>` (see `simulated_city`).
         actors: vehicles.
-        city: city code written into the log ("SIM": no georeference).
     """
 
     nodes: np.ndarray
@@ -138,8 +138,8 @@ class World:
     lanes: list[LaneSegment]
     crossings: list[tuple[np.ndarray, np.ndarray]]
     buildings: list[Building]
+    city: str
     actors: list[Actor] = field(default_factory=list)
-    city: str = "SIM"
 
     def vector_map(self) -> VectorMap:
         """The world's map in Argoverse 2 map-archive terms."""
@@ -181,8 +181,24 @@ def node_radius_m(world_roads: list[Road], node: int) -> float:
     return 1.45 * max(widths) if widths else 0.0
 
 
-def generate_world(seed: int, config: WorldConfig | None = None) -> World:
-    """Build a city from `seed`; the same seed and config give the same world."""
+def simulated_city(seed: int) -> str:
+    """The city code of the world simulated from `seed`, e.g. "SIM-42".
+
+    Each world gets its own code so that maps of different worlds refuse to merge (they
+    share no ground); no code is a known Argoverse city, so simulated logs are
+    georeferenced only with an explicit origin.
+    """
+    return f"SIM-{seed}"
+
+
+def generate_world(seed: int, config: WorldConfig | None = None, city: str | None = None) -> World:
+    """Build a city from `seed`; the same seed and config give the same world.
+
+    Args:
+        seed: seeds every random choice of the world.
+        config: size and density (defaults: `WorldConfig()`).
+        city: the world's city code; default `simulated_city(seed)`.
+    """
     cfg = config or WorldConfig()
     rng = np.random.default_rng(seed)
     nodes, edges = _road_graph(rng, cfg)
@@ -213,7 +229,8 @@ def generate_world(seed: int, config: WorldConfig | None = None) -> World:
             sidewalk.append(Point(p).buffer(radii[k] + SIDEWALK_WIDTH_M, quad_segs=8))
     lanes, crossings = _lanes_and_crossings(roads, radii)
     buildings = _buildings(rng, cfg, nodes, unary_union(sidewalk))
-    world = World(nodes, roads, drivable, sidewalk, kerbs, lanes, crossings, buildings)
+    world = World(nodes, roads, drivable, sidewalk, kerbs, lanes, crossings, buildings,
+                  simulated_city(seed) if city is None else city)
     world.actors.extend(_parked_vehicles(rng, cfg, roads, radii))
     return world
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import filecmp
+import json
 
 import numpy as np
 import pytest
@@ -10,9 +11,11 @@ import pytest
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import GroundTruthRasterizer, class_set
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER, START_NS, SimulationConfig, render_real_log, simulate_log
+from hdmap.data.simulate.world import generate_world, simulated_city
 from hdmap.errors import ConfigError, HdmapError, MissingFileError
+from hdmap.geometry.geo import GeoReference
 from hdmap.geometry.grid import BevGrid
-from tests.conftest import AV2_LOG, AV2_LOG_ID
+from tests.conftest import AV2_LOG, AV2_LOG_ID, PROJECT_ROOT
 
 SMALL = dict(frames=6, fps=10.0, camera_scale=0.1, traffic=6)
 
@@ -27,7 +30,7 @@ def small_log(tmp_path_factory):
 def test_simulated_log_reads_back_as_argoverse2(small_log):
     out, summary = small_log
     seq = open_sequence(out)
-    assert seq.format == "argoverse2" and seq.city == "SIM" and len(seq) == 6
+    assert seq.format == "argoverse2" and seq.city == "SIM-7" and len(seq) == 6
     assert np.array_equal(seq.timestamps_ns, START_NS + np.arange(6) * 100_000_000)
     expected = AV2_RING_FRONT_CENTER.scaled(0.1)
     assert seq.camera.size == expected.size == (155, 205)
@@ -73,6 +76,23 @@ def test_other_seed_gives_another_world(tmp_path, small_log):
     simulate_log(tmp_path / "c", SimulationConfig(seed=8, **SMALL), preview=False)
     assert not filecmp.cmp(out_a / "city_SE3_egovehicle.feather", tmp_path / "c" / "city_SE3_egovehicle.feather",
                            shallow=False)
+
+
+def test_each_world_has_its_own_city_without_georeference(tmp_path, small_log):
+    out_a, _ = small_log
+    assert [p.name for p in (out_a / "map").iterdir()] == ["log_map_archive_log_a____SIM-7_city_0.json"]
+    simulate_log(tmp_path / "c", SimulationConfig(seed=8, **SMALL), preview=False)
+    assert open_sequence(tmp_path / "c").city == simulated_city(8) == "SIM-8"
+    assert generate_world(5).city == "SIM-5"
+    # Simulated logs are georeferenced only with an explicit origin.
+    assert open_sequence(out_a).georeference is None and GeoReference.for_city("SIM-42") is None
+
+
+def test_the_shipped_example_is_named_for_its_seed():
+    example = PROJECT_ROOT / "examples" / "sim-0042"
+    seed = json.loads((example / "simulation.json").read_text())["simulator"]["seed"]
+    seq = open_sequence(example)
+    assert seq.city == simulated_city(seed) == "SIM-42" and seq.log_id == "sim-0042"
 
 
 def test_refuses_to_write_into_a_non_empty_folder(tmp_path):
