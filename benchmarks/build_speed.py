@@ -1,7 +1,8 @@
 """`build sequence` end to end with the shipped model: frames/s of the whole loop (read,
 predict, fuse, record) and of each stage, on a simulated log.
 
-    python benchmarks/build_speed.py [--log LOG] [--frames 200] [--batch-size 1] [--threads 2]
+    python benchmarks/build_speed.py [--log LOG] [--frames 200] [--batch-size 1] [--threads N]
+        [--backend auto|torch|onnx]
 
 Without --log it simulates one (seed 3100, not seen in training). Prints JSON.
 """
@@ -15,8 +16,6 @@ import platform
 import tempfile
 from pathlib import Path
 
-import torch
-
 from hdmap.build import BuildOptions, build_sequence
 
 
@@ -25,9 +24,9 @@ def main() -> None:
     parser.add_argument("--log", type=Path, default=None)
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--batch-size", type=int, default=1)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=None, help="[the cores this process may use]")
+    parser.add_argument("--backend", default="auto", choices=["auto", "torch", "onnx"])
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
         log = args.log
         if log is None:
@@ -36,12 +35,13 @@ def main() -> None:
             log = Path(tmp) / "sim-3100"
             simulate_log(log, SimulationConfig(seed=3100, frames=args.frames), preview=False)
         summary = build_sequence(log, Path(tmp) / "map", BuildOptions(batch_size=args.batch_size,
-                                                                      origin=(40.44, -79.99)), progress=False)
+                                                                      origin=(40.44, -79.99), threads=args.threads,
+                                                                      backend=args.backend), progress=False)
     t = summary["timings_s"]
     used = summary["frames"]["used"]
     print(json.dumps({
         "benchmark": "build_speed", "log": str(args.log or "simulated seed 3100"), "frames": used,
-        "batch_size": args.batch_size, "threads": args.threads,
+        "batch_size": args.batch_size, "threads": args.threads, "backend": args.backend,
         "loop_frames_per_s": round(summary["frames_per_s"], 1),
         "end_to_end_frames_per_s": round(used / t["total"], 1),
         "ms_per_frame": {k: round(1e3 * t[k] / used, 2)

@@ -1,15 +1,30 @@
-"""Network speed on this machine: frames/s at batch 1, preprocessing included.
+"""Network speed on this machine: ms per frame at batch 1, preprocessing included, for
+each backend (eager torch, ONNX Runtime) at each thread count, idle and under load.
 
-    python benchmarks/predict_speed.py [--weights W] [--frames 60] [--threads 2]
+    python benchmarks/predict_speed.py [--weights W] [--frames 20] [--rounds 3] [--threads 1,2]
+        [--backends torch,onnx] [--load] [--omp-default] [--paper-frames 0]
 
-Prints JSON for the CPU default (shipped weights) and the paper config (random
-weights: speed does not depend on them), each the median of timed single frames.
+The configurations are timed interleaved (round after round, each round every
+configuration in turn), so that a change in the machine's load touches all of them;
+each figure is the median over all rounds. `--load` adds rounds with one competing busy
+process (a single-threaded numpy loop) started by the benchmark. `--omp-default` imports
+torch before hdmap, so that libgomp keeps its default (spinning) wait policy instead of
+the PASSIVE one that `import hdmap` sets: compare two runs to see what the policy does.
+Prints JSON with ratios (onnx / torch, load / idle).
 """
 
 from __future__ import annotations
 
+import sys
+
+if "--omp-default" in sys.argv:
+    import torch  # noqa: F401 - loaded before hdmap on purpose: libgomp's default policy
+else:
+    import hdmap  # noqa: F401 - before torch, so that its PASSIVE wait policy reaches libgomp
+
 import argparse
 import json
+import multiprocessing as mp
 import os
 import platform
 import time
@@ -20,40 +35,104 @@ import torch
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER
 from hdmap.model import FTVP, load_model_config
 from hdmap.predict import InputWarp, Predictor, images_to_tensor
+from hdmap.threads import configure_threads
 
 
-def time_model(model, warp: InputWarp, frames: int) -> dict:
+def busy(stop) -> None:
+    """One core's worth of competing work: elementwise numpy (no BLAS threads)."""
+    x = np.random.default_rng(0).random(100_000)
+    while not stop.is_set():
+        x = np.sin(x) + 1.0
+
+
+def time_frames(predictor: Predictor, threads: int, frames: int, warmup: int = 2) -> list[float]:
+    """Seconds per frame (warp + network + probabilities) of `frames` timed frames."""
+    configure_threads(threads)
+    camera = AV2_RING_FRONT_CENTER.scaled(0.25)
+    image = np.random.default_rng(0).integers(0, 255, (camera.height_px, camera.width_px, 3), dtype=np.uint8)
+    times = []
+    for i in range(frames + warmup):
+        t = time.perf_counter()
+        predictor.probabilities([predictor.warp(image, camera)])
+        if i >= warmup:
+            times.append(time.perf_counter() - t)
+    return times
+
+
+def summary(times: list[float]) -> dict:
+    ms = np.array(times) * 1e3
+    return {"median_ms": round(float(np.median(ms)), 2), "p90_ms": round(float(np.percentile(ms, 90)), 2),
+            "frames_per_s": round(1e3 / float(np.median(ms)), 1), "frames": len(ms)}
+
+
+def time_paper(frames: int, threads: int) -> dict:
+    """The paper config with random weights, eager (speed does not depend on the weights)."""
+    configure_threads(threads)
+    paper = load_model_config("ftvp_paper")
+    torch.manual_seed(0)
+    model, warp = FTVP(paper).eval(), InputWarp(paper.input)
     camera = AV2_RING_FRONT_CENTER.scaled(0.25)
     image = np.random.default_rng(0).integers(0, 255, (camera.height_px, camera.width_px, 3), dtype=np.uint8)
     times = []
     with torch.inference_mode():
-        for i in range(frames + 3):
+        for i in range(frames + 1):
             t = time.perf_counter()
-            batch = images_to_tensor([warp(image, camera)])
-            torch.sigmoid(model(batch).logits).numpy()
-            if i >= 3:                                   # warm-up
+            torch.sigmoid(model(images_to_tensor([warp(image, camera)])).logits).numpy()
+            if i >= 1:
                 times.append(time.perf_counter() - t)
-    ms = np.array(times) * 1e3
-    return {"median_ms": round(float(np.median(ms)), 2), "p90_ms": round(float(np.percentile(ms, 90)), 2),
-            "frames_per_s": round(1e3 / float(np.median(ms)), 1), "frames": frames}
+    return summary(times)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", default=None)
-    parser.add_argument("--frames", type=int, default=60)
-    parser.add_argument("--paper-frames", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--frames", type=int, default=20, help="timed frames per configuration and round")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--threads", default="1,2", help="comma-separated thread counts")
+    parser.add_argument("--backends", default="torch,onnx")
+    parser.add_argument("--load", action="store_true", help="also time with one competing busy process")
+    parser.add_argument("--omp-default", action="store_true", help="libgomp's default wait policy (see above)")
+    parser.add_argument("--paper-frames", type=int, default=0, help="also time the paper config (eager)")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    predictor = Predictor(args.weights)
-    result = {"benchmark": "predict_speed", "threads": args.threads, "batch": 1, "cpus": os.cpu_count(),
+    counts = [int(t) for t in args.threads.split(",")]
+    backends = args.backends.split(",")
+    predictors = {(b, n): Predictor(args.weights, backend=b, threads=n) for b in backends for n in counts}
+    modes = ["idle", "load"] if args.load else ["idle"]
+    times: dict[tuple[str, str, int], list[float]] = {(m, b, n): [] for m in modes for b in backends for n in counts}
+    ctx = mp.get_context("spawn")
+    for _ in range(args.rounds):
+        for mode in modes:
+            stop, worker = ctx.Event(), None
+            if mode == "load":
+                worker = ctx.Process(target=busy, args=(stop,), daemon=True)
+                worker.start()
+                time.sleep(0.5)
+            try:
+                for (b, n), predictor in predictors.items():
+                    times[(mode, b, n)] += time_frames(predictor, n, args.frames)
+            finally:
+                if worker is not None:
+                    stop.set()
+                    worker.join()
+    results = {f"{m}/{b}/{n}t": summary(t) for (m, b, n), t in times.items()}
+    med = {k: v["median_ms"] for k, v in results.items()}
+    ratios = {}
+    for m in modes:
+        for n in counts:
+            if "torch" in backends and "onnx" in backends:
+                ratios[f"{m}/{n}t onnx/torch"] = round(med[f"{m}/onnx/{n}t"] / med[f"{m}/torch/{n}t"], 3)
+    if args.load:
+        for b in backends:
+            for n in counts:
+                ratios[f"{b}/{n}t load/idle"] = round(med[f"load/{b}/{n}t"] / med[f"idle/{b}/{n}t"], 2)
+    first = next(iter(predictors.values()))
+    result = {"benchmark": "predict_speed", "batch": 1, "rounds": args.rounds, "cpus": os.cpu_count(),
+              "affinity": len(os.sched_getaffinity(0)), "loadavg_at_end": os.getloadavg()[0],
+              "omp_wait_policy": first.thread_policy.omp_wait_policy,
               "machine": platform.processor() or platform.machine(), "torch": torch.__version__,
-              "cpu_default": {"weights": str(predictor.weights),
-                              **time_model(predictor.model, predictor.warp, args.frames)}}
-    paper = load_model_config("ftvp_paper")
-    torch.manual_seed(0)
-    result["ftvp_paper"] = time_model(FTVP(paper).eval(), InputWarp(paper.input), args.paper_frames)
+              "weights": str(first.weights), "ms_per_frame": results, "ratios": ratios}
+    if args.paper_frames:
+        result["ftvp_paper_eager"] = time_paper(args.paper_frames, max(counts))
     print(json.dumps(result, indent=2))
 
 

@@ -7,11 +7,29 @@ import json
 
 import click
 
+from hdmap.threads import available_cores, check_threads
+
 json_option = click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
 
 camera_option = click.option(
     "--camera", default=None, metavar="NAME",
     help="Camera to read (default ring_front_center; stereo_front_left for Argoverse 1).")
+
+
+
+def _threads_callback(ctx: click.Context, param: click.Parameter, value: int | None) -> int | None:
+    # A ConfigError, not click.BadParameter: the group turns it into one line, no usage text.
+    return check_threads(value, "--threads")
+
+
+threads_option = click.option(
+    "--threads", type=int, default=None, metavar="N", callback=_threads_callback,
+    help=f"Threads of the network and image processing [the cores this process may use: {available_cores()}].")
+
+backend_option = click.option(
+    "--backend", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True,
+    help="Network runtime: ONNX Runtime (exported from the checkpoint once, cached in ~/.cache/hdmap), "
+         "eager torch, or auto (ONNX Runtime where it can run the model, else torch).")
 
 
 def echo_record(record, as_json: bool, title: str) -> None:

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import click
 
-from hdmap.cli.options import echo_record, json_option
+from hdmap.cli.options import echo_record, json_option, threads_option
 from hdmap.config import from_dict, packaged_config, read_toml
 from hdmap.data.simulate.log import SimulationConfig, render_real_log, simulate_log
+from hdmap.threads import configure_threads
 
 
 @click.command("simulate")
@@ -14,6 +15,9 @@ from hdmap.data.simulate.log import SimulationConfig, render_real_log, simulate_
 @click.option("--config", "config_path", type=click.Path(path_type=str), default=None,
               help="TOML with simulation settings [default: configs/simulation.toml].")
 @click.option("--seed", type=int, default=None, help="Seed of the world, drive and sensor noise [0].")
+@click.option("--drive", type=int, default=None,
+              help="Drive K through the seed's world: route, traffic and start time from K, so the "
+                   "drives of one seed overlap and merge into one city map [0].")
 @click.option("--frames", type=int, default=None, help="Camera frames to render [200].")
 @click.option("--fps", type=float, default=None,
               help="Camera frame rate [10 for a new log, 20 with --from-log].")
@@ -22,14 +26,17 @@ from hdmap.data.simulate.log import SimulationConfig, render_real_log, simulate_
 @click.option("--traffic", type=int, default=None, help="Moving vehicles [25].")
 @click.option("--from-log", "from_log", type=click.Path(path_type=str), default=None,
               help="Render images for this real Argoverse 2 log (poses, map and cuboids kept).")
+@threads_option
 @json_option
-def simulate_command(out: str, config_path: str | None, seed: int | None, frames: int | None,
+def simulate_command(out: str, config_path: str | None, seed: int | None, drive: int | None,
+                     frames: int | None,
                      fps: float | None, camera_scale: float | None, traffic: int | None,
-                     from_log: str | None, as_json: bool) -> None:
+                     from_log: str | None, threads: int | None, as_json: bool) -> None:
     """Write an Argoverse 2 sensor log to OUT (a new folder), with a preview.png of a few
     frames beside their ground-truth BEVs."""
+    configure_threads(threads)
     path = config_path or packaged_config("simulation")
-    config = from_dict(SimulationConfig, read_toml(path), str(path), seed=seed, frames=frames,
+    config = from_dict(SimulationConfig, read_toml(path), str(path), seed=seed, drive=drive, frames=frames,
                        camera_scale=camera_scale, traffic=traffic,
                        fps=fps if fps is not None or from_log else None)
     if from_log:

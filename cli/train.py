@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from hdmap.cli.options import threads_option
 from hdmap.data import expand_logs
 from hdmap.model.config import load_model_config
 from hdmap.train import load_train_config, train
@@ -22,7 +23,7 @@ from hdmap.train import load_train_config, train
 @click.option("--batch-size", type=int, default=None)
 @click.option("--seed", type=int, default=None)
 @click.option("--every", type=int, default=None, help="Use every n-th frame.")
-@click.option("--threads", type=int, default=None)
+@threads_option
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
 @click.option("--init", type=click.Path(path_type=Path), default=None,
               help="Start from the weights of this checkpoint (same config): fine-tuning.")

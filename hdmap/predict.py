@@ -2,7 +2,11 @@
 
 Every frame is resampled into the network's virtual input camera (same pose, the
 config's intrinsics), so a model trained on one camera model serves logs recorded at
-another resolution or focal length. Batches run under torch.inference_mode.
+another resolution or focal length. Everything the network needs travels with the
+checkpoint's config: the input camera, the class set (the layer names) and the output
+size; normalisation is fixed inside the network. A checkpoint the map builder cannot
+use is refused with a ConfigError naming the file. The network runs in eager torch or
+ONNX Runtime (hdmap.backends) under the thread policy of hdmap.threads.
 """
 
 from __future__ import annotations
@@ -16,12 +20,14 @@ import cv2
 import numpy as np
 import torch
 
+from hdmap.backends import make_backend
 from hdmap.data.records import CameraFrame
 from hdmap.errors import ConfigError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
 from hdmap.model.checkpoint import default_weights, load_model
 from hdmap.model.config import InputConfig, ModelConfig
+from hdmap.threads import configure_threads
 
 T = TypeVar("T")
 
@@ -96,11 +102,14 @@ class Predictor:
         weights: checkpoint path; None for the shipped CPU-default weights.
         config: if given, the checkpoint must have been trained with it.
         batch_size: frames per forward pass.
-        threads: torch intra-op threads (None keeps torch's default).
+        threads: threads of torch, OpenCV and ONNX Runtime (None: hdmap.threads'
+            default, the cores this process may use).
+        backend: "auto" (ONNX Runtime where it can run the model, else torch), "torch"
+            or "onnx" (hdmap.backends).
     """
 
     def __init__(self, weights: Path | None = None, config: ModelConfig | None = None,
-                 batch_size: int = 1, threads: int | None = None):
+                 batch_size: int = 1, threads: int | None = None, backend: str = "auto"):
         self.weights = Path(weights) if weights is not None else default_weights()
         self.model, payload = load_model(self.weights, expected=config)
         self.config: ModelConfig = self.model.config
@@ -112,14 +121,13 @@ class Predictor:
             raise ConfigError(f"{self.weights}: model output is {self.config.output_size} cells a side; the map "
                               f"builder needs the BevGrid's {self.grid.shape}")
         self.warp = InputWarp(self.config.input)
-        if threads is not None:
-            torch.set_num_threads(threads)
+        self.thread_policy = configure_threads(threads)
+        self.backend = make_backend(backend, self.model, self.weights, self.thread_policy.threads)
 
     @torch.inference_mode()
     def probabilities(self, images: list[np.ndarray]) -> np.ndarray:
         """Preprocessed input images -> (B, C, H, W) float32 probabilities."""
-        logits = self.model(images_to_tensor(images)).logits
-        return torch.sigmoid(logits).numpy()
+        return self.backend(images_to_tensor(images))
 
     def predict(self, frames: Iterable[CameraFrame]) -> Iterator[tuple[CameraFrame, BevPrediction]]:
         """Lazily predict, batching `batch_size` frames at a time."""

@@ -33,6 +33,7 @@ from hdmap.model.ftvp import FTVP
 from hdmap.model.losses import ftvp_loss, positive_weights
 from hdmap.outputs import FileLock
 from hdmap.predict import InputWarp, images_to_tensor
+from hdmap.threads import configure_threads
 from hdmap.visualize import plot_curves
 
 log = logging.getLogger(__name__)
@@ -46,7 +47,7 @@ class TrainConfig:
         seed: seeds the weights, the batch order and the augmentation.
         every: use every n-th frame of each log.
         brightness, contrast, saturation: colour-jitter ranges (factor in [1 - r, 1 + r]).
-        threads: torch threads.
+        threads: threads of torch and OpenCV (hdmap.threads.configure_threads).
         checkpoint_minutes: `last.pt` is also written inside an epoch this often, so a
             killed run resumes at the step it reached (an epoch over many logs takes hours).
     """
@@ -195,7 +196,7 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
 def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config: ModelConfig,
            train_config: TrainConfig, resume: bool, max_steps: int | None, init: Path | None) -> dict[str, Any]:
     cfg = train_config
-    torch.set_num_threads(cfg.threads)
+    configure_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     model = FTVP(model_config)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)

@@ -7,7 +7,9 @@ The shared data lives next to the project, at `<project root>/../shared/data` (s
 
 from __future__ import annotations
 
+import os
 import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +25,10 @@ from hdmap.geometry.se3 import SE3
 # No per-example deadline: a slow or busy CI machine must not turn timing into failures.
 settings.register_profile("hdmap", deadline=None)
 settings.load_profile("hdmap")
+
+# The ONNX export cache (hdmap.backends) of tests goes to a folder of the test session, not
+# to the user's ~/.cache; subprocesses started by tests inherit it.
+os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="hdmap-test-cache-")
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = PROJECT_ROOT.parent / "shared" / "data"

@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
+from hdmap.backends import OnnxBackend, TorchBackend, cached_onnx
 from hdmap.data import open_sequence
+from hdmap.data.groundtruth import class_set
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER
 from hdmap.errors import ConfigError
 from hdmap.model import FTVP
-from hdmap.model.checkpoint import save_checkpoint
-from hdmap.model.config import InputConfig
-from hdmap.predict import InputWarp, Predictor
+from hdmap.model.checkpoint import load_model, save_checkpoint
+from hdmap.model.config import InputConfig, ModelConfig
+from hdmap.predict import InputWarp, Predictor, images_to_tensor
 
 
 @pytest.mark.parametrize("scale", [0.25, 0.125, 1.0])
@@ -61,3 +65,127 @@ def test_predictor_refuses_another_config(tmp_path, grid_model_config, tiny_mode
     save_checkpoint(path, FTVP(grid_model_config), epoch=0, metrics={})
     with pytest.raises(ConfigError, match="trained with config"):
         Predictor(path, config=tiny_model_config)
+
+
+EXAMPLE_LOG = Path(__file__).resolve().parents[1] / "examples" / "sim-0042"
+
+
+@pytest.fixture(scope="module")
+def onnx_cache(tmp_path_factory):
+    """A private ONNX cache folder ($XDG_CACHE_HOME) for this module's predictors."""
+    with pytest.MonkeyPatch.context() as mp:
+        root = tmp_path_factory.mktemp("xdg-cache")
+        mp.setenv("XDG_CACHE_HOME", str(root))
+        yield root / "hdmap"
+
+
+def test_onnx_backend_matches_eager_on_the_example_log(onnx_cache):
+    eager = Predictor(backend="torch")
+    onnx = Predictor(backend="onnx")
+    assert eager.backend.name == "torch" and onnx.backend.name == "onnx"
+    assert Path(onnx.backend.source).parent == onnx_cache      # not beside the packaged weights
+    frames = list(open_sequence(EXAMPLE_LOG).frames(stop=40, every=10))
+    assert len(frames) == 4
+    for (_, a), (_, b) in zip(eager.predict(frames), onnx.predict(frames), strict=True):
+        np.testing.assert_allclose(b.probabilities, a.probabilities, atol=1e-4)
+        np.testing.assert_array_equal(b.probabilities > 0.5, a.probabilities > 0.5)
+        np.testing.assert_array_equal(b.visible, a.visible)
+    batched = Predictor(backend="onnx", batch_size=3)          # dynamic batch, cache hit
+    assert batched.backend.source == onnx.backend.source
+    np.testing.assert_allclose(batched.probabilities([onnx.warp(f.image, f.camera) for f in frames[:3]]),
+                               eager.probabilities([eager.warp(f.image, f.camera) for f in frames[:3]]),
+                               atol=1e-4)
+
+
+def test_onnx_cache_is_rebuilt_when_the_checkpoint_changes_or_the_file_is_corrupt(tmp_path, grid_model_config):
+    folder = tmp_path / "cache"
+    path = tmp_path / "w.pt"
+    torch.manual_seed(1)
+    save_checkpoint(path, FTVP(grid_model_config), epoch=0, metrics={})
+    model, _ = load_model(path)
+    data, cached = cached_onnx(path, model, folder)
+    assert cached.is_file() and cached.read_bytes() == data
+    assert cached_onnx(path, model, folder) == (data, cached)  # hit
+    image = torch.rand(1, 3, 256, 256)
+
+    def agrees(model_bytes, model):
+        np.testing.assert_allclose(OnnxBackend(model_bytes, 1)(image), TorchBackend(model)(image), atol=1e-4)
+
+    # Corrupt file (same length, flipped bytes) and truncated file: exported again.
+    for damage in (lambda b: b[:100] + bytes(255 - x for x in b[100:200]) + b[200:], lambda b: b[: len(b) // 2]):
+        cached.write_bytes(damage(data))
+        again, same = cached_onnx(path, model, folder)
+        assert same == cached and cached.read_bytes() == again
+        agrees(again, model)
+    # Damaged digest file: exported again too.
+    cached.with_suffix(".json").write_text("{not json")
+    assert cached_onnx(path, model, folder)[1] == cached
+    # New weights in the same checkpoint file: another entry, for the new weights.
+    torch.manual_seed(2)
+    save_checkpoint(path, FTVP(grid_model_config), epoch=1, metrics={})
+    changed, _ = load_model(path)
+    new_data, new_cached = cached_onnx(path, changed, folder)
+    assert new_cached != cached
+    agrees(new_data, changed)
+
+
+def test_onnx_backend_without_a_writable_cache_exports_in_memory(tmp_path, grid_model_config, monkeypatch):
+    path = tmp_path / "w.pt"
+    save_checkpoint(path, FTVP(grid_model_config), epoch=0, metrics={})
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))
+    predictor = Predictor(path, backend="onnx")
+    assert predictor.backend.name == "onnx" and predictor.backend.source == "memory"
+
+
+def test_predictor_follows_the_config_that_travels_with_the_weights(tmp_path, sim_log):
+    # Another input camera (512 x 512, focal twice the default) and the 8-class set.
+    config = ModelConfig(name="other", classes="argoverse",
+                         input=InputConfig(width_px=512, height_px=512, focal_px=586.0, cx_px=256.0, cy_px=170.0),
+                         encoder_width=8, decoder_channels=(16, 16, 8, 8, 4))
+    torch.manual_seed(0)
+    path = tmp_path / "other.pt"
+    save_checkpoint(path, FTVP(config), epoch=0, metrics={})
+    model, _ = load_model(path)
+    frame = next(iter(open_sequence(sim_log).frames(stop=1)))
+    for backend in ("torch", "onnx"):
+        predictor = Predictor(path, backend=backend)
+        assert predictor.config == config
+        assert predictor.classes == tuple(c.name for c in class_set("argoverse"))
+        (_, prediction), = predictor.predict([frame])
+        assert prediction.probabilities.shape == (8, 256, 256)
+        image = InputWarp(config.input)(frame.image, frame.camera)
+        assert image.shape == (512, 512, 3)
+        with torch.inference_mode():
+            expected = torch.sigmoid(model(images_to_tensor([image])).logits)[0].numpy()
+        np.testing.assert_allclose(prediction.probabilities, expected, atol=1e-4)
+
+
+def test_predictor_refuses_a_checkpoint_whose_output_is_not_the_grid(tmp_path, tiny_model_config):
+    path = tmp_path / "tiny.pt"
+    save_checkpoint(path, FTVP(tiny_model_config), epoch=0, metrics={})
+    with pytest.raises(ConfigError, match=f"^{path}: model output is 128 cells a side") as err:
+        Predictor(path)
+    assert "\n" not in str(err.value)
+
+
+def test_auto_backend_falls_back_to_torch_where_the_export_fails(tmp_path, monkeypatch):
+    # 384 px input: stride-8 features of 48 cells pooled to 32, which ONNX cannot express.
+    camera = InputConfig(width_px=384, height_px=384, focal_px=439.5, cx_px=192.0, cy_px=127.5)
+    config = ModelConfig(name="odd", input=camera, encoder_width=8, decoder_channels=(16, 16, 8, 8, 4))
+    path = tmp_path / "odd.pt"
+    save_checkpoint(path, FTVP(config), epoch=0, metrics={})
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    assert Predictor(path).backend.name == "torch"
+    with pytest.raises(ConfigError, match=r"ONNX export failed \(SymbolicValueError: Unsupported: ONNX export of "
+                                          r"operator adaptive_avg_pool2d") as err:
+        Predictor(path, backend="onnx")
+    assert str(err.value).startswith(str(path)) and "\n" not in str(err.value)
+
+
+def test_unknown_backend_is_refused(tmp_path, grid_model_config):
+    path = tmp_path / "w.pt"
+    save_checkpoint(path, FTVP(grid_model_config), epoch=0, metrics={})
+    with pytest.raises(ConfigError, match="backend 'tensorrt'"):
+        Predictor(path, backend="tensorrt")

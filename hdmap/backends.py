@@ -1,0 +1,252 @@
+"""Inference backends of the Predictor: eager torch, or ONNX Runtime.
+
+Both take the (B, 3, H, W) float input batch and return (B, C, S, S) float32
+probabilities. The ONNX model is exported from the loaded checkpoint on first use and
+cached in a user cache folder, not beside the checkpoint: the shipped weights live inside
+the installed package, which may be read-only. The cache file is keyed by the checkpoint's
+content hash, the torch/onnx versions, the opset and the model config, written atomically
+(temporary file, then os.replace) with a digest beside it; a stale key misses, and a file
+that fails its digest or does not load is exported again. Where the cache folder cannot be
+written, the model is exported in memory for the process alone.
+
+Export uses torch's TorchScript-based exporter (`dynamo=False`): it needs only the `onnx`
+package, where the default torch.export-based exporter also needs `onnxscript` and its
+dependencies. Every fresh export is checked against eager torch on one random batch.
+
+"auto" picks ONNX Runtime (23 ms against eager's 30-63 ms per frame on 2 cores, 31 ms
+against 63 ms with one competing busy process: benchmarks/predict_speed.py) and falls back
+to torch, with a warning, where onnxruntime/onnx are missing or the export fails.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import os
+import uuid
+import warnings
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from hdmap.config import to_dict
+from hdmap.errors import ConfigError
+from hdmap.model.ftvp import FTVP
+from hdmap.threads import ort_session_options
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("auto", "torch", "onnx")
+OPSET = 18
+# Bump when _ProbabilityModel or the export arguments change: it is part of the cache key.
+EXPORT_REVISION = 1
+CACHE_ENTRIES = 8                          # newest exported models kept in the cache folder
+_ATOL = 1e-4                                # export check: largest probability difference
+
+
+class Backend(Protocol):
+    name: str
+
+    def __call__(self, images: torch.Tensor) -> np.ndarray:
+        """(B, 3, H, W) float in [0, 1] -> (B, C, S, S) float32 probabilities."""
+        ...
+
+
+class TorchBackend:
+    """Eager torch, under inference_mode."""
+
+    name = "torch"
+
+    def __init__(self, model: FTVP):
+        self.model = model
+
+    @torch.inference_mode()
+    def __call__(self, images: torch.Tensor) -> np.ndarray:
+        return torch.sigmoid(self.model(images).logits).numpy()
+
+
+class OnnxBackend:
+    """ONNX Runtime on the CPU, with the thread policy's session options."""
+
+    name = "onnx"
+
+    def __init__(self, model_bytes: bytes, threads: int | None, source: str = "model"):
+        import onnxruntime as ort
+
+        self.session = ort.InferenceSession(model_bytes, ort_session_options(threads),
+                                            providers=["CPUExecutionProvider"])
+        self.input_name = self.session.get_inputs()[0].name
+        self.source = source
+
+    def __call__(self, images: torch.Tensor) -> np.ndarray:
+        batch = np.ascontiguousarray(images.detach().numpy(), dtype=np.float32)
+        return self.session.run(None, {self.input_name: batch})[0]
+
+
+class _ProbabilityModel(torch.nn.Module):
+    """The exported graph: images -> sigmoid of the final logits (no side heads or cycle loss)."""
+
+    def __init__(self, model: FTVP):
+        super().__init__()
+        self.model = model
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.model(images).logits)
+
+
+def cache_dir() -> Path:
+    """$XDG_CACHE_HOME/hdmap, or ~/.cache/hdmap."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "hdmap"
+
+
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def cache_key(weights: Path, model: FTVP) -> dict[str, Any]:
+    """What the exported file depends on; its hash names the cache entry."""
+    import onnx
+
+    return {"checkpoint_sha256": _file_sha256(weights), "torch": torch.__version__, "onnx": onnx.__version__,
+            "opset": OPSET, "revision": EXPORT_REVISION, "config": to_dict(model.config)}
+
+
+def export_onnx(model: FTVP) -> bytes:
+    """The ONNX model (opset 18, dynamic batch) of `model`, checked against eager torch.
+
+    Raises:
+        ConfigError: the export fails or disagrees with eager torch.
+    """
+    cfg = model.config.input
+    sample = torch.rand(2, 3, cfg.height_px, cfg.width_px, generator=torch.Generator().manual_seed(0))
+    wrapper = _ProbabilityModel(model).eval()
+    buffer = io.BytesIO()
+    with warnings.catch_warnings():
+        # The TorchScript exporter announces its deprecation on every call.
+        warnings.simplefilter("ignore", category=DeprecationWarning)
+        warnings.simplefilter("ignore", category=FutureWarning)
+        try:
+            torch.onnx.export(wrapper, (sample,), buffer, dynamo=False, opset_version=OPSET,
+                              input_names=["images"], output_names=["probabilities"],
+                              dynamic_axes={"images": {0: "batch"}, "probabilities": {0: "batch"}})
+        except Exception as err:  # the exporter raises many types for an unsupported graph
+            # The first line says why; the rest is a dump of the traced graph.
+            reason = str(err).strip().splitlines()[0][:300] if str(err).strip() else ""
+            raise ConfigError(f"config {model.config.name!r}: ONNX export failed "
+                              f"({type(err).__name__}: {reason})") from err
+    data = buffer.getvalue()
+    with torch.inference_mode():
+        expected = wrapper(sample).numpy()
+    try:
+        got = OnnxBackend(data, threads=None)(sample)
+    except Exception as err:  # onnxruntime's errors derive from Exception only
+        raise ConfigError(f"config {model.config.name!r}: ONNX Runtime cannot run the export "
+                          f"({type(err).__name__}: {err})") from err
+    error = float(np.abs(got - expected).max())
+    if got.shape != expected.shape or not error <= _ATOL:
+        raise ConfigError(f"config {model.config.name!r}: the ONNX export differs from torch by {error:.2g}")
+    return data
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _prune(folder: Path, keep: int) -> None:
+    entries = sorted(folder.glob("ftvp-*.onnx"), key=lambda p: p.stat().st_mtime, reverse=True)
+    for old in entries[keep:]:
+        for path in (old, old.with_suffix(".json")):
+            path.unlink(missing_ok=True)
+
+
+def cached_onnx(weights: Path, model: FTVP, folder: Path | None = None,
+                force: bool = False) -> tuple[bytes, Path | None]:
+    """The ONNX model of the checkpoint `weights` (loaded as `model`), from the cache or
+    freshly exported into it.
+
+    Args:
+        weights: the checkpoint file (its bytes key the cache entry).
+        model: the network loaded from it.
+        folder: cache folder (default `cache_dir()`).
+        force: export again even if the cache holds an intact entry.
+
+    Returns:
+        (model bytes, cache file or None where the cache could not be written).
+    """
+    folder = Path(folder) if folder is not None else cache_dir()
+    key = cache_key(Path(weights), model)
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:32]
+    path = folder / f"ftvp-{digest}.onnx"
+    meta = path.with_suffix(".json")
+    try:
+        data = path.read_bytes()
+        recorded = json.loads(meta.read_text())
+        if not force and recorded.get("sha256") == hashlib.sha256(data).hexdigest():
+            os.utime(path)                                   # recently used: pruned last
+            return data, path
+        if not force:
+            log.warning("%s: cached ONNX model does not match its digest; exporting it again", path)
+    except FileNotFoundError:
+        pass
+    except (OSError, ValueError) as err:
+        log.warning("%s: unreadable ONNX cache entry (%s); exporting it again", path, err)
+    data = export_onnx(model)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        _write_atomic(path, data)
+        _write_atomic(meta, json.dumps({"sha256": hashlib.sha256(data).hexdigest(), "key": key,
+                                        "weights": str(weights)}, indent=2, default=str).encode())
+        _prune(folder, CACHE_ENTRIES)
+    except OSError as err:
+        log.warning("%s: cannot write the ONNX cache (%s); using the export in memory", folder, err)
+        return data, None
+    return data, path
+
+
+def make_backend(name: str, model: FTVP, weights: Path, threads: int | None) -> Backend:
+    """The backend `name` ("auto", "torch" or "onnx") for `model`, loaded from `weights`.
+
+    Raises:
+        ConfigError: an unknown name; "onnx" without onnxruntime/onnx, or when the model
+            cannot be exported.
+    """
+    if name not in BACKENDS:
+        raise ConfigError(f"backend {name!r}; expected one of {list(BACKENDS)}")
+    if name == "torch":
+        return TorchBackend(model)
+    try:
+        import onnx  # noqa: F401 - the exporter needs it
+        import onnxruntime  # noqa: F401
+    except ImportError as err:
+        if name == "onnx":
+            raise ConfigError(f"backend 'onnx' needs the onnxruntime and onnx packages ({err})") from err
+        log.warning("onnxruntime/onnx not installed (%s); running the network in torch", err)
+        return TorchBackend(model)
+    try:
+        data, path = cached_onnx(weights, model)
+        try:
+            return OnnxBackend(data, threads, source=str(path) if path else "memory")
+        except Exception as err:  # onnxruntime's errors derive from Exception only
+            # An entry that passed its digest but does not load (e.g. another onnxruntime).
+            log.warning("%s: cached ONNX model does not load (%s); exporting it again", path, err)
+            data, path = cached_onnx(weights, model, force=True)
+            return OnnxBackend(data, threads, source=str(path) if path else "memory")
+    except ConfigError as err:
+        if name == "onnx":
+            raise ConfigError(f"{weights}: {err}") from err
+        log.warning("%s: %s; running the network in torch", weights, err)
+        return TorchBackend(model)
