@@ -11,7 +11,7 @@ from pathlib import Path
 import click
 
 from hdmap.build import BuildOptions, build_sequence, export_states
-from hdmap.cli.options import camera_option, json_option
+from hdmap.cli.options import backend_option, camera_option, json_option, threads_option
 from hdmap.config import from_dict, packaged_config, read_toml
 from hdmap.errors import ConfigError, MissingFileError
 from hdmap.export import FORMATS, parse_formats
@@ -52,7 +52,9 @@ def print_report(summary: dict, out: Path) -> None:
     m = summary["map"]
     if f:
         fps = summary.get("frames_per_s")
+        kinds = ", ".join(f"{n} {kind}" for kind, n in f.get("skipped_by_kind", {}).items())
         click.echo(f"{summary['log_id']}: {f['used']} frames fused, {f['skipped']} skipped"
+                   + (f" ({kinds})" if kinds else "")
                    + (f", {fps:.1f} frames/s" if fps else ""))
     click.echo(f"  mapped {m['observed_area_m2']:.0f} m2: "
                + ", ".join(f"{c} {a:.0f} m2" for c, a in m["class_area_m2"].items()))
@@ -81,16 +83,19 @@ def build_group() -> None:
 @origin_option
 @click.option("--fusion", "fusion_path", default=None, help="Fusion TOML [configs/fusion.toml].")
 @click.option("--batch-size", type=int, default=1, show_default=True)
+@threads_option
+@backend_option
 @json_option
 def sequence_command(log, weights, out, camera, every, bev_source, formats, origin, fusion_path,
-                     batch_size, as_json) -> None:
+                     batch_size, threads, backend, as_json) -> None:
     """Build the map of LOG (Argoverse 2, Argoverse 1 or simulated)."""
     if not Path(log).is_dir():
         raise MissingFileError(f"{log}: no such log folder")
     out = out or Path("hdmap-out") / Path(log).name
     options = BuildOptions(weights=weights, camera=camera, every=every, bev_source=bev_source,
                            formats=parse_formats(formats), origin=parse_origin(origin),
-                           fusion=load_fusion_config(fusion_path), batch_size=batch_size)
+                           fusion=load_fusion_config(fusion_path), batch_size=batch_size,
+                           threads=threads, backend=backend)
     summary = build_sequence(Path(log), out, options, progress=not as_json)
     if as_json:
         click.echo(json.dumps(summary, indent=2, default=str))
@@ -162,7 +167,8 @@ def view_command(folder) -> None:
 @click.option("--out", type=click.Path(path_type=Path), default=Path("hdmap-demo"), show_default=True)
 @click.option("--seed", type=int, default=7, show_default=True)
 @click.option("--frames", type=int, default=150, show_default=True)
-def demo_command(out, seed, frames) -> None:
+@threads_option
+def demo_command(out, seed, frames, threads) -> None:
     """Simulate a log and build its map with the shipped weights."""
     from hdmap.data.simulate.log import SimulationConfig, simulate_log
     from hdmap.outputs import OutputFolder
@@ -175,7 +181,7 @@ def demo_command(out, seed, frames) -> None:
         log_dir = output.staging / f"sim-{seed}"
         click.echo(f"simulating {frames} frames (seed {seed})")
         simulate_log(log_dir, cfg)
-        options = BuildOptions(origin=DEMO_ORIGIN, fusion=load_fusion_config(None))
+        options = BuildOptions(origin=DEMO_ORIGIN, fusion=load_fusion_config(None), threads=threads)
         summary = build_sequence(log_dir, output.staging / "map", options)
         output.publish({"log": log_dir.name, "map": "map", "seed": seed, "frames": frames})
     map_dir = out / "map"

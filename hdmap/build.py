@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +23,7 @@ from tqdm import tqdm
 from hdmap.config import from_dict, to_dict
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import DRIVABLE, GroundTruthRasterizer, class_set, labelled_frames, same_camera
-from hdmap.data.records import VectorMap
+from hdmap.data.records import CameraFrame, VectorMap
 from hdmap.errors import ConfigError, FormatError, HdmapError, OutputError
 from hdmap.export import FORMATS, export_raster
 from hdmap.export.raster import MapRaster
@@ -31,10 +33,12 @@ from hdmap.geometry.grid import BevGrid
 from hdmap.mapping.fusion import DYNAMIC_CLASSES, Fuser, FusionConfig
 from hdmap.mapping.tiles import TiledMap
 from hdmap.outputs import OutputFolder, as_output_error
+from hdmap.pipeline import Worker, prefetch
 
 log = logging.getLogger(__name__)
 
 STATE_DIR = "map_state"
+PIPELINE_DEPTH = 4  # frames queued between reader, network and writer
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,8 @@ class BuildOptions:
         origin: (lat, lon) of the city origin, overriding the log's city.
         fusion: fusion parameters.
         batch_size: frames per network call.
+        threads: threads of the network and image resampling (None: hdmap.threads' default).
+        backend: network backend, "auto", "torch" or "onnx" (hdmap.backends).
     """
 
     weights: Path | None = None
@@ -58,6 +64,8 @@ class BuildOptions:
     origin: tuple[float, float] | None = None
     fusion: FusionConfig = field(default_factory=FusionConfig)
     batch_size: int = 1
+    threads: int | None = None
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         # Checked here, before any work: a bad option found after all frames wastes the run.
@@ -174,7 +182,8 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
     else:
         from hdmap.predict import Predictor
 
-        predictor = Predictor(options.weights, batch_size=options.batch_size)
+        predictor = Predictor(options.weights, batch_size=options.batch_size, threads=options.threads,
+                              backend=options.backend)
         classes = predictor.classes
     fuser = Fuser.new_map(classes, options.fusion, city=sequence.city)
     fuser.map.logs.append(sequence.log_id)
@@ -221,24 +230,38 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
         output.close()
 
 
+def _timed(items: Iterator, timings: dict[str, float], key: str) -> Iterator:
+    """`items`, adding the time spent producing each to `timings[key]`."""
+    while True:
+        t = time.perf_counter()
+        try:
+            item = next(items)
+        except StopIteration:
+            return
+        finally:
+            timings[key] += time.perf_counter() - t
+        yield item
+
+
 def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map, options: BuildOptions,
          progress: bool, classes: tuple[str, ...]) -> dict[str, Any]:
-    timings = {"read_and_predict": 0.0, "fuse": 0.0, "per_frame_accuracy": 0.0, "record": 0.0}
+    """The frame loop, pipelined (hdmap.pipeline): a reader thread loads, decodes and
+    resamples the next frames (or rasterises their ground truth), the caller's thread runs
+    the network, and a writer thread fuses, scores and records the frames behind it.
+    Timings are per stage, each measured in its own thread: `read` (reader), `wait_input` +
+    `predict` + `wait_output` (the caller's, adding up to `loop`), `fuse`,
+    `per_frame_accuracy`, `record` (writer); stages in different threads overlap."""
+    timings = dict.fromkeys(("read", "wait_input", "predict", "wait_output", "fuse", "per_frame_accuracy",
+                             "record"), 0.0)
     drivable = classes.index(DRIVABLE) if DRIVABLE in classes else None
     per_frame_iou: list[float] = []
     rasterizer: GroundTruthRasterizer | None = None
     total = sequence.count(options.every)
-    if predictor is not None:
-        stream = predictor.predict(sequence.frames(every=options.every))
-        pairs = ((f, p.probabilities, p.visible) for f, p in stream)
-    else:
-        stream = labelled_frames(sequence, class_set("default"), grid, every=options.every)
-        pairs = ((f, labels.masks.astype(np.float32), labels.visible) for f, labels in stream)
     bar = tqdm(total=total, desc=f"building {sequence.log_id}", unit="frame", disable=not progress)
-    loop_start = time.perf_counter()
-    t = time.perf_counter()
-    for frame, probabilities, visible in pairs:
-        timings["read_and_predict"] += time.perf_counter() - t
+
+    def write(item: tuple[CameraFrame, np.ndarray, np.ndarray]) -> None:
+        nonlocal rasterizer
+        frame, probabilities, visible = item
         t = time.perf_counter()
         fuser.add(probabilities, visible, frame.city_SE3_cam, frame.timestamp_ns)
         timings["fuse"] += time.perf_counter() - t
@@ -256,16 +279,47 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
             recorder.frame(frame, probabilities, visible)
         timings["record"] += time.perf_counter() - t
         bar.update()
+
+    if predictor is not None:
+        def inputs() -> Iterator[tuple[CameraFrame, np.ndarray, np.ndarray]]:
+            for frame in sequence.frames(every=options.every):
+                yield frame, predictor.warp(frame.image, frame.camera), predictor.warp.visible(grid, frame.camera)
+    else:
+        def inputs() -> Iterator[tuple[CameraFrame, np.ndarray, np.ndarray]]:
+            for frame, labels in labelled_frames(sequence, class_set("default"), grid, every=options.every):
+                yield frame, labels.masks.astype(np.float32), labels.visible
+
+    writer: Worker[tuple[CameraFrame, np.ndarray, np.ndarray]] = Worker(write, depth=PIPELINE_DEPTH)
+    loop_start = time.perf_counter()
+    try:
+        batch: list[tuple[CameraFrame, np.ndarray, np.ndarray]] = []
+        stream = _timed(prefetch(_timed(inputs(), timings, "read"), depth=PIPELINE_DEPTH), timings, "wait_input")
+        for item in stream:
+            batch.append(item)
+            if predictor is None or len(batch) == options.batch_size:
+                _predict_and_submit(batch, predictor, writer, timings)
+                batch = []
+        if batch:
+            _predict_and_submit(batch, predictor, writer, timings)
         t = time.perf_counter()
-    bar.close()
+        writer.close()
+        timings["wait_output"] += time.perf_counter() - t
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        bar.close()
     loop_s = time.perf_counter() - loop_start
-    skipped = [{"index": s.index, "path": s.path, "reason": s.reason} for s in sequence.skipped]
+    skipped = [{"index": s.index, "path": s.path, "kind": s.kind, "reason": s.reason} for s in sequence.skipped]
+    by_kind = dict(sorted(Counter(s.kind for s in sequence.skipped).items()))
     if skipped:
-        log.warning("%d of %d frames skipped (see summary.json)", len(skipped), total)
+        log.warning("%d of %d frames skipped (%s; see summary.json)", len(skipped), total,
+                    ", ".join(f"{n} {kind}" for kind, n in by_kind.items()))
     summary: dict[str, Any] = {
         "log_id": sequence.log_id, "city": sequence.city, "format": sequence.format,
         "camera": sequence.camera.name, "bev_source": options.bev_source,
-        "frames": {"total": len(sequence), "considered": total, "used": fuser.frames, "skipped": len(skipped)},
+        "frames": {"total": len(sequence), "considered": total, "used": fuser.frames, "skipped": len(skipped),
+                   "skipped_by_kind": by_kind},
         "skipped": skipped,
         "timings_s": {**timings, "loop": loop_s},
         "frames_per_s": fuser.frames / loop_s if loop_s > 0 else None,
@@ -273,6 +327,23 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
     if per_frame_iou:
         summary["per_frame"] = {"drivable_iou_mean": float(np.mean(per_frame_iou)), "frames": len(per_frame_iou)}
     return summary
+
+
+def _predict_and_submit(batch: list[tuple[CameraFrame, np.ndarray, np.ndarray]], predictor, writer: Worker,
+                        timings: dict[str, float]) -> None:
+    """Run the network on a batch of (frame, input image, visible) (for ground truth the
+    second item already is the BEV) and hand each result to the writer."""
+    t = time.perf_counter()
+    if predictor is None:
+        results = batch
+    else:
+        probabilities = predictor.probabilities([image for _, image, _ in batch])
+        results = [(frame, p, visible) for (frame, _, visible), p in zip(batch, probabilities, strict=True)]
+    timings["predict"] += time.perf_counter() - t
+    for result in results:
+        t = time.perf_counter()
+        writer.submit(result)
+        timings["wait_output"] += time.perf_counter() - t
 
 
 def _map_summary(raster: MapRaster, tiled_map: TiledMap) -> dict[str, Any]:

@@ -38,7 +38,7 @@ def built(sim_log, tmp_path_factory):
 
 def test_groundtruth_build_reproduces_the_drivable_area(built):
     out, summary = built
-    assert summary["frames"] == {"total": 40, "considered": 40, "used": 40, "skipped": 0}
+    assert summary["frames"] == {"total": 40, "considered": 40, "used": 40, "skipped": 0, "skipped_by_kind": {}}
     assert summary["accuracy"]["drivable_iou"] >= 0.97
     assert summary["map"]["class_area_m2"]["drivable"] > 500
     assert json.loads((out / "summary.json").read_text())["accuracy"] == summary["accuracy"]
@@ -148,7 +148,7 @@ def test_model_build_with_a_checkpoint(sim_log, tmp_path, grid_model_config):
                              progress=False)
     assert summary["frames"]["used"] == 5
     assert "per_frame" in summary and 0.0 <= summary["accuracy"]["drivable_iou"] <= 1.0
-    assert summary["outputs"]["geotiff"]["crs"] is None          # a "SIM" city has no georeference
+    assert summary["outputs"]["geotiff"]["crs"] is None          # a "SIM-5" city has no georeference
     assert sorted(p.name for p in out.iterdir()) == ["map.png", "map.tif", "map_state", "summary.json"]
 
 
@@ -209,7 +209,19 @@ def test_cli_build_export_merge(sim_log, tmp_path):
     assert result.exit_code == 0, result.output
     with rasterio.open(tmp_path / "b" / "map.tif") as src:
         assert src.crs.to_epsg() == 32617                       # the origin travels with the state
+    # A state and its own re-export hold the same log: merging them would count it twice.
     result = runner.invoke(cli, ["merge", str(out), str(tmp_path / "b"), "--out", str(tmp_path / "c"),
+                                 "--formats", "png"])
+    assert result.exit_code == 1 and "both contain log(s) sim-5" in result.output
+    # The same drive under another log id (same city) merges: its evidence adds up.
+    twin = tmp_path / "sim-5-again"
+    shutil.copytree(sim_log, twin)
+    archive = next((twin / "map").glob("log_map_archive_*.json"))
+    archive.rename(archive.with_name(archive.name.replace("sim-5____", "sim-5-again____")))
+    result = runner.invoke(cli, ["build", "sequence", str(twin), "--bev-source", "groundtruth", "--out",
+                                 str(tmp_path / "t"), "--formats", "png", "--origin", "40.44,-79.99", "--every", "2"])
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(cli, ["merge", str(out), str(tmp_path / "t"), "--out", str(tmp_path / "c"),
                                  "--formats", "png"])
     assert result.exit_code == 0, result.output
     merged, _ = load_state(tmp_path / "c")
@@ -308,3 +320,77 @@ def test_argoverse1_log_builds_with_the_model(av1_log, tmp_path, grid_model_conf
     assert "accuracy" not in summary                      # Argoverse 1 logs carry no map
     with rasterio.open(tmp_path / "map" / "map.tif") as src:
         assert src.crs.to_epsg() == 32617                 # PIT
+
+
+def example_log():
+    from tests.conftest import PROJECT_ROOT
+
+    return PROJECT_ROOT / "examples" / "sim-0042"
+
+
+@pytest.fixture(scope="module")
+def example_every_1(tmp_path_factory):
+    out = tmp_path_factory.mktemp("every") / "1"
+    return build_sequence(example_log(), out, BuildOptions(bev_source="groundtruth", formats=("geotiff",)),
+                          progress=False)
+
+
+@pytest.mark.parametrize("every", [5, 10])
+def test_sparse_frames_map_a_comparable_area_of_the_example(example_every_1, every, tmp_path):
+    """`--every 10` used to export an empty map (and `--every 5` 9 m2) from the example."""
+    summary = build_sequence(example_log(), tmp_path / "map",
+                             BuildOptions(bev_source="groundtruth", formats=("geotiff",), every=every), progress=False)
+    assert summary["frames"]["used"] == 100 // every
+    full = example_every_1["map"]["observed_area_m2"]
+    assert full > 3500
+    assert summary["map"]["observed_area_m2"] > 0.8 * full
+    assert summary["map"]["class_area_m2"]["drivable"] > 0.8 * example_every_1["map"]["class_area_m2"]["drivable"]
+    assert summary["accuracy"]["drivable_iou"] >= 0.99
+
+
+def test_a_build_that_maps_nothing_fails_and_says_why(tmp_path):
+    strict = FusionConfig(min_weight=1e6)                 # more than any log can give
+    out = tmp_path / "map"
+    with pytest.raises(FormatError, match=r"no cell of the map received enough evidence: \d+ cells in \d+ tiles "
+                                          r"seen by at most \d+ frames each"):
+        build_sequence(example_log(), out, BuildOptions(bev_source="groundtruth", every=10, fusion=strict),
+                       progress=False)
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+    toml = tmp_path / "strict.toml"
+    toml.write_text("min_weight = 1e6\n")
+    result = CliRunner().invoke(cli, ["build", "sequence", str(example_log()), "--bev-source", "groundtruth",
+                                      "--every", "10", "--fusion", str(toml), "--out", str(out)])
+    assert result.exit_code == 1 and "no cell of the map received enough evidence" in result.output
+    assert not out.exists()
+
+
+def test_the_argoverse1_test_log_maps_cells_not_nan(av1_log, tmp_path):
+    """Its 4 frames at 3 poses gave each cell at most 2 views: the former minimum summed
+    confidence (4) left every cell NaN, with exit 0."""
+    summary = build_sequence(av1_log, tmp_path / "map", BuildOptions(formats=("geotiff",)), progress=False)
+    assert summary["map"]["observed_area_m2"] > 100
+    with rasterio.open(tmp_path / "map" / "map.tif") as src:
+        drivable = src.read(1)
+    assert np.isfinite(drivable).sum() * 0.15625 ** 2 == pytest.approx(summary["map"]["observed_area_m2"])
+
+
+def test_an_empty_union_reports_the_iou_as_absent(tmp_path, capsys):
+    from hdmap.build import drivable_accuracy
+    from hdmap.cli.build import print_report
+    from hdmap.data.records import VectorMap
+    from hdmap.export.raster import MapRaster
+
+    raster = MapRaster(np.zeros((2, 8, 8), np.float32), np.ones((8, 8), np.int32), ("drivable", "vehicle"),
+                       0.5, 0.0, 4.0)
+    accuracy = drivable_accuracy(raster, VectorMap([]))    # nothing drivable in the map or the truth
+    assert accuracy["drivable_iou"] is None and accuracy["observed_cells"] == 64
+    far_away = VectorMap([np.array([[100.0, 100.0, 0.0], [101.0, 100.0, 0.0], [101.0, 101.0, 0.0],
+                                    [100.0, 101.0, 0.0]])])
+    assert drivable_accuracy(raster, far_away)["drivable_iou"] is None
+    raster.probabilities[0, :4] = 1.0                      # drivable where the truth has none: IoU 0
+    assert drivable_accuracy(raster, VectorMap([]))["drivable_iou"] == 0.0
+    summary = {"log_id": "x", "frames": {"used": 1, "skipped": 0}, "map": {"observed_area_m2": 16.0,
+               "class_area_m2": {"drivable": 0.0}}, "accuracy": {"drivable_iou": None},
+               "per_frame": {"drivable_iou_mean": None}, "outputs": {}}
+    print_report(summary, tmp_path)
+    assert "drivable IoU against the log's map: n/a (mean per-frame n/a)" in capsys.readouterr().out
