@@ -1,55 +1,103 @@
-"""`build sequence` end to end with the shipped model: frames/s of the whole loop (read,
-predict, fuse, record) and of each stage, on a simulated log.
+"""`build sequence` end to end with the shipped model and the defaults, idle and beside a
+competing busy process, interleaved in one run.
 
-    python benchmarks/build_speed.py [--log LOG] [--frames 200] [--batch-size 1] [--threads N]
-        [--backend auto|torch|onnx]
+    python benchmarks/build_speed.py [--log LOG] [--rounds 3] [--batch-size 1] [--threads N]
+        [--backend auto|torch|onnx] [--no-load]
 
-Without --log it simulates one (seed 3100, not seen in training). Prints JSON.
+The log defaults to the shipped example (examples/sim-0042, 100 frames). Each round builds
+the map twice, once with the machine as it is and once with one busy process started by
+the benchmark (a pure-Python spin loop, as another user's job would be), so the two
+conditions share the machine's drift. End to end is frames / the whole `build_sequence`
+(opening the log and the model, the pipelined loop, all exports); the interpreter's start
+is not in it. Prints JSON: medians, their ratio, per-stage milliseconds per frame.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import platform
+import statistics
 import tempfile
+import time
 from pathlib import Path
 
 from hdmap.build import BuildOptions, build_sequence
+from hdmap.threads import available_cores
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sim-0042"
+
+
+def spin(stop) -> None:
+    while not stop.is_set():
+        for _ in range(100_000):
+            pass
+
+
+def one_build(log: Path, options: BuildOptions) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        started = time.perf_counter()
+        summary = build_sequence(log, Path(tmp) / "map", options, progress=False)
+        summary["wall_s"] = time.perf_counter() - started
+    return summary
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--log", type=Path, default=None)
-    parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--log", type=Path, default=EXAMPLE)
+    parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--threads", type=int, default=None, help="[the cores this process may use]")
     parser.add_argument("--backend", default="auto", choices=["auto", "torch", "onnx"])
+    parser.add_argument("--no-load", action="store_true", help="Skip the rounds beside a busy process.")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        log = args.log
-        if log is None:
-            from hdmap.data.simulate.log import SimulationConfig, simulate_log
+    options = BuildOptions(batch_size=args.batch_size, origin=(40.44, -79.99), threads=args.threads,
+                           backend=args.backend)
+    one_build(args.log, options)  # warm-up: the ONNX export cache, page cache, lazy imports
+    runs: dict[str, list[dict]] = {"idle": [], "loaded": []}
+    for _ in range(args.rounds):
+        for condition in ("idle", "loaded"):
+            if condition == "loaded" and args.no_load:
+                continue
+            stop = multiprocessing.Event()
+            busy = multiprocessing.Process(target=spin, args=(stop,), daemon=True) if condition == "loaded" else None
+            if busy:
+                busy.start()
+                time.sleep(0.5)
+            try:
+                runs[condition].append(one_build(args.log, options))
+            finally:
+                if busy:
+                    stop.set()
+                    busy.join()
 
-            log = Path(tmp) / "sim-3100"
-            simulate_log(log, SimulationConfig(seed=3100, frames=args.frames), preview=False)
-        summary = build_sequence(log, Path(tmp) / "map", BuildOptions(batch_size=args.batch_size,
-                                                                      origin=(40.44, -79.99), threads=args.threads,
-                                                                      backend=args.backend), progress=False)
-    t = summary["timings_s"]
-    used = summary["frames"]["used"]
+    def report(summaries: list[dict]) -> dict | None:
+        if not summaries:
+            return None
+        used = summaries[0]["frames"]["used"]
+        stages = summaries[0]["timings_s"].keys() - {"total", "export", "loop"}
+        return {
+            "end_to_end_frames_per_s": round(statistics.median(used / s["wall_s"] for s in summaries), 1),
+            "loop_frames_per_s": round(statistics.median(s["frames_per_s"] for s in summaries), 1),
+            "runs_end_to_end_frames_per_s": [round(used / s["wall_s"], 1) for s in summaries],
+            "ms_per_frame": {k: round(1e3 * statistics.median(s["timings_s"][k] for s in summaries) / used, 2)
+                             for k in sorted(stages)},
+            "export_s": round(statistics.median(s["timings_s"]["export"] for s in summaries), 2)}
+
+    idle, loaded = report(runs["idle"]), report(runs["loaded"])
+    first = runs["idle"][0]
     print(json.dumps({
-        "benchmark": "build_speed", "log": str(args.log or "simulated seed 3100"), "frames": used,
-        "batch_size": args.batch_size, "threads": args.threads, "backend": args.backend,
-        "loop_frames_per_s": round(summary["frames_per_s"], 1),
-        "end_to_end_frames_per_s": round(used / t["total"], 1),
-        "ms_per_frame": {k: round(1e3 * t[k] / used, 2)
-                         for k in ("read_and_predict", "fuse", "per_frame_accuracy", "record")},
-        "export_s": round(t["export"], 2), "total_s": round(t["total"], 2),
-        "drivable_iou_fused": summary.get("accuracy", {}).get("drivable_iou"),
-        "drivable_iou_per_frame_mean": summary.get("per_frame", {}).get("drivable_iou_mean"),
-        "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count()}, indent=2))
+        "benchmark": "build_speed", "log": str(args.log), "frames": first["frames"]["used"],
+        "rounds": args.rounds, "batch_size": args.batch_size, "threads": args.threads or available_cores(),
+        "backend": args.backend, "idle": idle, "with_one_busy_process": loaded,
+        "loaded_over_idle": round(loaded["end_to_end_frames_per_s"] / idle["end_to_end_frames_per_s"], 2)
+        if loaded else None,
+        "drivable_iou_fused": first.get("accuracy", {}).get("drivable_iou"),
+        "drivable_iou_per_frame_mean": first.get("per_frame", {}).get("drivable_iou_mean"),
+        "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+        "load_average_at_end": os.getloadavg()[0]}, indent=2))
 
 
 if __name__ == "__main__":

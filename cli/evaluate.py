@@ -8,9 +8,6 @@ from pathlib import Path
 import click
 
 from hdmap.cli.options import backend_option, json_option, threads_option
-from hdmap.data import expand_logs
-from hdmap.evaluate import evaluate
-from hdmap.predict import Predictor
 
 
 @click.command("eval")
@@ -28,6 +25,10 @@ from hdmap.predict import Predictor
 def eval_command(logs, weights, every, out, pictures, threads, backend, as_json) -> None:
     """Evaluate on LOGS (log folders or folders of logs): dataset-level IoU and average
     precision per class on visible cells, and the paper's per-image protocol."""
+    from hdmap.data import expand_logs
+    from hdmap.evaluate import evaluate
+    from hdmap.predict import Predictor
+
     predictor = Predictor(weights, batch_size=4, threads=threads, backend=backend)
     summary = evaluate(expand_logs(list(logs)), predictor, every=every, pictures=pictures, out=out)
     if as_json:

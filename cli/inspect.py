@@ -7,7 +7,6 @@ import dataclasses
 import click
 
 from hdmap.cli.options import camera_option, echo_record, json_option
-from hdmap.data import open_sequence
 
 
 @click.command("inspect")
@@ -20,6 +19,8 @@ def inspect_command(log: str, camera: str | None, as_json: bool) -> None:
     A log without images (such as a real Argoverse 2 log before `hdmap simulate
     --from-log` renders them) is summarised too, with a note that it has no frames.
     """
+    from hdmap.data import open_sequence
+
     info = open_sequence(log, camera, require_images=False).info()
     data = dataclasses.asdict(info)
     hint = None

@@ -6,12 +6,8 @@ import json
 from pathlib import Path
 
 import click
-import torch
-from torch.utils.flop_counter import FlopCounterMode
 
 from hdmap.cli.options import json_option
-from hdmap.model import FTVP, load_model_config
-from hdmap.model.checkpoint import load_model, save_checkpoint
 
 PAPER = {"params_m": 24.43, "gflops": 48.04, "fps_titan_xp": 25}
 
@@ -27,6 +23,11 @@ def model_group() -> None:
 @json_option
 def info_command(config_name: str, as_json: bool) -> None:
     """Parameters and FLOPs at the config's input size (batch 1)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from hdmap.model import FTVP, load_model_config
+
     cfg = load_model_config(config_name)
     torch.manual_seed(0)
     model = FTVP(cfg).eval()
@@ -62,6 +63,8 @@ def pack_command(checkpoint: Path, out: Path, full: bool) -> None:
     """Strip a training checkpoint to what inference needs (weights, config, metrics,
     how it was trained) and store it in half precision: this is how the shipped weights
     are made."""
+    from hdmap.model.checkpoint import load_model, save_checkpoint
+
     model, payload = load_model(checkpoint)
     keep = {k: payload[k] for k in ("train_config", "class_frequencies", "train_logs", "val_logs") if k in payload}
     if "history" in payload:

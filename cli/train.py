@@ -7,9 +7,6 @@ from pathlib import Path
 import click
 
 from hdmap.cli.options import threads_option
-from hdmap.data import expand_logs
-from hdmap.model.config import load_model_config
-from hdmap.train import load_train_config, train
 
 
 @click.command("train")
@@ -30,6 +27,10 @@ from hdmap.train import load_train_config, train
 def train_command(logs, val_logs, out, config_name, epochs, batch_size, seed, every, threads, resume, init) -> None:
     """Train on LOGS (log folders, or folders of logs) with ground truth from their maps
     and annotations; validate on --val each epoch."""
+    from hdmap.data import expand_logs
+    from hdmap.model.config import load_model_config
+    from hdmap.train import load_train_config, train
+
     model_config = load_model_config(config_name)
     train_config = load_train_config(config_name, epochs=epochs, batch_size=batch_size, seed=seed,
                                      every=every, threads=threads)

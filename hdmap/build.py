@@ -25,7 +25,8 @@ from hdmap.data import open_sequence
 from hdmap.data.groundtruth import DRIVABLE, GroundTruthRasterizer, class_set, labelled_frames, same_camera
 from hdmap.data.records import CameraFrame, VectorMap
 from hdmap.errors import ConfigError, FormatError, HdmapError, OutputError
-from hdmap.export import FORMATS, export_raster
+from hdmap.export import FORMATS
+from hdmap.export.files import export_raster
 from hdmap.export.raster import MapRaster
 from hdmap.export.rerun import RerunRecorder
 from hdmap.geometry.geo import GeoReference

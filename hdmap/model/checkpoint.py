@@ -36,8 +36,12 @@ def save_checkpoint(path: Path, model: FTVP, *, epoch: int, metrics: dict[str, A
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.partial")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # Ctrl-C or a full disk mid-save: no half file is left
+        raise
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:

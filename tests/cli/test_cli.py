@@ -61,3 +61,21 @@ def test_simulate_into_non_empty_folder_fails_cleanly(tmp_path):
     (tmp_path / "taken.txt").write_text("x")
     result = run("simulate", str(tmp_path), "--frames", "2", "--scale", "0.1")
     assert result.exit_code == 1 and "not empty" in result.output
+
+
+def test_help_and_argument_errors_load_no_heavy_library():
+    # Startup time is measured by benchmarks; what keeps it short is testable: `--help`
+    # and early argument errors import neither torch nor rasterio, Rerun or OpenCV.
+    import subprocess
+    import sys
+
+    script = ("import sys\n"
+              "from click.testing import CliRunner\n"
+              "from hdmap.cli.main import cli\n"
+              "for args in (['--help'], ['build', 'sequence', '--help'], ['build', 'sequence', '/no/such/log'],\n"
+              "             ['eval', '--help'], ['train', '--help'], ['model', 'info', '--help']):\n"
+              "    CliRunner().invoke(cli, args)\n"
+              "heavy = sorted(m for m in ('torch', 'rasterio', 'rerun', 'cv2', 'onnxruntime') if m in sys.modules)\n"
+              "print(','.join(heavy))\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == ""
