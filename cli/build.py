@@ -1,4 +1,8 @@
-"""`hdmap build sequence`, `hdmap export`, `hdmap merge`, `hdmap view`, `hdmap demo`."""
+"""`hdmap build sequence`, `hdmap export`, `hdmap merge`, `hdmap view`, `hdmap demo`.
+
+The library (torch, rasterio, Rerun) is imported inside the commands, so that `--help`
+and argument errors answer at once.
+"""
 
 from __future__ import annotations
 
@@ -10,12 +14,10 @@ from pathlib import Path
 
 import click
 
-from hdmap.build import BuildOptions, build_sequence, export_states
 from hdmap.cli.options import backend_option, camera_option, json_option, threads_option
 from hdmap.config import from_dict, packaged_config, read_toml
 from hdmap.errors import ConfigError, MissingFileError
 from hdmap.export import FORMATS, parse_formats
-from hdmap.mapping.fusion import FusionConfig
 
 DEMO_ORIGIN = (40.44, -79.99)  # downtown Pittsburgh: the demo map lands somewhere real
 
@@ -30,7 +32,9 @@ def parse_origin(text: str | None) -> tuple[float, float] | None:
     return lat, lon
 
 
-def load_fusion_config(path: str | None) -> FusionConfig:
+def load_fusion_config(path: str | None):
+    from hdmap.mapping.fusion import FusionConfig
+
     source = Path(path) if path else packaged_config("fusion")
     return from_dict(FusionConfig, read_toml(source), str(source))
 
@@ -91,10 +95,13 @@ def sequence_command(log, weights, out, camera, every, bev_source, formats, orig
     """Build the map of LOG (Argoverse 2, Argoverse 1 or simulated)."""
     if not Path(log).is_dir():
         raise MissingFileError(f"{log}: no such log folder")
+    formats, origin = parse_formats(formats), parse_origin(origin)
+    from hdmap.build import BuildOptions, build_sequence
+
     out = out or Path("hdmap-out") / Path(log).name
     options = BuildOptions(weights=weights, camera=camera, every=every, bev_source=bev_source,
-                           formats=parse_formats(formats), origin=parse_origin(origin),
-                           fusion=load_fusion_config(fusion_path), batch_size=batch_size,
+                           formats=formats, origin=origin, fusion=load_fusion_config(fusion_path),
+                           batch_size=batch_size,
                            threads=threads, backend=backend)
     summary = build_sequence(Path(log), out, options, progress=not as_json)
     if as_json:
@@ -110,6 +117,8 @@ def sequence_command(log, weights, out, camera, every, bev_source, formats, orig
 @origin_option
 def export_command(state, out, formats, origin) -> None:
     """Re-export a saved map state (an output folder or its map_state/)."""
+    from hdmap.build import export_states
+
     state = Path(state)
     out = out or (state.parent if state.name == "map_state" else state).with_name(
         (state.parent if state.name == "map_state" else state).name + "-export")
@@ -124,6 +133,8 @@ def export_command(state, out, formats, origin) -> None:
 @origin_option
 def merge_command(states, out, formats, origin) -> None:
     """Merge saved map states (of one city) by adding their tiles, and export the result."""
+    from hdmap.build import export_states
+
     summary = export_states(list(states), out, parse_formats(formats), parse_origin(origin))
     print_report(summary, out)
 
@@ -170,6 +181,7 @@ def view_command(folder) -> None:
 @threads_option
 def demo_command(out, seed, frames, threads) -> None:
     """Simulate a log and build its map with the shipped weights."""
+    from hdmap.build import BuildOptions, build_sequence
     from hdmap.data.simulate.log import SimulationConfig, simulate_log
     from hdmap.outputs import OutputFolder
 
@@ -187,3 +199,7 @@ def demo_command(out, seed, frames, threads) -> None:
     map_dir = out / "map"
     print_report(summary, map_dir)
     click.echo(f"view it: hdmap view {map_dir}   (or open {map_dir / 'map.png'})")
+
+from hdmap.cli.city import city_command  # noqa: E402 - at the end: it uses the options above
+
+build_group.add_command(city_command)

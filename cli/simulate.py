@@ -6,7 +6,6 @@ import click
 
 from hdmap.cli.options import echo_record, json_option, threads_option
 from hdmap.config import from_dict, packaged_config, read_toml
-from hdmap.data.simulate.log import SimulationConfig, render_real_log, simulate_log
 from hdmap.threads import configure_threads
 
 
@@ -34,6 +33,8 @@ def simulate_command(out: str, config_path: str | None, seed: int | None, drive:
                      from_log: str | None, threads: int | None, as_json: bool) -> None:
     """Write an Argoverse 2 sensor log to OUT (a new folder), with a preview.png of a few
     frames beside their ground-truth BEVs."""
+    from hdmap.data.simulate.log import SimulationConfig, render_real_log, simulate_log
+
     configure_threads(threads)
     path = config_path or packaged_config("simulation")
     config = from_dict(SimulationConfig, read_toml(path), str(path), seed=seed, drive=drive, frames=frames,

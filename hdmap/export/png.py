@@ -56,15 +56,22 @@ def write_map_png(raster: MapRaster, path: Path, max_side_px: int = 8192) -> Non
     factor = max(1, math.ceil(max(raster.shape) / max_side_px))
     if factor > 1:
         rgba = rgba[::factor, ::factor]
+    write_picture_png(rgba, raster.classes, raster.resolution_m * factor, path)
+
+
+def write_picture_png(rgba: np.ndarray, classes: tuple[str, ...], pixel_m: float, path: Path) -> None:
+    """Write an (H, W, 4) map picture (`colorize`'s colours, `pixel_m` metres a pixel) on
+    the dark background, with the legend and a 20 m scale bar: `write_map_png`'s page, for
+    pictures made elsewhere (the windowed city overview)."""
     rgb = np.empty(rgba.shape[:2] + (3,), np.uint8)
     rgb[:] = BACKGROUND
     opaque = rgba[:, :, 3] > 0
     rgb[opaque] = rgba[opaque, :3]
-    legend_h = 28 + 22 * (len(raster.classes) + 2)
+    legend_h = 28 + 22 * (len(classes) + 2)
     canvas = np.full((max(rgb.shape[0], legend_h + 20), rgb.shape[1] + 230, 3), BACKGROUND, np.uint8)
     canvas[:rgb.shape[0], :rgb.shape[1]] = rgb
     x0 = rgb.shape[1] + 15
-    entries = [(name, CLASS_COLORS.get(name, (160, 160, 160))) for name in raster.classes]
+    entries = [(name, CLASS_COLORS.get(name, (160, 160, 160))) for name in classes]
     entries += [("observed, no class", OBSERVED_GROUND), ("not observed", BACKGROUND)]
     cv2.putText(canvas, "hdmap", (x0, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (235, 235, 235), 1, cv2.LINE_AA)
     for k, (name, color) in enumerate(entries):
@@ -74,7 +81,7 @@ def write_map_png(raster: MapRaster, path: Path, max_side_px: int = 8192) -> Non
         cv2.putText(canvas, name, (x0 + 24, y + 13), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (235, 235, 235), 1,
                     cv2.LINE_AA)
     # A 20 m scale bar.
-    px = 20.0 / (raster.resolution_m * factor)
+    px = 20.0 / pixel_m
     y = 40 + 22 * len(entries) + 20
     cv2.line(canvas, (x0, y), (x0 + int(round(px)), y), (235, 235, 235), 2)
     cv2.putText(canvas, "20 m", (x0, y + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (235, 235, 235), 1, cv2.LINE_AA)

@@ -17,6 +17,7 @@ Entities:
 from __future__ import annotations
 
 import os
+import threading
 import uuid
 from pathlib import Path
 
@@ -37,6 +38,7 @@ from hdmap.visualize import CLASS_COLORS
 UNOBSERVED_ID = 255
 MAP_BELOW_GROUND_M = 0.02  # the map sits just under the ego's wheels: the trajectory stays visible
 FLUSH_TIMEOUT_S = 120.0
+ABORT_TIMEOUT_S = 10.0
 
 
 def class_ids(layers: np.ndarray, classes: tuple[str, ...], observed: np.ndarray | None,
@@ -204,11 +206,91 @@ class RerunRecorder:
             self.abort()
             raise OutputError(f"{self.path}: the Rerun recording could not be written ({err}); "
                               f"is the disk full?") from err
-        rec.disconnect()
+        if not _bounded(rec.disconnect, FLUSH_TIMEOUT_S):
+            self.abort()
+            raise OutputError(f"{self.path}: the Rerun recording did not finish writing in {FLUSH_TIMEOUT_S:.0f} s; "
+                              f"is the disk full or failing?")
         os.replace(self.tmp, self.path)
 
     def abort(self) -> None:
+        """Drop the recording. Bounded too: with its file unwritable, Rerun's disconnect
+        can wait forever for the data it still holds."""
         try:
-            self.rec.disconnect()
+            _bounded(self.rec.disconnect, ABORT_TIMEOUT_S)
         finally:
             self.tmp.unlink(missing_ok=True)
+
+
+def _bounded(call, timeout_s: float) -> bool:
+    """Run `call()` in a daemon thread; whether it returned within `timeout_s` (if not,
+    it is left behind: the process can still exit)."""
+    done = threading.Event()
+
+    def run() -> None:
+        try:
+            call()
+        finally:
+            done.set()
+
+    threading.Thread(target=run, name="hdmap-rerun-close", daemon=True).start()
+    return done.wait(timeout_s)
+
+
+def record_city(path: Path, classes: tuple[str, ...], georef: GeoReference | None, name: str, ids: np.ndarray,
+                rgba: np.ndarray, extent_m: tuple[float, float, float, float],
+                trajectories: dict[str, np.ndarray]) -> None:
+    """Write a city's recording: its map (an overview picture, see
+    `hdmap.export.windowed.overview`) in the city frame and as a 2-D image, and every log's
+    trajectory, under `world/trajectories/<log_id>` (and `geo/trajectories/<log_id>`).
+
+    Args:
+        path: the .rrd to write (staged, then renamed).
+        classes: layer names (the annotation context).
+        georef: the city's georeference, or None.
+        name: the recording's name (its id derives from it: outputs stay reproducible).
+        ids: (H, W) uint8 class ids of the overview.
+        rgba: (H, W, 4) uint8 colours of the overview.
+        extent_m: (left, top, right, bottom) of the overview in the city frame.
+        trajectories: (P, 3) ego positions per log id.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.partial.rrd")
+    rec = rr.RecordingStream("hdmap", recording_id=str(uuid.uuid5(uuid.NAMESPACE_URL, f"hdmap/city/{name}")))
+    rec.save(tmp, default_blueprint=rrb.Blueprint(
+        rrb.Horizontal(rrb.Spatial3DView(origin="world", name="city frame"),
+                       rrb.Vertical(rrb.Spatial2DView(origin="map", name="city map"),
+                                    *([rrb.MapView(origin="geo", name="on the Earth")] if georef else []))),
+        collapse_panels=True))
+    try:
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("map", annotation_context(classes), static=True)
+        rec.log("map", rr.SegmentationImage(ids), static=True)
+        positions = [p for p in trajectories.values() if len(p)]
+        for log_id, xyz in sorted(trajectories.items()):
+            if len(xyz) < 2:
+                continue
+            rec.log(f"world/trajectories/{log_id}", rr.LineStrips3D([xyz], colors=[(255, 80, 0)], radii=0.15),
+                    static=True)
+            if georef is not None:
+                lonlat = georef.city_to_wgs84(xyz[:, :2])
+                rec.log(f"geo/trajectories/{log_id}",
+                        rr.GeoLineStrings(lat_lon=[lonlat[:, ::-1]], colors=[(255, 80, 0)],
+                                          radii=rr.Radius.ui_points(3.0)), static=True)
+        # Heights from a bounded sample of the poses: the mesh needs the ground, not every pose.
+        ground = np.concatenate(positions) if positions else np.zeros((0, 3))
+        ground = ground[::max(1, len(ground) // 20000)]
+        vertices, triangles, texcoords = ground_mesh(*extent_m, ground)
+        rec.log("world/map", rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles,
+                                       vertex_texcoords=texcoords, albedo_texture=rgba,
+                                       vertex_normals=np.tile([0.0, 0.0, 1.0], (len(vertices), 1))), static=True)
+        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+    except RuntimeError as err:
+        rec.disconnect()
+        tmp.unlink(missing_ok=True)
+        raise OutputError(f"{path}: the Rerun recording could not be written ({err}); is the disk full?") from err
+    except BaseException:
+        rec.disconnect()
+        tmp.unlink(missing_ok=True)
+        raise
+    rec.disconnect()
+    os.replace(tmp, path)

@@ -25,8 +25,22 @@ def polygons_city(mask: np.ndarray, raster: MapRaster, simplify_m: float, min_ar
     """Connected regions of `mask` as valid, simplified polygons in city metres."""
     if not mask.any():
         return []
-    shapes = features.shapes(mask.astype(np.uint8), mask=mask, connectivity=4, transform=raster.city_transform())
-    polys = [shape(geom) for geom, value in shapes if value == 1]
+    return clean_regions(mask_polygons(mask, raster.city_transform()), simplify_m, min_area_m2)
+
+
+def mask_polygons(mask: np.ndarray, city_transform) -> list[shapely.Geometry]:
+    """The pixel outlines of `mask`'s regions (4-connected) in city metres, unsimplified:
+    pieces of one window, to be united with their neighbours' by `clean_regions`."""
+    if not mask.any():
+        return []
+    shapes = features.shapes(mask.astype(np.uint8), mask=mask, connectivity=4, transform=city_transform)
+    return [shape(geom) for geom, value in shapes if value == 1]
+
+
+def clean_regions(polys: list[shapely.Geometry], simplify_m: float, min_area_m2: float) -> list[shapely.Geometry]:
+    """Polygons united, made valid, simplified and filtered by area."""
+    if not polys:
+        return []
     merged = shapely.make_valid(shapely.unary_union(polys))
     simplified = shapely.make_valid(merged.simplify(simplify_m, preserve_topology=True))
     parts = [g for g in getattr(simplified, "geoms", [simplified]) if g.geom_type == "Polygon"]
@@ -39,23 +53,35 @@ def _to_wgs84(geom: shapely.Geometry, georef: GeoReference) -> shapely.Geometry:
     return orient(lonlat, sign=1.0) if lonlat.geom_type == "Polygon" else lonlat
 
 
+def region_settings(name: str, simplify_m: float = 0.2) -> tuple[float, float]:
+    """(simplify_m, min_area_m2) of class `name`'s regions: vehicles finer and smaller."""
+    return (0.05, 1.0) if name in DYNAMIC_CLASSES else (simplify_m, 2.0)
+
+
+def region_features(name: str, regions: list[shapely.Geometry], georef: GeoReference) -> list[dict[str, Any]]:
+    """GeoJSON features of class `name`'s regions (city metres): footprints (oriented
+    boxes) for the dynamic classes, areas for the others."""
+    feats = []
+    for region in regions:
+        if name in DYNAMIC_CLASSES:
+            box = region.minimum_rotated_rectangle
+            xy = np.asarray(box.exterior.coords)[:4]
+            sides = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)
+            feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(box, georef)),
+                          "properties": {"class": name, "kind": "footprint", "area_m2": round(region.area, 2),
+                                         "length_m": round(float(sides.max()), 2),
+                                         "width_m": round(float(sides.min()), 2)}})
+        else:
+            feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(region, georef)),
+                          "properties": {"class": name, "kind": "area", "area_m2": round(region.area, 2)}})
+    return feats
+
+
 def feature_collection(raster: MapRaster, georef: GeoReference, simplify_m: float = 0.2) -> dict[str, Any]:
     feats = []
     for name in raster.classes:
-        mask = raster.mask(name)
-        if name in DYNAMIC_CLASSES:
-            for region in polygons_city(mask, raster, simplify_m=0.05, min_area_m2=1.0):
-                box = region.minimum_rotated_rectangle
-                xy = np.asarray(box.exterior.coords)[:4]
-                sides = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)
-                feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(box, georef)),
-                              "properties": {"class": name, "kind": "footprint", "area_m2": round(region.area, 2),
-                                             "length_m": round(float(sides.max()), 2),
-                                             "width_m": round(float(sides.min()), 2)}})
-        else:
-            for region in polygons_city(mask, raster, simplify_m=simplify_m, min_area_m2=2.0):
-                feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(region, georef)),
-                              "properties": {"class": name, "kind": "area", "area_m2": round(region.area, 2)}})
+        simplify, min_area = region_settings(name, simplify_m)
+        feats += region_features(name, polygons_city(raster.mask(name), raster, simplify, min_area), georef)
     return {"type": "FeatureCollection", "features": feats}
 
 

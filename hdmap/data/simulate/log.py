@@ -44,6 +44,9 @@ AV2_RING_FRONT_CENTER = PinholeCamera(
         [1.6350176513238963, 0.0026764466473251165, 1.3979667966613305]))
 
 START_NS = 315_970_000_000_000_000  # simulated logs start in the Argoverse 2 epoch range
+# Drive K of a world starts K hours after drive 0: its traffic is of another time, and the
+# later drive wins where vehicle layers are fused latest-wins.
+DRIVE_INTERVAL_NS = 3600 * 1_000_000_000
 POSE_RATE_HZ = 100.0
 SWEEP_RATE_HZ = 10.0
 ANNOTATION_RANGE_M = 100.0
@@ -54,7 +57,11 @@ class SimulationConfig:
     """What `hdmap simulate` makes.
 
     Attributes:
-        seed: the world, route, traffic, palette and sensor noise all derive from it.
+        seed: the world derives from it; with `drive` 0 also the route, traffic, palette
+            and sensor noise (the logs of earlier versions, unchanged).
+        drive: which drive through the seed's world: K > 0 takes its route, traffic,
+            lighting, sensor noise and start time (`START_NS + K * DRIVE_INTERVAL_NS`)
+            from (seed, K), so drives of one world overlap on the same roads.
         frames: camera frames to render.
         fps: camera frame rate.
         camera_scale: image size relative to the real 1550 x 2048 camera (intrinsics
@@ -65,6 +72,7 @@ class SimulationConfig:
     """
 
     seed: int = 0
+    drive: int = 0
     frames: int = 200
     fps: float = 10.0
     camera_scale: float = 0.25
@@ -76,6 +84,8 @@ class SimulationConfig:
     def __post_init__(self) -> None:
         if self.frames < 1:
             raise ConfigError(f"frames must be >= 1, got {self.frames}")
+        if not isinstance(self.drive, int) or isinstance(self.drive, bool) or self.drive < 0:
+            raise ConfigError(f"drive must be a whole number >= 0, got {self.drive!r}")
         if not 0 < self.fps <= 100:
             raise ConfigError(f"fps must be in (0, 100], got {self.fps}")
         if not 0.05 <= self.camera_scale <= 1.0:
@@ -175,32 +185,41 @@ def simulate_log(out: Path, config: SimulationConfig | None = None, preview: boo
     rng = np.random.default_rng(cfg.seed)
     # The city is named from the log's seed (the one a user gives), not the derived world seed.
     world = generate_world(int(rng.integers(2**31)), cfg.world, city=simulated_city(cfg.seed))
+    start_ns = START_NS + cfg.drive * DRIVE_INTERVAL_NS
+    # Drive 0 draws everything from the seed's one stream, as logs always have; drive K > 0
+    # draws what belongs to the drive from (seed, K) and the look of the city from a
+    # stream of the seed alone, shared by all its drives.
+    drive_rng = rng if cfg.drive == 0 else np.random.default_rng([cfg.seed, cfg.drive])
+    look_rng = rng if cfg.drive == 0 else np.random.default_rng([cfg.seed, 0])
     duration_s = (cfg.frames - 1) / cfg.fps
-    ego_drive = drive(random_route(world, rng, cfg.speed_mps * duration_s + 50.0), cfg.speed_mps)
+    ego_drive = drive(random_route(world, drive_rng, cfg.speed_mps * duration_s + 50.0), cfg.speed_mps)
     # Poses run a little past the last frame so that every frame has a pose to both sides.
-    trajectory = ego_trajectory(ego_drive, START_NS, duration_s + 0.2, POSE_RATE_HZ)
-    add_traffic(world, rng, ego_drive, duration_s + 0.2, cfg.traffic)
+    trajectory = ego_trajectory(ego_drive, start_ns, duration_s + 0.2, POSE_RATE_HZ)
+    add_traffic(world, drive_rng, ego_drive, duration_s + 0.2, cfg.traffic)
     camera = AV2_RING_FRONT_CENTER.scaled(cfg.camera_scale)
-    scene = Scene.from_world(world, rng)
-    renderer = Renderer(camera, scene, Palette.random(rng), seed=int(rng.integers(2**31)))
+    scene = Scene.from_world(world, look_rng)
+    renderer = Renderer(camera, scene, Palette.random(drive_rng), seed=int(drive_rng.integers(2**31)))
 
     with _staged(out) as tmp:
         argoverse2.write_trajectory(tmp, trajectory)
         argoverse2.write_calibration(tmp, [camera])
         argoverse2.write_vector_map(tmp, out.name, world.city, world.vector_map())
-        sweeps = _frame_times_ns(START_NS, int(np.floor((duration_s + 0.2) * SWEEP_RATE_HZ)) + 1, SWEEP_RATE_HZ)
+        sweeps = _frame_times_ns(start_ns, int(np.floor((duration_s + 0.2) * SWEEP_RATE_HZ)) + 1, SWEEP_RATE_HZ)
         stamps, rows = [], []
         for t in sweeps:
-            c = _actor_cuboids(world, (t - START_NS) / 1e9, trajectory.at(int(t)), ANNOTATION_RANGE_M)
+            c = _actor_cuboids(world, (t - start_ns) / 1e9, trajectory.at(int(t)), ANNOTATION_RANGE_M)
             stamps.append(np.full(len(c), t, dtype=np.int64))
             rows.append(c)
         argoverse2.write_annotations(tmp, np.concatenate(stamps), Cuboids.concat(rows))
-        stamps_cam = _frame_times_ns(START_NS, cfg.frames, cfg.fps)
+        stamps_cam = _frame_times_ns(start_ns, cfg.frames, cfg.fps)
         fps = _write_images(
             tmp, renderer, camera, stamps_cam, trajectory.at,
-            lambda k, t, pose: _actor_cuboids(world, (t - START_NS) / 1e9, pose, 160.0),
+            lambda k, t, pose: _actor_cuboids(world, (t - start_ns) / 1e9, pose, 160.0),
             cfg.jpeg_quality, f"rendering {out.name}")
-        size, previewed = _finish(tmp, {"simulator": asdict(cfg)}, preview)
+        settings = asdict(cfg)
+        if cfg.drive == 0:
+            del settings["drive"]  # drive 0 logs stay byte for byte what they were
+        size, previewed = _finish(tmp, {"simulator": settings}, preview)
     span = trajectory.path_length_m(int(stamps_cam[0]), int(stamps_cam[-1]))
     return LogSummary(str(out), cfg.frames, duration_s, span, camera.size, size, fps,
                       str(out / "preview.png") if previewed else None)

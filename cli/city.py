@@ -1,0 +1,70 @@
+"""`hdmap build city LOGS... --out DIR`: one map per city from many logs, local or on Ray."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from hdmap.cli.build import formats_option, load_fusion_config, origin_option, parse_origin
+from hdmap.cli.options import camera_option, json_option
+from hdmap.export import parse_formats
+
+
+@click.command("city")
+@click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Output folder: one DIR/<city>/ each.")
+@click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="Run the logs' builds in this process, or as Ray tasks.")
+@click.option("--address", default=None, metavar="ADDR",
+              help="Ray cluster to join (e.g. 10.0.0.5:6379, or 'auto') [a local Ray instance].")
+@click.option("--workers", type=int, default=None, metavar="N",
+              help="Tasks at a time with --engine ray [the CPUs Ray has / --threads].")
+@click.option("--city", default=None, help="Map only this city; logs of other cities are left out and listed.")
+@click.option("--weights", type=click.Path(path_type=Path), default=None,
+              help="Checkpoint [the shipped CPU-default weights].")
+@camera_option
+@click.option("--every", type=int, default=1, show_default=True, help="Fuse every n-th frame.")
+@click.option("--bev-source", type=click.Choice(["model", "groundtruth"]), default="model", show_default=True,
+              help="Fuse network predictions, or ground-truth BEVs from the logs' maps and cuboids.")
+@formats_option
+@origin_option
+@click.option("--fusion", "fusion_path", default=None, help="Fusion TOML [configs/fusion.toml].")
+@click.option("--threads", type=int, default=None, metavar="N",
+              help="Network threads (and Ray CPUs) per task [1: the map is then the same bit for bit "
+                   "whatever the engine and the workers].")
+@json_option
+def city_command(logs, out, engine, address, workers, city, weights, camera, every, bev_source, formats, origin,
+                 fusion_path, threads, as_json) -> None:
+    """Build the city maps of LOGS (log folders or folders of logs, e.g. an Argoverse 2
+    split): each city's map in DIR/<city>/, each log's state in DIR/<city>/logs/<log_id>/.
+    A rerun reuses the logs already built."""
+    from hdmap.build import BuildOptions
+    from hdmap.city import CityOptions, build_city
+
+    build = BuildOptions(weights=weights, camera=camera, every=every, bev_source=bev_source,
+                         formats=parse_formats(formats), origin=parse_origin(origin),
+                         fusion=load_fusion_config(fusion_path), threads=threads)
+    options = CityOptions(build=build, engine=engine, address=address, workers=workers, city=city)
+    report = build_city(list(logs), out, options, progress=not as_json)
+    if as_json:
+        click.echo(json.dumps(report, indent=2, default=str))
+        return
+    for name, s in report["cities"].items():
+        n = s["logs"]
+        click.echo(f"{name}: {n['built']} logs built, {n['reused']} reused, {n['failed']} failed "
+                   f"({s['engine']}, {s['workers']} workers x {s['threads_per_worker']} threads)")
+        for failed in s["failed"]:
+            click.echo(f"  failed {failed['log_id']}: {failed['error']}")
+        fps = s.get("frames_per_s")
+        click.echo(f"  mapped {s['map']['observed_area_m2']:.0f} m2 in {s['map']['tiles']} tiles"
+                   + (f", {fps:.1f} frames/s" if fps else "")
+                   + f", {s['timings_s']['total']:.1f} s")
+        if "accuracy" in s and s["accuracy"]["drivable_iou"] is not None:
+            click.echo(f"  drivable IoU against the logs' maps: {s['accuracy']['drivable_iou']:.3f}")
+        click.echo(f"  outputs in {Path(out) / name}/")
+    for item in report["left_out"]:
+        click.echo(f"left out (city {item['city']}): {item['path']}")
+    for item in report["unreadable"]:
+        click.echo(f"unreadable: {item['path']}: {item['error']}")

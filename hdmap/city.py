@@ -1,0 +1,543 @@
+"""`build city`: the maps of many logs, grouped by city, built in parallel and merged on disk.
+
+The plan is the same whatever runs it:
+
+1. Find the logs (log folders or folders of logs) and group them by city; `DIR/<city>/` is
+   one output per city.
+2. Build each log's map state into `DIR/<city>/logs/<log_id>/` (`build_sequence`, one task a
+   log). Such a folder is complete when it is a published hdmap output built with the same
+   options: a rerun skips it, so a killed run resumes where it stopped. A failing log is
+   tried once more, then reported in the city's summary, and the city is mapped from the
+   others.
+3. Merge the states into a tile store on disk (`hdmap.mapping.store`), one task per block of
+   tiles; each tile folds its logs in a fixed order, so the map is the same bit for bit
+   whatever the engine, the worker count or the order in which tasks finish, and the same as
+   `hdmap merge` of the per-log states given in log-id order.
+4. Export from the store by windows (`hdmap.export.windowed`).
+
+Engines: "local" runs the tasks one after the other in this process; "ray" runs them as Ray
+tasks (`ray.init(address=...)`: a local instance, or an existing cluster), at most `workers`
+at a time (default: the CPUs Ray has). On a cluster of several machines DIR must be on a file
+system they all see.
+
+Threads: each task runs the network on one thread (`--threads` to change it), and holds as
+many Ray CPUs, so workers never oversubscribe the cores. One, not cores / workers: a city has
+many logs, so parallelism across logs costs nothing; and ONNX Runtime's results change in
+the last bit with its thread count, so a fixed count is what keeps the map the same bit for
+bit whatever the engine and the number of workers (measured: 2 of 8 drives differed by
+5e-7 in their log-odds between 1 and 2 threads).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from hdmap.build import BuildOptions, build_sequence, georef_dict, georef_from_dict, georeference_for
+from hdmap.config import to_dict
+from hdmap.data import expand_logs, open_sequence
+from hdmap.errors import ConfigError, FormatError, HdmapError
+from hdmap.export import windowed
+from hdmap.export.rerun import record_city
+from hdmap.mapping.store import StateIndex, TileStore, check_mergeable, merge_block, plan_blocks
+from hdmap.outputs import OUTPUT_FORMAT, SUMMARY, OutputFolder, is_hdmap_output, write_json
+from hdmap.threads import available_cores, configure_threads
+
+log = logging.getLogger(__name__)
+
+ENGINES = ("local", "ray")
+LOGS_DIR = "logs"
+STATE_DIR = "map_state"
+LOG_FORMATS = ("png",)  # a log's own folder: its state, and a picture to look at
+# The options a finished log's state must have been built with to be reused.
+STATE_OPTIONS = ("camera", "every", "bev_source", "origin", "fusion")
+RAY_OBJECT_STORE_BYTES = 256 * 2**20  # the tasks pass paths, not arrays: a small store suffices
+
+
+@dataclass(frozen=True)
+class CityOptions:
+    """Attributes:
+        build: options of each log's build (`formats` are the city's exports).
+        engine: "local" or "ray".
+        address: Ray cluster address (None: start a local instance).
+        workers: tasks at a time (None: the cores, or the cluster's CPUs).
+        city: build only this city; logs of others are left out and listed.
+        retries: extra attempts for a failing log.
+    """
+
+    build: BuildOptions = BuildOptions()
+    engine: str = "local"
+    address: str | None = None
+    workers: int | None = None
+    city: str | None = None
+    retries: int = 1
+
+    def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise ConfigError(f"--engine {self.engine!r}: expected one of {ENGINES}")
+        if self.workers is not None and (not isinstance(self.workers, int) or self.workers < 1):
+            raise ConfigError(f"--workers {self.workers}: expected a whole number >= 1")
+        if self.address is not None and self.engine != "ray":
+            raise ConfigError("--address needs --engine ray")
+
+
+@dataclass(frozen=True)
+class LogEntry:
+    """A log to map: its folder, id and city."""
+
+    path: Path
+    log_id: str
+    city: str
+
+
+def find_logs(paths: list[Path], camera: str | None = None) -> tuple[list[LogEntry], list[dict[str, str]]]:
+    """The logs under `paths` (logs or folders of logs) with their cities.
+
+    Returns:
+        (entries sorted by city and log id, logs that could not be opened with the error).
+    """
+    entries, unreadable = [], []
+    for path in expand_logs(list(paths)):
+        try:
+            seq = open_sequence(path, camera, require_images=False)
+        except HdmapError as err:
+            unreadable.append({"path": str(path), "error": str(err)})
+            continue
+        entries.append(LogEntry(Path(path).absolute(), seq.log_id, seq.city))
+    return sorted(entries, key=lambda e: (e.city, e.log_id)), unreadable
+
+
+def group_by_city(entries: list[LogEntry], city: str | None = None) -> tuple[dict[str, list[LogEntry]], list[dict]]:
+    """Logs by city (only `city` when given) and the logs left out.
+
+    Raises:
+        FormatError: two logs of one city share an id (their states would collide).
+    """
+    groups: dict[str, list[LogEntry]] = {}
+    left_out = []
+    for e in entries:
+        if city is not None and e.city != city:
+            left_out.append({"path": str(e.path), "log_id": e.log_id, "city": e.city})
+            continue
+        same = [o for o in groups.get(e.city, []) if o.log_id == e.log_id]
+        if same:
+            raise FormatError(f"{e.path}: log id {e.log_id} is also {same[0].path}'s; a city holds each log once")
+        groups.setdefault(e.city, []).append(e)
+    return groups, left_out
+
+
+# -- tasks (module functions: Ray pickles them by reference) -------------------------------
+def build_log_task(log_dir: str, out: str, options: BuildOptions) -> dict[str, Any]:
+    """Build one log's state into `out`. A failing log returns its error instead of raising:
+    it is reported, and the others carry on."""
+    started = time.perf_counter()
+    configure_threads(options.threads)
+    try:
+        summary = build_sequence(Path(log_dir), Path(out), options, progress=False)
+    except Exception as err:  # noqa: BLE001 - any failure of one log is that log's, reported
+        return {"ok": False, "error": f"{type(err).__name__}: {err}", "seconds": time.perf_counter() - started}
+    return {"ok": True, "frames": summary["frames"]["used"], "seconds": time.perf_counter() - started,
+            "pid": os.getpid()}
+
+
+def merge_task(states: list[StateIndex], block: list[tuple[int, int]], store_folder: str) -> list[tuple[int, int]]:
+    """Merge one block of tiles into the store (see `hdmap.mapping.store.merge_block`)."""
+    store = TileStore(Path(store_folder), states[0].layout)
+    return merge_block(states, block, store)
+
+
+def _warm_task() -> int:
+    import hdmap.build  # noqa: F401 - loads torch and the readers once per worker
+
+    return os.getpid()
+
+
+# -- engines -------------------------------------------------------------------------------
+class LocalEngine:
+    """Runs tasks one after the other in this process."""
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None, threads: int = 1):
+        self.workers = 1
+        self.cpus = threads
+        self.startup_s = 0.0
+
+    def run(self, fn: Callable[..., Any], jobs: list[tuple]) -> Iterator[tuple[int, Any]]:
+        """Yield (job index, result) as jobs finish."""
+        for i, args in enumerate(jobs):
+            yield i, fn(*args)
+
+    def close(self) -> None:
+        pass
+
+
+class RayEngine:
+    """Runs tasks on Ray, at most `workers` at a time, each holding `threads` CPUs.
+
+    Args:
+        address: an existing cluster's address; None starts a local instance (or uses the
+            one this process already started).
+        workers: tasks at a time (None: the CPUs Ray has / threads).
+        threads: network threads (and Ray CPUs) of a task.
+    """
+
+    name = "ray"
+
+    def __init__(self, address: str | None, workers: int | None, threads: int = 1):
+        import ray
+
+        t0 = time.perf_counter()
+        self._started = not ray.is_initialized()
+        if self._started:
+            local = {} if address else {"num_cpus": available_cores(), "object_store_memory": RAY_OBJECT_STORE_BYTES}
+            ray.init(address=address, include_dashboard=False, configure_logging=False, **local)
+        total = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        self.cpus = min(threads, total)
+        self.workers = workers or max(1, total // self.cpus)
+        # Start the workers and load hdmap in them: start-up, not build time.
+        warm = ray.remote(num_cpus=self.cpus)(_warm_task)
+        ray.get([warm.remote() for _ in range(self.workers)])
+        self.startup_s = time.perf_counter() - t0
+
+    def run(self, fn: Callable[..., Any], jobs: list[tuple]) -> Iterator[tuple[int, Any]]:
+        """Yield (job index, result) as jobs finish; a task that dies (its worker killed)
+        raises HdmapError. Interrupted (Ctrl-C), it cancels the tasks in flight."""
+        import ray
+
+        remote = ray.remote(num_cpus=self.cpus, max_retries=0)(fn)
+        queue = list(enumerate(jobs))
+        pending: dict[Any, int] = {}
+        try:
+            while queue or pending:
+                while queue and len(pending) < self.workers:
+                    i, args = queue.pop(0)
+                    pending[remote.remote(*args)] = i
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    i = pending.pop(ref)
+                    try:
+                        result = ray.get(ref)
+                    except ray.exceptions.RayError as err:
+                        raise HdmapError(f"a Ray task of {fn.__name__} failed: {err}") from err
+                    yield i, result
+        except BaseException:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+
+    def close(self) -> None:
+        import ray
+
+        if self._started:
+            ray.shutdown()
+
+
+def make_engine(options: CityOptions) -> LocalEngine | RayEngine:
+    threads = options.build.threads or 1
+    if options.engine == "ray":
+        return RayEngine(options.address, options.workers, threads)
+    return LocalEngine(options.workers, threads)
+
+
+# -- the city's output folder ------------------------------------------------------------
+class CityFolder(OutputFolder):
+    """`DIR/<city>/`: an `OutputFolder` whose `logs/` lives on across runs.
+
+    Each log's state is its own output inside `logs/`, published when its build ends, so
+    it survives a killed run. The merged map is staged and published as any output; to keep
+    `logs/` through the renames, `publish` first moves it into the staging folder, and a run
+    that dies between the two finds it there and moves it back (`_recover`).
+    """
+
+    def prepare(self) -> Path:
+        """After `open`: make the folder hdmap's (a placeholder summary until the first
+        publish) and return its `logs/`."""
+        if not self.out.is_dir() or not any(self.out.iterdir()):
+            self.out.mkdir(parents=True, exist_ok=True)
+            write_json(self.out / SUMMARY, {"output_format": OUTPUT_FORMAT, "output_kind": "city",
+                                            "status": "building: the city map is not merged yet"})
+        logs = self.out / LOGS_DIR
+        logs.mkdir(exist_ok=True)
+        return logs
+
+    def _recover(self) -> None:
+        kept = self.staging / LOGS_DIR
+        if kept.is_dir():
+            if self.aside.exists() and not self.out.exists():
+                os.replace(self.aside, self.out)
+            self.out.mkdir(parents=True, exist_ok=True)
+            if not (self.out / LOGS_DIR).exists():
+                os.replace(kept, self.out / LOGS_DIR)
+                log.warning("%s: moved the logs' states back from a run killed while publishing", self.out)
+        super()._recover()
+
+    def publish(self, summary: dict[str, Any]) -> None:
+        logs = self.out / LOGS_DIR
+        if logs.is_dir():
+            os.replace(logs, self.staging / LOGS_DIR)
+        super().publish(summary)
+
+
+def _jsonable(value: Any) -> Any:
+    import json
+
+    return json.loads(json.dumps(value, default=str))
+
+
+def state_is_complete(folder: Path, options: BuildOptions) -> bool:
+    """Whether `folder` holds a finished build of a log with these options (reusable)."""
+    import json
+
+    if not is_hdmap_output(folder) or not (folder / STATE_DIR / "map.json").is_file():
+        return False
+    try:
+        summary = json.loads((folder / SUMMARY).read_text())
+    except (OSError, ValueError):
+        return False
+    config = summary.get("config") or {}
+    wanted = _jsonable({k: v for k, v in to_dict(options).items() if k in STATE_OPTIONS})
+    if any(config.get(k) != v for k, v in wanted.items()):
+        return False
+    return options.weights is None or str(options.weights) == config.get("weights")
+
+
+# -- the build ---------------------------------------------------------------------------
+def build_city(paths: list[Path], out: Path, options: CityOptions, progress: bool = True) -> dict[str, Any]:
+    """Map the logs under `paths` into `out/<city>/`, one city map per city.
+
+    Args:
+        paths: log folders or folders of logs.
+        out: the output folder (one subfolder per city).
+        options: engine and build options.
+        progress: show progress bars.
+
+    Returns:
+        {"out", "cities": {city: its summary (also in out/<city>/summary.json)},
+        "left_out", "unreadable"}.
+
+    Raises:
+        MissingFileError: a path is neither a log nor a folder of logs.
+        FormatError: no log to map, or logs that cannot merge.
+    """
+    entries, unreadable = find_logs(paths, options.build.camera)
+    groups, left_out = group_by_city(entries, options.city)
+    if not groups:
+        which = f"of city {options.city} " if options.city else ""
+        raise FormatError(f"{', '.join(map(str, paths))}: no log {which}to map"
+                          + (f" ({len(unreadable)} unreadable: {unreadable[0]['error']})" if unreadable else ""))
+    engine = make_engine(options)
+    try:
+        cities = {city: _build_one_city(city, logs, Path(out) / city, options, engine, progress, left_out)
+                  for city, logs in sorted(groups.items())}
+    finally:
+        engine.close()
+    return {"out": str(out), "cities": cities, "left_out": left_out, "unreadable": unreadable}
+
+
+def _build_one_city(city: str, logs: list[LogEntry], out: Path, options: CityOptions, engine,
+                    progress: bool, left_out: list[dict]) -> dict[str, Any]:
+    started = time.perf_counter()
+    output = CityFolder(out, [e.path for e in logs], "city")
+    output.open()
+    try:
+        logs_dir = output.prepare()
+        per_log = {e.log_id: {"log_id": e.log_id, "path": str(e.path)} for e in logs}
+        build_options = replace(options.build, formats=LOG_FORMATS, threads=engine.cpus)
+        todo = []
+        for e in logs:
+            if state_is_complete(logs_dir / e.log_id, build_options):
+                per_log[e.log_id]["status"] = "reused"
+            else:
+                todo.append(e)
+        t0 = time.perf_counter()
+        _build_logs(todo, logs_dir, build_options, options.retries, engine, per_log, progress, city)
+        build_s = time.perf_counter() - t0
+        built_frames = sum(p.get("frames", 0) for p in per_log.values() if p.get("status") == "built")
+        done = [e for e in logs if per_log[e.log_id]["status"] in ("built", "reused")]
+        if not done:
+            errors = [p.get("error") for p in per_log.values()]
+            raise FormatError(f"{out}: no log of city {city} could be mapped ({len(logs)} failed; first: {errors[0]})")
+        t0 = time.perf_counter()
+        states = [StateIndex.read(logs_dir / e.log_id) for e in done]
+        check_mergeable(states)
+        store = TileStore.create(output.staging / STATE_DIR, states[0].layout)
+        keys = _merge(states, store, engine, progress, city)
+        georef = georeference_for(city, options.build.origin) if options.build.origin else _common_georef(states)
+        store.finish([s.logs[0] for s in states], keys,
+                     {"georeference": georef_dict(georef), "fusion": to_dict(options.build.fusion)})
+        merge_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        exported = _export(store, output.staging, options, georef, [e for e in logs if e in done], progress)
+        export_s = time.perf_counter() - t0
+        for state in states:
+            _add_log_figures(per_log[state.logs[0]], state.folder.parent)
+        summary = {
+            "city": city, "engine": engine.name, "workers": engine.workers, "threads_per_worker": engine.cpus,
+            "startup_s": engine.startup_s,
+            "logs": {"total": len(logs), "built": sum(p["status"] == "built" for p in per_log.values()),
+                     "reused": sum(p["status"] == "reused" for p in per_log.values()),
+                     "failed": sum(p["status"] == "failed" for p in per_log.values())},
+            "per_log": [per_log[e.log_id] for e in logs],
+            "failed": [{"log_id": p["log_id"], "path": p["path"], "error": p["error"], "attempts": p["attempts"]}
+                       for p in per_log.values() if p["status"] == "failed"],
+            "left_out": left_out,
+            **exported["summary"],
+            "frames": {"used": sum(p.get("frames") or 0 for p in per_log.values()), "built": built_frames},
+            "frames_per_s": built_frames / build_s if build_s > 0 and built_frames else None,
+            "timings_s": {"build": build_s, "merge": merge_s, "export": export_s,
+                          "total": time.perf_counter() - started},
+            "outputs": {**exported["written"], "map_state": STATE_DIR, "logs": LOGS_DIR, "summary": SUMMARY},
+            "georeference": georef_dict(georef),
+            "config": {"out": str(out), "engine": options.engine, "address": options.address,
+                       "workers": options.workers, **_jsonable(to_dict(options.build))},
+        }
+        output.publish(summary)
+        return summary
+    finally:
+        output.close()
+
+
+def _build_logs(todo: list[LogEntry], logs_dir: Path, build_options: BuildOptions, retries: int, engine,
+                per_log: dict[str, dict], progress: bool, city: str) -> None:
+    """Build `todo`'s states; each failure is retried `retries` times, then recorded."""
+    reused = len(per_log) - len(todo)
+    bar = tqdm(total=len(per_log), initial=reused, desc=f"city {city}", unit="log", disable=not progress)
+    started, frames, failed = time.perf_counter(), 0, 0
+    attempts = dict.fromkeys((e.log_id for e in todo), 0)
+    try:
+        round_ = todo
+        for _ in range(retries + 1):
+            if not round_:
+                break
+            jobs = [(str(e.path), str(logs_dir / e.log_id), build_options) for e in round_]
+            again = []
+            for i, result in engine.run(build_log_task, jobs):
+                e = round_[i]
+                attempts[e.log_id] += 1
+                entry = per_log[e.log_id]
+                entry.update(attempts=attempts[e.log_id], seconds=result["seconds"])
+                if result["ok"]:
+                    entry.update(status="built", frames=result["frames"])
+                    entry.pop("error", None)
+                    frames += result["frames"]
+                    bar.update()
+                else:
+                    entry.update(status="failed", error=result["error"])
+                    again.append(e)
+                    log.warning("%s: %s (attempt %d)", e.path, result["error"], attempts[e.log_id])
+                elapsed = time.perf_counter() - started
+                bar.set_postfix_str(f"{frames / max(elapsed, 1e-9):.1f} frames/s"
+                                    + (f", {len(again) + failed} failing" if again or failed else ""))
+            round_ = again
+        failed = len(round_)
+        bar.update(failed)
+    finally:
+        bar.close()
+
+
+def _merge(states: list[StateIndex], store: TileStore, engine, progress: bool, city: str) -> list[tuple[int, int]]:
+    """Merge the states into the store, one task per block of tiles."""
+    keys = set().union(*(s.keys for s in states))
+    blocks = plan_blocks(keys, store.layout)
+    jobs = []
+    for block in blocks:
+        wanted = set(block)
+        jobs.append(([s for s in states if s.keys & wanted], block, str(store.folder)))
+    written: list[tuple[int, int]] = []
+    for _, result in tqdm(engine.run(merge_task, jobs), total=len(jobs), desc=f"merging {city}", unit="block",
+                          disable=not progress, leave=False):
+        written.extend(tuple(k) for k in result)
+    return sorted(written)
+
+
+def _common_georef(states: list[StateIndex]):
+    first = states[0].extra.get("georeference")
+    for s in states[1:]:
+        if s.extra.get("georeference") != first:
+            raise FormatError(f"{s.folder}: georeference differs from {states[0].folder}'s; pass --origin "
+                              "to choose one")
+    return georef_from_dict(first)
+
+
+def _add_log_figures(entry: dict[str, Any], folder: Path) -> None:
+    """The log's own map figures (from its summary), for comparison with the city's."""
+    import json
+
+    summary = json.loads((folder / SUMMARY).read_text())
+    entry["frames"] = summary.get("frames", {}).get("used", entry.get("frames"))
+    entry["observed_area_m2"] = summary.get("map", {}).get("observed_area_m2")
+    if "accuracy" in summary:
+        entry["drivable_iou"] = summary["accuracy"]["drivable_iou"]
+
+
+def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: list[LogEntry],
+            progress: bool) -> dict[str, Any]:
+    """The city's exports from the store, by windows; its map figures and accuracy."""
+    formats = options.build.formats
+    raster = windowed.StoreRaster(store, options.build.fusion, progress=progress)
+    written: dict[str, Any] = {}
+    if "geotiff" in formats:
+        windowed.write_geotiff_windowed(raster, folder / "map.tif", georef, progress)
+        written["geotiff"] = {"file": "map.tif", "crs": f"EPSG:{georef.epsg}" if georef else None}
+    if "png" in formats or "rrd" in formats:
+        rgba, ids, factor = windowed.overview(raster)
+        if "png" in formats:
+            windowed.write_picture_png(rgba, raster.classes, raster.resolution_m * factor, folder / "map.png")
+            written["png"] = "map.png"
+    if "tiles" in formats:
+        index = windowed.write_tiles_windowed(raster, folder / "tiles", georef, progress)
+        written["tiles"] = {"folder": "tiles", "scheme": index["scheme"], "tiles": index["tiles"],
+                            "zoom": [index["zoom_min"], index["zoom_max"]]}
+    if "geojson" in formats:
+        if georef is None:
+            log.warning("geojson skipped: the city has no georeference (pass --origin LAT,LON)")
+            written["geojson"] = {"skipped": "no georeference; pass --origin LAT,LON"}
+        else:
+            written["geojson"] = {"file": "map.geojson",
+                                  "features": windowed.write_geojson_windowed(raster, folder / "map.geojson", georef)}
+    truth, trajectories = _log_maps_and_paths(logs, options.build.camera)
+    if "rrd" in formats:
+        r = raster.resolution_m
+        extent = (raster.left_m, raster.top_m, raster.left_m + raster.shape[1] * r, raster.top_m - raster.shape[0] * r)
+        record_city(folder / "map.rrd", raster.classes, georef, store.layout.city, ids, rgba, extent, trajectories)
+        written["rrd"] = "map.rrd"
+    cell = raster.cell_m2
+    summary: dict[str, Any] = {"map": {
+        "observed_area_m2": raster.observed_cells * cell,
+        "class_area_m2": {c: n * cell for c, n in raster.class_cells.items()},
+        "tiles": len(store.keys), "tile_m": store.layout.tile_m, "resolution_m": raster.resolution_m,
+        "state_bytes": len(store.keys) * store.layout.tile_bytes, "state_disk_bytes": store.nbytes,
+        "raster_px": list(raster.shape)}}
+    if truth and "drivable" in raster.classes:
+        summary["accuracy"] = {**windowed.drivable_accuracy_windowed(raster, truth),
+                               "against": "the union of the logs' drivable areas"}
+    return {"written": written, "summary": summary}
+
+
+def _log_maps_and_paths(logs: list[LogEntry], camera: str | None) -> tuple[list[np.ndarray], dict[str, np.ndarray]]:
+    """The drivable areas of the logs' maps (each distinct area once: logs of one city share
+    them) and each log's trajectory (thinned to about one pose a metre)."""
+    areas: dict[bytes, np.ndarray] = {}
+    paths: dict[str, np.ndarray] = {}
+    for e in logs:
+        seq = open_sequence(e.path, camera, require_images=False)
+        xyz = seq.trajectory.translations_m
+        step = np.linalg.norm(np.diff(xyz[:, :2], axis=0), axis=1).mean() if len(xyz) > 1 else 1.0
+        paths[e.log_id] = xyz[::max(1, int(1.0 / max(step, 1e-6)))]
+        vector_map = seq.vector_map
+        for area in (vector_map.drivable_areas if vector_map is not None else []):
+            areas.setdefault(np.round(area[:, :2], 3).tobytes(), area)
+    return list(areas.values()), paths
+
+
+__all__ = ["ENGINES", "CityOptions", "LocalEngine", "LogEntry", "RayEngine", "build_city", "find_logs",
+           "group_by_city", "state_is_complete"]

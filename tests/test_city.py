@@ -1,0 +1,167 @@
+"""`build city`: grouping by city, the same map whatever the engine, resume, failing logs,
+and the windowed exports (a valid COG among them)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rasterio
+
+from hdmap.build import BuildOptions, export_states
+from hdmap.city import CityOptions, build_city, find_logs, group_by_city
+from hdmap.data.simulate.log import SimulationConfig, simulate_log
+from hdmap.errors import ConfigError
+from hdmap.export import FORMATS
+
+SMALL = dict(frames=20, fps=10.0, camera_scale=0.1, traffic=3)
+ORIGIN = (40.44, -79.99)
+SEED, OTHER_SEED = 21, 22
+
+
+def options(formats=("geotiff",), **kw) -> CityOptions:
+    return CityOptions(build=BuildOptions(bev_source="groundtruth", formats=formats, origin=ORIGIN), **kw)
+
+
+def tif(path: Path) -> np.ndarray:
+    with rasterio.open(path) as src:
+        return src.read()
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory) -> Path:
+    """A split of three drives through one world, and a drive through another."""
+    root = tmp_path_factory.mktemp("city-logs")
+    for k in (1, 2, 3):
+        simulate_log(root / "split" / f"drive-{k}", SimulationConfig(seed=SEED, drive=k, **SMALL), preview=False)
+    simulate_log(root / "other" / "drive-9", SimulationConfig(seed=OTHER_SEED, drive=1, **SMALL), preview=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def local_city(logs, tmp_path_factory):
+    out = tmp_path_factory.mktemp("city-local") / "out"
+    report = build_city([logs / "split", logs / "other"], out, options(FORMATS, city=f"SIM-{SEED}"), progress=False)
+    return out / f"SIM-{SEED}", report
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, configure_logging=False, object_store_memory=100 * 2**20)
+    yield ray
+    ray.shutdown()
+
+
+def test_logs_are_grouped_by_city_and_others_left_out(local_city, logs):
+    entries, unreadable = find_logs([logs / "split", logs / "other"])
+    groups, left_out = group_by_city(entries)
+    assert sorted(groups) == [f"SIM-{SEED}", f"SIM-{OTHER_SEED}"] and not unreadable and not left_out
+    assert [e.log_id for e in groups[f"SIM-{SEED}"]] == ["drive-1", "drive-2", "drive-3"]
+    city_dir, report = local_city
+    assert list(report["cities"]) == [f"SIM-{SEED}"]
+    assert report["left_out"] == [{"path": str((logs / "other" / "drive-9").absolute()), "log_id": "drive-9",
+                                   "city": f"SIM-{OTHER_SEED}"}]
+    summary = json.loads((city_dir / "summary.json").read_text())
+    assert summary["output_kind"] == "city" and summary["logs"] == {"total": 3, "built": 3, "reused": 0, "failed": 0}
+    assert sorted(p.name for p in (city_dir / "logs").iterdir()) == ["drive-1", "drive-2", "drive-3"]
+    assert not (city_dir.parent / f"SIM-{OTHER_SEED}").exists()
+
+
+def test_city_map_equals_hdmap_merge_of_the_logs_states(local_city, tmp_path):
+    city_dir, report = local_city
+    states = sorted((city_dir / "logs").iterdir())
+    export_states(states, tmp_path / "merged", ("geotiff",))
+    assert np.array_equal(tif(city_dir / "map.tif"), tif(tmp_path / "merged" / "map.tif"), equal_nan=True)
+    summary = report["cities"][f"SIM-{SEED}"]
+    assert summary["accuracy"]["drivable_iou"] > 0.97
+    singles = [p["observed_area_m2"] for p in summary["per_log"]]
+    assert summary["map"]["observed_area_m2"] > max(singles)
+
+
+def test_windowed_exports_are_valid(local_city):
+    city_dir, report = local_city
+    path = city_dir / "map.tif"
+    with rasterio.open(path) as src:
+        assert src.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG"
+        assert src.crs.to_epsg() == 32617 and src.descriptions == ("drivable", "vehicle", "observations")
+        assert src.block_shapes[0] == (256, 256) and src.overviews(1)
+        assert np.isnan(src.nodata)
+    # GDAL's COG layout: the structural metadata at the start says the IFDs precede the data.
+    head = path.read_bytes()[:1024]
+    assert b"LAYOUT=IFDS_BEFORE_DATA" in head and b"KNOWN_INCOMPATIBLE_EDITION=NO" in head
+    index = json.loads((city_dir / "tiles" / "index.json").read_text())
+    assert index["scheme"] == "xyz" and index["tiles"] > 0 and index["zoom_min"] < index["zoom_max"]
+    assert any((city_dir / "tiles" / str(index["zoom_max"])).rglob("*.png"))
+    features = json.loads((city_dir / "map.geojson").read_text())["features"]
+    assert any(f["properties"]["class"] == "drivable" for f in features)
+    assert (city_dir / "map.png").stat().st_size > 0 and (city_dir / "map.rrd").stat().st_size > 0
+    assert (city_dir / "map_state" / "map.json").is_file()
+
+
+def test_ray_gives_the_same_map_whatever_the_workers(local_city, logs, ray_session, tmp_path):
+    city_dir, _ = local_city
+    expected = tif(city_dir / "map.tif")
+    for workers in (2, 1):
+        out = tmp_path / f"ray-{workers}"
+        report = build_city([logs / "split"], out, options(engine="ray", workers=workers), progress=False)
+        summary = report["cities"][f"SIM-{SEED}"]
+        assert summary["engine"] == "ray" and summary["workers"] == workers
+        assert summary["threads_per_worker"] == 1
+        assert np.array_equal(tif(out / f"SIM-{SEED}" / "map.tif"), expected, equal_nan=True)
+
+
+def test_a_failing_log_is_retried_reported_and_the_others_mapped(logs, ray_session, tmp_path):
+    split = tmp_path / "split"
+    shutil.copytree(logs / "split", split)
+    for jpg in (split / "drive-2").rglob("*.jpg"):
+        jpg.write_bytes(b"not a jpeg")
+    report = build_city([split], tmp_path / "out", options(engine="ray", workers=2), progress=False)
+    summary = report["cities"][f"SIM-{SEED}"]
+    assert summary["logs"] == {"total": 3, "built": 2, "reused": 0, "failed": 1}
+    (failed,) = summary["failed"]
+    assert failed["log_id"] == "drive-2" and failed["attempts"] == 2 and "no frame could be used" in failed["error"]
+    assert json.loads((tmp_path / "out" / f"SIM-{SEED}" / "summary.json").read_text())["failed"] == [failed]
+    assert summary["map"]["observed_area_m2"] > 0
+
+
+def test_a_killed_run_resumes_with_the_logs_it_finished(local_city, logs, tmp_path):
+    city_dir, _ = local_city
+    out = tmp_path / "out"
+    command = [sys.executable, "-c", "from hdmap.cli.main import main; main()", "build", "city",
+               str(logs / "split"), "--out", str(out), "--bev-source", "groundtruth", "--formats", "geotiff",
+               "--origin", ",".join(map(str, ORIGIN)), "--json"]
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    first = out / f"SIM-{SEED}" / "logs" / "drive-1" / "summary.json"
+    deadline = time.monotonic() + 120
+    while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert first.exists()
+    report = build_city([logs / "split"], out, options(), progress=False)
+    summary = report["cities"][f"SIM-{SEED}"]
+    assert summary["logs"]["reused"] >= 1 and summary["logs"]["built"] == 3 - summary["logs"]["reused"]
+    assert np.array_equal(tif(out / f"SIM-{SEED}" / "map.tif"), tif(city_dir / "map.tif"), equal_nan=True)
+    assert not [p.name for p in out.rglob(".*") if p.name.endswith((".partial", ".lock", ".old"))]
+    # Built with other options, a log's state is not reused.
+    other = CityOptions(build=BuildOptions(bev_source="groundtruth", formats=("geotiff",), origin=ORIGIN, every=2))
+    again = build_city([logs / "split"], out, other, progress=False)["cities"][f"SIM-{SEED}"]
+    assert again["logs"]["built"] == 3
+
+
+def test_bad_options_are_refused():
+    with pytest.raises(ConfigError, match="--engine"):
+        CityOptions(engine="spark")
+    with pytest.raises(ConfigError, match="--workers"):
+        CityOptions(engine="ray", workers=0)
+    with pytest.raises(ConfigError, match="--address"):
+        CityOptions(address="10.0.0.1:6379")
