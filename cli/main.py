@@ -18,7 +18,8 @@ from hdmap.errors import HdmapError
 
 
 class HdmapGroup(click.Group):
-    """Turns library errors into a one-line message and exit code 1 (traceback with --debug)."""
+    """Turns library errors (and file-system errors) into a one-line message and exit
+    code 1 (traceback with --debug)."""
 
     def invoke(self, ctx: click.Context):
         try:
@@ -27,6 +28,13 @@ class HdmapGroup(click.Group):
             if ctx.obj and ctx.obj.get("debug"):
                 raise
             raise click.ClickException(str(err)) from err
+        except OSError as err:
+            # A file-system failure the library did not name (permissions, a vanished
+            # file): still one line, naming the path; --debug shows where it came from.
+            if ctx.obj and ctx.obj.get("debug"):
+                raise
+            where = f"{err.filename}: " if err.filename else ""
+            raise click.ClickException(f"{where}{err.strerror or err}") from err
 
 
 @click.group(cls=HdmapGroup, context_settings={"help_option_names": ["-h", "--help"]})

@@ -47,12 +47,15 @@ _OUTPUT_ERRNOS = {errno.ENOSPC: "no space left on the device", errno.EROFS: "rea
                   errno.EISDIR: "is a folder", errno.ENAMETOOLONG: "name too long"}
 
 
-def as_output_error(err: OSError, path: Path | str) -> OutputError | None:
+def as_output_error(err: OSError, path: Path | str, any_errno: bool = False) -> OutputError | None:
     """The one-line `OutputError` for a file-system error while writing under `path`, or
-    None if `err` is not one of those (a bug, to be raised as it is)."""
+    None if `err` is not one of those (a bug, to be raised as it is). With `any_errno`,
+    every OSError is one (where only the output folder is being touched)."""
     why = _OUTPUT_ERRNOS.get(err.errno or -1)
     if why is None:
-        return None
+        if not any_errno:
+            return None
+        why = (err.strerror or type(err).__name__).lower()
     where = err.filename or path
     return OutputError(f"{where}: cannot write the output ({why})")
 
@@ -208,7 +211,7 @@ class OutputFolder:
             raise
         except OSError as err:
             self.close()
-            converted = as_output_error(err, self.out)
+            converted = as_output_error(err, self.out, any_errno=True)
             if converted is None:
                 raise
             raise converted from err
@@ -249,7 +252,7 @@ class OutputFolder:
             if self.aside.exists():
                 shutil.rmtree(self.aside)
         except OSError as err:
-            converted = as_output_error(err, self.out)
+            converted = as_output_error(err, self.out, any_errno=True)
             if converted is None:
                 raise
             raise converted from err

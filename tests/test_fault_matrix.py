@@ -135,6 +135,12 @@ def c_merge_out_contains_a_state(sim_log, tmp):
     return Case(["merge", str(state), "--out", str(tmp / "maps")], "an input", tmp / "maps", [state])
 
 
+def c_out_cannot_be_created(sim_log, tmp):
+    # /proc accepts no new files: what any unwritable place gives, even to root.
+    return Case(["build", "sequence", str(sim_log), *GT, "--out", "/proc/hdmap-map"], "cannot write the output",
+                Path("/proc/hdmap-map"))
+
+
 def c_every_zero(sim_log, tmp):
     return Case(["build", "sequence", str(sim_log), "--every", "0", "--out", str(tmp / "m")], "--every", tmp / "m")
 
@@ -242,10 +248,10 @@ def c_av2_log_without_images(sim_log, tmp):
 
 
 CASES = [c_out_is_a_user_folder, c_out_is_the_log, c_out_is_the_logs_parent, c_out_is_a_file,
-         c_export_out_is_a_user_folder, c_export_out_is_its_state, c_merge_out_contains_a_state, c_every_zero,
-         c_batch_size_zero, c_bad_fusion_value, c_unknown_fusion_key, c_unknown_format, c_missing_log,
-         c_truncated_tiles_npz, c_merge_a_state_with_itself, c_merge_two_worlds, c_not_a_checkpoint,
-         c_truncated_annotations, c_truncated_poses, c_no_usable_frame, c_av2_log_without_images]
+         c_out_cannot_be_created, c_export_out_is_a_user_folder, c_export_out_is_its_state,
+         c_merge_out_contains_a_state, c_every_zero, c_batch_size_zero, c_bad_fusion_value, c_unknown_fusion_key,
+         c_unknown_format, c_missing_log, c_truncated_tiles_npz, c_merge_a_state_with_itself, c_merge_two_worlds,
+         c_not_a_checkpoint, c_truncated_annotations, c_truncated_poses, c_no_usable_frame, c_av2_log_without_images]
 
 
 def hidden_siblings(out: Path) -> list[str]:
