@@ -23,6 +23,9 @@ from hdmap.threads import configure_threads
 @click.option("--scale", "camera_scale", type=float, default=None,
               help="Image size relative to the real 1550x2048 ring_front_center camera [0.25].")
 @click.option("--traffic", type=int, default=None, help="Moving vehicles [25].")
+@click.option("--layout", type=click.Choice(["grid", "varied"]), default=None,
+              help="World style: a jittered grid, or varied junctions, medians and lane counts "
+                   "with camera and palette jitter [grid].")
 @click.option("--from-log", "from_log", type=click.Path(path_type=str), default=None,
               help="Render images for this real Argoverse 2 log (poses, map and cuboids kept).")
 @threads_option
@@ -30,7 +33,7 @@ from hdmap.threads import configure_threads
 def simulate_command(out: str, config_path: str | None, seed: int | None, drive: int | None,
                      frames: int | None,
                      fps: float | None, camera_scale: float | None, traffic: int | None,
-                     from_log: str | None, threads: int | None, as_json: bool) -> None:
+                     layout: str | None, from_log: str | None, threads: int | None, as_json: bool) -> None:
     """Write an Argoverse 2 sensor log to OUT (a new folder), with a preview.png of a few
     frames beside their ground-truth BEVs."""
     from hdmap.data.simulate.log import SimulationConfig, render_real_log, simulate_log
@@ -38,7 +41,7 @@ def simulate_command(out: str, config_path: str | None, seed: int | None, drive:
     configure_threads(threads)
     path = config_path or packaged_config("simulation")
     config = from_dict(SimulationConfig, read_toml(path), str(path), seed=seed, drive=drive, frames=frames,
-                       camera_scale=camera_scale, traffic=traffic,
+                       camera_scale=camera_scale, traffic=traffic, layout=layout,
                        fps=fps if fps is not None or from_log else None)
     if from_log:
         summary = render_real_log(from_log, out, camera_scale=config.camera_scale, fps=fps or 20.0,

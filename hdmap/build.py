@@ -212,6 +212,9 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
         summary.update(_map_summary(raster, fuser.map))
         if vector_map is not None and DRIVABLE in classes:
             summary["accuracy"] = drivable_accuracy(raster, vector_map)
+            from hdmap.vectorize.evaluate import map_vector_ap
+
+            summary["vector_ap"] = map_vector_ap(raster, vector_map)
         summary["outputs"] = {**written, "map_state": STATE_DIR, "summary": "summary.json"}
         summary["georeference"] = georef_dict(georef)
         summary["config"] = {"log": str(log_dir), "out": str(out), **to_dict(options),

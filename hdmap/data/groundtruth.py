@@ -3,6 +3,16 @@
 A cell is labelled when its centre lies inside a polygon (rasterio's rasteriser with
 `all_touched=False`), which makes labels exact to the cell: a polygon edge decides each
 cell by the cell's centre alone.
+
+Painted lane lines are the lane segments' boundaries whose Argoverse 2 mark type is white
+or yellow (`hdmap.data.records.LaneMark`), drawn as the simulator paints them
+(`painted_strokes`): 0.15 m wide, double lines 0.24 m apart, dashes 3 m long every 9 m
+from the boundary's first point. A 0.15 m stripe is narrower than a 0.15625 m cell, so by
+the centre rule alone it would fall between cell centres; each stroke is therefore
+labelled as a band `LANE_LABEL_WIDTH_M` = 0.3125 m (two cells) wide around its centre line,
+which always holds the paint and gives a line of constant width: two cells across a
+single line, about 3.5 across a double one. Pedestrian crossings are the quadrilateral
+between their two edges (`edge1`, then `edge2` reversed, as av2-api builds it).
 """
 
 from __future__ import annotations
@@ -12,10 +22,13 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+import shapely
 from rasterio import features
 from rasterio.transform import Affine
+from scipy.spatial import cKDTree
+from shapely.geometry import LineString, Polygon, mapping
 
-from hdmap.data.records import CameraFrame, Cuboids, VectorMap
+from hdmap.data.records import CameraFrame, Cuboids, LaneMark, LaneSegment, VectorMap
 from hdmap.errors import ConfigError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
@@ -25,6 +38,17 @@ if TYPE_CHECKING:
     from hdmap.data.sequence import Sequence
 
 DRIVABLE = "drivable"
+LANE_WHITE = "lane_white"
+LANE_YELLOW = "lane_yellow"
+PED_CROSSING = "ped_crossing"
+# Classes drawn from the vector map (the rest come from cuboids).
+MAP_CLASSES = (DRIVABLE, LANE_WHITE, LANE_YELLOW, PED_CROSSING)
+LANE_CLASSES = {"white": LANE_WHITE, "yellow": LANE_YELLOW}
+
+PAINT_WIDTH_M = 0.15        # US practice (4-6 in); what the simulator paints
+DOUBLE_OFFSET_M = 0.12      # each line of a double mark from the boundary
+DASH_M, DASH_GAP_M = 3.0, 6.0
+LANE_LABEL_WIDTH_M = 0.3125  # two cells of the default BevGrid, see the module docstring
 
 
 @dataclass(frozen=True)
@@ -37,6 +61,11 @@ class LayerClass:
     @property
     def is_drivable(self) -> bool:
         return self.name == DRIVABLE
+
+    @property
+    def from_map(self) -> bool:
+        """Drawn from the vector map (drivable, lane lines, crossings), not from cuboids."""
+        return self.name in MAP_CLASSES
 
 
 _VEHICLE = frozenset({"REGULAR_VEHICLE"})
@@ -61,6 +90,12 @@ CLASS_SETS: dict[str, tuple[LayerClass, ...]] = {
         LayerClass("bicycle", _BICYCLE), LayerClass("bus", _BUS),
         LayerClass("trailer", _TRAILER), LayerClass("motorcycle", _MOTORCYCLE),
     ),
+    # The HD-map set: the default classes plus painted lane lines by colour and crossings.
+    "hdmap": (
+        LayerClass(DRIVABLE),
+        LayerClass("vehicle", _VEHICLE | _LARGE_VEHICLE | _BUS | _TRAILER),
+        LayerClass(LANE_WHITE), LayerClass(LANE_YELLOW), LayerClass(PED_CROSSING),
+    ),
 }
 
 
@@ -68,6 +103,80 @@ def class_set(name: str) -> tuple[LayerClass, ...]:
     if name not in CLASS_SETS:
         raise ConfigError(f"unknown class set {name!r}; expected one of {sorted(CLASS_SETS)}")
     return CLASS_SETS[name]
+
+
+def painted_strokes(lane: LaneSegment) -> list[tuple[np.ndarray, str, float]]:
+    """The paint of a lane's two boundaries: (M, 2) city x/y centre lines of each stripe or
+    dash, its colour ("white"/"yellow") and width. The simulator paints exactly these."""
+    out = []
+    for line, mark_type in ((lane.left_boundary_m, lane.left_mark_type),
+                            (lane.right_boundary_m, lane.right_mark_type)):
+        mark = LaneMark.parse(mark_type)
+        if mark is None or len(line) < 2:
+            continue
+        xy = np.asarray(line, dtype=np.float64)[:, :2]
+        offsets = (0.0,) if len(mark.lines) == 1 else (DOUBLE_OFFSET_M, -DOUBLE_OFFSET_M)
+        for offset, style in zip(offsets, mark.lines, strict=True):
+            stripe = offset_polyline(xy, offset) if offset else xy
+            for piece in (dashes(stripe, DASH_M, DASH_GAP_M) if style == "dashed" else [stripe]):
+                out.append((piece, mark.color, PAINT_WIDTH_M))
+    return out
+
+
+def offset_polyline(xy: np.ndarray, d: float) -> np.ndarray:
+    """(N, 2) polyline moved `d` metres to its left (seen along its direction)."""
+    t = np.gradient(xy, axis=0)
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
+    return xy + d * np.column_stack([-t[:, 1], t[:, 0]])
+
+
+def dashes(xy: np.ndarray, dash_m: float, gap_m: float) -> list[np.ndarray]:
+    """Dashes of `dash_m` every `dash_m + gap_m` along a polyline, from its first point
+    (a last dash shorter than 0.5 m is not painted)."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    out = []
+    for a in np.arange(0.0, s[-1], dash_m + gap_m):
+        b = min(a + dash_m, s[-1])
+        if b - a < 0.5:
+            continue
+        ss = np.concatenate([[a], s[(s > a) & (s < b)], [b]])
+        out.append(np.column_stack([np.interp(ss, s, xy[:, 0]), np.interp(ss, s, xy[:, 1])]))
+    return out
+
+
+def crossing_polygon(edge1: np.ndarray, edge2: np.ndarray) -> Polygon:
+    """A pedestrian crossing's area between its two edges (city x/y), made valid."""
+    ring = np.vstack([edge1[:, :2], edge2[::-1, :2]])
+    poly = Polygon(ring)
+    return poly if poly.is_valid else shapely.make_valid(poly).buffer(0)
+
+
+def map_class_shapes(vector_map: VectorMap, name: str) -> list[shapely.Geometry]:
+    """The city-frame areas of map class `name` (lane_white, lane_yellow, ped_crossing)."""
+    if name == PED_CROSSING:
+        return [crossing_polygon(e1, e2) for e1, e2 in vector_map.pedestrian_crossings
+                if len(e1) >= 2 and len(e2) >= 2]
+    color = next(c for c, n in LANE_CLASSES.items() if n == name)
+    return [LineString(xy).buffer(LANE_LABEL_WIDTH_M / 2, cap_style="flat")
+            for lane in vector_map.lane_segments for xy, c, _ in painted_strokes(lane) if c == color]
+
+
+def with_map_heights(shapes: list[shapely.Geometry], vector_map: VectorMap) -> list[shapely.Geometry]:
+    """`shapes` (city x/y) given the height of the nearest lane-boundary or crossing vertex
+    of the map: placed like the drivable areas, whose vertices carry their own heights."""
+    points = [lane.left_boundary_m for lane in vector_map.lane_segments]
+    points += [lane.right_boundary_m for lane in vector_map.lane_segments]
+    points += [e for pair in vector_map.pedestrian_crossings for e in pair]
+    points = [p for p in points if len(p) and p.shape[1] == 3]
+    if not points or not shapes:
+        return [shapely.force_3d(g, 0.0) for g in shapes]
+    xyz = np.concatenate(points)
+    tree = cKDTree(xyz[:, :2])
+
+    def lift(coords: np.ndarray) -> np.ndarray:
+        return np.column_stack([coords[:, :2], xyz[tree.query(coords[:, :2])[1], 2]])
+
+    return [shapely.transform(shapely.force_3d(g, 0.0), lift, include_z=True) for g in shapes]
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,6 +214,39 @@ class GroundTruthRasterizer:
                                              [grid.rows - 0.5, -0.5], [grid.rows - 0.5, grid.cols - 0.5]]))
         ego = grid.ego_SE3_bev(camera).transform_points(np.column_stack([corners, np.zeros(4)]))
         self._reach_m = float(np.linalg.norm(ego[:, :2], axis=1).max())
+        # City-frame shapes of the lane and crossing classes, made once per vector map.
+        self._shapes: tuple[int, dict[str, tuple[list[shapely.Geometry], np.ndarray]]] | None = None
+
+    def _map_shapes(self, vector_map: VectorMap, name: str) -> tuple[list[shapely.Geometry], np.ndarray]:
+        if self._shapes is None or self._shapes[0] != id(vector_map):
+            self._shapes = (id(vector_map), {})
+        cache = self._shapes[1]
+        if name not in cache:
+            shapes = [g for g in map_class_shapes(vector_map, name) if not g.is_empty]
+            cache[name] = (with_map_heights(shapes, vector_map),
+                           shapely.bounds(np.array(shapes, dtype=object)).reshape(-1, 4))
+        return cache[name]
+
+    def _rasterize_map_class(self, vector_map: VectorMap, name: str, city_SE3_ego: SE3) -> np.ndarray:  # noqa: N803
+        shapes, bounds = self._map_shapes(vector_map, name)
+        if not shapes:
+            return np.zeros(self.grid.shape, dtype=bool)
+        centre = city_SE3_ego.translation[:2]
+        gap = np.maximum(bounds[:, :2] - centre, 0) ** 2 + np.maximum(centre - bounds[:, 2:], 0) ** 2
+        near = np.flatnonzero(gap.sum(1) <= self._reach_m ** 2)
+        if not len(near):
+            return np.zeros(self.grid.shape, dtype=bool)
+        ego_SE3_city = city_SE3_ego.inverse()
+
+        def to_cells(xyz: np.ndarray) -> np.ndarray:
+            cells = self._to_cells(ego_SE3_city.transform_points(xyz)[:, :2])
+            return np.column_stack([cells, np.zeros(len(cells))])
+
+        geoms = [(mapping(shapely.force_2d(shapely.transform(shapes[i], to_cells, include_z=True))), 1)
+                 for i in near]
+        raster = features.rasterize(geoms, out_shape=self.grid.shape, transform=Affine.identity(),
+                                    fill=0, all_touched=False, dtype="uint8")
+        return raster.astype(bool)
 
     def _to_cells(self, points_ego_xy: np.ndarray) -> np.ndarray:
         """(N, 2) ego x/y -> (N, 2) rasterio pixel coordinates (col, row)."""
@@ -144,6 +286,9 @@ class GroundTruthRasterizer:
             if cls.is_drivable:
                 if vector_map is not None:
                     masks[i] = self._rasterize(self.drivable_polygons_ego(vector_map, city_SE3_ego))
+            elif cls.from_map:
+                if vector_map is not None:
+                    masks[i] = self._rasterize_map_class(vector_map, cls.name, city_SE3_ego)
             elif len(footprints):
                 keep = np.isin(cuboids_ego.categories, list(cls.categories))
                 masks[i] = self._rasterize(list(footprints[keep]))

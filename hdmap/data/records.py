@@ -124,6 +124,51 @@ class Cuboids:
         return self.corners()[:, :4, :2]
 
 
+# Argoverse 2 mark types are `[DOUBLE_|SOLID_|DASH_]<STYLE>_<COLOUR>`; the painted ones are
+# white or yellow (SOLID_BLUE marks parking, not lanes; NONE and UNKNOWN paint nothing).
+PAINTED_COLORS = ("white", "yellow")
+_STYLE_WORDS = {"SOLID": "solid", "DASH": "dashed", "DASHED": "dashed"}
+
+
+@dataclass(frozen=True)
+class LaneMark:
+    """A painted lane boundary's look, parsed from an Argoverse 2 mark type.
+
+    Attributes:
+        color: "white" or "yellow".
+        lines: style of each painted line, left to right seen along the boundary's
+            direction: ("solid",), ("dashed",), or two entries for double lines
+            (DASH_SOLID_* is dashed left, solid right).
+    """
+
+    color: str
+    lines: tuple[str, ...]
+
+    @property
+    def style(self) -> str:
+        """The style as DESIGN.md spells it: solid, dashed, double_solid, double_dashed,
+        solid_dashed, dashed_solid."""
+        if len(self.lines) == 1:
+            return self.lines[0]
+        if self.lines[0] == self.lines[1]:
+            return f"double_{self.lines[0]}"
+        return "_".join(self.lines)
+
+    @classmethod
+    def parse(cls, mark_type: str) -> LaneMark | None:
+        """The mark of an Argoverse 2 mark type, None when nothing white or yellow is painted."""
+        words = mark_type.upper().split("_")
+        color = words[-1].lower()
+        if color not in PAINTED_COLORS or len(words) < 2:
+            return None
+        styles = words[:-1]
+        if styles[0] == "DOUBLE" and len(styles) == 2:
+            styles = [styles[1], styles[1]]
+        if not styles or len(styles) > 2 or any(w not in _STYLE_WORDS for w in styles):
+            return None
+        return cls(color, tuple(_STYLE_WORDS[w] for w in styles))
+
+
 @dataclass(frozen=True)
 class LaneSegment:
     """A lane of the vector map (city frame).

@@ -1,4 +1,5 @@
-"""Exports of a fused map: Rerun, PNG (+ tile pyramid), GeoTIFF (COG), GeoJSON.
+"""Exports of a fused map: Rerun, PNG (+ tile pyramid), GeoTIFF (COG), GeoJSON, and the
+HD-map vector elements as GeoJSON (`vectors`: vectors.geojson) and Lanelet2 (`osm`: map.osm).
 
 This module stays light (the command line imports it for the format names before any
 work); the writers load rasterio, Rerun and OpenCV when first used.
@@ -8,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-FORMATS = ("rrd", "png", "tiles", "geotiff", "geojson")
+FORMATS = ("rrd", "png", "tiles", "geotiff", "geojson", "vectors", "osm")
 
 
 def parse_formats(text: str) -> tuple[str, ...]:

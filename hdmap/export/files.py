@@ -6,11 +6,14 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from hdmap.data.groundtruth import LANE_CLASSES
 from hdmap.export.geotiff import write_geotiff
+from hdmap.export.lanelet2 import write_lanelet2
 from hdmap.export.png import write_map_png, write_tiles
 from hdmap.export.raster import MapRaster
-from hdmap.export.vector import write_geojson
+from hdmap.export.vector import write_geojson, write_vectors_geojson
 from hdmap.geometry.geo import GeoReference
+from hdmap.vectorize.extract import vectorize_raster
 
 log = logging.getLogger(__name__)
 
@@ -19,11 +22,15 @@ def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
                   georef: GeoReference | None) -> dict[str, Any]:
     """Write the raster exports (everything but rrd) into `out`; returns what was written."""
     written: dict[str, Any] = {}
+    # Vector elements: for their own formats, and drawn on the pictures of maps that have
+    # lane-line layers (pictures of the other class sets stay as they were).
+    draw = bool(set(LANE_CLASSES.values()) & set(raster.classes))
+    vectors = vectorize_raster(raster) if draw or {"vectors", "osm"} & set(formats) else None
     if "png" in formats:
-        write_map_png(raster, out / "map.png")
+        write_map_png(raster, out / "map.png", vectors=vectors if draw else None)
         written["png"] = "map.png"
     if "tiles" in formats:
-        index = write_tiles(raster, out / "tiles", georef)
+        index = write_tiles(raster, out / "tiles", georef, vectors=vectors if draw else None)
         written["tiles"] = {"folder": "tiles", "scheme": index["scheme"], "tiles": index["tiles"],
                             "zoom": [index["zoom_min"], index["zoom_max"]]}
     if "geotiff" in formats:
@@ -35,6 +42,16 @@ def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
             written["geojson"] = {"skipped": "no georeference; pass --origin LAT,LON"}
         else:
             written["geojson"] = {"file": "map.geojson", "features": write_geojson(raster, out / "map.geojson", georef)}
+    for fmt, name in (("vectors", "vectors.geojson"), ("osm", "map.osm")):
+        if fmt not in formats:
+            continue
+        if georef is None:
+            log.warning("%s skipped: the log has no georeference (pass --origin LAT,LON)", fmt)
+            written[fmt] = {"skipped": "no georeference; pass --origin LAT,LON"}
+        elif fmt == "vectors":
+            written[fmt] = {"file": name, "features": write_vectors_geojson(vectors, out / name, georef)}
+        else:
+            written[fmt] = {"file": name, **write_lanelet2(vectors, out / name, georef)}
     return written
 
 

@@ -22,6 +22,8 @@ from rasterio.warp import Resampling, reproject
 from hdmap.export.geotiff import utm_transform
 from hdmap.export.raster import MapRaster
 from hdmap.geometry.geo import GeoReference
+from hdmap.vectorize.areas import apply
+from hdmap.vectorize.elements import MapVectors
 from hdmap.visualize import BACKGROUND, CLASS_COLORS
 
 TILE_PX = 256
@@ -50,9 +52,41 @@ def _atomic_png(path: Path, rgb_or_rgba: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-def write_map_png(raster: MapRaster, path: Path, max_side_px: int = 8192) -> None:
-    """The whole map on a dark background, north up, with a legend and a scale bar."""
+# Vector elements drawn over the map (RGB): painted-line colours, crossings magenta,
+# road edges orange.
+VECTOR_COLORS = {"white": (255, 255, 255), "yellow": (255, 200, 0), "ped_crossing": (230, 60, 230),
+                 "road_edge": (255, 120, 40)}
+
+
+def draw_vectors(rgba: np.ndarray, vectors: MapVectors, raster: MapRaster) -> np.ndarray:
+    """`rgba` (the raster's `colorize`) with lane lines, crossing outlines and road edges
+    drawn on it, one pixel wide; dashed lines are drawn whole (their style is a tag)."""
+    out = rgba.copy()
+    inv = ~raster.city_transform()
+
+    def px(xy: np.ndarray) -> np.ndarray:
+        cols, rows = apply(inv, xy[:, 0], xy[:, 1])
+        return np.round(np.column_stack([cols, rows]) - 0.5).astype(np.int32)
+
+    def draw(xy: np.ndarray, color: tuple[int, int, int], closed: bool = False) -> None:
+        cv2.polylines(out, [px(xy)], closed, (*color, 255), 1, cv2.LINE_8)
+
+    for e in vectors.road_edges:
+        draw(e.points_m, VECTOR_COLORS["road_edge"])
+    for c in vectors.crossings:
+        for ring in (c.polygon_m, *c.holes_m):
+            draw(ring, VECTOR_COLORS["ped_crossing"], closed=True)
+    for ln in vectors.lane_lines:
+        draw(ln.points_m, VECTOR_COLORS[ln.color])
+    return out
+
+
+def write_map_png(raster: MapRaster, path: Path, max_side_px: int = 8192, vectors: MapVectors | None = None) -> None:
+    """The whole map on a dark background, north up, with a legend and a scale bar (and
+    the `vectors` drawn over it when given)."""
     rgba = colorize(raster)
+    if vectors is not None:
+        rgba = draw_vectors(rgba, vectors, raster)
     factor = max(1, math.ceil(max(raster.shape) / max_side_px))
     if factor > 1:
         rgba = rgba[::factor, ::factor]
@@ -118,12 +152,16 @@ def web_zoom_for(resolution_m: float, lat_deg: float) -> int:
     return int(math.ceil(math.log2(ground / resolution_m) - 0.5))
 
 
-def write_tiles(raster: MapRaster, folder: Path, georef: GeoReference | None, levels: int = 5) -> dict:
-    """Write the pyramid into `folder` (replacing it) and return the index."""
+def write_tiles(raster: MapRaster, folder: Path, georef: GeoReference | None, levels: int = 5,
+                vectors: MapVectors | None = None) -> dict:
+    """Write the pyramid into `folder` (replacing it) and return the index (the `vectors`
+    drawn over the map when given)."""
     folder = Path(folder)
     tmp = folder.with_name(f".{folder.name}.partial")
     shutil.rmtree(tmp, ignore_errors=True)
     rgba = colorize(raster)
+    if vectors is not None:
+        rgba = draw_vectors(rgba, vectors, raster)
     if georef:
         centre = raster.cell_centers_city(raster.shape[0] // 2, raster.shape[1] // 2)[None]
         lat = float(georef.city_to_wgs84(centre)[0, 1])

@@ -8,6 +8,8 @@ Entities:
     world/ego/camera           extrinsics (static), pinhole, image per frame
     world/map                  the stitched map as a textured mesh on the ground under the
                                trajectory (heights from the ego poses, see `ground_heights`)
+    world/map/vectors/*        lane lines, crossings and road edges as line strips (maps
+                               with lane-line layers only)
     world/trajectory           ego path (line strip)
     bev                        per-frame BEV as a segmentation image
     map                        the stitched map as a segmentation image (2D view)
@@ -27,12 +29,15 @@ import rerun as rr
 import rerun.blueprint as rrb
 from scipy.spatial import cKDTree
 
+from hdmap.data.groundtruth import LANE_CLASSES
 from hdmap.data.records import CameraFrame
 from hdmap.errors import OutputError
-from hdmap.export.png import colorize
+from hdmap.export.png import VECTOR_COLORS, colorize
 from hdmap.export.raster import MapRaster
 from hdmap.geometry.geo import GeoReference
 from hdmap.geometry.se3 import SE3
+from hdmap.vectorize.elements import MapVectors
+from hdmap.vectorize.extract import vectorize_raster
 from hdmap.visualize import CLASS_COLORS
 
 UNOBSERVED_ID = 255
@@ -198,6 +203,8 @@ class RerunRecorder:
                                            vertex_texcoords=texcoords, albedo_texture=rgba,
                                            vertex_normals=np.tile([0.0, 0.0, 1.0], (len(vertices), 1))),
                     static=True)
+            if set(LANE_CLASSES.values()) & set(raster.classes):
+                log_vectors(rec, vectorize_raster(raster), np.array(self.positions).reshape(-1, 3))
         # Bounded: on a full or failing disk the file writer stops, and an unbounded flush
         # could wait for it forever (deaf to Ctrl-C).
         try:
@@ -219,6 +226,31 @@ class RerunRecorder:
             _bounded(self.rec.disconnect, ABORT_TIMEOUT_S)
         finally:
             self.tmp.unlink(missing_ok=True)
+
+
+def log_vectors(rec: rr.RecordingStream, vectors: MapVectors, positions: np.ndarray) -> None:
+    """The HD-map elements as LineStrips3D under `world/map/vectors/{lane_white, lane_yellow,
+    ped_crossing, road_edge}`, 5 cm above the ground mesh, with their style as a label."""
+    def lift(xy: np.ndarray) -> np.ndarray:
+        return np.column_stack([xy, ground_heights(xy, positions) + 0.05])
+
+    groups: dict[str, tuple[list[np.ndarray], list[str], tuple[int, int, int]]] = {
+        "lane_white": ([], [], VECTOR_COLORS["white"]), "lane_yellow": ([], [], VECTOR_COLORS["yellow"]),
+        "ped_crossing": ([], [], VECTOR_COLORS["ped_crossing"]), "road_edge": ([], [], VECTOR_COLORS["road_edge"])}
+    for ln in vectors.lane_lines:
+        groups[ln.cls][0].append(lift(ln.points_m))
+        groups[ln.cls][1].append(ln.style)
+    for c in vectors.crossings:
+        for ring in (c.polygon_m, *c.holes_m):
+            groups["ped_crossing"][0].append(lift(np.vstack([ring, ring[:1]])))
+            groups["ped_crossing"][1].append("crossing")
+    for e in vectors.road_edges:
+        groups["road_edge"][0].append(lift(e.points_m))
+        groups["road_edge"][1].append("road edge")
+    for name, (strips, labels, color) in groups.items():
+        if strips:
+            rec.log(f"world/map/vectors/{name}", rr.LineStrips3D(strips, colors=[color], radii=0.08, labels=labels),
+                    static=True)
 
 
 def _bounded(call, timeout_s: float) -> bool:

@@ -1,5 +1,6 @@
 """GeoJSON export (RFC 7946: WGS84 longitude/latitude, counter-clockwise exteriors):
-drivable-area polygons and vehicle footprints vectorised from the fused map."""
+drivable-area polygons and vehicle footprints vectorised from the fused map; and the
+HD-map elements (lane lines, crossings, road edges) of `hdmap.vectorize`."""
 
 from __future__ import annotations
 
@@ -11,12 +12,13 @@ from typing import Any
 import numpy as np
 import shapely
 from rasterio import features
-from shapely.geometry import mapping, shape
+from shapely.geometry import LineString, mapping, shape
 from shapely.geometry.polygon import orient
 
 from hdmap.export.raster import MapRaster
 from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.fusion import DYNAMIC_CLASSES
+from hdmap.vectorize.elements import ROAD_EDGE, MapVectors
 
 PRECISION_DEG = 8  # ~1 mm of latitude
 
@@ -88,6 +90,41 @@ def feature_collection(raster: MapRaster, georef: GeoReference, simplify_m: floa
 def write_geojson(raster: MapRaster, path: Path, georef: GeoReference) -> int:
     """Write `path`; returns the number of features."""
     collection = feature_collection(raster, georef)
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(json.dumps(collection))
+    os.replace(tmp, path)
+    return len(collection["features"])
+
+
+# HD-map vector elements (hdmap.vectorize): lane lines and road edges as LineStrings,
+# crossings as Polygons, with the attributes DESIGN.md fixes ("class", and for lane lines
+# "color" and "style").
+
+def vector_features(vectors: MapVectors, georef: GeoReference) -> list[dict[str, Any]]:
+    """GeoJSON features (WGS84) of lane lines, crossings and road edges (city metres)."""
+    feats = []
+    for ln in vectors.lane_lines:
+        line = LineString(ln.points_m)
+        feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(line, georef)),
+                      "properties": {"class": ln.cls, "color": ln.color, "style": ln.style,
+                                     "score": round(ln.score, 3), "length_m": round(line.length, 2)}})
+    for c in vectors.crossings:
+        poly = c.polygon()
+        feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(poly, georef)),
+                      "properties": {"class": "ped_crossing", "score": round(c.score, 3),
+                                     "area_m2": round(poly.area, 2)}})
+    for e in vectors.road_edges:
+        line = LineString(e.points_m)
+        feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(line, georef)),
+                      "properties": {"class": ROAD_EDGE, "score": round(e.score, 3),
+                                     "length_m": round(line.length, 2)}})
+    return feats
+
+
+def write_vectors_geojson(vectors: MapVectors, path: Path, georef: GeoReference) -> int:
+    """Write the vector elements as a FeatureCollection at `path`; returns the feature count."""
+    collection = {"type": "FeatureCollection", "features": vector_features(vectors, georef)}
     path = Path(path)
     tmp = path.with_name(f".{path.name}.partial")
     tmp.write_text(json.dumps(collection))

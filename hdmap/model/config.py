@@ -47,6 +47,9 @@ class ModelConfig:
         decoder_channels: output channels of the five decoder blocks.
         mlp .. deep_supervision: the ablation switches of the paper's Table.
         cycle_weight: lambda of the cycle loss.
+        thin_classes: classes that add a soft Dice term to their loss (thin structures:
+            lane lines); empty, the default, trains with the weighted BCE alone.
+        dice_weight: weight of that Dice term.
     """
 
     name: str = "cpu_default"
@@ -62,6 +65,8 @@ class ModelConfig:
     multi_scale: bool = True
     deep_supervision: bool = True
     cycle_weight: float = 0.001
+    thin_classes: tuple[str, ...] = ()
+    dice_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if len(self.decoder_channels) != 5:
@@ -72,6 +77,8 @@ class ModelConfig:
             raise ConfigError(f"{self.name}: correlation needs mlp (it correlates X' with X)")
         if self.cycle and not self.mlp:
             raise ConfigError(f"{self.name}: cycle needs mlp (it projects X' back)")
+        if self.dice_weight < 0:
+            raise ConfigError(f"{self.name}: dice_weight = {self.dice_weight}; expected >= 0")
         strides = (8, 16, 32)
         for stride, scale in zip(strides, (4, 2, 1), strict=True):
             front = (self.input.height_px // stride, self.input.width_px // stride)

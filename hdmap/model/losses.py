@@ -4,6 +4,13 @@ Classes are independent binary layers (a car stands on the road, so layers overl
 Each class's positive cells are weighted by sqrt(1/f) and negative cells by
 sqrt(1/(1 - f)), f its frequency on valid training cells (the paper's square root of
 the inverse class frequency); only the ratio matters, so `pos_weight = sqrt((1-f)/f)`.
+
+Thin structures (painted lane lines, two cells wide) are a few per mille of the cells: a
+per-cell loss is dominated by the easy background and rewards lines that are blurred or
+shifted by a cell. The classes named in `ModelConfig.thin_classes` therefore add a soft
+Dice loss (1 - 2|P.T| / (|P| + |T|) over the batch's valid cells, per class), which
+scores each class's overlap as a whole, whatever its size. Configs without thin classes
+(the shipped cpu_default) train exactly as before.
 """
 
 from __future__ import annotations
@@ -31,11 +38,46 @@ def segmentation_loss(logits: torch.Tensor, masks: torch.Tensor, valid: torch.Te
     return (per_cell * weight).sum() / (weight.sum() * masks.shape[1]).clamp_min(1.0)
 
 
+def soft_dice_loss(logits: torch.Tensor, masks: torch.Tensor, valid: torch.Tensor,
+                   class_weights: torch.Tensor, smooth: float = 1.0) -> torch.Tensor:
+    """Weighted mean over classes of 1 - soft Dice on valid cells (batch pooled).
+
+    Args:
+        logits: (B, C, h, w), upsampled bilinearly to the masks' size.
+        masks: (B, C, H, W) targets in {0, 1}.
+        valid: (B, H, W).
+        class_weights: (C,) weight of each class's Dice term (0 leaves a class out).
+        smooth: added to both sides so that a class absent from the batch and predicted
+            absent scores no loss.
+    """
+    if logits.shape[-2:] != masks.shape[-2:]:
+        logits = F.interpolate(logits, size=masks.shape[-2:], mode="bilinear", align_corners=False)
+    weight = valid.unsqueeze(1).to(logits.dtype)
+    p = torch.sigmoid(logits) * weight
+    t = masks * weight
+    inter = (p * t).sum(dim=(0, 2, 3))
+    dice = (2 * inter + smooth) / (p.sum(dim=(0, 2, 3)) + t.sum(dim=(0, 2, 3)) + smooth)
+    return ((1 - dice) * class_weights).sum()
+
+
+def dice_weights(classes: tuple[str, ...], thin_classes: tuple[str, ...], weight: float) -> torch.Tensor | None:
+    """(C,) Dice weights: `weight` for the thin classes among `classes`, else 0; None when
+    there are none (the loss is then the plain weighted BCE)."""
+    w = torch.tensor([weight if c in thin_classes else 0.0 for c in classes], dtype=torch.float32)
+    return w if bool((w > 0).any()) else None
+
+
 def ftvp_loss(output: FTVPOutput, masks: torch.Tensor, valid: torch.Tensor, pos_weight: torch.Tensor,
-              cycle_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
-    """-> (total, parts): the sum of the main and side heads' losses + cycle_weight * cycle."""
-    main = segmentation_loss(output.logits, masks, valid, pos_weight)
-    side = [segmentation_loss(s, masks, valid, pos_weight) for s in output.side_logits]
+              cycle_weight: float, dice: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """-> (total, parts): the sum of the main and side heads' losses + cycle_weight * cycle;
+    with `dice` (per-class weights, `dice_weights`), each head adds its soft Dice loss."""
+
+    def head(logits: torch.Tensor) -> torch.Tensor:
+        loss = segmentation_loss(logits, masks, valid, pos_weight)
+        return loss if dice is None else loss + soft_dice_loss(logits, masks, valid, dice)
+
+    main = head(output.logits)
+    side = [head(s) for s in output.side_logits]
     total = main + sum(side, torch.zeros(()))
     parts = {"main": main.item(), "side": sum(s.item() for s in side)}
     if output.cycle_loss is not None:

@@ -12,11 +12,12 @@ import shutil
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from hdmap.data import argoverse2
@@ -25,7 +26,15 @@ from hdmap.data.groundtruth import GroundTruthRasterizer, class_set
 from hdmap.data.records import Cuboids
 from hdmap.data.simulate.motion import add_traffic, drive, ego_trajectory, random_route
 from hdmap.data.simulate.render import Palette, Renderer, Scene
-from hdmap.data.simulate.world import World, WorldConfig, generate_world, simulated_city
+from hdmap.data.simulate.world import (
+    LAYOUTS,
+    VariedConfig,
+    World,
+    WorldConfig,
+    generate_varied_world,
+    generate_world,
+    simulated_city,
+)
 from hdmap.errors import ConfigError, HdmapError, MissingFileError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
@@ -50,6 +59,17 @@ DRIVE_INTERVAL_NS = 3600 * 1_000_000_000
 POSE_RATE_HZ = 100.0
 SWEEP_RATE_HZ = 10.0
 ANNOTATION_RANGE_M = 100.0
+# Per-log camera jitter of the "varied" layout, around the calibration above. Argoverse 2
+# ring_front_center cameras sit about 1.40 m high and 1.64 m ahead of the rear axle, look
+# level to within a few tenths of a degree (the ring cameras of the same log are pitched
+# by up to 3 degrees) with fx about 1776 px at full size; a fleet differs a little in
+# mounting and the vehicle's load tilts it.
+CAMERA_HEIGHT_M = (1.30, 1.55)
+CAMERA_FORWARD_M = (1.50, 1.75)
+CAMERA_PITCH_DEG = 3.0   # +- about the ego's y axis
+CAMERA_ROLL_DEG = 1.5    # +- about the optical axis
+CAMERA_YAW_DEG = 1.0     # +-
+CAMERA_FOCAL_SCALE = (0.95, 1.05)
 
 
 @dataclass(frozen=True)
@@ -69,6 +89,11 @@ class SimulationConfig:
         speed_mps: cruise speed of the ego.
         traffic: moving vehicles.
         jpeg_quality: 0..100.
+        layout: "grid" (the world of `world`, the logs of earlier versions) or "varied"
+            (the world of `varied`: junctions at any angle, divided roads, 1-4 lanes; with
+            per-log camera jitter and a wider palette).
+        world: the grid city.
+        varied: the varied city.
     """
 
     seed: int = 0
@@ -80,6 +105,8 @@ class SimulationConfig:
     traffic: int = 25
     jpeg_quality: int = 90
     world: WorldConfig = field(default_factory=WorldConfig)
+    layout: str = "grid"
+    varied: VariedConfig = field(default_factory=VariedConfig)
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -92,6 +119,8 @@ class SimulationConfig:
             raise ConfigError(f"camera scale must be in [0.05, 1], got {self.camera_scale}")
         if not 0 <= self.jpeg_quality <= 100:
             raise ConfigError(f"JPEG quality must be in 0..100, got {self.jpeg_quality}")
+        if self.layout not in LAYOUTS:
+            raise ConfigError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
 
 
 @dataclass(frozen=True)
@@ -184,7 +213,11 @@ def simulate_log(out: Path, config: SimulationConfig | None = None, preview: boo
     out = Path(out)
     rng = np.random.default_rng(cfg.seed)
     # The city is named from the log's seed (the one a user gives), not the derived world seed.
-    world = generate_world(int(rng.integers(2**31)), cfg.world, city=simulated_city(cfg.seed))
+    world_seed = int(rng.integers(2**31))
+    if cfg.layout == "varied":
+        world = generate_varied_world(world_seed, cfg.varied, city=simulated_city(cfg.seed))
+    else:
+        world = generate_world(world_seed, cfg.world, city=simulated_city(cfg.seed))
     start_ns = START_NS + cfg.drive * DRIVE_INTERVAL_NS
     # Drive 0 draws everything from the seed's one stream, as logs always have; drive K > 0
     # draws what belongs to the drive from (seed, K) and the look of the city from a
@@ -196,9 +229,14 @@ def simulate_log(out: Path, config: SimulationConfig | None = None, preview: boo
     # Poses run a little past the last frame so that every frame has a pose to both sides.
     trajectory = ego_trajectory(ego_drive, start_ns, duration_s + 0.2, POSE_RATE_HZ)
     add_traffic(world, drive_rng, ego_drive, duration_s + 0.2, cfg.traffic)
-    camera = AV2_RING_FRONT_CENTER.scaled(cfg.camera_scale)
+    camera = AV2_RING_FRONT_CENTER
+    palette = Palette.random
+    if cfg.layout == "varied":
+        camera = jittered_camera(camera, np.random.default_rng([cfg.seed, cfg.drive, 1]))
+        palette = Palette.varied
+    camera = camera.scaled(cfg.camera_scale)
     scene = Scene.from_world(world, look_rng)
-    renderer = Renderer(camera, scene, Palette.random(drive_rng), seed=int(drive_rng.integers(2**31)))
+    renderer = Renderer(camera, scene, palette(drive_rng), seed=int(drive_rng.integers(2**31)))
 
     with _staged(out) as tmp:
         argoverse2.write_trajectory(tmp, trajectory)
@@ -219,10 +257,28 @@ def simulate_log(out: Path, config: SimulationConfig | None = None, preview: boo
         settings = asdict(cfg)
         if cfg.drive == 0:
             del settings["drive"]  # drive 0 logs stay byte for byte what they were
+        if cfg.layout == "grid":
+            del settings["layout"], settings["varied"]  # so do grid logs
         size, previewed = _finish(tmp, {"simulator": settings}, preview)
     span = trajectory.path_length_m(int(stamps_cam[0]), int(stamps_cam[-1]))
     return LogSummary(str(out), cfg.frames, duration_s, span, camera.size, size, fps,
                       str(out / "preview.png") if previewed else None)
+
+
+def jittered_camera(camera: PinholeCamera, rng: np.random.Generator) -> PinholeCamera:
+    """`camera` remounted within what Argoverse 2 vehicles show (`CAMERA_*` ranges):
+    height and forward position, pitch, roll and yaw, and focal length (fx and fy
+    together); deterministic for a given `rng` state."""
+    height = float(rng.uniform(*CAMERA_HEIGHT_M))
+    forward = float(rng.uniform(*CAMERA_FORWARD_M))
+    yaw, pitch, roll = np.radians(rng.uniform(-1, 1, 3) * [CAMERA_YAW_DEG, CAMERA_PITCH_DEG, CAMERA_ROLL_DEG])
+    focal = float(rng.uniform(*CAMERA_FOCAL_SCALE))
+    r = camera.ego_SE3_cam.rotation
+    # Roll turns about the optical axis (camera z); yaw and pitch about the ego's z and y.
+    ego_R_cam = Rotation.from_euler("ZY", [yaw, pitch]).as_matrix() @ r @ Rotation.from_euler("z", roll).as_matrix()
+    t = camera.ego_SE3_cam.translation
+    return replace(camera, fx_px=camera.fx_px * focal, fy_px=camera.fy_px * focal,
+                   ego_SE3_cam=SE3(ego_R_cam, np.array([forward, t[1], height])))
 
 
 def render_real_log(log_dir: Path, out: Path, camera_scale: float = 0.25, fps: float = 20.0,

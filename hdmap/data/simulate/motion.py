@@ -5,9 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
+from shapely.geometry import LineString
+from shapely.strtree import STRtree
 
 from hdmap.data.simulate.paths import Path2D
-from hdmap.data.simulate.world import DRIVING_OFFSET_M, Actor, World, node_radius_m, random_vehicle
+from hdmap.data.simulate.world import DRIVING_OFFSET_M, Actor, World, random_vehicle
 from hdmap.geometry.se3 import matrix_to_quat_wxyz, yaw_to_matrix
 from hdmap.geometry.trajectory import Trajectory
 
@@ -32,7 +35,9 @@ def random_route(world: World, rng: np.random.Generator, min_length_m: float) ->
         legs.append((nxt, world.roads[nxt].start == node))
         visited.add(nxt)
         total += world.roads[nxt].path.length_m
-    return _join_legs(world, legs).offset(-DRIVING_OFFSET_M).resampled(0.5)
+    if world.layout == "grid":
+        return _join_legs(world, legs).offset(-DRIVING_OFFSET_M).resampled(0.5)
+    return _join_lanes(world, legs).resampled(0.5)
 
 
 def _join_legs(world: World, legs: list[tuple[int, bool]]) -> Path2D:
@@ -41,9 +46,9 @@ def _join_legs(world: World, legs: list[tuple[int, bool]]) -> Path2D:
         road = world.roads[ri]
         path = road.path if fwd else road.path.reversed()
         start_node, end_node = (road.start, road.end) if fwd else (road.end, road.start)
-        cut0 = min(node_radius_m(world.roads, start_node), 0.4 * path.length_m) if k > 0 else 0.0
+        cut0 = min(world.node_reach_m(start_node), 0.4 * path.length_m) if k > 0 else 0.0
         last = k == len(legs) - 1
-        cut1 = min(node_radius_m(world.roads, end_node), 0.4 * path.length_m) if not last else 0.0
+        cut1 = min(world.node_reach_m(end_node), 0.4 * path.length_m) if not last else 0.0
         part = path.sub(cut0, path.length_m - cut1).points
         if pieces:
             # A quadratic Bezier through the corner at the intersection centre.
@@ -52,6 +57,55 @@ def _join_legs(world: World, legs: list[tuple[int, bool]]) -> Path2D:
             pieces.append((1 - tt) ** 2 * a + 2 * (1 - tt) * tt * c + tt**2 * b)
         pieces.append(part)
     return Path2D(np.vstack(pieces))
+
+
+def _join_lanes(world: World, legs: list[tuple[int, bool]]) -> Path2D:
+    """The route in each road's own innermost right-hand lane (roads differ in lane width
+    and median), joined across junctions by quadratic Beziers whose control point is
+    where the two lanes' lines meet."""
+    pieces: list[np.ndarray] = []
+    for k, (ri, fwd) in enumerate(legs):
+        road = world.roads[ri]
+        path = road.path if fwd else road.path.reversed()
+        start_node, end_node = (road.start, road.end) if fwd else (road.end, road.start)
+        cut0 = min(world.node_reach_m(start_node), 0.4 * path.length_m) if k > 0 else 0.0
+        cut1 = min(world.node_reach_m(end_node), 0.4 * path.length_m) if k < len(legs) - 1 else 0.0
+        part = path.sub(cut0, path.length_m - cut1).offset(-road.driving_offset_m).points
+        if pieces:
+            a, b = pieces[-1][-1], part[0]
+            da, db = a - pieces[-1][-2], part[1] - b
+            c = _meeting_point(a, da / np.linalg.norm(da), b, db / np.linalg.norm(db))
+            tt = np.linspace(0, 1, 16)[1:-1, None]
+            pieces.append((1 - tt) ** 2 * a + 2 * (1 - tt) * tt * c + tt**2 * b)
+        pieces.append(part)
+    return Path2D(np.vstack(pieces))
+
+
+def _meeting_point(a: np.ndarray, da: np.ndarray, b: np.ndarray, db: np.ndarray) -> np.ndarray:
+    """Where the line leaving `a` along `da` meets the line reaching `b` along `db`; the
+    midpoint when they are near parallel or meet behind either end."""
+    m = np.column_stack([da, -db])
+    if abs(np.linalg.det(m)) > 0.05:
+        t, u = np.linalg.solve(m, b - a)
+        if 0 < t < 2 * np.linalg.norm(b - a) and u > 0:
+            return a + t * da
+    return (a + b) / 2
+
+
+def opposite_lane(world: World, path: Path2D) -> Path2D:
+    """The lane beside `path` that runs the other way, reversed: its mirror image across
+    the nearest road centreline (grid roads: the fixed lane offset)."""
+    if world.layout == "grid":
+        return path.offset(2 * DRIVING_OFFSET_M).reversed()
+    lines = [LineString(r.path.points) for r in world.roads]
+    tree = STRtree(lines)
+    pts = shapely.points(path.points)
+    nearest = tree.query_nearest(pts, all_matches=False)[1]
+    distance = shapely.distance(pts, np.asarray(lines, dtype=object)[nearest])
+    # Smoothed over ~10 m: the nearest road switches at junctions.
+    window = max(1, int(10.0 / max(path.length_m / len(path.points), 1e-3)))
+    distance = np.convolve(np.pad(distance, window // 2, mode="edge"), np.ones(window) / window, mode="valid")
+    return path.offset(2 * distance[:len(path.points)]).reversed()
 
 
 @dataclass(frozen=True)
@@ -106,7 +160,7 @@ def add_traffic(world: World, rng: np.random.Generator, ego: Drive, duration_s: 
     t = np.arange(0.0, duration_s + 0.1, 0.1)
     ego_s = ego.s_at(t)
     ego_xy = ego.path.point_at(ego_s)
-    oncoming_path = ego.path.offset(2 * DRIVING_OFFSET_M).reversed()
+    oncoming_path = opposite_lane(world, ego.path)
     made = 0
     for attempt in range(count * 4):
         if made >= count:

@@ -74,8 +74,11 @@ class Path2D:
         t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
         return np.column_stack([-t[:, 1], t[:, 0]])
 
-    def offset(self, distance_m: float) -> Path2D:
-        """The parallel path `distance_m` to the left (negative: right)."""
+    def offset(self, distance_m: float | np.ndarray) -> Path2D:
+        """The parallel path `distance_m` to the left (negative: right); an (N,) array
+        gives each vertex its own distance."""
+        if np.ndim(distance_m):
+            return Path2D(self.points + np.asarray(distance_m)[:, None] * self.normals())
         return Path2D(self.points + distance_m * self.normals())
 
     def curvature(self) -> np.ndarray:

@@ -22,6 +22,7 @@ import numpy as np
 from shapely.geometry import LineString, Polygon
 from shapely.ops import unary_union
 
+from hdmap.data.groundtruth import painted_strokes
 from hdmap.data.records import Cuboids, LaneSegment, VectorMap
 from hdmap.data.simulate.world import CAR_COLORS, Building, World, place_buildings
 from hdmap.geometry.camera import PinholeCamera
@@ -49,6 +50,7 @@ class Palette:
     ambient: float
     haze_m: float
     noise_sigma: float
+    texture_gain: float = 1.0  # contrast of the asphalt grain and blotches
 
     @classmethod
     def random(cls, rng: np.random.Generator) -> Palette:
@@ -70,6 +72,41 @@ class Palette:
             sky_horizon=grey(185, 225, 0.02), sun_direction=sun,
             ambient=float(rng.uniform(0.45, 0.65)), haze_m=float(rng.uniform(180, 450)),
             noise_sigma=float(rng.uniform(1.5, 4.0)))
+
+    @classmethod
+    def varied(cls, rng: np.random.Generator) -> Palette:
+        """A wider spread than `random`, as a fleet meets it (the "varied" layout): dusk to
+        bright sun, clear, overcast, hazy or wet weather, new dark to pale or tinted
+        asphalt, worn paint, weak to strong asphalt grain, more sensor noise. Only the
+        look changes: the geometry the ground truth labels stays the same."""
+        weather = str(rng.choice(["clear", "overcast", "haze", "wet"], p=[0.45, 0.25, 0.15, 0.15]))
+        light = float(rng.uniform(0.5, 1.25))
+
+        def tone(rgb, spread: float = 0.04) -> tuple[int, int, int]:
+            return tuple(int(np.clip(c * light * (1 + rng.uniform(-spread, spread)), 0, 255)) for c in rgb)
+
+        tint = rng.uniform(-0.08, 0.08)  # brownish (> 0) or bluish (< 0) asphalt
+        grey = rng.uniform(40, 130) * (0.7 if weather == "wet" else 1.0)
+        asphalt = tone((grey * (1 + tint), grey, grey * (1 - tint)), 0.01)
+        # Worn paint keeps part of its contrast against the asphalt.
+        keep = float(rng.uniform(0.45, 1.0))
+
+        def paint(rgb) -> tuple[int, int, int]:
+            fresh = np.array(tone(rgb, 0.01), dtype=float)
+            return tuple(int(v) for v in np.clip(keep * fresh + (1 - keep) * np.asarray(asphalt), 0, 255))
+
+        elev, azim = rng.uniform(0.08, 1.3), rng.uniform(-np.pi, np.pi)
+        sun = (np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev))
+        zenith = {"clear": (70, 120, 200), "overcast": (150, 155, 165), "haze": (175, 175, 170),
+                  "wet": (120, 125, 135)}[weather]
+        terrain = rng.choice([(70, 105, 50), (95, 120, 60), (120, 110, 85), (85, 95, 70), (140, 130, 100)])
+        return cls(
+            asphalt=asphalt, sidewalk=tone((rng.uniform(130, 195),) * 3), kerb=tone((rng.uniform(170, 225),) * 3),
+            terrain=tone(terrain, 0.08), white_paint=paint((230, 230, 228)), yellow_paint=paint((220, 180, 50)),
+            sky_zenith=tone(zenith, 0.05), sky_horizon=tone((rng.uniform(175, 230),) * 3, 0.02), sun_direction=sun,
+            ambient=float(rng.uniform(0.7, 0.9) if weather in ("overcast", "wet") else rng.uniform(0.4, 0.65)),
+            haze_m=float(rng.uniform(60, 160) if weather == "haze" else rng.uniform(160, 500)),
+            noise_sigma=float(rng.uniform(1.0, 6.0)), texture_gain=float(rng.uniform(0.4, 2.0)))
 
 
 @dataclass(frozen=True)
@@ -178,42 +215,10 @@ def _buildings_along(rng: np.random.Generator, keep_out, around: np.ndarray | No
 
 
 def lane_strokes(lane: LaneSegment) -> list[tuple[np.ndarray, str, float]]:
-    """Paint strokes of a lane's two boundaries, from their Argoverse 2 mark types."""
-    out = []
-    for line, mark in ((lane.left_boundary_m, lane.left_mark_type),
-                       (lane.right_boundary_m, lane.right_mark_type)):
-        if mark in ("NONE", "UNKNOWN") or lane.is_intersection:
-            continue
-        color = "yellow" if "YELLOW" in mark else "white"
-        xy = line[:, :2]
-        parts = mark.split("_")
-        if parts[0] == "DOUBLE" or mark.startswith("SOLID_DASH") or mark.startswith("DASH_SOLID"):
-            lines = [_offset_polyline(xy, 0.12), _offset_polyline(xy, -0.12)]
-        else:
-            lines = [xy]
-        dashed = "DASHED" in mark
-        for li in lines:
-            for piece in (_dashes(li, 3.0, 6.0) if dashed else [li]):
-                out.append((piece, color, 0.15))
-    return out
-
-
-def _offset_polyline(xy: np.ndarray, d: float) -> np.ndarray:
-    t = np.gradient(xy, axis=0)
-    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
-    return xy + d * np.column_stack([-t[:, 1], t[:, 0]])
-
-
-def _dashes(xy: np.ndarray, dash_m: float, gap_m: float) -> list[np.ndarray]:
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    out = []
-    for a in np.arange(0.0, s[-1], dash_m + gap_m):
-        b = min(a + dash_m, s[-1])
-        if b - a < 0.5:
-            continue
-        ss = np.concatenate([[a], s[(s > a) & (s < b)], [b]])
-        out.append(np.column_stack([np.interp(ss, s, xy[:, 0]), np.interp(ss, s, xy[:, 1])]))
-    return out
+    """Paint strokes of a lane's two boundaries, from their Argoverse 2 mark types: the
+    ground truth's own (`hdmap.data.groundtruth.painted_strokes`), so that images and
+    labels agree (intersection lanes included, as the map marks them)."""
+    return painted_strokes(lane)
 
 
 def zebra_stripes(edge1: np.ndarray, edge2: np.ndarray, stripe_m: float = 0.5) -> list[np.ndarray]:
@@ -344,6 +349,8 @@ class Renderer:
         noise = np.tile(self.rng.normal(0, 1, (n, n)).astype(np.float32), (3, 3))
         blotch = cv2.GaussianBlur(noise, (0, 0), 12)[n:2 * n, n:2 * n]
         tex = 1.0 + 0.05 * grain + 0.35 * blotch / (np.abs(blotch).max() + 1e-6) * 0.3
+        if self.palette.texture_gain != 1.0:  # (the default keeps earlier logs' bytes)
+            tex = 1.0 + self.palette.texture_gain * (tex - 1.0)
         return np.clip(tex, 0.7, 1.3)
 
     # --- per frame ---------------------------------------------------------------------

@@ -1,10 +1,15 @@
 """A procedural city, deterministic by seed, as vector data.
 
-The road network is a jittered grid of intersections joined by straight and curved
-roads of varying width. Everything the renderer draws and the log stores derives from it:
-drivable polygons (one simple polygon per road and per intersection, so that the map
-archive needs no holes), lane segments with their markings, sidewalks, crossings,
-buildings, and parked or moving vehicles. Traffic drives on the right.
+Two layouts. "grid" (`generate_world`): a jittered grid of intersections joined by
+straight and curved roads of one or two lanes per direction. "varied"
+(`generate_varied_world`): junctions of 2 to 5 arms at any angle (T, Y, skewed, offset)
+from a thinned Delaunay graph of scattered nodes, roads of 1 to 4 lanes per direction
+and 2.7-3.9 m lanes, divided roads with raised or painted medians, and flared corners
+with kerb radii of 3-15 m. Everything the renderer draws and the log stores derives from
+the world: drivable polygons (each one simple, as the Argoverse 2 map archive stores
+them; a raised median is the gap between two of them, a hole in their union), lane
+segments with their markings, sidewalks, crossings, buildings, and parked or moving
+vehicles. Traffic drives on the right.
 """
 
 from __future__ import annotations
@@ -12,13 +17,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import Delaunay
 from shapely.geometry import LineString, Point, Polygon
 from shapely.ops import unary_union
 from shapely.prepared import prep
 
 from hdmap.data.records import LaneSegment, VectorMap
 from hdmap.data.simulate.paths import Path2D
+from hdmap.errors import ConfigError
 
+LAYOUTS = ("grid", "varied")
 LANE_WIDTH_M = 3.5
 PARKING_WIDTH_M = 2.4
 SIDEWALK_WIDTH_M = 2.8
@@ -34,8 +42,12 @@ class Road:
     Attributes:
         start, end: node indices.
         path: centreline from the start node to the end node.
-        lanes_per_direction: 1 or 2.
+        lanes_per_direction: 1 or 2 (grid), 1 to 4 (varied).
         parking: a parking strip on each side.
+        lane_width_m: width of every lane of the road.
+        median_m: width of the median between the two directions (0: none).
+        median: "none", "painted" (drivable, yellow lines each side) or "raised" (a kerbed
+            island: not drivable, a gap between the two carriageways).
     """
 
     start: int
@@ -43,10 +55,23 @@ class Road:
     path: Path2D
     lanes_per_direction: int
     parking: bool
+    lane_width_m: float = LANE_WIDTH_M
+    median_m: float = 0.0
+    median: str = "none"
+
+    @property
+    def lane_edge_m(self) -> float:
+        """Distance from the centreline to the outer edge of the outermost lane."""
+        return self.median_m / 2 + self.lanes_per_direction * self.lane_width_m
 
     @property
     def half_width_m(self) -> float:
-        return self.lanes_per_direction * LANE_WIDTH_M + (PARKING_WIDTH_M if self.parking else 0.0)
+        return self.lane_edge_m + (PARKING_WIDTH_M if self.parking else 0.0)
+
+    @property
+    def driving_offset_m(self) -> float:
+        """Distance from the centreline to the middle of the innermost lane."""
+        return self.median_m / 2 + self.lane_width_m / 2
 
 
 @dataclass(frozen=True)
@@ -128,6 +153,11 @@ class World:
         buildings: roadside structures.
         city: city code written into the log, `SIM-<seed>` (see `simulated_city`).
         actors: vehicles.
+        layout: "grid" or "varied" (see the module docstring).
+        junction_reach_m: (K,) distance from each node to where its roads begin (varied
+            layout; the grid derives it from the road widths, `node_radius_m`).
+        kerb_radius_m: (K,) corner radius of each junction (varied layout).
+        medians: raised median islands (varied layout).
     """
 
     nodes: np.ndarray
@@ -140,6 +170,16 @@ class World:
     buildings: list[Building]
     city: str
     actors: list[Actor] = field(default_factory=list)
+    layout: str = "grid"
+    junction_reach_m: np.ndarray | None = None
+    kerb_radius_m: np.ndarray | None = None
+    medians: list[Polygon] = field(default_factory=list)
+
+    def node_reach_m(self, node: int) -> float:
+        """Distance from node `node` to where its roads leave the junction."""
+        if self.junction_reach_m is None:
+            return node_radius_m(self.roads, node)
+        return float(self.junction_reach_m[node])
 
     def vector_map(self) -> VectorMap:
         """The world's map in Argoverse 2 map-archive terms."""
@@ -256,6 +296,303 @@ def _road_graph(rng: np.random.Generator, cfg: WorldConfig) -> tuple[np.ndarray,
     return nodes, edges
 
 
+@dataclass(frozen=True)
+class VariedConfig:
+    """Size, road mix and density of a "varied" city (see the module docstring).
+
+    Attributes:
+        extent_m: (width, height) of the area the junctions are scattered over.
+        min_spacing_m: least distance between two junctions.
+        max_road_m: longest road taken from the Delaunay graph.
+        min_arm_angle_deg: least angle between two arms of a junction.
+        max_arms: most arms of a junction.
+        drop_fraction: share of roads removed at random (the network stays connected,
+            without dead ends).
+        curved_fraction: share of roads bent into a curve.
+        lanes_weights: relative frequency of 1, 2, 3 and 4 lanes per direction.
+        lane_width_m: (min, max) lane width; one width per road.
+        divided_fraction: share of roads of two or more lanes per direction with a median.
+        raised_median_fraction: share of medians that are kerbed islands (others painted).
+        median_m: (min, max) median width.
+        kerb_radius_m: (min, max) corner radius of a junction (one per junction).
+        parking_fraction: share of roads of one or two lanes with parking strips.
+        parked_per_100m, buildings_per_hectare: as in `WorldConfig`.
+    """
+
+    extent_m: tuple[float, float] = (520.0, 520.0)
+    min_spacing_m: float = 95.0
+    max_road_m: float = 200.0
+    min_arm_angle_deg: float = 40.0
+    max_arms: int = 5
+    drop_fraction: float = 0.3
+    curved_fraction: float = 0.4
+    lanes_weights: tuple[float, ...] = (0.4, 0.35, 0.17, 0.08)
+    lane_width_m: tuple[float, float] = (2.7, 3.9)
+    divided_fraction: float = 0.45
+    raised_median_fraction: float = 0.6
+    median_m: tuple[float, float] = (1.0, 8.0)
+    kerb_radius_m: tuple[float, float] = (3.0, 15.0)
+    parking_fraction: float = 0.5
+    parked_per_100m: float = 5.0
+    buildings_per_hectare: float = 10.0
+
+    def __post_init__(self) -> None:
+        if len(self.lanes_weights) != 4 or min(self.lanes_weights) < 0 or sum(self.lanes_weights) <= 0:
+            raise ConfigError(f"lanes_weights must be 4 weights >= 0 for 1..4 lanes, got {self.lanes_weights}")
+        for name in ("lane_width_m", "median_m", "kerb_radius_m"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ConfigError(f"{name} must be (min, max) with 0 < min <= max, got {(lo, hi)}")
+        if not 3 <= self.max_arms <= 8:
+            raise ConfigError(f"max_arms must be in 3..8, got {self.max_arms}")
+        if not 10.0 <= self.min_arm_angle_deg <= 90.0:
+            raise ConfigError(f"min_arm_angle_deg must be in [10, 90], got {self.min_arm_angle_deg}")
+
+
+def generate_varied_world(seed: int, config: VariedConfig | None = None, city: str | None = None) -> World:
+    """Build a "varied" city from `seed` (see the module docstring); deterministic.
+
+    Args:
+        seed: seeds every random choice of the world.
+        config: road mix and density (defaults: `VariedConfig()`).
+        city: the world's city code; default `simulated_city(seed)`.
+    """
+    cfg = config or VariedConfig()
+    rng = np.random.default_rng(seed)
+    nodes, edges = _varied_graph(rng, cfg)
+    roads = [_varied_road(rng, cfg, nodes[a], nodes[b], a, b) for a, b in edges]
+    roads = _straighten_crowded_arms(nodes, roads, np.radians(cfg.min_arm_angle_deg))
+    reach, kerb_r = _junction_reach(nodes, roads, rng.uniform(*cfg.kerb_radius_m, len(nodes)))
+    drivable, sidewalk, kerbs, medians = [], [], [], []
+    for r in roads:
+        # A little into the junctions, so that road and junction polygons overlap.
+        centre = _trimmed(r, reach, extra_m=-0.3)
+        if centre is None:
+            continue
+        hw, m = r.half_width_m, r.median_m / 2
+        carriageways = [_band(centre, m, hw), _band(centre, -hw, -m)] if r.median == "raised" \
+            else [_band(centre, -hw, hw)]
+        drivable.extend(carriageways)
+        kerbs.extend(c.buffer(KERB_WIDTH_M, join_style="mitre") for c in carriageways)
+        sidewalk.append(_band(centre, -hw - SIDEWALK_WIDTH_M, hw + SIDEWALK_WIDTH_M))
+        island = _trimmed(r, reach, extra_m=0.5)  # clear of the junctions' stubs
+        if r.median == "raised" and island is not None:
+            medians.append(_band(island, -m, m))
+    for k in range(len(nodes)):
+        junction = _junction_polygon(nodes[k], [(r, _path_from(r, k)) for r in roads if k in (r.start, r.end)],
+                                     reach[k], kerb_r[k])
+        drivable.append(junction)
+        kerbs.append(junction.buffer(KERB_WIDTH_M, join_style="mitre"))
+        sidewalk.append(junction.buffer(SIDEWALK_WIDTH_M, join_style="round", quad_segs=4))
+    lanes, crossings = _lanes_and_crossings(roads, reach)
+    lo, hi = nodes.min(0) - 40, nodes.max(0) + 40
+    count = int(np.prod(hi - lo) / 1e4 * cfg.buildings_per_hectare)
+    buildings = place_buildings(rng, unary_union(sidewalk).buffer(2.0),
+                                lambda: (rng.uniform(lo, hi), rng.uniform(0, np.pi)), count)
+    world = World(nodes, roads, drivable, sidewalk, kerbs, lanes, crossings, buildings,
+                  simulated_city(seed) if city is None else city, layout="varied",
+                  junction_reach_m=reach, kerb_radius_m=kerb_r, medians=medians)
+    world.actors.extend(_parked_vehicles(rng, cfg, roads, reach))
+    return world
+
+
+def _varied_graph(rng: np.random.Generator, cfg: VariedConfig) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Junctions scattered at least `min_spacing_m` apart (dart throwing), joined by the
+    edges of their Delaunay triangulation, thinned to arms at least `min_arm_angle_deg`
+    apart and at most `max_arms` per junction, without dead ends."""
+    half = np.asarray(cfg.extent_m) / 2
+    pts: list[np.ndarray] = []
+    for p in rng.uniform(-half, half, (3000, 2)):
+        if not pts or np.min(np.linalg.norm(np.asarray(pts) - p, axis=1)) >= cfg.min_spacing_m:
+            pts.append(p)
+    nodes = np.asarray(pts)
+    if len(nodes) < 4:
+        raise ConfigError(f"extent_m {cfg.extent_m} holds fewer than 4 junctions {cfg.min_spacing_m} m apart")
+    tri = Delaunay(nodes)
+    sides = [(t[i], t[(i + 1) % 3]) for t in tri.simplices for i in range(3)]
+    edges = sorted({(int(min(a, b)), int(max(a, b))) for a, b in sides})
+    length = {e: float(np.linalg.norm(nodes[e[0]] - nodes[e[1]])) for e in edges}
+    edges = [e for e in edges if length[e] <= cfg.max_road_m]
+    min_angle = np.radians(cfg.min_arm_angle_deg)
+    while True:
+        worst = _crowded_edge(nodes, edges, length, min_angle, cfg.max_arms)
+        if worst is None:
+            break
+        edges.remove(worst)
+    nodes, edges = _without_dead_ends(nodes, edges)
+    # Drop roads at random, but rarely where a junction would become a mere bend.
+    for edge in [edges[i] for i in rng.permutation(len(edges))]:
+        if rng.random() > cfg.drop_fraction:
+            continue
+        candidate = [x for x in edges if x != edge]
+        deg = _degrees(len(nodes), candidate)
+        bend = min(deg[edge[0]], deg[edge[1]]) < 3
+        if min(deg) >= 2 and (not bend or rng.random() < 0.15) and _connected(len(nodes), candidate):
+            edges = candidate
+    return nodes, edges
+
+
+def _crowded_edge(nodes: np.ndarray, edges: list[tuple[int, int]], length: dict, min_angle: float,
+                  max_arms: int) -> tuple[int, int] | None:
+    """The longer edge of the first pair of arms closer than `min_angle`, or the longest
+    arm of a junction with too many; None when every junction is fine."""
+    for k in range(len(nodes)):
+        inc = [e for e in edges if k in e]
+        if len(inc) < 2:
+            continue
+        if len(inc) > max_arms:
+            return max(inc, key=lambda e: length[e])
+        heading = [np.arctan2(*(nodes[e[0] + e[1] - k] - nodes[k])[::-1]) for e in inc]
+        order = np.argsort(heading)
+        for i, j in zip(order, np.roll(order, -1), strict=True):
+            if (heading[j] - heading[i]) % (2 * np.pi) < min_angle:
+                return max(inc[i], inc[j], key=lambda e: length[e])
+    return None
+
+
+def _without_dead_ends(nodes: np.ndarray, edges: list[tuple[int, int]]) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Drop nodes of degree < 2 until none is left, keep the largest connected part, and
+    number the remaining nodes from 0 (routes turn at every junction, never back)."""
+    edges = list(edges)
+    while True:
+        deg = _degrees(len(nodes), edges)
+        bad = {k for k in range(len(nodes)) if 0 < deg[k] < 2}
+        if not bad:
+            break
+        edges = [e for e in edges if e[0] not in bad and e[1] not in bad]
+    adj: dict[int, set[int]] = {}
+    for a, b in edges:
+        adj.setdefault(a, set()).add(b)
+        adj.setdefault(b, set()).add(a)
+    parts, seen = [], set()
+    for k in sorted(adj):
+        if k in seen:
+            continue
+        part, todo = {k}, [k]
+        while todo:
+            for m in adj[todo.pop()]:
+                if m not in part:
+                    part.add(m)
+                    todo.append(m)
+        seen |= part
+        parts.append(part)
+    if not parts:
+        raise ConfigError("the varied road graph has no junctions left; widen extent_m or lower min_arm_angle_deg")
+    keep = sorted(max(parts, key=len))
+    index = {k: i for i, k in enumerate(keep)}
+    return nodes[keep], [(index[a], index[b]) for a, b in edges if a in index]
+
+
+def _varied_road(rng: np.random.Generator, cfg: VariedConfig, pa: np.ndarray, pb: np.ndarray,
+                 a: int, b: int) -> Road:
+    if rng.random() < cfg.curved_fraction:
+        normal = np.array([-(pb - pa)[1], (pb - pa)[0]]) / np.linalg.norm(pb - pa)
+        control = (pa + pb) / 2 + rng.uniform(-0.15, 0.15) * np.linalg.norm(pb - pa) * normal
+        tt = np.linspace(0, 1, 41)[:, None]
+        pts = (1 - tt) ** 2 * pa + 2 * (1 - tt) * tt * control + tt**2 * pb
+    else:
+        pts = np.stack([pa, pb])
+    weights = np.asarray(cfg.lanes_weights, dtype=float)
+    lanes = 1 + int(rng.choice(4, p=weights / weights.sum()))
+    width = float(rng.uniform(*cfg.lane_width_m))
+    median, median_m = "none", 0.0
+    if lanes >= 2 and rng.random() < cfg.divided_fraction:
+        median = "raised" if rng.random() < cfg.raised_median_fraction else "painted"
+        median_m = float(rng.uniform(*cfg.median_m))
+    parking = lanes <= 2 and bool(rng.random() < cfg.parking_fraction)
+    return Road(a, b, Path2D(pts).resampled(2.0), lanes, parking, width, median_m, median)
+
+
+def _path_from(road: Road, node: int) -> Path2D:
+    """The road's centreline, starting at `node`."""
+    return road.path if road.start == node else road.path.reversed()
+
+
+def _arm_headings(node: int, roads: list[Road]) -> list[tuple[float, int]]:
+    """(heading leaving the junction, road index) of each arm of `node`."""
+    out = []
+    for i, r in enumerate(roads):
+        if node in (r.start, r.end):
+            p = _path_from(r, node)
+            d = p.point_at(min(8.0, p.length_m)) - p.points[0]
+            out.append((float(np.arctan2(d[1], d[0])), i))
+    return sorted(out)
+
+
+def _straighten_crowded_arms(nodes: np.ndarray, roads: list[Road], min_angle: float) -> list[Road]:
+    """Curved roads whose bend brings them closer than 80 % of `min_angle` to a
+    neighbouring arm become straight again."""
+    roads = list(roads)
+    for k in range(len(nodes)):
+        arms = _arm_headings(k, roads)
+        for (h0, i), (h1, j) in zip(arms, arms[1:] + arms[:1], strict=True):
+            if len(arms) > 1 and (h1 - h0) % (2 * np.pi) < 0.8 * min_angle:
+                for idx in (i, j):
+                    r = roads[idx]
+                    if len(r.path.points) > 2:
+                        straight = Path2D(np.stack([nodes[r.start], nodes[r.end]])).resampled(2.0)
+                        roads[idx] = Road(r.start, r.end, straight, r.lanes_per_direction, r.parking,
+                                          r.lane_width_m, r.median_m, r.median)
+    return roads
+
+
+def _band(centre: Path2D, left_m: float, right_m: float) -> Polygon:
+    """The strip between two offsets of a centreline (left positive), ends square to it."""
+    ring = np.vstack([centre.offset(left_m).points, centre.offset(right_m).points[::-1]])
+    poly = Polygon(ring)
+    return poly if poly.is_valid else _largest(poly.buffer(0))
+
+
+def _largest(geom) -> Polygon:
+    polys = [g for g in getattr(geom, "geoms", [geom]) if isinstance(g, Polygon) and not g.is_empty]
+    return Polygon(max(polys, key=lambda g: g.area).exterior)
+
+
+def _junction_reach(nodes: np.ndarray, roads: list[Road], kerb_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per junction: how far from the node its roads begin, and the kerb radius it gets.
+
+    The reach covers where neighbouring arms overlap (their kerbs cross at the corner),
+    plus the length of the corner's fillet along the kerb, `r / tan(angle / 2)`. The kerb
+    radius is reduced at sharp corners, where its fillet would run far down the arms.
+    """
+    reach, radius = np.zeros(len(nodes)), np.array(kerb_r, dtype=float)
+    for k in range(len(nodes)):
+        arms = _arm_headings(k, roads)
+        if not arms:
+            continue
+        paths = {i: _path_from(roads[i], k) for _, i in arms}
+        bands = {i: _band(p.sub(0.0, min(60.0, 0.45 * p.length_m)), -roads[i].half_width_m, roads[i].half_width_m)
+                 for i, p in paths.items()}
+        overlap = max(roads[i].half_width_m for _, i in arms)
+        ids = [i for _, i in arms]
+        for a in range(len(ids)):
+            for b in range(a + 1, len(ids)):
+                inter = bands[ids[a]].intersection(bands[ids[b]])
+                if not inter.is_empty:
+                    pts = np.concatenate([np.asarray(g.exterior.coords) for g in getattr(inter, "geoms", [inter])
+                                          if isinstance(g, Polygon)] or [np.zeros((0, 2))])
+                    if len(pts):
+                        overlap = max(overlap, float(np.linalg.norm(pts - nodes[k], axis=1).max()))
+        angles = [(h1 - h0) % (2 * np.pi) for (h0, _), (h1, _) in zip(arms, arms[1:] + arms[:1], strict=True)]
+        corners = [a for a in angles if 1e-3 < a < np.pi - 1e-3] if len(arms) > 1 else []
+        if corners:
+            radius[k] = min(radius[k], 18.0 * np.tan(min(corners) / 2))
+        fillet = max((radius[k] / np.tan(a / 2) for a in corners), default=0.0)
+        reach[k] = overlap + fillet + 1.0
+    return reach, radius
+
+
+def _junction_polygon(node_xy: np.ndarray, arms: list[tuple[Road, Path2D]], reach_m: float,
+                      kerb_radius_m: float) -> Polygon:
+    """A junction: the full-width stubs of its arms out to `reach_m`, closed by the kerb
+    radius (a dilation then an erosion fills each corner between two arms with an arc of
+    that radius and leaves convex corners as they are); one simple polygon."""
+    stubs = [_band(p.sub(0.0, min(reach_m + 0.3, p.length_m)), -r.half_width_m, r.half_width_m) for r, p in arms]
+    union = unary_union(stubs + [Point(node_xy).buffer(1.0)])
+    closed = union.buffer(kerb_radius_m, quad_segs=8).buffer(-kerb_radius_m, quad_segs=8)
+    return _largest(closed if not closed.is_empty else union).simplify(0.02)
+
+
 def _degrees(n: int, edges: list[tuple[int, int]]) -> list[int]:
     deg = [0] * n
     for a, b in edges:
@@ -293,11 +630,12 @@ def _lanes_and_crossings(roads: list[Road], radii: np.ndarray):
         centre = _trimmed(road, radii)
         if centre is None:
             continue
-        n = road.lanes_per_direction
-        centre_mark = "DOUBLE_SOLID_YELLOW" if n == 2 else "DASHED_YELLOW"
+        n, width = road.lanes_per_direction, road.lane_width_m
+        centre_mark = _centre_mark(road)
         for side in (+1, -1):  # +1: lanes right of the centreline (forward direction)
             for k in range(n):
-                inner, outer = k * LANE_WIDTH_M, (k + 1) * LANE_WIDTH_M
+                inner = road.median_m / 2 + k * width
+                outer = road.median_m / 2 + (k + 1) * width
                 inner_mark = centre_mark if k == 0 else "DASHED_WHITE"
                 outer_mark = "SOLID_WHITE" if k == n - 1 else "DASHED_WHITE"
                 inner_line = centre.offset(-side * inner)
@@ -315,6 +653,14 @@ def _lanes_and_crossings(roads: list[Road], radii: np.ndarray):
             crossings.append((np.stack([left.point_at(s), right.point_at(s)]),
                               np.stack([left.point_at(s + 3.0), right.point_at(s + 3.0)])))
     return lanes, crossings
+
+
+def _centre_mark(road: Road) -> str:
+    """Mark type of each direction's innermost lane boundary: a single yellow line along
+    either edge of a median (the two are `median_m` apart), otherwise the centreline's."""
+    if road.median != "none":
+        return "SOLID_YELLOW"
+    return "DOUBLE_SOLID_YELLOW" if road.lanes_per_direction >= 2 else "DASHED_YELLOW"
 
 
 def place_buildings(rng: np.random.Generator, keep_out, sample_pose, count: int) -> list[Building]:
@@ -385,7 +731,7 @@ def _parked_vehicles(rng: np.random.Generator, cfg: WorldConfig, roads: list[Roa
         if centre is None:
             continue
         for side in (+1, -1):
-            lane_edge = road.lanes_per_direction * LANE_WIDTH_M
+            lane_edge = road.lane_edge_m
             s = rng.uniform(0, 8)
             while s < centre.length_m:
                 category, size, color = random_vehicle(rng, (0.85, 0.1, 0.05, 0.0))

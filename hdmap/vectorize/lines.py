@@ -1,0 +1,318 @@
+"""Lane lines from a raster layer: thin, trace, join, classify, simplify.
+
+1. The class mask (probability above the threshold, observed) is thinned to a one-cell
+   skeleton (scikit-image's `skeletonize`, Zhang's method) and traced into pixel paths
+   from their end points, in raster order, so the result does not depend on anything
+   but the raster.
+2. Paths are joined end to end (dashes across their gaps, pieces across small breaks)
+   when the next piece continues the line: a gap of at most `max_gap_m`, a chord within
+   20 degrees of both pieces' directions and little sideways offset; the cheapest joins
+   are made first.
+3. Each joined line is classified: dashed when the paint covers less than
+   `solid_coverage` of its length; double when its paint is wider than
+   `double_width_m` (a double line whose two stripes blur into one band), or when two
+   lines of one colour run side by side closer than `double_spacing_m` (two resolved
+   stripes, merged into their middle line).
+4. Lines are simplified with shapely (Douglas-Peucker, half a cell).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import shapely
+from rasterio.transform import Affine
+from shapely.geometry import LineString
+from skimage.morphology import skeletonize
+
+from hdmap.vectorize.elements import LaneLine
+
+# Neighbour offsets, 4-neighbours first: a walk prefers them, which keeps the staircase
+# of a diagonal skeleton from skipping a pixel.
+_NEIGHBOURS = ((-1, 0), (0, -1), (0, 1), (1, 0), (-1, -1), (-1, 1), (1, -1), (1, 1))
+
+
+@dataclass(frozen=True)
+class LineSettings:
+    """Tuning of lane-line extraction (metres).
+
+    Attributes:
+        min_piece_m: traced paths shorter than this are dropped (skeleton spurs, specks).
+        max_gap_m: longest gap bridged between two pieces of a line (US dashes are 3 m
+            every 12 m, the simulator's every 9 m: gaps of 9 and 6 m).
+        solid_coverage: a line whose paint covers less of its length is dashed.
+        double_width_m: paint wider than this (median over the line) is a double line.
+        double_spacing_m: two lines of one colour this close, side by side, are the two
+            stripes of one double line.
+        min_line_m: joined lines shorter than this are dropped.
+        simplify_m: Douglas-Peucker tolerance of the output.
+    """
+
+    min_piece_m: float = 0.6
+    max_gap_m: float = 10.0
+    solid_coverage: float = 0.75
+    double_width_m: float = 0.24
+    double_spacing_m: float = 0.45
+    min_line_m: float = 1.0
+    simplify_m: float = 0.08
+
+
+def trace_skeleton(mask: np.ndarray) -> list[np.ndarray]:
+    """Thin `mask` and trace it: (N, 2) int (row, col) pixel paths, each walked from an end
+    point where it has one. Branches become separate paths."""
+    skel = skeletonize(mask.astype(bool))
+    if not skel.any():
+        return []
+    padded = np.pad(skel, 1)
+    degree = cv2.filter2D(padded.astype(np.uint8), -1, np.ones((3, 3), np.float32),
+                          borderType=cv2.BORDER_CONSTANT).astype(np.int32) - 1
+    rows, cols = np.nonzero(padded)
+    order = np.lexsort((cols, rows))
+    rows, cols = rows[order], cols[order]
+    ends = degree[rows, cols] <= 1
+    starts = [(int(r), int(c)) for r, c in zip(rows[ends], cols[ends], strict=True)]
+    starts += [(int(r), int(c)) for r, c in zip(rows[~ends], cols[~ends], strict=True)]
+    remaining = padded.copy()
+    paths = []
+    for start in starts:
+        if not remaining[start]:
+            continue
+        path = [start]
+        remaining[start] = False
+        r, c = start
+        while True:
+            for dr, dc in _NEIGHBOURS:
+                if remaining[r + dr, c + dc]:
+                    r, c = r + dr, c + dc
+                    break
+            else:
+                break
+            remaining[r, c] = False
+            path.append((r, c))
+        paths.append(np.asarray(path, dtype=np.int64) - 1)
+    return paths
+
+
+@dataclass
+class _Piece:
+    xy: np.ndarray          # (N, 2) metres
+    paint_m: float          # painted length this piece stands for
+    score_sum: float
+    width_sum: float
+    cells: int
+
+
+def _pieces(mask: np.ndarray, prob: np.ndarray, transform: Affine, resolution_m: float,
+            settings: LineSettings) -> list[_Piece]:
+    dist = cv2.distanceTransform(np.pad(mask.astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    out = []
+    for path in trace_skeleton(mask):
+        xy = _to_metres(path, transform)
+        length = _length(xy)
+        if length + resolution_m < settings.min_piece_m:
+            continue
+        r, c = path[:, 0], path[:, 1]
+        # The skeleton stops about half the paint's width short of each end.
+        half_width = float(np.median(dist[r, c])) * resolution_m
+        out.append(_Piece(xy, length + 2 * half_width, float(prob[r, c].sum()),
+                          float((2 * dist[r, c] - 1).clip(1).sum()) * resolution_m, len(path)))
+    return out
+
+
+def _to_metres(path_rc: np.ndarray, transform: Affine) -> np.ndarray:
+    cols, rows = path_rc[:, 1] + 0.5, path_rc[:, 0] + 0.5
+    a, b, c, d, e, f = transform.a, transform.b, transform.c, transform.d, transform.e, transform.f
+    return np.column_stack([a * cols + b * rows + c, d * cols + e * rows + f])
+
+
+def _length(xy: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
+
+
+def _end_direction(xy: np.ndarray, at_end: bool, reach_m: float = 1.0) -> np.ndarray:
+    """Unit direction pointing out of the polyline at one end, over its last `reach_m`."""
+    pts = xy[::-1] if not at_end else xy
+    tip = pts[-1]
+    d = np.linalg.norm(pts - tip, axis=1)
+    inner = pts[np.flatnonzero(d >= reach_m)[-1]] if (d >= reach_m).any() else pts[0]
+    v = tip - inner
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-9 else np.zeros(2)
+
+
+def _join(pieces: list[_Piece], settings: LineSettings) -> list[list[tuple[int, bool]]]:
+    """Chains of (piece index, reversed) joined end to end, cheapest joins first."""
+    n = len(pieces)
+    ends = np.array([[p.xy[0], p.xy[-1]] for p in pieces]).reshape(-1, 2) if n else np.zeros((0, 2))
+    dirs = np.array([[_end_direction(p.xy, False), _end_direction(p.xy, True)] for p in pieces]).reshape(-1, 2) \
+        if n else np.zeros((0, 2))
+    cos20, cos35 = np.cos(np.radians(20)), np.cos(np.radians(35))
+    candidates = []
+    if n > 1:
+        tree = shapely.STRtree(shapely.points(ends))
+        pairs = tree.query(shapely.points(ends), predicate="dwithin", distance=settings.max_gap_m)
+        for a, b in zip(*pairs, strict=True):
+            if a // 2 >= b // 2:
+                continue
+            chord = ends[b] - ends[a]
+            d = float(np.linalg.norm(chord))
+            if d < 0.5:  # touching ends (a break of the skeleton): join if not folding back
+                ok = float(dirs[a] @ -dirs[b]) > -0.5
+                cost = d
+            else:
+                u = chord / d
+                ca, cb, cab = float(dirs[a] @ u), float(-dirs[b] @ u), float(dirs[a] @ -dirs[b])
+                side = max(abs(dirs[a][0] * chord[1] - dirs[a][1] * chord[0]),
+                           abs(dirs[b][0] * chord[1] - dirs[b][1] * chord[0]))
+                ok = ca >= cos20 and cb >= cos20 and cab >= cos35 and side <= 0.5 + 0.1 * d
+                cost = d + 5.0 * (2.0 - ca - cb)
+            if ok:
+                candidates.append((cost, int(a), int(b)))
+    candidates.sort()
+    link: dict[int, int] = {}
+    root = list(range(n))
+
+    def find(i: int) -> int:
+        while root[i] != i:
+            root[i] = root[root[i]]
+            i = root[i]
+        return i
+
+    for _, a, b in candidates:
+        if a in link or b in link or find(a // 2) == find(b // 2):
+            continue
+        link[a], link[b] = b, a
+        root[find(a // 2)] = find(b // 2)
+    chains, seen = [], set()
+    # Walk each chain from a free end (ends are 2 i and 2 i + 1 of piece i).
+    for start_piece in range(n):
+        if start_piece in seen:
+            continue
+        free = [e for e in (2 * start_piece, 2 * start_piece + 1) if e not in link]
+        if not free:
+            continue
+        chain, end = [], free[0]
+        while True:
+            piece = end // 2
+            seen.add(piece)
+            chain.append((piece, end % 2 == 1))  # entering at its last point: walk it reversed
+            out_end = end ^ 1
+            if out_end not in link:
+                break
+            end = link[out_end]
+        chains.append(chain)
+    return chains
+
+
+def _chain_line(chain: list[tuple[int, bool]], pieces: list[_Piece]) -> np.ndarray:
+    parts = [pieces[i].xy[::-1] if rev else pieces[i].xy for i, rev in chain]
+    return np.concatenate(parts)
+
+
+def extract_lines(prob: np.ndarray, observed: np.ndarray, color: str, transform: Affine, resolution_m: float,
+                  threshold: float = 0.5, settings: LineSettings | None = None) -> list[LaneLine]:
+    """The lane lines of one colour's probability layer.
+
+    Args:
+        prob: (H, W) probability of the class (NaN where unobserved).
+        observed: (H, W) bool cells with evidence.
+        color: "white" or "yellow".
+        transform: affine from (col, row) pixel corners to city metres.
+        resolution_m: cell size.
+        threshold: probability above which a cell is paint.
+        settings: tuning (`LineSettings` defaults).
+
+    Returns:
+        Lines in a deterministic order (their traced order), simplified.
+    """
+    settings = settings or LineSettings()
+    p = np.nan_to_num(prob, nan=0.0)
+    mask = observed & (p > threshold)
+    pieces = _pieces(mask, p, transform, resolution_m, settings)
+    lines = []
+    for chain in _join(pieces, settings):
+        xy = _chain_line(chain, pieces)
+        length = _length(xy)
+        if length < settings.min_line_m:
+            continue
+        members = [pieces[i] for i, _ in chain]
+        cells = sum(m.cells for m in members)
+        coverage = min(sum(m.paint_m for m in members) / max(length, 1e-9), 1.0)
+        width = sum(m.width_sum for m in members) / cells
+        style = "solid" if coverage >= settings.solid_coverage else "dashed"
+        if width > settings.double_width_m:
+            style = f"double_{style}"
+        lines.append(LaneLine(xy, color, style, sum(m.score_sum for m in members) / cells))
+    lines = merge_doubles(lines, settings.double_spacing_m)
+    return [LaneLine(simplify(ln.points_m, settings.simplify_m), ln.color, ln.style, ln.score) for ln in lines]
+
+
+def simplify(xy: np.ndarray, tolerance_m: float) -> np.ndarray:
+    if len(xy) < 3:
+        return xy
+    return np.asarray(LineString(xy).simplify(tolerance_m, preserve_topology=False).coords)
+
+
+def merge_doubles(lines: list[LaneLine], spacing_m: float) -> list[LaneLine]:
+    """Pairs of single lines of one colour running side by side (most of the shorter one
+    within `spacing_m` of the longer) -> one double line along their middle."""
+    order = sorted(range(len(lines)), key=lambda i: -_length(lines[i].points_m))
+    used: set[int] = set()
+    out: list[LaneLine] = []
+    for i in order:
+        if i in used:
+            continue
+        a = lines[i]
+        la = LineString(a.points_m) if len(a.points_m) > 1 else None
+        partner = None
+        for j in order:
+            b = lines[j]
+            if j == i or j in used or b.color != a.color or a.is_double or b.is_double or la is None:
+                continue
+            pts = shapely.points(_resample(b.points_m, 0.25))
+            near = shapely.distance(pts, la) <= spacing_m
+            if near.mean() >= 0.6:
+                partner = j
+                break
+        if partner is None:
+            out.append(a)
+            used.add(i)
+            continue
+        b = lines[partner]
+        used.update((i, partner))
+        out.append(_double_of(a, b, spacing_m))
+    # Keep the input's order for determinism of the output (by first use).
+    return out
+
+
+def _double_of(a: LaneLine, b: LaneLine, spacing_m: float) -> LaneLine:
+    """The double line of stripes `a` (the longer) and `b`: `a` moved halfway towards `b`
+    where they run together; style `left_right` seen along `a`."""
+    lb = LineString(b.points_m)
+    pts = shapely.points(a.points_m)
+    nearest = shapely.get_coordinates(shapely.line_interpolate_point(lb, shapely.line_locate_point(lb, pts)))
+    shift = nearest - a.points_m
+    close = np.linalg.norm(shift, axis=1) <= spacing_m
+    # Where `b` has a gap (a dash's), carry the half-way shift over from its neighbours.
+    idx = np.arange(len(shift))
+    known = close if close.any() else np.ones(len(shift), bool)
+    half = np.column_stack([np.interp(idx, idx[known], shift[known, k]) for k in range(2)]) / 2
+    mid = a.points_m + half
+    t = np.gradient(a.points_m, axis=0)
+    cross = t[:, 0] * (nearest[:, 1] - a.points_m[:, 1]) - t[:, 1] * (nearest[:, 0] - a.points_m[:, 0])
+    b_left = float(cross[close].sum()) > 0
+    left, right = (b.style, a.style) if b_left else (a.style, b.style)
+    style = f"double_{left}" if left == right else f"{left}_{right}"
+    return LaneLine(mid, a.color, style, (a.score + b.score) / 2)
+
+
+def _resample(xy: np.ndarray, spacing_m: float) -> np.ndarray:
+    """Points every `spacing_m` along a polyline, both ends included."""
+    if len(xy) < 2:
+        return xy
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    n = max(int(np.ceil(s[-1] / spacing_m)), 1)
+    t = np.linspace(0.0, s[-1], n + 1)
+    return np.column_stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])])

@@ -1,0 +1,209 @@
+"""Chamfer-distance average precision of vector map elements (the HDMapNet / MapTR protocol).
+
+- Instances: lane lines (per colour class), crossings (their outline: exterior and
+  holes) and road edges. A map is cut into `WINDOW_M` squares of the city grid, the
+  size of the local patches those benchmarks score (60 m x 30 m there), so a whole map
+  is scored like a set of frames: each instance piece lives in one window and is matched
+  within it. Pieces shorter than `MIN_PIECE_M` are dropped on both sides.
+- Chamfer distance between two instances: each is resampled every `SPACING_M`; the mean
+  distance of one's points to the other polyline, both ways, averaged.
+- Matching, per class and threshold (0.5, 1.0, 1.5 m): predictions in decreasing score;
+  each is a true positive when its nearest truth (smallest Chamfer distance) is within
+  the threshold and not taken yet, else a false positive. AP is the area under the
+  precision-recall curve with precision made monotone (VOC "area", as MapTR).
+- A class without truth instances has no AP (None), neither 0 nor 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString
+
+from hdmap.vectorize.elements import ROAD_EDGE, MapVectors
+
+THRESHOLDS_M = (0.5, 1.0, 1.5)
+SPACING_M = 0.25
+WINDOW_M = 30.0
+MIN_PIECE_M = 1.0
+CLASSES = ("lane_white", "lane_yellow", "ped_crossing", ROAD_EDGE)
+
+
+@dataclass(frozen=True, eq=False)
+class Instance:
+    """One piece of an element in one window: its polyline, class, score and attributes."""
+
+    line: shapely.Geometry  # a LineString, or a crossing's outline (MultiLineString with holes)
+    points: np.ndarray      # (N, 2) resampled every SPACING_M
+    cls: str
+    score: float
+    window: tuple[int, int]
+    color: str = ""
+    style: str = ""
+
+
+def resample(xy: np.ndarray, spacing_m: float = SPACING_M) -> np.ndarray:
+    """(N, 2) polyline -> points every `spacing_m` along it (at least its two ends)."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    n = max(int(np.ceil(s[-1] / spacing_m)), 1)
+    t = np.linspace(0.0, s[-1], n + 1)
+    return np.column_stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])])
+
+
+def chamfer(a: Instance, b: Instance) -> float:
+    """Symmetric Chamfer distance (metres) of two instances."""
+    ab = shapely.distance(shapely.points(a.points), b.line).mean()
+    ba = shapely.distance(shapely.points(b.points), a.line).mean()
+    return float((ab + ba) / 2)
+
+
+def _pieces(xy: np.ndarray) -> list[tuple[LineString, tuple[int, int]]]:
+    line = LineString(xy)
+    x0, y0, x1, y1 = line.bounds
+    out = []
+    for ix in range(int(np.floor(x0 / WINDOW_M)), int(np.floor(x1 / WINDOW_M)) + 1):
+        for iy in range(int(np.floor(y0 / WINDOW_M)), int(np.floor(y1 / WINDOW_M)) + 1):
+            box = shapely.box(ix * WINDOW_M, iy * WINDOW_M, (ix + 1) * WINDOW_M, (iy + 1) * WINDOW_M)
+            part = shapely.intersection(line, box)
+            for g in getattr(part, "geoms", [part]):
+                if g.geom_type == "LineString" and g.length >= MIN_PIECE_M:
+                    out.append((g, (ix, iy)))
+    return out
+
+
+def _area_pieces(poly: shapely.Polygon) -> list[tuple[shapely.Geometry, tuple[int, int]]]:
+    """A polygon cut into windows; each piece's outline (exterior and holes) is one instance."""
+    x0, y0, x1, y1 = poly.bounds
+    out = []
+    for ix in range(int(np.floor(x0 / WINDOW_M)), int(np.floor(x1 / WINDOW_M)) + 1):
+        for iy in range(int(np.floor(y0 / WINDOW_M)), int(np.floor(y1 / WINDOW_M)) + 1):
+            box = shapely.box(ix * WINDOW_M, iy * WINDOW_M, (ix + 1) * WINDOW_M, (iy + 1) * WINDOW_M)
+            part = shapely.intersection(poly, box)
+            for g in getattr(part, "geoms", [part]):
+                if g.geom_type == "Polygon" and g.area >= 1.0:
+                    out.append((g.boundary, (ix, iy)))
+    return out
+
+
+def _resample_all(geom: shapely.Geometry) -> np.ndarray:
+    parts = getattr(geom, "geoms", [geom])
+    return np.concatenate([resample(np.asarray(g.coords)) for g in parts])
+
+
+def instances(vectors: MapVectors) -> list[Instance]:
+    """The window pieces of every element of `vectors`, in a deterministic order."""
+    out = []
+    for ln in vectors.lane_lines:
+        for g, w in _pieces(ln.points_m):
+            out.append(Instance(g, resample(np.asarray(g.coords)), ln.cls, ln.score, w, ln.color, ln.style))
+    for c in vectors.crossings:
+        for g, w in _area_pieces(c.polygon()):
+            out.append(Instance(g, _resample_all(g), "ped_crossing", c.score, w))
+    for e in vectors.road_edges:
+        for g, w in _pieces(e.points_m):
+            out.append(Instance(g, resample(np.asarray(g.coords)), ROAD_EDGE, e.score, w))
+    return out
+
+
+def _by_window(items: list[Instance]) -> dict[tuple[int, int], list[int]]:
+    out: dict[tuple[int, int], list[int]] = {}
+    for i, x in enumerate(items):
+        out.setdefault(x.window, []).append(i)
+    return out
+
+
+def _distances(preds: list[Instance], truths: list[Instance]) -> list[list[tuple[float, int]]]:
+    """For each prediction, (Chamfer distance, truth index) to the truths of its window."""
+    windows = _by_window(truths)
+    return [[(chamfer(p, truths[j]), j) for j in windows.get(p.window, [])] for p in preds]
+
+
+def average_precision(tp: np.ndarray, n_truth: int) -> float:
+    """VOC area under the precision-recall curve of predictions in decreasing score."""
+    if n_truth == 0 or not len(tp):
+        return 0.0
+    ctp = np.cumsum(tp)
+    recall = ctp / n_truth
+    precision = ctp / np.arange(1, len(tp) + 1)
+    r = np.concatenate([[0.0], recall, [1.0]])
+    p = np.concatenate([[0.0], precision, [0.0]])
+    p = np.maximum.accumulate(p[::-1])[::-1]
+    steps = np.flatnonzero(r[1:] != r[:-1])
+    return float(np.sum((r[steps + 1] - r[steps]) * p[steps + 1]))
+
+
+def class_ap(preds: list[Instance], truths: list[Instance], thresholds: tuple[float, ...] = THRESHOLDS_M
+             ) -> dict[str, float | None]:
+    """AP of one class at each threshold (key "0.5" ...), or None without truth."""
+    order = sorted(range(len(preds)), key=lambda i: -preds[i].score)  # stable: ties keep their order
+    preds = [preds[i] for i in order]
+    dists = _distances(preds, truths)
+    out: dict[str, float | None] = {}
+    for thr in thresholds:
+        if not truths:
+            out[f"{thr:g}"] = None
+            continue
+        taken = np.zeros(len(truths), bool)
+        tp = np.zeros(len(preds))
+        for k, cand in enumerate(dists):
+            if not cand:
+                continue
+            d, j = min(cand)
+            if d <= thr and not taken[j]:
+                taken[j] = True
+                tp[k] = 1.0
+        out[f"{thr:g}"] = average_precision(tp, len(truths))
+    return out
+
+
+def _attributes(preds: list[Instance], truths: list[Instance], threshold_m: float = 1.0) -> dict[str, float | None]:
+    """Lane lines of both colours matched one to one within `threshold_m` (closest first):
+    the share of matched truth length whose colour and style the prediction got right,
+    and how far the predicted line lies from the true one (mean distance of its points)."""
+    pairs = sorted((d, i, j) for i, cand in enumerate(_distances(preds, truths)) for d, j in cand if d <= threshold_m)
+    used_p, used_t = set(), set()
+    length = color = style = 0.0
+    offsets, weights = [], []
+    for _, i, j in pairs:
+        if i in used_p or j in used_t:
+            continue
+        used_p.add(i)
+        used_t.add(j)
+        t, p = truths[j], preds[i]
+        length += t.line.length
+        color += t.line.length * (p.color == t.color)
+        style += t.line.length * (p.style == t.style)
+        offsets.append(float(shapely.distance(shapely.points(p.points), t.line).mean()))
+        weights.append(p.line.length)
+    if not length:
+        return {"matched_length_m": 0.0, "color_accuracy": None, "style_accuracy": None, "placement_m": None}
+    return {"matched_length_m": round(length, 1), "color_accuracy": color / length, "style_accuracy": style / length,
+            "placement_m": float(np.average(offsets, weights=weights))}
+
+
+def vector_ap(predicted: MapVectors, truth: MapVectors, thresholds: tuple[float, ...] = THRESHOLDS_M) -> dict:
+    """Chamfer AP of `predicted` against `truth` (both already clipped to one region).
+
+    Returns:
+        `classes`: per class {"ap": {threshold: AP}, "mean_ap", "truth", "predicted"}
+        (instance counts); `mean_ap`: the mean over classes with truth of their mean AP;
+        `thresholds_m`; `lane_attributes` (`_attributes`).
+    """
+    pred_inst, truth_inst = instances(predicted), instances(truth)
+    result: dict = {"thresholds_m": list(thresholds), "window_m": WINDOW_M, "spacing_m": SPACING_M, "classes": {}}
+    means = []
+    for cls in CLASSES:
+        p = [x for x in pred_inst if x.cls == cls]
+        t = [x for x in truth_inst if x.cls == cls]
+        ap = class_ap(p, t, thresholds)
+        mean = None if not t else float(np.mean([v for v in ap.values() if v is not None]))
+        if mean is not None:
+            means.append(mean)
+        result["classes"][cls] = {"ap": ap, "mean_ap": mean, "truth": len(t), "predicted": len(p)}
+    result["mean_ap"] = float(np.mean(means)) if means else None
+    lanes = ("lane_white", "lane_yellow")
+    result["lane_attributes"] = _attributes([x for x in pred_inst if x.cls in lanes],
+                                            [x for x in truth_inst if x.cls in lanes])
+    return result

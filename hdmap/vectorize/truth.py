@@ -1,0 +1,100 @@
+"""The log's own vector map as `MapVectors`: the truth the extracted vectors are scored on.
+
+- Lane lines: lane-segment boundaries with a painted mark type (`LaneMark`). Two
+  neighbouring lanes share a boundary, so each is stored twice (once reversed for
+  opposite lanes): duplicates are dropped, then boundaries of one colour and style are
+  joined where one ends at the next one's start (lane segments are short pieces of one
+  painted line).
+- Crossings: the quadrilateral between `edge1` and `edge2`; overlapping ones are united
+  into one painted area (what a raster can tell apart).
+- Road edges: the outline of the union of the drivable areas (shared borders of
+  neighbouring areas are not edges).
+All clipped to a region (the observed area of a map or frame).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString
+
+from hdmap.data.groundtruth import crossing_polygon
+from hdmap.data.records import LaneMark, VectorMap
+from hdmap.vectorize.areas import MIN_EDGE_M, crossing_of, lines_of, outline, polygons_of
+from hdmap.vectorize.elements import LaneLine, MapVectors, RoadEdge
+
+DUPLICATE_M = 0.3   # boundaries closer than this everywhere are one line
+JOIN_M = 0.3        # end points this close continue one another
+
+
+def _boundaries(vector_map: VectorMap) -> list[tuple[np.ndarray, LaneMark]]:
+    out = []
+    for lane in vector_map.lane_segments:
+        for line, mark_type in ((lane.left_boundary_m, lane.left_mark_type),
+                                (lane.right_boundary_m, lane.right_mark_type)):
+            mark = LaneMark.parse(mark_type)
+            if mark is not None and len(line) >= 2:
+                out.append((np.asarray(line, dtype=np.float64)[:, :2], mark))
+    return out
+
+
+def _dedupe(lines: list[tuple[np.ndarray, LaneMark]]) -> list[tuple[np.ndarray, LaneMark]]:
+    kept: list[tuple[np.ndarray, LaneMark]] = []
+    geoms: list[LineString] = []
+    for xy, mark in lines:
+        g = LineString(xy)
+        if any(k[1].color == mark.color and g.hausdorff_distance(h) < DUPLICATE_M
+               for k, h in zip(kept, geoms, strict=True)):
+            continue
+        kept.append((xy, mark))
+        geoms.append(g)
+    return kept
+
+
+def _join(lines: list[tuple[np.ndarray, LaneMark]]) -> list[tuple[np.ndarray, LaneMark]]:
+    """Boundaries of one mark joined end to start (either may be reversed)."""
+    lines = list(lines)
+    changed = True
+    while changed:
+        changed = False
+        for i in range(len(lines)):
+            for j in range(len(lines)):
+                if i == j or lines[i][1] != lines[j][1]:
+                    continue
+                a, b = lines[i][0], lines[j][0]
+                for a2, b2 in ((a, b), (a, b[::-1]), (a[::-1], b)):
+                    if np.linalg.norm(a2[-1] - b2[0]) < JOIN_M:
+                        lines[i] = (np.vstack([a2, b2[1:]]), lines[i][1])
+                        del lines[j]
+                        changed = True
+                        break
+                if changed:
+                    break
+            if changed:
+                break
+    return lines
+
+
+def truth_vectors(vector_map: VectorMap, region: shapely.Geometry) -> MapVectors:
+    """The map's lane lines, crossings and road edges inside `region` (city metres)."""
+    if region.is_empty:
+        return MapVectors()
+    lanes = []
+    for xy, mark in _join(_dedupe(_boundaries(vector_map))):
+        for part in lines_of(shapely.intersection(LineString(xy), region)):
+            if part.length >= MIN_EDGE_M:
+                lanes.append(LaneLine(np.asarray(part.coords), mark.color, mark.style))
+    crossings = []
+    polys = [crossing_polygon(e1, e2) for e1, e2 in vector_map.pedestrian_crossings if len(e1) >= 2 and len(e2) >= 2]
+    if polys:
+        for poly in polygons_of(shapely.intersection(shapely.union_all(polys), region)):
+            if poly.area >= 1.0:
+                crossings.append(crossing_of(poly))
+    areas = [shapely.make_valid(shapely.Polygon(a[:, :2])) for a in vector_map.drivable_areas if len(a) >= 3]
+    edges = []
+    if areas:
+        rings = outline(shapely.union_all(areas))
+        for part in lines_of(shapely.intersection(shapely.union_all(rings), region)):
+            if part.length >= MIN_EDGE_M:
+                edges.append(RoadEdge(np.asarray(part.coords)))
+    return MapVectors(lanes, crossings, edges)

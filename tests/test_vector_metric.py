@@ -1,0 +1,101 @@
+"""Chamfer-distance AP of vector map elements on hand-made maps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from shapely.geometry import LineString
+
+from hdmap.vectorize.elements import Crossing, LaneLine, MapVectors, RoadEdge
+from hdmap.vectorize.metric import Instance, average_precision, chamfer, resample, vector_ap
+
+
+def hand_made_map(dx: float = 0.0) -> MapVectors:
+    """Two lane lines, a crossing and two road edges, shifted `dx` metres east."""
+    x = np.linspace(0.0, 25.0, 6) + dx
+    return MapVectors(
+        [LaneLine(np.column_stack([x, np.full(6, 1.0)]), "white", "dashed", 0.9),
+         LaneLine(np.column_stack([x, np.full(6, 4.5)]), "yellow", "double_solid", 0.8)],
+        [Crossing(np.array([[2.0, 6.0], [5.0, 6.0], [5.0, 14.0], [2.0, 14.0]]) + [dx, 0.0], 0.7)],
+        [RoadEdge(np.column_stack([x, np.full(6, -1.0)]), 0.9),
+         RoadEdge(np.column_stack([x, np.full(6, 8.0)]), 0.6)])
+
+
+def test_identical_maps_score_1():
+    result = vector_ap(hand_made_map(), hand_made_map())
+    assert result["mean_ap"] == 1.0
+    for cls in ("lane_white", "lane_yellow", "ped_crossing", "road_edge"):
+        assert result["classes"][cls]["ap"] == {"0.5": 1.0, "1": 1.0, "1.5": 1.0}
+    attrs = result["lane_attributes"]
+    assert attrs["color_accuracy"] == attrs["style_accuracy"] == 1.0 and attrs["placement_m"] == 0.0
+
+
+def test_a_map_shifted_by_2_m_scores_0():
+    # Across the lines (north): every point of every line and edge moves 2 m.
+    shifted = MapVectors(
+        [LaneLine(ln.points_m + [0.0, 2.0], ln.color, ln.style, ln.score) for ln in hand_made_map().lane_lines],
+        [], [RoadEdge(e.points_m + [0.0, 2.0], e.score) for e in hand_made_map().road_edges])
+    truth = MapVectors(hand_made_map().lane_lines, [], hand_made_map().road_edges)
+    result = vector_ap(shifted, truth)
+    assert result["mean_ap"] == 0.0
+    assert all(v["mean_ap"] in (0.0, None) for v in result["classes"].values())
+
+
+def test_a_crossing_shifted_by_2_m_fails_the_tight_thresholds():
+    # A 3 m wide crossing moved 2 m across still overlaps itself by a third: its outline's
+    # Chamfer distance is 1.22 m, inside the loosest threshold only (as in MapTR's metric).
+    truth = MapVectors([], hand_made_map().crossings)
+    shifted = MapVectors([], [Crossing(c.polygon_m + [2.0, 0.0]) for c in truth.crossings])
+    assert vector_ap(shifted, truth)["classes"]["ped_crossing"]["ap"] == {"0.5": 0.0, "1": 0.0, "1.5": 1.0}
+    moved = MapVectors([], [Crossing(c.polygon_m + [4.0, 0.0]) for c in truth.crossings])
+    assert vector_ap(moved, truth)["classes"]["ped_crossing"]["mean_ap"] == 0.0
+
+
+def test_a_shift_between_thresholds_passes_only_the_looser_ones():
+    lines = [LaneLine(np.array([[0.0, 0.0], [20.0, 0.0]]), "white", "solid")]
+    shifted = [LaneLine(np.array([[0.0, 0.7], [20.0, 0.7]]), "white", "solid")]
+    ap = vector_ap(MapVectors(shifted), MapVectors(lines))["classes"]["lane_white"]["ap"]
+    assert ap == {"0.5": 0.0, "1": 1.0, "1.5": 1.0}
+
+
+def test_chamfer_of_parallel_segments_is_their_offset():
+    def inst(xy):
+        xy = np.asarray(xy, float)
+        return Instance(LineString(xy), resample(xy), "road_edge", 1.0, (0, 0))
+
+    assert chamfer(inst([[0, 0], [10, 0]]), inst([[0, 0.3], [10, 0.3]])) == pytest.approx(0.3)
+    # A piece half the length: the far half of its partner's points are 0.25 .. 5 m from it.
+    assert chamfer(inst([[0, 0], [10, 0]]), inst([[0, 0], [5, 0]])) == pytest.approx(52.5 / 41 / 2)
+
+
+def test_false_positives_and_misses_lower_the_ap():
+    truth = MapVectors([], [], [RoadEdge(np.array([[0.0, 0.0], [20.0, 0.0]])),
+                                RoadEdge(np.array([[0.0, 10.0], [20.0, 10.0]]))])
+    # One right (high score), one wrong (low score): recall 0.5 at precision 1.
+    pred = MapVectors([], [], [RoadEdge(np.array([[0.0, 0.1], [20.0, 0.1]]), 0.9),
+                               RoadEdge(np.array([[0.0, 20.0], [20.0, 20.0]]), 0.2)])
+    assert vector_ap(pred, truth)["classes"]["road_edge"]["mean_ap"] == pytest.approx(0.5)
+    # A wrong one ranked first halves the precision of the right one.
+    pred = MapVectors([], [], [RoadEdge(np.array([[0.0, 0.1], [20.0, 0.1]]), 0.2),
+                               RoadEdge(np.array([[0.0, 20.0], [20.0, 20.0]]), 0.9)])
+    assert vector_ap(pred, truth)["classes"]["road_edge"]["mean_ap"] == pytest.approx(0.25)
+
+
+def test_a_class_without_truth_has_no_ap():
+    result = vector_ap(hand_made_map(), MapVectors())
+    assert result["mean_ap"] is None and result["classes"]["lane_white"]["ap"]["0.5"] is None
+
+
+def test_wrong_style_is_counted_in_the_attributes_not_in_the_ap():
+    truth = MapVectors([LaneLine(np.array([[0.0, 0.0], [20.0, 0.0]]), "white", "dashed")])
+    pred = MapVectors([LaneLine(np.array([[0.0, 0.1], [20.0, 0.1]]), "white", "solid")])
+    result = vector_ap(pred, truth)
+    assert result["classes"]["lane_white"]["mean_ap"] == 1.0
+    assert result["lane_attributes"]["style_accuracy"] == 0.0
+    assert result["lane_attributes"]["color_accuracy"] == 1.0
+    assert result["lane_attributes"]["placement_m"] == pytest.approx(0.1)
+
+
+def test_average_precision_is_the_area_under_the_monotone_curve():
+    assert average_precision(np.array([1.0, 0.0, 1.0]), 2) == pytest.approx(0.5 + 0.5 * 2 / 3)
+    assert average_precision(np.array([]), 3) == 0.0

@@ -1,0 +1,162 @@
+"""Vectorisation of synthetic rasters: dashed, solid and double lines, a line across a
+tile border, crossings, road edges; determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+from shapely.geometry import LineString
+
+from hdmap.export.raster import MapRaster
+from hdmap.geometry.grid import BevGrid
+from hdmap.geometry.se3 import SE3
+from hdmap.mapping.fusion import Fuser, FusionConfig
+from hdmap.vectorize.extract import vectorize_raster
+
+R = 0.15625
+CLASSES = ("drivable", "vehicle", "lane_white", "lane_yellow", "ped_crossing")
+
+
+def raster_of(layers: dict[str, np.ndarray], shape=(160, 640), observed: np.ndarray | None = None) -> MapRaster:
+    """A MapRaster with its top-left corner at city (0, 100 m); row 0 north."""
+    probs = np.zeros((len(CLASSES), *shape), np.float32)
+    for name, mask in layers.items():
+        probs[CLASSES.index(name)] = mask
+    count = np.ones(shape, np.int32) if observed is None else observed.astype(np.int32)
+    probs[:, count == 0] = np.nan
+    return MapRaster(probs, count, CLASSES, R, 0.0, 100.0)
+
+
+def east_band(shape, row0: int, width: int, spans: list[tuple[int, int]]) -> np.ndarray:
+    m = np.zeros(shape, np.float32)
+    for c0, c1 in spans:
+        m[row0:row0 + width, c0:c1] = 1.0
+    return m
+
+
+def row_y(row: float) -> float:
+    return 100.0 - row * R
+
+
+def test_dashed_line_is_one_dashed_line_across_its_gaps():
+    # 3 m dashes (19 cells) every 9 m (58 cells), two cells wide, along row 80.
+    spans = [(20 + k * 58, 39 + k * 58) for k in range(10)]
+    v = vectorize_raster(raster_of({"lane_white": east_band((160, 640), 79, 2, spans)}))
+    assert len(v.lane_lines) == 1
+    ln = v.lane_lines[0]
+    assert (ln.color, ln.style, ln.cls) == ("white", "dashed", "lane_white")
+    xs = ln.points_m[:, 0]
+    assert xs.min() < 20 * R + 0.5 and xs.max() > spans[-1][1] * R - 0.5   # spans the whole line
+    assert np.abs(ln.points_m[:, 1] - row_y(80)).max() < 0.1              # on the band's centre
+
+
+def test_solid_line_is_solid_and_yellow_stays_yellow():
+    v = vectorize_raster(raster_of({"lane_yellow": east_band((160, 640), 79, 2, [(20, 600)])}))
+    assert [(ln.color, ln.style) for ln in v.lane_lines] == [("yellow", "solid")]
+    assert LineString(v.lane_lines[0].points_m).length == pytest.approx(580 * R, abs=0.5)
+
+
+def test_double_line_as_one_wide_band_is_double():
+    # Two stripes 0.24 m apart blur into a band 3-4 cells wide.
+    v = vectorize_raster(raster_of({"lane_yellow": east_band((160, 640), 78, 4, [(20, 600)])}))
+    assert [(ln.color, ln.style) for ln in v.lane_lines] == [("yellow", "double_solid")]
+
+
+def test_double_line_as_two_resolved_stripes_is_one_double_line_between_them():
+    # Two 1-cell stripes with one empty cell between (0.31 m apart), the upper one dashed.
+    m = east_band((160, 640), 80, 1, [(20, 600)])
+    m += east_band((160, 640), 78, 1, [(20 + k * 58, 39 + k * 58) for k in range(10)])
+    v = vectorize_raster(raster_of({"lane_yellow": m}))
+    assert len(v.lane_lines) == 1
+    ln = v.lane_lines[0]
+    assert ln.is_double and ln.color == "yellow"
+    assert np.abs(ln.points_m[:, 1] - row_y(79.5)).max() < 0.12          # midway between the stripes
+    # Seen along the line (eastwards: the solid stripe is south, on the right).
+    assert ln.style in ("dashed_solid", "solid_dashed")
+    heading_east = ln.points_m[-1, 0] > ln.points_m[0, 0]
+    assert ln.style == ("dashed_solid" if heading_east else "solid_dashed")
+
+
+def test_separate_parallel_lines_a_lane_apart_are_not_joined_or_doubled():
+    m = east_band((160, 640), 40, 2, [(20 + k * 58, 39 + k * 58) for k in range(10)])
+    m += east_band((160, 640), 62, 2, [(20, 600)])  # 3.4 m south
+    v = vectorize_raster(raster_of({"lane_white": m}))
+    assert sorted(ln.style for ln in v.lane_lines) == ["dashed", "solid"]
+
+
+def _fused_line(tile_px: int) -> MapRaster:
+    """A solid white line 30 m long fused from one BEV frame into tiles of `tile_px`."""
+    grid = BevGrid()
+    probs = np.zeros((len(CLASSES), *grid.shape), np.float32)
+    probs[2, 40:230, 127:129] = 1.0     # straight ahead of the camera
+    probs[0] = 1.0
+    visible = np.ones(grid.shape, bool)
+    fuser = Fuser.new_map(CLASSES, FusionConfig(tile_px=tile_px))
+    # Camera on the ground at city (37, 13), looking north-east: crosses 10 m and 40 m tile borders.
+    cam = SE3.from_yaw(np.radians(40.0), [37.0, 13.0, 0.0]).compose(
+        SE3(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]), [0.0, 0.0, 0.0]))
+    fuser.add(probs, visible, cam, 0)
+    return MapRaster.from_map(fuser.map, FusionConfig(tile_px=tile_px))
+
+
+def test_a_line_across_tile_borders_is_one_line_whatever_the_tiling():
+    lines = {}
+    for tile_px in (64, 256):
+        v = vectorize_raster(_fused_line(tile_px))
+        assert len(v.lane_lines) == 1 and v.lane_lines[0].style == "solid"
+        lines[tile_px] = v.lane_lines[0].points_m
+    xy = lines[64]
+    # It crosses tile borders of the 10 m (64-cell) tiling.
+    assert len(set(np.floor(xy[:, 0] / 10.0))) > 1 and len(set(np.floor(xy[:, 1] / 10.0))) > 1
+    assert LineString(xy).length == pytest.approx(190 * R, abs=0.6)
+    assert LineString(xy).hausdorff_distance(LineString(lines[256])) < 1e-6
+
+
+def test_crossing_is_a_polygon_with_two_long_edges():
+    m = np.zeros((160, 640), np.float32)
+    m[40:60, 100:180] = 1.0                  # 12.5 m x 3.1 m
+    v = vectorize_raster(raster_of({"ped_crossing": m}))
+    assert len(v.crossings) == 1
+    c = v.crossings[0]
+    poly = c.polygon()
+    assert poly.area == pytest.approx(80 * 20 * R * R, rel=0.05) and poly.exterior.is_ccw
+    (strip,) = c.strips()
+    a, b = strip
+    assert np.linalg.norm(a[1] - a[0]) == pytest.approx(12.5, abs=0.3)
+    assert np.dot(a[1] - a[0], b[1] - b[0]) > 0          # both edges run the same way
+    assert c.score == pytest.approx(1.0)
+
+
+def test_ring_of_crossings_around_a_junction_gives_one_strip_per_side():
+    m = np.zeros((160, 640), np.float32)
+    m[20:140, 200:220] = m[20:140, 300:320] = 1.0
+    m[20:40, 200:320] = m[120:140, 200:320] = 1.0
+    (c,) = vectorize_raster(raster_of({"ped_crossing": m})).crossings
+    assert len(c.holes_m) == 1
+    assert len(c.strips()) == 4
+
+
+def test_road_edges_follow_the_drivable_outline_inside_the_observed_area():
+    drivable = np.zeros((160, 640), np.float32)
+    drivable[50:110, :] = 1.0                # an east-west road, 9.4 m wide
+    observed = np.zeros((160, 640), bool)
+    observed[:, 100:500] = True              # the map saw 62.5 m of it
+    v = vectorize_raster(raster_of({"drivable": drivable}, observed=observed))
+    assert len(v.road_edges) == 2
+    ys = sorted(float(np.mean(e.points_m[:, 1])) for e in v.road_edges)
+    assert ys == pytest.approx([row_y(110), row_y(50)], abs=0.05)
+    for e in v.road_edges:                   # the ends of the observed area are not edges
+        assert LineString(e.points_m).length == pytest.approx(400 * R - 1.0, abs=0.2)
+    assert not v.lane_lines and not v.crossings
+
+
+def test_vectorisation_is_deterministic():
+    m = east_band((160, 640), 79, 2, [(20 + k * 58, 39 + k * 58) for k in range(10)])
+    rng = np.random.default_rng(0)
+    noisy = np.clip(m + rng.uniform(0, 0.6, m.shape).astype(np.float32), 0, 1)
+    a, b = (vectorize_raster(raster_of({"lane_white": noisy})) for _ in range(2))
+    assert len(a.lane_lines) == len(b.lane_lines)
+    assert all(np.array_equal(x.points_m, y.points_m) and x.style == y.style
+               for x, y in zip(a.lane_lines, b.lane_lines, strict=True))
+    assert shapely.equals_exact(LineString(a.lane_lines[0].points_m), LineString(b.lane_lines[0].points_m), 0)
