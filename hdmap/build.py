@@ -24,7 +24,7 @@ from hdmap.config import from_dict, to_dict
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import DRIVABLE, GroundTruthRasterizer, class_set, labelled_frames, same_camera
 from hdmap.data.records import CameraFrame, VectorMap
-from hdmap.errors import ConfigError, FormatError, HdmapError, OutputError
+from hdmap.errors import ConfigError, FormatError, HdmapError
 from hdmap.export import FORMATS
 from hdmap.export.files import export_raster
 from hdmap.export.raster import MapRaster
@@ -33,7 +33,7 @@ from hdmap.geometry.geo import GeoReference
 from hdmap.geometry.grid import BevGrid
 from hdmap.mapping.fusion import DYNAMIC_CLASSES, Fuser, FusionConfig
 from hdmap.mapping.tiles import TiledMap
-from hdmap.outputs import OutputFolder, as_output_error
+from hdmap.outputs import OutputFolder
 from hdmap.pipeline import Worker, prefetch
 
 log = logging.getLogger(__name__)
@@ -153,17 +153,6 @@ def expected_output_bytes(sequence, classes: tuple[str, ...], options: BuildOpti
     return int(total)
 
 
-def _output_error(err: BaseException, out: Path) -> BaseException:
-    """File-system failures while writing (disk full, read-only...) as one OutputError."""
-    if isinstance(err, OSError):
-        converted = as_output_error(err, out)
-        if converted is not None:
-            return converted
-        if "No space left" in str(err):  # GDAL reports ENOSPC in its message only
-            return OutputError(f"{out}: cannot write the output (no space left on the device)")
-    return err
-
-
 def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bool = True) -> dict[str, Any]:
     """Build the map of one log into `out` and return the summary (also in summary.json)."""
     started = time.perf_counter()
@@ -190,48 +179,45 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
     fuser.map.logs.append(sequence.log_id)
 
     out = Path(out)
-    tmp = output.open()
     recorder = None
-    try:
-        output.require_space(expected_output_bytes(sequence, classes, options))
-        if "rrd" in options.formats:
-            recorder = RerunRecorder(tmp / "map.rrd", classes, georef, sequence.log_id)
-        summary = _run(sequence, predictor, fuser, recorder, grid, vector_map, options, progress, classes)
-        if fuser.frames == 0:
-            raise FormatError(f"{log_dir}: no frame could be used ({len(sequence.skipped)} skipped: "
-                              f"{sequence.skipped[0].reason if sequence.skipped else 'none read'})")
-        t0 = time.perf_counter()
-        fuser.map.save(tmp / STATE_DIR, extra={"georeference": georef_dict(georef), "fusion": to_dict(options.fusion)})
-        raster = MapRaster.from_map(fuser.map, options.fusion)
-        written = export_raster(raster, tmp, options.formats, georef)
-        if recorder is not None:
-            recorder.close(raster)
-            recorder = None
-            written["rrd"] = "map.rrd"
-        summary["timings_s"]["export"] = time.perf_counter() - t0
-        summary.update(_map_summary(raster, fuser.map))
-        if vector_map is not None and DRIVABLE in classes:
-            summary["accuracy"] = drivable_accuracy(raster, vector_map)
-            from hdmap.vectorize.evaluate import map_vector_ap
+    with output:
+        tmp = output.staging
+        try:
+            output.require_space(expected_output_bytes(sequence, classes, options))
+            if "rrd" in options.formats:
+                recorder = RerunRecorder(tmp / "map.rrd", classes, georef, sequence.log_id)
+            summary = _run(sequence, predictor, fuser, recorder, grid, vector_map, options, progress, classes)
+            if fuser.frames == 0:
+                raise FormatError(f"{log_dir}: no frame could be used ({len(sequence.skipped)} skipped: "
+                                  f"{sequence.skipped[0].reason if sequence.skipped else 'none read'})")
+            t0 = time.perf_counter()
+            fuser.map.save(tmp / STATE_DIR,
+                           extra={"georeference": georef_dict(georef), "fusion": to_dict(options.fusion)})
+            raster = MapRaster.from_map(fuser.map, options.fusion)
+            written = export_raster(raster, tmp, options.formats, georef)
+            if recorder is not None:
+                recorder.close(raster)
+                recorder = None
+                written["rrd"] = "map.rrd"
+            summary["timings_s"]["export"] = time.perf_counter() - t0
+            summary.update(_map_summary(raster, fuser.map))
+            if vector_map is not None and DRIVABLE in classes:
+                summary["accuracy"] = drivable_accuracy(raster, vector_map)
+                from hdmap.vectorize.evaluate import map_vector_ap
 
-            summary["vector_ap"] = map_vector_ap(raster, vector_map)
-        summary["outputs"] = {**written, "map_state": STATE_DIR, "summary": "summary.json"}
-        summary["georeference"] = georef_dict(georef)
-        summary["config"] = {"log": str(log_dir), "out": str(out), **to_dict(options),
-                             "model": to_dict(predictor.config) if predictor else None,
-                             "weights": str(predictor.weights) if predictor else None}
-        summary["timings_s"]["total"] = time.perf_counter() - started
-        output.publish(summary)
-        return summary
-    except BaseException as err:
-        if recorder is not None:
-            recorder.abort()
-        converted = _output_error(err, out)
-        if converted is err:
+                summary["vector_ap"] = map_vector_ap(raster, vector_map)
+            summary["outputs"] = {**written, "map_state": STATE_DIR, "summary": "summary.json"}
+            summary["georeference"] = georef_dict(georef)
+            summary["config"] = {"log": str(log_dir), "out": str(out), **to_dict(options),
+                                 "model": to_dict(predictor.config) if predictor else None,
+                                 "weights": str(predictor.weights) if predictor else None}
+            summary["timings_s"]["total"] = time.perf_counter() - started
+            output.publish(summary)
+            return summary
+        except BaseException:
+            if recorder is not None:
+                recorder.abort()
             raise
-        raise converted from err
-    finally:
-        output.close()
 
 
 def _timed(items: Iterator, timings: dict[str, float], key: str) -> Iterator:
@@ -386,8 +372,8 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
         merged.merge(other)
     if origin is not None:
         georef = GeoReference.from_origin(*origin)
-    tmp = output.open()
-    try:
+    with output:
+        tmp = output.staging
         merged.save(tmp / STATE_DIR, extra={"georeference": georef_dict(georef), "fusion": to_dict(fusion)})
         raster = MapRaster.from_map(merged, fusion)
         written = export_raster(raster, tmp, formats, georef)
@@ -399,13 +385,6 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
                    "outputs": {**written, "map_state": STATE_DIR}, "georeference": georef_dict(georef)}
         output.publish(summary)
         return summary
-    except BaseException as err:
-        converted = _output_error(err, out)
-        if converted is err:
-            raise
-        raise converted from err
-    finally:
-        output.close()
 
 
 __all__ = ["BuildOptions", "HdmapError", "build_sequence", "export_states", "load_state"]

@@ -52,6 +52,8 @@ def as_output_error(err: OSError, path: Path | str, any_errno: bool = False) -> 
     None if `err` is not one of those (a bug, to be raised as it is). With `any_errno`,
     every OSError is one (where only the output folder is being touched)."""
     why = _OUTPUT_ERRNOS.get(err.errno or -1)
+    if why is None and "No space left" in str(err):  # GDAL (rasterio) reports ENOSPC in its message only
+        why = _OUTPUT_ERRNOS[errno.ENOSPC]
     if why is None:
         if not any_errno:
             return None
@@ -269,8 +271,14 @@ class OutputFolder:
         self.open()
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: type | None, exc: BaseException | None, tb: object) -> None:
+        """Close; a file-system error of the run (disk full, read-only...) leaves as one
+        OutputError naming the path."""
         self.close()
+        if isinstance(exc, OSError) and not isinstance(exc, OutputError):
+            converted = as_output_error(exc, self.out)
+            if converted is not None:
+                raise converted from exc
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
