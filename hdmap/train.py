@@ -1,12 +1,21 @@
 """Training the FTVP network on logs with maps and annotations (simulated or real).
 
-Frames are resampled into the network's input camera and labelled once, then held in
-memory as uint8 (a few thousand frames fit easily). Each epoch draws a seeded
-permutation, so a run — and a resumed run — is deterministic for a given seed.
+Frames are resampled into the network's input camera and labelled once per log into an
+on-disk cache (hdmap.data.cache), which a DataLoader reads with worker processes, so the
+set need not fit in memory. Each epoch draws a seeded permutation and the colour jitter
+from one generator in the main process, so a run — and a resumed run — is deterministic
+for a given seed whatever the worker count (on CPU; CUDA kernels may not be).
+
+Under `torchrun` (WORLD_SIZE > 1) each rank takes its slice of every global batch
+(`batch_size` frames a rank) and DistributedDataParallel averages the gradients; rank 0
+alone validates and writes. BatchNorm statistics are per rank, as with DDP's defaults.
+`build_frameset` keeps the whole set in memory (small sets, tests).
 """
 
 from __future__ import annotations
 
+import ctypes
+import datetime
 import json
 import logging
 import math
@@ -19,10 +28,12 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+import torch.distributed as dist
 from tqdm import tqdm
 
 from hdmap.config import config_path, from_dict, read_toml, to_dict
 from hdmap.data import open_sequence
+from hdmap.data.cache import CachedFrames, cached_log, default_cache_dir, open_cache
 from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.errors import ConfigError, FormatError
 from hdmap.geometry.grid import BevGrid
@@ -30,7 +41,7 @@ from hdmap.metrics import SegmentationMetrics
 from hdmap.model.checkpoint import load_checkpoint, load_model, save_checkpoint
 from hdmap.model.config import ModelConfig, load_model_config
 from hdmap.model.ftvp import FTVP
-from hdmap.model.losses import ftvp_loss, positive_weights
+from hdmap.model.losses import dice_weights, ftvp_loss, positive_weights
 from hdmap.outputs import FileLock
 from hdmap.predict import InputWarp, images_to_tensor
 from hdmap.threads import configure_threads
@@ -50,6 +61,10 @@ class TrainConfig:
         threads: threads of torch and OpenCV (hdmap.threads.configure_threads).
         checkpoint_minutes: `last.pt` is also written inside an epoch this often, so a
             killed run resumes at the step it reached (an epoch over many logs takes hours).
+        workers: DataLoader worker processes reading the frame cache (0: in the main process).
+        device: "auto" (CUDA where available), "cpu" or "cuda".
+        precision: mixed precision on CUDA: "auto" (bfloat16 where supported, else float16
+            with a GradScaler), "bfloat16", "float16" or "float32" (off). CPU runs float32.
     """
 
     epochs: int = 12
@@ -63,6 +78,23 @@ class TrainConfig:
     saturation: float = 0.3
     threads: int = 2
     checkpoint_minutes: float = 10.0
+    workers: int = 2
+    device: str = "auto"
+    precision: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.device not in DEVICES:
+            raise ConfigError(f"train device {self.device!r}: expected one of {DEVICES}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"train precision {self.precision!r}: expected one of {PRECISIONS}")
+        if self.workers < 0:
+            raise ConfigError(f"train workers must be >= 0, got {self.workers}")
+
+
+DEVICES = ("auto", "cpu", "cuda")
+PRECISIONS = ("auto", "bfloat16", "float16", "float32")
+# Rank 0 validates and writes while the other ranks wait in a collective.
+_COLLECTIVE_TIMEOUT_S = 4 * 3600
 
 
 def load_train_config(name_or_path: str | Path, **overrides: Any) -> TrainConfig:
@@ -99,11 +131,97 @@ class FrameSet:
             valid += int(vis.sum()) * int(sel.sum())
         return counts / max(valid, 1)
 
+    def read(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As `CachedFrames.read`: images, masks and valid cells of frames `index`."""
+        return self.images[index], self.masks[index], self.visible[self.visible_index[index]]
+
     def batch(self, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        images = images_to_tensor(list(self.images[index]))
-        masks = torch.from_numpy(self.masks[index]).float()
-        valid = torch.from_numpy(self.visible[self.visible_index[index]])
-        return images, masks, valid
+        return to_tensors(*self.read(index))
+
+
+def to_tensors(images: np.ndarray, masks: np.ndarray, valid: np.ndarray
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(B, H, W, 3) uint8, (B, C, S, S) uint8, (B, S, S) bool -> network input in [0, 1],
+    float masks, bool valid cells."""
+    return images_to_tensor(list(images)), torch.from_numpy(masks).float(), torch.from_numpy(valid)
+
+
+class BatchDataset(torch.utils.data.Dataset):
+    """Whole batches of a frame set (`FrameSet` or `CachedFrames`): item `index` (an
+    array of frame indices) is `to_tensors` of those frames, so a worker reads a batch in
+    one request."""
+
+    def __init__(self, frames: FrameSet | CachedFrames):
+        self.frames = frames
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return to_tensors(*self.frames.read(np.asarray(index)))
+
+
+def batch_loader(frames: FrameSet | CachedFrames, batches: list[np.ndarray], workers: int,
+                 pin_memory: bool = False) -> torch.utils.data.DataLoader:
+    """A DataLoader yielding `to_tensors` of each index array of `batches`, in order."""
+    return torch.utils.data.DataLoader(BatchDataset(frames), sampler=batches, batch_size=None, num_workers=workers,
+                                       pin_memory=pin_memory, prefetch_factor=2 if workers else None,
+                                       worker_init_fn=_worker_init if workers else None)
+
+
+def _worker_init(worker_id: int) -> None:
+    # glibc raises its mmap threshold after large frees, so a worker's batch buffers then
+    # come from a heap that keeps growing (3 MB a batch of 8 frames at 256x256, measured
+    # with benchmarks/train_memory.py); a fixed threshold returns them to the OS at once.
+    try:
+        ctypes.CDLL(None).mallopt(_M_MMAP_THRESHOLD, 128 << 10)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
+_M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
+
+
+def cache_frames(logs: list[Path], config: ModelConfig, every: int = 1, cache: Path | None = None,
+                 desc: str = "caching", verify: bool = False, rank: int = 0, world: int = 1,
+                 workers: int = 0) -> CachedFrames | None:
+    """Build (where missing or stale) and open the frame cache of `logs`.
+
+    Args:
+        cache: the cache root (default `hdmap.data.cache.default_cache_dir()`).
+        verify: check every cached file's CRC32.
+        rank, world: under DDP each rank builds its share; only the share is built and
+            None returned when `world` > 1 (open the whole set after a barrier).
+        workers: build up to this many logs at once in separate processes.
+    """
+    classes = class_set(config.classes)
+    root = Path(cache) if cache is not None else default_cache_dir()
+    args = (config.input, classes, BevGrid(), every, root, verify)
+    if world > 1 or workers > 1:
+        share = logs[rank::world]
+        if workers > 1 and len(share) > 1:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            # spawn: OpenCV's and torch's thread pools do not survive a fork safely.
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                for _ in tqdm(pool.map(_cache_one, [(p, *args) for p in share]), total=len(share),
+                              desc=desc, unit="log", leave=False):
+                    pass
+        else:
+            for path in tqdm(share, desc=desc, unit="log", leave=False):
+                cached_log(path, *args)
+        if world > 1:
+            return None
+    bar = tqdm(total=len(logs), desc=desc, unit="log", leave=False)
+    try:
+        return open_cache(logs, *args, progress=bar.update)
+    finally:
+        bar.close()
+
+
+def _cache_one(args: tuple[Any, ...]) -> None:
+    cached_log(*args)
 
 
 def build_frameset(logs: list[Path], config: ModelConfig, every: int = 1, desc: str = "loading") -> FrameSet:
@@ -147,11 +265,17 @@ def build_frameset(logs: list[Path], config: ModelConfig, every: int = 1, desc: 
                     tuple(c.name for c in classes))
 
 
-def colour_jitter(images: torch.Tensor, generator: torch.Generator, cfg: TrainConfig) -> torch.Tensor:
-    """Per-image brightness, contrast and saturation factors (B, 3, H, W) in [0, 1]."""
+def colour_jitter(images: torch.Tensor, generator: torch.Generator, cfg: TrainConfig,
+                  total: int | None = None, offset: int = 0) -> torch.Tensor:
+    """Per-image brightness, contrast and saturation factors (B, 3, H, W) in [0, 1].
+
+    `total` factors are drawn for each of the three (default B) and images get rows
+    `offset:offset + B`: under DDP each rank draws those of the global batch and takes its
+    rows, so the draws do not depend on the number of ranks."""
     b = images.shape[0]
+    n = b if total is None else total
     def factor(r: float) -> torch.Tensor:
-        return (1 + (torch.rand(b, 1, 1, 1, generator=generator) * 2 - 1) * r)
+        return (1 + (torch.rand(n, 1, 1, 1, generator=generator) * 2 - 1) * r)[offset:offset + b]
     out = images * factor(cfg.brightness)
     mean = out.mean(dim=(1, 2, 3), keepdim=True)
     out = (out - mean) * factor(cfg.contrast) + mean
@@ -161,80 +285,173 @@ def colour_jitter(images: torch.Tensor, generator: torch.Generator, cfg: TrainCo
 
 
 @torch.inference_mode()
-def validate(model: FTVP, frames: FrameSet, batch_size: int = 8) -> dict[str, Any]:
+def validate(model: FTVP, frames: FrameSet | CachedFrames, batch_size: int = 8, workers: int = 0,
+             device: torch.device | None = None) -> dict[str, Any]:
     model.eval()
+    device = device or torch.device("cpu")
     metrics = SegmentationMetrics(frames.classes)
-    for start in range(0, len(frames), batch_size):
-        index = np.arange(start, min(start + batch_size, len(frames)))
-        images, masks, valid = frames.batch(index)
-        logits = model(images).logits
+    batches = [np.arange(start, min(start + batch_size, len(frames))) for start in range(0, len(frames), batch_size)]
+    for images, masks, valid in batch_loader(frames, batches, workers, device.type == "cuda"):
+        logits = model(images.to(device)).logits.float()
         if logits.shape[-2:] != masks.shape[-2:]:
             logits = torch.nn.functional.interpolate(logits, size=masks.shape[-2:], mode="bilinear",
                                                      align_corners=False)
-        probs = torch.sigmoid(logits).numpy()
+        probs = torch.sigmoid(logits).cpu().numpy()
         for p, m, v in zip(probs, masks.numpy().astype(bool), valid.numpy(), strict=True):
             metrics.update(p, m, v)
     return metrics.summary()
 
 
+def select_device(name: str, local_rank: int = 0) -> torch.device:
+    """The torch device of `TrainConfig.device` ("auto": CUDA where available); under
+    torchrun the GPU of the process's LOCAL_RANK.
+
+    Raises:
+        ConfigError: "cuda" asked for where torch sees no CUDA device.
+    """
+    if name not in DEVICES:
+        raise ConfigError(f"device {name!r}: expected one of {DEVICES}")
+    if name == "cpu" or not torch.cuda.is_available():
+        if name == "cuda":
+            raise ConfigError("device cuda: torch sees no CUDA device (torch.cuda.is_available() is False); "
+                              "use --device cpu or auto")
+        return torch.device("cpu")
+    return torch.device("cuda", local_rank % torch.cuda.device_count())
+
+
+def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype of `TrainConfig.precision` on `device`; None: float32 (always on CPU)."""
+    if device.type != "cuda" or precision == "float32":
+        return None
+    if precision == "auto":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return {"bfloat16": torch.bfloat16, "float16": torch.float16}[precision]
+
+
+@dataclass(frozen=True)
+class Ranks:
+    """This process's place in a torchrun job (rank 0 of 1 outside one)."""
+
+    rank: int = 0
+    world: int = 1
+    local: int = 0
+
+    @classmethod
+    def from_env(cls) -> Ranks:
+        return cls(int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1")),
+                   int(os.environ.get("LOCAL_RANK", "0")))
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self, device: torch.device) -> None:
+        if self.world > 1:
+            dist.barrier(device_ids=[device.index] if device.type == "cuda" else None)
+
+
 def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config: ModelConfig,
           train_config: TrainConfig, resume: bool = False, max_steps: int | None = None,
-          init: Path | None = None) -> dict[str, Any]:
+          init: Path | None = None, cache: Path | None = None) -> dict[str, Any]:
     """Train and write `out/last.pt` (resumable), `out/best.pt` (best mean validation
     IoU), `out/history.json` and `out/curves.png`. Returns the final history entry.
-    `init` starts from the weights of a checkpoint of the same config (fine-tuning)."""
+    `init` starts from the weights of a checkpoint of the same config (fine-tuning);
+    `cache` is the frame cache root (default `hdmap.data.cache.default_cache_dir()`).
+    Under torchrun (WORLD_SIZE > 1) it joins the process group (NCCL on CUDA, gloo on CPU);
+    ranks other than 0 return {}."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    # One run per folder: a second one would interleave checkpoints with the first's.
-    with FileLock(out / ".train.lock", what=str(out)):
-        for stale in sorted(out.glob(".*.partial")):
-            stale.unlink()
-            log.warning("%s: removed %s, left by a run killed while saving", out, stale.name)
-        return _train(train_logs, val_logs, out, model_config, train_config, resume, max_steps, init)
+    ranks = Ranks.from_env()
+    device = select_device(train_config.device, ranks.local)
+    own_group = ranks.world > 1 and not dist.is_initialized()
+    if own_group:
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo",
+                                timeout=datetime.timedelta(seconds=_COLLECTIVE_TIMEOUT_S))
+    try:
+        if not ranks.main:
+            return _train(train_logs, val_logs, out, model_config, train_config, resume, max_steps, init,
+                          cache, ranks, device)
+        out.mkdir(parents=True, exist_ok=True)
+        # One run per folder: a second one would interleave checkpoints with the first's.
+        with FileLock(out / ".train.lock", what=str(out)):
+            for stale in sorted(out.glob(".*.partial")):
+                stale.unlink()
+                log.warning("%s: removed %s, left by a run killed while saving", out, stale.name)
+            return _train(train_logs, val_logs, out, model_config, train_config, resume, max_steps, init,
+                          cache, ranks, device)
+    finally:
+        if own_group:
+            dist.destroy_process_group()
 
 
 def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config: ModelConfig,
-           train_config: TrainConfig, resume: bool, max_steps: int | None, init: Path | None) -> dict[str, Any]:
+           train_config: TrainConfig, resume: bool, max_steps: int | None, init: Path | None,
+           cache: Path | None = None, ranks: Ranks = Ranks(), device: torch.device | None = None
+           ) -> dict[str, Any]:
     cfg = train_config
+    device = device or torch.device("cpu")
     configure_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     model = FTVP(model_config)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     history: list[dict[str, Any]] = []
     first_epoch, first_step, best = 0, 0, -math.inf
     partial: dict[str, Any] = {}  # the interrupted epoch's state, when resuming inside one
     last = out / "last.pt"
+    payload: dict[str, Any] = {}
     if init is not None and not resume:
         model.load_state_dict(load_model(init, expected=model_config)[0].state_dict(), strict=True)
     if resume:
+        ranks.barrier(device)  # rank 0 has cleaned the folder
         payload = load_checkpoint(last)
         if payload["config"] != to_dict(model_config):
             raise ConfigError(f"{last}: was trained with another model config; cannot resume with "
                               f"{model_config.name!r}")
         model.load_state_dict(payload["model"], strict=True)
-        optimizer.load_state_dict(payload["optimizer"])
         history = list(payload["history"])
         partial = payload.get("partial_epoch") or {}
         first_epoch = partial.get("epoch", payload["epoch"] + 1)
         first_step = partial.get("step", 0)
         best = max((h["val"]["mean"]["iou"] for h in history), default=-math.inf)
         log.info("resuming %s at epoch %d, step %d", last, first_epoch + 1, first_step)
+    model.to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    amp = autocast_dtype(cfg.precision, device)
+    scaler = torch.amp.GradScaler(device.type, enabled=amp is torch.float16)
+    if resume:
+        optimizer.load_state_dict(payload["optimizer"])
+        if payload.get("scaler"):
+            scaler.load_state_dict(payload["scaler"])
+    net = model
+    if ranks.world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None)
 
-    train_set = build_frameset(train_logs, model_config, cfg.every, "loading training frames")
-    val_set = build_frameset(val_logs, model_config, cfg.every, "loading validation frames")
+    if ranks.world > 1:
+        # Each rank builds its share of the missing cache entries, then all open them.
+        cache_frames(train_logs + val_logs, model_config, cfg.every, cache, "caching frames",
+                     rank=ranks.rank, world=ranks.world)
+        ranks.barrier(device)
+    train_set = cache_frames(train_logs, model_config, cfg.every, cache, "caching training frames")
+    val_set = (cache_frames(val_logs, model_config, cfg.every, cache, "caching validation frames")
+               if ranks.main else None)
     freq = train_set.class_frequencies()
-    pos_weight = positive_weights(torch.tensor(freq, dtype=torch.float32))
-    steps_per_epoch = len(train_set) // cfg.batch_size
+    pos_weight = positive_weights(torch.tensor(freq, dtype=torch.float32)).to(device)
+    dice = dice_weights(train_set.classes, model_config.thin_classes, model_config.dice_weight)
+    dice = dice.to(device) if dice is not None else None
+    global_batch = cfg.batch_size * ranks.world
+    steps_per_epoch = len(train_set) // global_batch
     if steps_per_epoch == 0:
-        raise FormatError(f"{len(train_set)} training frames are fewer than one batch of {cfg.batch_size}")
+        raise FormatError(f"{len(train_set)} training frames are fewer than one batch of {global_batch}")
     total_steps = cfg.epochs * steps_per_epoch
     def lr_at(step: int) -> float:
         return cfg.lr * max(0.0, 1 - step / total_steps) ** cfg.poly_power
 
     extra = {"train_config": to_dict(cfg), "class_frequencies": freq.tolist(),
-             "train_logs": [str(p) for p in train_logs], "val_logs": [str(p) for p in val_logs]}
+             "train_logs": [str(p) for p in train_logs], "val_logs": [str(p) for p in val_logs],
+             "world_size": ranks.world}
     for epoch in range(first_epoch, cfg.epochs):
-        model.train()
+        net.train()
         generator = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
         order = torch.randperm(len(train_set), generator=generator).numpy()
         sums: dict[str, float] = {}
@@ -247,39 +464,49 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
         started = time.perf_counter() - done_s
         saved_at = time.perf_counter()
         steps = steps_per_epoch if max_steps is None else min(steps_per_epoch, max_steps)
+        mine = slice(ranks.rank * cfg.batch_size, (ranks.rank + 1) * cfg.batch_size)
+        loader = batch_loader(train_set, [order[s * global_batch:(s + 1) * global_batch][mine]
+                                          for s in range(start_step, steps)], cfg.workers, device.type == "cuda")
         bar = tqdm(range(start_step, steps), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
-                   initial=start_step, total=steps)
-        for step in bar:
+                   initial=start_step, total=steps, disable=not ranks.main)
+        for step, (images, masks, valid) in zip(bar, loader, strict=True):
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(epoch * steps_per_epoch + step)
-            images, masks, valid = train_set.batch(order[step * cfg.batch_size:(step + 1) * cfg.batch_size])
-            images = colour_jitter(images, generator, cfg)
-            loss, parts = ftvp_loss(model(images), masks, valid, pos_weight, model_config.cycle_weight)
+            images = colour_jitter(images, generator, cfg, global_batch, mine.start)
+            images, masks, valid = (t.to(device, non_blocking=True) for t in (images, masks, valid))
+            with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
+                loss, parts = ftvp_loss(net(images), masks, valid, pos_weight, model_config.cycle_weight, dice)
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
+            parts = _mean_over_ranks(parts, ranks, device)
             for k, v in parts.items():
                 sums[k] = sums.get(k, 0.0) + v
-            rate = (step + 1) * cfg.batch_size / (time.perf_counter() - started)
+            rate = (step + 1) * global_batch / (time.perf_counter() - started)
             bar.set_postfix(loss=f"{sums['total'] / (step + 1):.4f}", fps=f"{rate:.1f}")
-            if step + 1 < steps and time.perf_counter() - saved_at >= cfg.checkpoint_minutes * 60:
+            if (ranks.main and step + 1 < steps
+                    and time.perf_counter() - saved_at >= cfg.checkpoint_minutes * 60):
                 position = {"epoch": epoch, "step": step + 1, "generator": generator.get_state(), "sums": sums,
                             "seconds": time.perf_counter() - started}
                 save_checkpoint(last, model, epoch=epoch - 1, metrics={},
                                 extra={**extra, "history": history, "optimizer": optimizer.state_dict(),
-                                       "partial_epoch": position})
+                                       "scaler": scaler.state_dict(), "partial_epoch": position})
                 saved_at = time.perf_counter()
         bar.close()
         seconds = time.perf_counter() - started
-        val = validate(model, val_set)
+        if not ranks.main:
+            continue
+        val = validate(model, val_set, workers=cfg.workers, device=device)
         entry = {"epoch": epoch + 1, "loss": {k: v / steps for k, v in sums.items()}, "val": val,
-                 "seconds": seconds, "frames_per_s": steps * cfg.batch_size / seconds,
+                 "seconds": seconds, "frames_per_s": steps * global_batch / seconds,
                  "lr": lr_at((epoch + 1) * steps_per_epoch)}
         history.append(entry)
         mean_iou = val["mean"]["iou"]
         metrics = {"val_mean_iou": mean_iou, **{f"val_{c}_iou": v["iou"] for c, v in val["classes"].items()}}
         save_checkpoint(last, model, epoch=epoch, metrics=metrics,
-                        extra={**extra, "history": history, "optimizer": optimizer.state_dict()})
+                        extra={**extra, "history": history, "optimizer": optimizer.state_dict(),
+                               "scaler": scaler.state_dict()})
         if mean_iou > best:
             best = mean_iou
             save_checkpoint(out / "best.pt", model, epoch=epoch, metrics=metrics, extra={**extra, "history": history})
@@ -287,7 +514,19 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
         print(f"epoch {epoch + 1}: loss {entry['loss'].get('total', float('nan')):.4f}, val IoU "
               + ", ".join(f"{c} {v['iou']:.3f}" for c, v in val["classes"].items())
               + f", {entry['frames_per_s']:.1f} frames/s", flush=True)
+    ranks.barrier(device)  # the others wait for rank 0's last checkpoint
     return history[-1] if history else {}
+
+
+def _mean_over_ranks(parts: dict[str, float], ranks: Ranks, device: torch.device) -> dict[str, float]:
+    """The loss parts averaged over the ranks (the loss of the global batch), so every
+    rank's running sums, and a resumed run's, are the same."""
+    if ranks.world == 1:
+        return parts
+    keys = sorted(parts)
+    values = torch.tensor([parts[k] for k in keys], dtype=torch.float64, device=device)
+    dist.all_reduce(values)
+    return {k: float(v) / ranks.world for k, v in zip(keys, values.tolist(), strict=True)}
 
 
 def _write_history(out: Path, history: list[dict[str, Any]]) -> None:
@@ -304,4 +543,5 @@ def _write_history(out: Path, history: list[dict[str, Any]]) -> None:
     os.replace(tmp, out / "curves.png")
 
 
-__all__ = ["FrameSet", "TrainConfig", "build_frameset", "load_model_config", "load_train_config", "train"]
+__all__ = ["BatchDataset", "FrameSet", "Ranks", "TrainConfig", "autocast_dtype", "batch_loader", "build_frameset",
+           "cache_frames", "load_model_config", "load_train_config", "select_device", "to_tensors", "train"]

@@ -159,3 +159,40 @@ def test_a_second_run_in_the_same_folder_is_refused_and_stale_partials_removed(t
     assert (out / ".last.pt.partial").exists()    # not touched while another run holds the folder
     train([sim_log], [sim_log], out, tiny_model_config, cfg)
     assert not (out / ".last.pt.partial").exists() and "left by a run killed while saving" in caplog.text
+
+
+def test_device_and_precision_choices():
+    from hdmap.errors import ConfigError
+    from hdmap.train import autocast_dtype, select_device
+
+    assert select_device("cpu") == torch.device("cpu")
+    assert autocast_dtype("auto", torch.device("cpu")) is None          # CPU trains in float32
+    assert autocast_dtype("float32", torch.device("cuda", 0)) is None
+    assert autocast_dtype("float16", torch.device("cuda", 0)) is torch.float16
+    if not torch.cuda.is_available():
+        assert select_device("auto") == torch.device("cpu")
+        with pytest.raises(ConfigError, match="no CUDA device"):
+            select_device("cuda")
+    with pytest.raises(ConfigError, match="device"):
+        TrainConfig(device="tpu")
+    with pytest.raises(ConfigError, match="workers"):
+        TrainConfig(workers=-1)
+
+
+def test_cli_prepare_builds_the_cache_and_train_takes_the_new_options(tmp_path, sim_log, monkeypatch):
+    from click.testing import CliRunner
+
+    from hdmap.cli.main import cli
+
+    cache = tmp_path / "cache"
+    result = CliRunner().invoke(cli, ["train", str(sim_log), "--val", str(sim_log), "--prepare", "--every", "8",
+                                      "--cache", str(cache), "--workers", "0"], obj={})
+    assert result.exit_code == 0, result.output
+    assert "cached 5 training frames of 1 logs" in result.output
+    assert len(list(cache.glob("*/*/manifest.json"))) == 1
+    seen = {}
+    monkeypatch.setattr("hdmap.train.train", lambda *a, **k: seen.update(k, cfg=a[4]) or {})
+    result = CliRunner().invoke(cli, ["train", str(sim_log), "--val", str(sim_log), "--out", str(tmp_path / "r"),
+                                      "--device", "cpu", "--workers", "1", "--cache", str(cache)], obj={})
+    assert result.exit_code == 0, result.output
+    assert seen["cache"] == cache and (seen["cfg"].device, seen["cfg"].workers) == ("cpu", 1)

@@ -1,0 +1,74 @@
+"""Data-parallel training: two gloo processes under torchrun take one step that matches
+one process on the doubled batch."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import torch
+
+from hdmap.config import to_dict
+from hdmap.model import FTVP
+from hdmap.model.checkpoint import load_checkpoint
+from hdmap.model.losses import ftvp_loss, positive_weights
+from hdmap.train import TrainConfig, build_frameset, colour_jitter
+
+_SCRIPT = """
+import json, sys
+from pathlib import Path
+from hdmap.config import from_dict
+from hdmap.model.config import ModelConfig
+from hdmap.train import TrainConfig, train
+
+log, out, cache, config = sys.argv[1:5]
+model_config = from_dict(ModelConfig, json.loads(Path(config).read_text()), config)
+cfg = TrainConfig(**json.loads(sys.argv[5]))
+train([Path(log)], [Path(log)], Path(out), model_config, cfg, max_steps=1, cache=Path(cache))
+"""
+
+
+def test_two_gloo_ranks_take_the_step_of_one_process_on_the_doubled_batch(tmp_path, sim_log, tiny_model_config):
+    # Adam's first step moves a weight by lr * g / (|g| + eps): where the two halves'
+    # gradients nearly cancel, float rounding alone moves it by up to lr (3.5e-5 seen at
+    # lr 1e-3), so a small lr keeps that under the tolerance; a wrong split of the batch
+    # still moves BatchNorm weights by ~2 lr, above it.
+    cfg = TrainConfig(epochs=1, batch_size=2, lr=1e-5, every=8, threads=1, workers=0, device="cpu")
+    script = tmp_path / "run.py"
+    script.write_text(_SCRIPT)
+    config = tmp_path / "model.json"
+    config.write_text(json.dumps(to_dict(tiny_model_config)))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           str(script), str(sim_log), str(tmp_path / "run"), str(tmp_path / "cache"), str(config),
+                           json.dumps(to_dict(cfg))], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    ddp = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert ddp["world_size"] == 2
+
+    # One process, the global batch of 4 (2 a rank): same seed, order and jitter draws.
+    torch.manual_seed(cfg.seed)
+    model = FTVP(tiny_model_config).train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    frames = build_frameset([sim_log], tiny_model_config, every=cfg.every)
+    pos_weight = positive_weights(torch.tensor(frames.class_frequencies(), dtype=torch.float32))
+    generator = torch.Generator().manual_seed(cfg.seed * 1000)
+    order = torch.randperm(len(frames), generator=generator).numpy()
+    images, masks, valid = frames.batch(order[:4])
+    images = colour_jitter(images, generator, cfg)
+    # BatchNorm normalises each rank's half with its own statistics (DDP without
+    # SyncBatchNorm), and DDP averages the two halves' gradients: the loss of the doubled
+    # batch is the mean of the halves' mean losses.
+    halves = [slice(0, 2), slice(2, 4)]
+    loss = sum(ftvp_loss(model(images[h]), masks[h], valid[h], pos_weight, tiny_model_config.cycle_weight)[0]
+               for h in halves) / 2
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    # Parameters only: BatchNorm's running statistics are rank 0's (DDP broadcasts them).
+    for name, p in model.named_parameters():
+        torch.testing.assert_close(ddp["model"][name], p.detach(), atol=1e-6, rtol=0, msg=name)
+    start = FTVP(tiny_model_config).state_dict()
+    assert any(not torch.equal(start[k], ddp["model"][k]) for k, _ in model.named_parameters())
