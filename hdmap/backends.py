@@ -13,9 +13,16 @@ Export uses torch's TorchScript-based exporter (`dynamo=False`): it needs only t
 package, where the default torch.export-based exporter also needs `onnxscript` and its
 dependencies. Every fresh export is checked against eager torch on one random batch.
 
-"auto" picks ONNX Runtime (23 ms against eager's 30-63 ms per frame on 2 cores, 31 ms
-against 63 ms with one competing busy process: benchmarks/predict_speed.py) and falls back
-to torch, with a warning, where onnxruntime/onnx are missing or the export fails.
+Both run the inference form of the network (hdmap.model.inference.fuse_for_inference):
+batch norm folded into the convolutions, no deep-supervision heads or cycle loss; eager
+torch also runs it in channels_last with oneDNN's fused convolution ops. The outputs are
+those of the plain eval FTVP within 1e-4 (the export check holds the ONNX model to it).
+
+"auto" picks ONNX Runtime (CPU default, 2 cores: 23.6 ms per frame against 39.3 ms for
+the eager inference form, 62.8 ms for the plain eager model before it, which also took
+63 ms against ONNX's 31 ms with one competing busy process: benchmarks/predict_speed.py;
+ftvp_paper at 1024 x 1024: 322 ms against 422 and 684 ms, benchmarks/paper_speed.py) and
+falls back to torch, with a warning, where onnxruntime/onnx are missing or the export fails.
 """
 
 from __future__ import annotations
@@ -36,14 +43,16 @@ import torch
 from hdmap.config import to_dict
 from hdmap.errors import ConfigError
 from hdmap.model.ftvp import FTVP
+from hdmap.model.inference import InferenceFTVP, fuse_for_inference
 from hdmap.threads import ort_session_options
 
 log = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "torch", "onnx")
 OPSET = 18
-# Bump when _ProbabilityModel or the export arguments change: it is part of the cache key.
-EXPORT_REVISION = 1
+# Bump when _ProbabilityModel, the exported inference module (hdmap.model.inference) or the
+# export arguments change: it is part of the cache key. 2: the BN-folded inference module.
+EXPORT_REVISION = 2
 CACHE_ENTRIES = 8                          # newest exported models kept in the cache folder
 _ATOL = 1e-4                                # export check: largest probability difference
 
@@ -57,15 +66,30 @@ class Backend(Protocol):
 
 
 class TorchBackend:
-    """Eager torch, under inference_mode."""
+    """Eager torch, under inference_mode, running `fuse_for_inference(model)`: a snapshot
+    of the model's weights taken here (later changes to `model` do not reach it).
+
+    Args:
+        model: the network.
+        optimize: False runs `model` itself (the reference the optimised form is held to).
+    """
 
     name = "torch"
 
-    def __init__(self, model: FTVP):
+    def __init__(self, model: FTVP, optimize: bool = True):
         self.model = model
+        self.inference: InferenceFTVP | None = None
+        if optimize:
+            try:
+                self.inference = fuse_for_inference(model)
+            except (ValueError, RuntimeError) as err:   # an unsupported layer: the plain model
+                log.warning("config %r: no inference form of the network (%s); running it as is",
+                            model.config.name, err)
 
     @torch.inference_mode()
     def __call__(self, images: torch.Tensor) -> np.ndarray:
+        if self.inference is not None:
+            return torch.sigmoid(self.inference(images)).numpy()
         return torch.sigmoid(self.model(images).logits).numpy()
 
 
@@ -88,14 +112,15 @@ class OnnxBackend:
 
 
 class _ProbabilityModel(torch.nn.Module):
-    """The exported graph: images -> sigmoid of the final logits (no side heads or cycle loss)."""
+    """The exported graph: images -> sigmoid of the final logits of the BN-folded inference
+    form in plain aten ops (no side heads or cycle loss)."""
 
     def __init__(self, model: FTVP):
         super().__init__()
-        self.model = model
+        self.model = fuse_for_inference(model, fused_ops=False)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.model(images).logits)
+        return torch.sigmoid(self.model(images))
 
 
 def cache_dir() -> Path:
@@ -121,14 +146,19 @@ def cache_key(weights: Path, model: FTVP) -> dict[str, Any]:
 
 
 def export_onnx(model: FTVP) -> bytes:
-    """The ONNX model (opset 18, dynamic batch) of `model`, checked against eager torch.
+    """The ONNX model (opset 18, dynamic batch) of `model`'s inference form, checked
+    against the plain eval model in eager torch.
 
     Raises:
         ConfigError: the export fails or disagrees with eager torch.
     """
     cfg = model.config.input
     sample = torch.rand(2, 3, cfg.height_px, cfg.width_px, generator=torch.Generator().manual_seed(0))
-    wrapper = _ProbabilityModel(model).eval()
+    model.eval()
+    try:
+        wrapper = _ProbabilityModel(model).eval()
+    except ValueError as err:   # a layer the inference form does not know
+        raise ConfigError(f"config {model.config.name!r}: ONNX export failed ({err})") from err
     buffer = io.BytesIO()
     with warnings.catch_warnings():
         # The TorchScript exporter announces its deprecation on every call.
@@ -145,7 +175,7 @@ def export_onnx(model: FTVP) -> bytes:
                               f"({type(err).__name__}: {reason})") from err
     data = buffer.getvalue()
     with torch.inference_mode():
-        expected = wrapper(sample).numpy()
+        expected = torch.sigmoid(model(sample).logits).numpy()
     try:
         got = OnnxBackend(data, threads=None)(sample)
     except Exception as err:  # onnxruntime's errors derive from Exception only
