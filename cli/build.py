@@ -14,7 +14,7 @@ from pathlib import Path
 
 import click
 
-from hdmap.cli.options import backend_option, camera_option, json_option, threads_option
+from hdmap.cli.options import backend_option, camera_option, device_option, json_option, threads_option
 from hdmap.config import from_dict, packaged_config, read_toml
 from hdmap.errors import ConfigError, MissingFileError
 from hdmap.export import FORMATS, parse_formats
@@ -86,12 +86,13 @@ def build_group() -> None:
 @formats_option
 @origin_option
 @click.option("--fusion", "fusion_path", default=None, help="Fusion TOML [configs/fusion.toml].")
-@click.option("--batch-size", type=int, default=1, show_default=True)
+@click.option("--batch-size", type=int, default=None, help="Frames per network call [1 on the CPU, 8 on CUDA].")
 @threads_option
 @backend_option
+@device_option
 @json_option
 def sequence_command(log, weights, out, camera, every, bev_source, formats, origin, fusion_path,
-                     batch_size, threads, backend, as_json) -> None:
+                     batch_size, threads, backend, device, as_json) -> None:
     """Build the map of LOG (Argoverse 2, Argoverse 1 or simulated)."""
     if not Path(log).is_dir():
         raise MissingFileError(f"{log}: no such log folder")
@@ -102,7 +103,7 @@ def sequence_command(log, weights, out, camera, every, bev_source, formats, orig
     options = BuildOptions(weights=weights, camera=camera, every=every, bev_source=bev_source,
                            formats=formats, origin=origin, fusion=load_fusion_config(fusion_path),
                            batch_size=batch_size,
-                           threads=threads, backend=backend)
+                           threads=threads, backend=backend, device=device)
     summary = build_sequence(Path(log), out, options, progress=not as_json)
     if as_json:
         click.echo(json.dumps(summary, indent=2, default=str))

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from hdmap.cli.options import backend_option, json_option, threads_option
+from hdmap.cli.options import backend_option, device_option, json_option, threads_option
 
 
 @click.command("eval")
@@ -21,15 +21,16 @@ from hdmap.cli.options import backend_option, json_option, threads_option
 @click.option("--pictures", type=int, default=4, show_default=True, help="Pictures per log.")
 @threads_option
 @backend_option
+@device_option
 @json_option
-def eval_command(logs, weights, every, out, pictures, threads, backend, as_json) -> None:
+def eval_command(logs, weights, every, out, pictures, threads, backend, device, as_json) -> None:
     """Evaluate on LOGS (log folders or folders of logs): dataset-level IoU and average
     precision per class on visible cells, and the paper's per-image protocol."""
     from hdmap.data import expand_logs
     from hdmap.evaluate import evaluate
     from hdmap.predict import Predictor
 
-    predictor = Predictor(weights, batch_size=4, threads=threads, backend=backend)
+    predictor = Predictor(weights, batch_size=4, threads=threads, backend=backend, device=device)
     summary = evaluate(expand_logs(list(logs)), predictor, every=every, pictures=pictures, out=out)
     if as_json:
         click.echo(json.dumps(summary, indent=2))

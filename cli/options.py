@@ -26,6 +26,10 @@ threads_option = click.option(
     "--threads", type=int, default=None, metavar="N", callback=_threads_callback,
     help=f"Threads of the network and image processing [the cores this process may use: {available_cores()}].")
 
+device_option = click.option(
+    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
+    help="Where the network runs: auto takes a CUDA GPU where torch sees one (batches of 8 frames there).")
+
 backend_option = click.option(
     "--backend", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True,
     help="Network runtime: ONNX Runtime (exported from the checkpoint once, cached in ~/.cache/hdmap), "

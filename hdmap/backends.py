@@ -93,6 +93,22 @@ class TorchBackend:
         return torch.sigmoid(self.model(images).logits).numpy()
 
 
+class CudaBackend:
+    """Eager torch on a CUDA device: the plain eval model (the inference form's fused ops
+    are oneDNN's, CPU only) in float32, so GPU maps equal CPU maps to rounding."""
+
+    name = "torch-cuda"
+
+    def __init__(self, model: FTVP, device: torch.device):
+        self.device = device
+        self.model = model.to(device).eval()
+
+    @torch.inference_mode()
+    def __call__(self, images: torch.Tensor) -> np.ndarray:
+        logits = self.model(images.to(self.device, non_blocking=True)).logits
+        return torch.sigmoid(logits).float().cpu().numpy()
+
+
 class OnnxBackend:
     """ONNX Runtime on the CPU, with the thread policy's session options."""
 
@@ -247,15 +263,21 @@ def cached_onnx(weights: Path, model: FTVP, folder: Path | None = None,
     return data, path
 
 
-def make_backend(name: str, model: FTVP, weights: Path, threads: int | None) -> Backend:
-    """The backend `name` ("auto", "torch" or "onnx") for `model`, loaded from `weights`.
+def make_backend(name: str, model: FTVP, weights: Path, threads: int | None,
+                 device: torch.device | None = None) -> Backend:
+    """The backend `name` ("auto", "torch" or "onnx") for `model`, loaded from `weights`,
+    on `device` (the CPU by default; on CUDA the network runs in torch).
 
     Raises:
-        ConfigError: an unknown name; "onnx" without onnxruntime/onnx, or when the model
-            cannot be exported.
+        ConfigError: an unknown name; "onnx" without onnxruntime/onnx, when the model
+            cannot be exported, or on CUDA (hdmap installs ONNX Runtime's CPU build).
     """
     if name not in BACKENDS:
         raise ConfigError(f"backend {name!r}; expected one of {list(BACKENDS)}")
+    if device is not None and device.type == "cuda":
+        if name == "onnx":
+            raise ConfigError("backend 'onnx' runs on the CPU only here; use --backend torch (or auto) on CUDA")
+        return CudaBackend(model, device)
     if name == "torch":
         return TorchBackend(model)
     try:

@@ -24,6 +24,7 @@ from hdmap.config import from_dict, to_dict
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import DRIVABLE, GroundTruthRasterizer, class_set, labelled_frames, same_camera
 from hdmap.data.records import CameraFrame, VectorMap
+from hdmap.devices import DEVICES, select_device
 from hdmap.errors import ConfigError, FormatError, HdmapError
 from hdmap.export import FORMATS
 from hdmap.export.files import export_raster
@@ -40,6 +41,7 @@ log = logging.getLogger(__name__)
 
 STATE_DIR = "map_state"
 PIPELINE_DEPTH = 4  # frames queued between reader, network and writer
+CUDA_BATCH = 8  # frames per network call on a GPU, where batches pay (on 2 CPU cores they do not)
 
 
 @dataclass(frozen=True)
@@ -52,9 +54,10 @@ class BuildOptions:
         formats: subset of FORMATS.
         origin: (lat, lon) of the city origin, overriding the log's city.
         fusion: fusion parameters.
-        batch_size: frames per network call.
+        batch_size: frames per network call (None: 1 on the CPU, CUDA_BATCH on CUDA).
         threads: threads of the network and image resampling (None: hdmap.threads' default).
         backend: network backend, "auto", "torch" or "onnx" (hdmap.backends).
+        device: "auto", "cpu" or "cuda" (hdmap.devices) for the network.
     """
 
     weights: Path | None = None
@@ -64,16 +67,19 @@ class BuildOptions:
     formats: tuple[str, ...] = FORMATS
     origin: tuple[float, float] | None = None
     fusion: FusionConfig = field(default_factory=FusionConfig)
-    batch_size: int = 1
+    batch_size: int | None = None
     threads: int | None = None
     backend: str = "auto"
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         # Checked here, before any work: a bad option found after all frames wastes the run.
         if not isinstance(self.every, int) or self.every < 1:
             raise ConfigError(f"--every {self.every}: expected a whole number of frames >= 1")
-        if not isinstance(self.batch_size, int) or self.batch_size < 1:
+        if self.batch_size is not None and (not isinstance(self.batch_size, int) or self.batch_size < 1):
             raise ConfigError(f"--batch-size {self.batch_size}: expected a whole number of frames >= 1")
+        if self.device not in DEVICES:
+            raise ConfigError(f"--device {self.device!r}: expected one of {DEVICES}")
         if self.bev_source not in ("model", "groundtruth"):
             raise ConfigError(f"bev source {self.bev_source!r}; expected 'model' or 'groundtruth'")
         unknown = [f for f in self.formats if f not in FORMATS]
@@ -172,8 +178,10 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
     else:
         from hdmap.predict import Predictor
 
-        predictor = Predictor(options.weights, batch_size=options.batch_size, threads=options.threads,
-                              backend=options.backend)
+        device = select_device(options.device)
+        batch_size = options.batch_size or (CUDA_BATCH if device.type == "cuda" else 1)
+        predictor = Predictor(options.weights, batch_size=batch_size, threads=options.threads,
+                              backend=options.backend, device=options.device)
         classes = predictor.classes
     fuser = Fuser.new_map(classes, options.fusion, city=sequence.city)
     fuser.map.logs.append(sequence.log_id)
@@ -286,7 +294,7 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
         stream = _timed(prefetch(_timed(inputs(), timings, "read"), depth=PIPELINE_DEPTH), timings, "wait_input")
         for item in stream:
             batch.append(item)
-            if predictor is None or len(batch) == options.batch_size:
+            if predictor is None or len(batch) == predictor.batch_size:
                 _predict_and_submit(batch, predictor, writer, timings)
                 batch = []
         if batch:

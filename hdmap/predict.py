@@ -22,6 +22,7 @@ import torch
 
 from hdmap.backends import make_backend
 from hdmap.data.records import CameraFrame
+from hdmap.devices import select_device
 from hdmap.errors import ConfigError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
@@ -106,10 +107,13 @@ class Predictor:
             default, the cores this process may use).
         backend: "auto" (ONNX Runtime where it can run the model, else torch), "torch"
             or "onnx" (hdmap.backends).
+        device: "auto" (CUDA where available), "cpu" or "cuda" (hdmap.devices); on CUDA the
+            network runs in torch, and batches of `batch_size` frames pay.
     """
 
     def __init__(self, weights: Path | None = None, config: ModelConfig | None = None,
-                 batch_size: int = 1, threads: int | None = None, backend: str = "auto"):
+                 batch_size: int = 1, threads: int | None = None, backend: str = "auto",
+                 device: str = "cpu"):
         self.weights = Path(weights) if weights is not None else default_weights()
         self.model, payload = load_model(self.weights, expected=config)
         self.config: ModelConfig = self.model.config
@@ -122,7 +126,8 @@ class Predictor:
                               f"builder needs the BevGrid's {self.grid.shape}")
         self.warp = InputWarp(self.config.input)
         self.thread_policy = configure_threads(threads)
-        self.backend = make_backend(backend, self.model, self.weights, self.thread_policy.threads)
+        self.device = select_device(device)
+        self.backend = make_backend(backend, self.model, self.weights, self.thread_policy.threads, self.device)
 
     @torch.inference_mode()
     def probabilities(self, images: list[np.ndarray]) -> np.ndarray:

@@ -35,6 +35,7 @@ from hdmap.config import config_path, from_dict, read_toml, to_dict
 from hdmap.data import open_sequence
 from hdmap.data.cache import CachedFrames, cached_log, default_cache_dir, open_cache
 from hdmap.data.groundtruth import class_set, labelled_frames
+from hdmap.devices import DEVICES, select_device
 from hdmap.errors import ConfigError, FormatError
 from hdmap.geometry.grid import BevGrid
 from hdmap.metrics import SegmentationMetrics
@@ -91,7 +92,6 @@ class TrainConfig:
             raise ConfigError(f"train workers must be >= 0, got {self.workers}")
 
 
-DEVICES = ("auto", "cpu", "cuda")
 PRECISIONS = ("auto", "bfloat16", "float16", "float32")
 # Rank 0 validates and writes while the other ranks wait in a collective.
 _COLLECTIVE_TIMEOUT_S = 4 * 3600
@@ -300,23 +300,6 @@ def validate(model: FTVP, frames: FrameSet | CachedFrames, batch_size: int = 8, 
         for p, m, v in zip(probs, masks.numpy().astype(bool), valid.numpy(), strict=True):
             metrics.update(p, m, v)
     return metrics.summary()
-
-
-def select_device(name: str, local_rank: int = 0) -> torch.device:
-    """The torch device of `TrainConfig.device` ("auto": CUDA where available); under
-    torchrun the GPU of the process's LOCAL_RANK.
-
-    Raises:
-        ConfigError: "cuda" asked for where torch sees no CUDA device.
-    """
-    if name not in DEVICES:
-        raise ConfigError(f"device {name!r}: expected one of {DEVICES}")
-    if name == "cpu" or not torch.cuda.is_available():
-        if name == "cuda":
-            raise ConfigError("device cuda: torch sees no CUDA device (torch.cuda.is_available() is False); "
-                              "use --device cpu or auto")
-        return torch.device("cpu")
-    return torch.device("cuda", local_rank % torch.cuda.device_count())
 
 
 def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:

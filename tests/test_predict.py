@@ -189,3 +189,32 @@ def test_unknown_backend_is_refused(tmp_path, grid_model_config):
     save_checkpoint(path, FTVP(grid_model_config), epoch=0, metrics={})
     with pytest.raises(ConfigError, match="backend 'tensorrt'"):
         Predictor(path, backend="tensorrt")
+
+
+def test_device_choice_is_checked_before_the_work(sim_log, tmp_path):
+    from click.testing import CliRunner
+
+    from hdmap.backends import make_backend
+    from hdmap.build import BuildOptions
+    from hdmap.cli.main import cli
+    from hdmap.model.checkpoint import default_weights
+
+    with pytest.raises(ConfigError, match="device"):
+        BuildOptions(device="tpu")
+    model, _ = load_model(default_weights())
+    with pytest.raises(ConfigError, match="CPU only"):
+        make_backend("onnx", model, default_weights(), 1, torch.device("cuda"))
+    if not torch.cuda.is_available():
+        result = CliRunner().invoke(cli, ["build", "sequence", str(sim_log), "--device", "cuda",
+                                          "--out", str(tmp_path / "m")])
+        assert result.exit_code == 1 and "no CUDA device" in result.output
+        assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_cuda_predictions_equal_the_cpu_ones():
+    frames = list(open_sequence(Path(__file__).resolve().parents[1] / "examples" / "sim-0042").frames(every=25))
+    cpu = Predictor(backend="torch", device="cpu")
+    gpu = Predictor(backend="torch", device="cuda", batch_size=4)
+    images = [cpu.warp(f.image, f.camera) for f in frames]
+    np.testing.assert_allclose(gpu.probabilities(images), cpu.probabilities(images), atol=1e-4)
