@@ -253,9 +253,8 @@ class CityFolder(OutputFolder):
     """`DIR/<city>/`: an `OutputFolder` whose `logs/` lives on across runs.
 
     Each log's state is its own output inside `logs/`, published when its build ends, so
-    it survives a killed run. The merged map is staged and published as any output; to keep
-    `logs/` through the renames, `publish` first moves it into the staging folder, and a run
-    that dies between the two finds it there and moves it back (`_recover`).
+    it survives a killed run. The merged map is staged and published as any output, with
+    `logs/` carried through the renames (`OutputFolder(keep=...)`).
     """
 
     def prepare(self) -> Path:
@@ -268,23 +267,6 @@ class CityFolder(OutputFolder):
         logs = self.out / LOGS_DIR
         logs.mkdir(exist_ok=True)
         return logs
-
-    def _recover(self) -> None:
-        kept = self.staging / LOGS_DIR
-        if kept.is_dir():
-            if self.aside.exists() and not self.out.exists():
-                os.replace(self.aside, self.out)
-            self.out.mkdir(parents=True, exist_ok=True)
-            if not (self.out / LOGS_DIR).exists():
-                os.replace(kept, self.out / LOGS_DIR)
-                log.warning("%s: moved the logs' states back from a run killed while publishing", self.out)
-        super()._recover()
-
-    def publish(self, summary: dict[str, Any]) -> None:
-        logs = self.out / LOGS_DIR
-        if logs.is_dir():
-            os.replace(logs, self.staging / LOGS_DIR)
-        super().publish(summary)
 
 
 def _jsonable(value: Any) -> Any:
@@ -346,7 +328,7 @@ def build_city(paths: list[Path], out: Path, options: CityOptions, progress: boo
 def _build_one_city(city: str, logs: list[LogEntry], out: Path, options: CityOptions, engine,
                     progress: bool, left_out: list[dict]) -> dict[str, Any]:
     started = time.perf_counter()
-    output = CityFolder(out, [e.path for e in logs], "city")
+    output = CityFolder(out, [e.path for e in logs], "city", keep=(LOGS_DIR,))
     output.open()
     try:
         logs_dir = output.prepare()

@@ -151,13 +151,17 @@ class OutputFolder:
     Args:
         out: the folder to write.
         inputs: files and folders the run reads; `out` may be none of them and contain none.
-        kind: what writes it ("build", "export", "merge", ...), recorded in the marker.
+        kind: what writes it ("build", "export", "merge", ...), recorded in its summary.
+        keep: subfolders of an earlier output that live on in the new one (a city's
+            per-log states): moved into the staging folder just before the renames, and
+            moved back by the next run if this one dies in between.
     """
 
-    def __init__(self, out: Path, inputs: Iterable[Path] = (), kind: str = "build"):
+    def __init__(self, out: Path, inputs: Iterable[Path] = (), kind: str = "build", keep: tuple[str, ...] = ()):
         self.out = Path(out).absolute()
         self.inputs = [Path(p).absolute() for p in inputs]
         self.kind = kind
+        self.keep = keep
         name = self.out.name
         self.staging = self.out.with_name(f".{name}.partial")
         self.aside = self.out.with_name(f".{name}.old")
@@ -220,6 +224,7 @@ class OutputFolder:
         return self.staging
 
     def _recover(self) -> None:
+        carried = [name for name in self.keep if (self.staging / name).is_dir()]
         if self.aside.exists():
             if self.out.exists():
                 # The new output was renamed in; only deleting the old one was left to do.
@@ -228,6 +233,12 @@ class OutputFolder:
                 os.replace(self.aside, self.out)
                 log.warning("%s: restored the previous output, which a run that died while "
                             "replacing it had moved aside", self.out)
+        for name in carried:
+            # Moved into the staging folder by a run that died before its renames ended.
+            self.out.mkdir(parents=True, exist_ok=True)
+            if not (self.out / name).exists():
+                os.replace(self.staging / name, self.out / name)
+                log.warning("%s: moved %s/ back from a run killed while publishing", self.out, name)
         if self.staging.exists():
             shutil.rmtree(self.staging)
             log.warning("%s: removed the staging folder %s left by a run that was killed",
@@ -245,6 +256,9 @@ class OutputFolder:
                 if self.out.is_dir() and not any(self.out.iterdir()):
                     self.out.rmdir()
                 elif self.out.is_dir() and is_hdmap_output(self.out):
+                    for name in self.keep:
+                        if (self.out / name).is_dir():
+                            os.replace(self.out / name, self.staging / name)
                     os.replace(self.out, self.aside)
                 else:
                     raise OutputError(f"--out {self.out} changed during the run and is no longer an hdmap "

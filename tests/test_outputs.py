@@ -273,3 +273,24 @@ def test_after_kill_9_the_next_run_removes_the_staging_folder_and_says_so(sim_lo
     assert result.returncode == 0, result.stderr
     assert "left by a run that was killed" in result.stderr
     assert (out / "map.png").is_file() and hidden_siblings(out) == []
+
+
+def test_kept_subfolders_live_on_across_replacements_and_a_death_between_the_renames(tmp_path):
+    out = tmp_path / "city"
+    with OutputFolder(out, kind="city", keep=("logs",)) as first:
+        first.publish({"map": {}})
+    (out / "logs").mkdir()
+    (out / "logs" / "a.txt").write_text("state of log a")
+    with OutputFolder(out, kind="city", keep=("logs",)) as second:
+        (second.staging / "map.png").write_bytes(b"new")
+        second.publish({"map": {}})
+    assert (out / "logs" / "a.txt").read_text() == "state of log a" and (out / "map.png").is_file()
+    # As if killed right after moving logs/ into staging and the old output aside:
+    staging, aside = out.with_name(".city.partial"), out.with_name(".city.old")
+    staging.mkdir()
+    os.replace(out / "logs", staging / "logs")
+    os.replace(out, aside)
+    with OutputFolder(out, kind="city", keep=("logs",)):
+        assert (out / "logs" / "a.txt").read_text() == "state of log a"
+        assert (out / "map.png").read_bytes() == b"new"
+    assert hidden_siblings(out) == []
