@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from hdmap.errors import CorruptFileError, FormatError, MissingFileError
-from hdmap.mapping.tiles import _NPZ_ERRORS, TILE_ARRAYS, Tile, TiledMap, _read_meta, _tile_array
+from hdmap.mapping.tiles import NPZ_ERRORS, TILE_ARRAYS, Tile, TiledMap, read_state_meta, read_tile_array
 
 STORE_FORMAT = "hdmap-tile-store/1"
 TILES_DIR = "tiles"
@@ -123,7 +123,7 @@ class StateIndex:
         for name in (META, "tiles.npz"):
             if not (folder / name).is_file():
                 raise MissingFileError(f"{folder / name}: not found; expected a map state written by hdmap build")
-        meta = _read_meta(folder / META)
+        meta = read_state_meta(folder / META)
         return cls(folder, MapLayout.from_meta(meta), tuple(meta["logs"]),
                    frozenset((int(x), int(y)) for x, y in meta["tiles"]),
                    {k: v for k, v in meta.items() if k not in _LAYOUT_FIELDS})
@@ -136,11 +136,11 @@ class StateIndex:
             if not zipfile.is_zipfile(path):
                 raise zipfile.BadZipFile("not a zip archive (truncated, or not an npz)")
             with np.load(path, allow_pickle=False) as data:
-                return {key: Tile(*(_tile_array(data, path, key, kind, *expected[kind]) for kind in TILE_ARRAYS))
+                return {key: Tile(*(read_tile_array(data, path, key, kind, *expected[kind]) for kind in TILE_ARRAYS))
                         for key in keys}
         except CorruptFileError:
             raise
-        except _NPZ_ERRORS as err:
+        except NPZ_ERRORS as err:
             raise CorruptFileError(f"{path}: unreadable map state ({type(err).__name__}: {err}); "
                                    "expected the npz archive written by hdmap build") from err
 
@@ -221,7 +221,7 @@ class TileStore:
         path = folder / META
         if not path.is_file():
             raise MissingFileError(f"{path}: not found; expected a tile store written by hdmap build city")
-        meta = _read_meta(path)
+        meta = read_state_meta(path)
         if meta.get("format") != STORE_FORMAT:
             raise CorruptFileError(f"{path}: field 'format' is {meta.get('format')!r}; expected {STORE_FORMAT!r}")
         store = cls(folder, MapLayout.from_meta(meta))
@@ -253,10 +253,10 @@ class TileStore:
         expected = self.layout.expected()
         try:
             with np.load(path, allow_pickle=False) as data:
-                return Tile(*(_tile_array(data, path, key, kind, *expected[kind]) for kind in TILE_ARRAYS))
+                return Tile(*(read_tile_array(data, path, key, kind, *expected[kind]) for kind in TILE_ARRAYS))
         except CorruptFileError:
             raise
-        except _NPZ_ERRORS as err:
+        except NPZ_ERRORS as err:
             raise CorruptFileError(f"{path}: unreadable tile ({type(err).__name__}: {err})") from err
 
     def finish(self, logs: Iterable[str], keys: Iterable[Key], extra: dict[str, Any] | None = None) -> None:

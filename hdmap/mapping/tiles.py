@@ -36,7 +36,8 @@ STATE_VERSION = 2
 NEVER = np.iinfo(np.int64).min
 TILE_ARRAYS = ("sums", "count", "latest_t", "latest")
 # What reading a damaged npz raises: zip structure, CRC, deflate stream, truncation, header.
-_NPZ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError)
+# What numpy raises for a damaged npz (read by TiledMap.load and the city tile store).
+NPZ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError)
 
 
 @dataclass(eq=False)
@@ -117,7 +118,7 @@ class TiledMap:
             raise FormatError(f"dynamic classes {self.dynamic} are not among {self.classes}")
         if len(self.priors) != len(self.classes):
             raise FormatError(f"{len(self.priors)} priors for {len(self.classes)} classes")
-        # The same contract as a loaded state's (see `_read_meta`), for maps made in memory.
+        # The same contract as a loaded state's (see `read_state_meta`), for maps made in memory.
         if not all(_is_number(p) and 0.0 < p < 1.0 for p in self.priors):
             raise FormatError(f"priors {self.priors}: expected probabilities strictly between 0 and 1")
         if not _is_number(self.resolution_m) or not self.resolution_m > 0:
@@ -221,7 +222,7 @@ class TiledMap:
         for p in (meta_path, tiles_path):
             if not p.is_file():
                 raise MissingFileError(f"{p}: not found; expected a map state folder written by hdmap build")
-        meta = _read_meta(meta_path)
+        meta = read_state_meta(meta_path)
         m = cls(tuple(meta["classes"]), tuple(meta["dynamic"]), tuple(float(p) for p in meta["priors"]),
                 float(meta["resolution_m"]), meta["tile_px"], meta["city"], list(meta["logs"]))
         keys = [(tx, ty) for tx, ty in meta["tiles"]]
@@ -239,17 +240,17 @@ class TiledMap:
                     raise CorruptFileError(f"{tiles_path}: array {unlisted[0]!r} belongs to no tile listed in "
                                            f"{meta_path} ('tiles'); expected only the listed tiles' arrays")
                 for key in keys:
-                    m.tiles[key] = Tile(*(_tile_array(data, tiles_path, key, kind, *expected[kind])
+                    m.tiles[key] = Tile(*(read_tile_array(data, tiles_path, key, kind, *expected[kind])
                                           for kind in TILE_ARRAYS))
         except CorruptFileError:
             raise
-        except _NPZ_ERRORS as err:
+        except NPZ_ERRORS as err:
             raise CorruptFileError(f"{tiles_path}: unreadable map state ({_error_name(err)}: {err}); "
                                    "expected the npz archive written by hdmap build") from err
         return m
 
 
-def _read_meta(path: Path) -> dict[str, Any]:
+def read_state_meta(path: Path) -> dict[str, Any]:
     """`map.json`, every field checked; raises CorruptFileError naming the field."""
     try:
         meta = json.loads(path.read_text())
@@ -297,8 +298,8 @@ def _read_meta(path: Path) -> dict[str, Any]:
     return meta
 
 
-def _tile_array(data: Any, path: Path, key: tuple[int, int], kind: str, shape: tuple[int, ...],
-                dtype: type) -> np.ndarray:
+def read_tile_array(data: Any, path: Path, key: tuple[int, int], kind: str, shape: tuple[int, ...],
+                    dtype: type) -> np.ndarray:
     """One array of a tile from the open npz, checked for presence, shape, dtype and values."""
     name = f"{key[0]}_{key[1]}_{kind}"
     if name not in data.files:
