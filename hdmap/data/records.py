@@ -53,6 +53,8 @@ class CameraFrame:
         camera: intrinsics/extrinsics valid for `image`.
         city_SE3_ego: ego pose interpolated at `timestamp_ns`.
         index: position of the frame in its sequence.
+        jpeg: the stored JPEG file of `image` when it is exactly that image (not
+            undistorted), so a recording can keep it instead of encoding it again.
     """
 
     timestamp_ns: int
@@ -60,6 +62,7 @@ class CameraFrame:
     camera: PinholeCamera
     city_SE3_ego: SE3
     index: int = 0
+    jpeg: bytes | None = None
 
     @property
     def city_SE3_cam(self) -> SE3:  # noqa: N802

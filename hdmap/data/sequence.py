@@ -72,13 +72,19 @@ def skip_kind(err: HdmapError) -> str:
 
 
 def read_image(path: Path) -> np.ndarray:
+    """Read and decode one image file, refusing truncated ones: (H, W, 3) uint8 BGR
+    (see `read_encoded_image`)."""
+    return read_encoded_image(path)[0]
+
+
+def read_encoded_image(path: Path) -> tuple[np.ndarray, bytes]:
     """Read and decode one image file, refusing truncated ones.
 
     OpenCV's `imread` decodes a JPEG cut off mid-file as if whole (libjpeg only warns and
     fills the rest grey), so the file's end marker is checked before decoding.
 
     Returns:
-        (H, W, 3) uint8 BGR.
+        (H, W, 3) uint8 BGR, and the file's bytes (a recording can keep them as they are).
 
     Raises:
         MissingFileError: the file is gone or cannot be read.
@@ -108,7 +114,7 @@ def read_image(path: Path) -> np.ndarray:
                                "expected a JPEG/PNG file") from err
     if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
         raise CorruptFileError(f"{path}: cannot decode the image; expected a JPEG/PNG file")
-    return bgr
+    return bgr, data
 
 
 @dataclass(eq=False)
@@ -183,14 +189,16 @@ class Sequence:
         path = self.image_paths[index]
         t = int(self.timestamps_ns[index])
         city_SE3_ego = self.trajectory.at(t, self.pose_tolerance_ns)
-        bgr = read_image(path)
+        bgr, data = read_encoded_image(path)
         camera = self._camera_for(bgr.shape[1], bgr.shape[0], path)
+        # The stored JPEG is the image only where nothing was undistorted.
+        jpeg = data if data.startswith(_JPEG_SOI) and not camera.is_distorted else None
         if camera.is_distorted:
             map1, map2 = self._undistort_maps(camera)
             bgr = cv2.remap(bgr, map1, map2, cv2.INTER_LINEAR)
             camera = camera.undistorted()
         rgb = np.ascontiguousarray(bgr[:, :, ::-1])
-        return CameraFrame(t, rgb, camera, city_SE3_ego, index)
+        return CameraFrame(t, rgb, camera, city_SE3_ego, index, jpeg)
 
     def frames(self, every: int = 1, start: int = 0, stop: int | None = None) -> Iterator[CameraFrame]:
         """Frames `start:stop:every`, loaded one at a time. A frame whose image or pose is

@@ -168,9 +168,12 @@ class RerunRecorder:
                                                    camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=2.0),
                     static=True)
             self._camera_logged = True
-        ok, jpeg = cv2.imencode(".jpg", frame.image[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-        if ok:
-            rec.log("world/ego/camera", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+        jpeg = frame.jpeg  # the stored file where it is the image: no second encoding, no second loss
+        if jpeg is None:
+            ok, encoded = cv2.imencode(".jpg", frame.image[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+            jpeg = encoded.tobytes() if ok else None
+        if jpeg is not None:
+            rec.log("world/ego/camera", rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
         rec.log("bev", rr.SegmentationImage(class_ids(probabilities, self.classes, visible)))
         xyz = frame.city_SE3_ego.translation
         self.positions.append(xyz.copy())
