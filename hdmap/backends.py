@@ -28,6 +28,7 @@ falls back to torch, with a warning, where onnxruntime/onnx are missing or the e
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import io
 import json
 import logging
@@ -155,9 +156,9 @@ def _file_sha256(path: Path) -> str:
 
 def cache_key(weights: Path, model: FTVP) -> dict[str, Any]:
     """What the exported file depends on; its hash names the cache entry."""
-    import onnx
+    from importlib.metadata import version  # the onnx version without importing onnx (a second)
 
-    return {"checkpoint_sha256": _file_sha256(weights), "torch": torch.__version__, "onnx": onnx.__version__,
+    return {"checkpoint_sha256": _file_sha256(weights), "torch": torch.__version__, "onnx": version("onnx"),
             "opset": OPSET, "revision": EXPORT_REVISION, "config": to_dict(model.config)}
 
 
@@ -280,13 +281,13 @@ def make_backend(name: str, model: FTVP, weights: Path, threads: int | None,
         return CudaBackend(model, device)
     if name == "torch":
         return TorchBackend(model)
-    try:
-        import onnx  # noqa: F401 - the exporter needs it
-        import onnxruntime  # noqa: F401
-    except ImportError as err:
+    # Looked up, not imported: `import onnx` alone costs a second, and only an export (a
+    # cache miss) needs it.
+    missing = [m for m in ("onnxruntime", "onnx") if importlib.util.find_spec(m) is None]
+    if missing:
         if name == "onnx":
-            raise ConfigError(f"backend 'onnx' needs the onnxruntime and onnx packages ({err})") from err
-        log.warning("onnxruntime/onnx not installed (%s); running the network in torch", err)
+            raise ConfigError(f"backend 'onnx' needs the onnxruntime and onnx packages (missing: {missing})")
+        log.warning("%s not installed; running the network in torch", " and ".join(missing))
         return TorchBackend(model)
     try:
         data, path = cached_onnx(weights, model)
