@@ -14,7 +14,17 @@ from pathlib import Path
 
 import click
 
-from hdmap.cli.options import backend_option, camera_option, device_option, json_option, threads_option
+from hdmap.cli.options import (
+    backend_option,
+    bev_source_option,
+    camera_option,
+    device_option,
+    every_option,
+    fusion_option,
+    json_option,
+    threads_option,
+    weights_option,
+)
 from hdmap.config import from_dict, packaged_config, read_toml
 from hdmap.errors import ConfigError, MissingFileError
 from hdmap.export import FORMATS, parse_formats
@@ -76,16 +86,14 @@ def build_group() -> None:
 
 @build_group.command("sequence")
 @click.argument("log", type=click.Path(path_type=Path))
-@click.option("--weights", type=click.Path(path_type=Path), default=None,
-              help="Checkpoint [the shipped CPU-default weights].")
+@weights_option
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="Output folder [hdmap-out/<log>].")
 @camera_option
-@click.option("--every", type=int, default=1, show_default=True, help="Fuse every n-th frame.")
-@click.option("--bev-source", type=click.Choice(["model", "groundtruth"]), default="model", show_default=True,
-              help="Fuse network predictions, or ground-truth BEVs from the log's map and cuboids.")
+@every_option
+@bev_source_option
 @formats_option
 @origin_option
-@click.option("--fusion", "fusion_path", default=None, help="Fusion TOML [configs/fusion.toml].")
+@fusion_option
 @click.option("--batch-size", type=int, default=None, help="Frames per network call [1 on the CPU, 8 on CUDA].")
 @threads_option
 @backend_option

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from hdmap.cli.build import formats_option, load_fusion_config, origin_option, parse_origin
-from hdmap.cli.options import camera_option, json_option
+from hdmap.cli.options import bev_source_option, camera_option, every_option, fusion_option, json_option, weights_option
 from hdmap.export import parse_formats
 
 
@@ -22,15 +22,13 @@ from hdmap.export import parse_formats
 @click.option("--workers", type=int, default=None, metavar="N",
               help="Tasks at a time with --engine ray [the CPUs Ray has / --threads].")
 @click.option("--city", default=None, help="Map only this city; logs of other cities are left out and listed.")
-@click.option("--weights", type=click.Path(path_type=Path), default=None,
-              help="Checkpoint [the shipped CPU-default weights].")
+@weights_option
 @camera_option
-@click.option("--every", type=int, default=1, show_default=True, help="Fuse every n-th frame.")
-@click.option("--bev-source", type=click.Choice(["model", "groundtruth"]), default="model", show_default=True,
-              help="Fuse network predictions, or ground-truth BEVs from the logs' maps and cuboids.")
+@every_option
+@bev_source_option
 @formats_option
 @origin_option
-@click.option("--fusion", "fusion_path", default=None, help="Fusion TOML [configs/fusion.toml].")
+@fusion_option
 @click.option("--threads", type=int, default=None, metavar="N",
               help="Network threads (and Ray CPUs) per task [1: the map is then the same bit for bit "
                    "whatever the engine and the workers].")

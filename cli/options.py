@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import click
 
@@ -25,6 +26,17 @@ def _threads_callback(ctx: click.Context, param: click.Parameter, value: int | N
 threads_option = click.option(
     "--threads", type=int, default=None, metavar="N", callback=_threads_callback,
     help=f"Threads of the network and image processing [the cores this process may use: {available_cores()}].")
+
+weights_option = click.option("--weights", type=click.Path(path_type=Path), default=None,
+                              help="Checkpoint [the shipped CPU-default weights].")
+
+every_option = click.option("--every", type=int, default=1, show_default=True, help="Fuse every n-th frame.")
+
+bev_source_option = click.option(
+    "--bev-source", type=click.Choice(["model", "groundtruth"]), default="model", show_default=True,
+    help="Fuse network predictions, or ground-truth BEVs from the logs' maps and cuboids.")
+
+fusion_option = click.option("--fusion", "fusion_path", default=None, help="Fusion TOML [configs/fusion.toml].")
 
 device_option = click.option(
     "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
