@@ -14,46 +14,27 @@ from pathlib import Path
 
 import click
 
+from hdmap.cli.city import city_command
 from hdmap.cli.options import (
     backend_option,
     bev_source_option,
     camera_option,
     device_option,
     every_option,
+    formats_option,
     fusion_option,
     json_option,
+    load_fusion_config,
+    origin_option,
+    parse_origin,
     threads_option,
     weights_option,
 )
 from hdmap.config import from_dict, packaged_config, read_toml
-from hdmap.errors import ConfigError, MissingFileError
-from hdmap.export import FORMATS, parse_formats
+from hdmap.errors import MissingFileError
+from hdmap.export import parse_formats
 
 DEMO_ORIGIN = (40.44, -79.99)  # downtown Pittsburgh: the demo map lands somewhere real
-
-
-def parse_origin(text: str | None) -> tuple[float, float] | None:
-    if text is None:
-        return None
-    try:
-        lat, lon = (float(v) for v in text.split(","))
-    except ValueError as err:
-        raise ConfigError(f"--origin {text!r}: expected LAT,LON in degrees, e.g. 40.44,-79.99") from err
-    return lat, lon
-
-
-def load_fusion_config(path: str | None):
-    from hdmap.mapping.fusion import FusionConfig
-
-    source = Path(path) if path else packaged_config("fusion")
-    return from_dict(FusionConfig, read_toml(source), str(source))
-
-
-formats_option = click.option("--formats", default=",".join(FORMATS), show_default=True,
-                              help="Comma-separated outputs.")
-origin_option = click.option("--origin", default=None, metavar="LAT,LON",
-                             help="WGS84 position of the city origin (for logs without a known city, "
-                                  "e.g. simulated ones).")
 
 
 def print_report(summary: dict, out: Path) -> None:
@@ -82,6 +63,9 @@ def print_report(summary: dict, out: Path) -> None:
 @click.group("build")
 def build_group() -> None:
     """Build maps."""
+
+
+build_group.add_command(city_command)
 
 
 @build_group.command("sequence")
@@ -209,6 +193,3 @@ def demo_command(out, seed, frames, threads) -> None:
     print_report(summary, map_dir)
     click.echo(f"view it: hdmap view {map_dir}   (or open {map_dir / 'map.png'})")
 
-from hdmap.cli.city import city_command  # noqa: E402 - at the end: it uses the options above
-
-build_group.add_command(city_command)

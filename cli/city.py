@@ -7,8 +7,18 @@ from pathlib import Path
 
 import click
 
-from hdmap.cli.build import formats_option, load_fusion_config, origin_option, parse_origin
-from hdmap.cli.options import bev_source_option, camera_option, every_option, fusion_option, json_option, weights_option
+from hdmap.cli.options import (
+    bev_source_option,
+    camera_option,
+    every_option,
+    formats_option,
+    fusion_option,
+    json_option,
+    load_fusion_config,
+    origin_option,
+    parse_origin,
+    weights_option,
+)
 from hdmap.export import parse_formats
 
 

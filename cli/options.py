@@ -8,6 +8,9 @@ from pathlib import Path
 
 import click
 
+from hdmap.config import from_dict, packaged_config, read_toml
+from hdmap.errors import ConfigError
+from hdmap.export import FORMATS
 from hdmap.threads import available_cores, check_threads
 
 json_option = click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
@@ -60,3 +63,29 @@ def echo_record(record, as_json: bool, title: str) -> None:
         if isinstance(value, float):
             value = f"{value:.2f}"
         click.echo(f"  {key:<{width}}  {value}")
+
+
+def parse_origin(text: str | None) -> tuple[float, float] | None:
+    """`--origin LAT,LON` in degrees, or None."""
+    if text is None:
+        return None
+    try:
+        lat, lon = (float(v) for v in text.split(","))
+    except ValueError as err:
+        raise ConfigError(f"--origin {text!r}: expected LAT,LON in degrees, e.g. 40.44,-79.99") from err
+    return lat, lon
+
+
+def load_fusion_config(path: str | None):
+    """The fusion config of `--fusion PATH` (None: configs/fusion.toml), checked on load."""
+    from hdmap.mapping.fusion import FusionConfig
+
+    source = Path(path) if path else packaged_config("fusion")
+    return from_dict(FusionConfig, read_toml(source), str(source))
+
+
+formats_option = click.option("--formats", default=",".join(FORMATS), show_default=True,
+                              help="Comma-separated outputs.")
+origin_option = click.option("--origin", default=None, metavar="LAT,LON",
+                             help="WGS84 position of the city origin (for logs without a known city, "
+                                  "e.g. simulated ones).")

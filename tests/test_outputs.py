@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from hdmap.build import BuildOptions, build_sequence, export_states
+from hdmap.build import BuildOptions, build_sequence
 from hdmap.cli.main import cli
 from hdmap.errors import ConfigError, OutputError
 from hdmap.outputs import OUTPUT_FORMAT, OutputFolder, is_hdmap_output

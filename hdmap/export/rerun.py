@@ -18,6 +18,7 @@ Entities:
 
 from __future__ import annotations
 
+import atexit
 import os
 import threading
 import uuid
@@ -217,6 +218,7 @@ class RerunRecorder:
             raise OutputError(f"{self.path}: the Rerun recording could not be written ({err}); "
                               f"is the disk full?") from err
         if not _bounded(rec.disconnect, FLUSH_TIMEOUT_S):
+            _forget_stuck_recording()
             self.abort()
             raise OutputError(f"{self.path}: the Rerun recording did not finish writing in {FLUSH_TIMEOUT_S:.0f} s; "
                               f"is the disk full or failing?")
@@ -226,9 +228,17 @@ class RerunRecorder:
         """Drop the recording. Bounded too: with its file unwritable, Rerun's disconnect
         can wait forever for the data it still holds."""
         try:
-            _bounded(self.rec.disconnect, ABORT_TIMEOUT_S)
+            if not _bounded(self.rec.disconnect, ABORT_TIMEOUT_S):
+                _forget_stuck_recording()
         finally:
             self.tmp.unlink(missing_ok=True)
+
+
+def _forget_stuck_recording() -> None:
+    """A recording whose disconnect hangs (its file unwritable) would hang Rerun's exit hook
+    too, and with it the process: drop the hook. Every recording hdmap keeps is flushed and
+    disconnected by `close` itself, so the hook has nothing left to do for them."""
+    atexit.unregister(rr.rerun_shutdown)
 
 
 def log_vectors(rec: rr.RecordingStream, vectors: MapVectors, positions: np.ndarray) -> None:

@@ -223,7 +223,7 @@ def test_exported_probabilities_are_clamped_and_unobserved_is_nan():
 
 
 def test_packaged_fusion_config_equals_the_defaults():
-    from hdmap.cli.build import load_fusion_config
+    from hdmap.cli.options import load_fusion_config
 
     assert load_fusion_config(None) == FusionConfig()
 
