@@ -154,7 +154,8 @@ def expected_output_bytes(sequence, classes: tuple[str, ...], options: BuildOpti
     total = 2 * tiles * tile_bytes
     if "rrd" in options.formats:
         sizes = [p.stat().st_size for p in sequence.image_paths[:5] if p.is_file()]
-        per_frame = (float(np.mean(sizes)) if sizes else 0.0) + BevGrid().rows * BevGrid().cols
+        grid = BevGrid()
+        per_frame = (float(np.mean(sizes)) if sizes else 0.0) + grid.rows * grid.cols
         total += sequence.count(options.every) * per_frame
     return int(total)
 
