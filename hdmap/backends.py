@@ -23,6 +23,8 @@ the eager inference form, 62.8 ms for the plain eager model before it, which als
 63 ms against ONNX's 31 ms with one competing busy process: benchmarks/predict_speed.py;
 ftvp_paper at 1024 x 1024: 322 ms against 422 and 684 ms, benchmarks/paper_speed.py) and
 falls back to torch, with a warning, where onnxruntime/onnx are missing or the export fails.
+The environment variable HDMAP_BACKEND (torch or onnx) sets what "auto" means, e.g. to run
+the whole test suite on one backend: `HDMAP_BACKEND=torch python -m pytest`.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ from hdmap.threads import ort_session_options
 log = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "torch", "onnx")
+BACKEND_ENV = "HDMAP_BACKEND"
 OPSET = 18
 # Bump when _ProbabilityModel, the exported inference module (hdmap.model.inference) or the
 # export arguments change: it is part of the cache key. 2: the BN-folded inference module.
@@ -264,6 +267,17 @@ def cached_onnx(weights: Path, model: FTVP, folder: Path | None = None,
     return data, path
 
 
+def auto_backend() -> str:
+    """What "auto" stands for: HDMAP_BACKEND where set, else "auto" (ONNX Runtime, or torch
+    where it cannot run the model)."""
+    value = os.environ.get(BACKEND_ENV, "").strip()
+    if not value:
+        return "auto"
+    if value not in BACKENDS:
+        raise ConfigError(f"{BACKEND_ENV}={value!r}; expected one of {list(BACKENDS)}")
+    return value
+
+
 def make_backend(name: str, model: FTVP, weights: Path, threads: int | None,
                  device: torch.device | None = None) -> Backend:
     """The backend `name` ("auto", "torch" or "onnx") for `model`, loaded from `weights`,
@@ -275,6 +289,8 @@ def make_backend(name: str, model: FTVP, weights: Path, threads: int | None,
     """
     if name not in BACKENDS:
         raise ConfigError(f"backend {name!r}; expected one of {list(BACKENDS)}")
+    if name == "auto":
+        name = auto_backend()
     if device is not None and device.type == "cuda":
         if name == "onnx":
             raise ConfigError("backend 'onnx' runs on the CPU only here; use --backend torch (or auto) on CUDA")

@@ -171,6 +171,7 @@ def test_predictor_refuses_a_checkpoint_whose_output_is_not_the_grid(tmp_path, t
 
 
 def test_auto_backend_falls_back_to_torch_where_the_export_fails(tmp_path, monkeypatch):
+    monkeypatch.delenv("HDMAP_BACKEND", raising=False)
     # 384 px input: stride-8 features of 48 cells pooled to 32, which ONNX cannot express.
     camera = InputConfig(width_px=384, height_px=384, focal_px=439.5, cx_px=192.0, cy_px=127.5)
     config = ModelConfig(name="odd", input=camera, encoder_width=8, decoder_channels=(16, 16, 8, 8, 4))
@@ -218,3 +219,17 @@ def test_cuda_predictions_equal_the_cpu_ones():
     gpu = Predictor(backend="torch", device="cuda", batch_size=4)
     images = [cpu.warp(f.image, f.camera) for f in frames]
     np.testing.assert_allclose(gpu.probabilities(images), cpu.probabilities(images), atol=1e-4)
+
+
+def test_hdmap_backend_sets_what_auto_means(tmp_path, monkeypatch, grid_model_config):
+    path = tmp_path / "w.pt"
+    save_checkpoint(path, FTVP(grid_model_config), epoch=0, metrics={})
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.setenv("HDMAP_BACKEND", "torch")
+    assert Predictor(path).backend.name == "torch"
+    assert Predictor(path, backend="onnx").backend.name == "onnx"  # an explicit choice wins
+    monkeypatch.setenv("HDMAP_BACKEND", "onnx")
+    assert Predictor(path).backend.name == "onnx"
+    monkeypatch.setenv("HDMAP_BACKEND", "tensorrt")
+    with pytest.raises(ConfigError, match="HDMAP_BACKEND='tensorrt'; expected one of"):
+        Predictor(path)
