@@ -1,5 +1,5 @@
 """`build city`: grouping by city, the same map whatever the engine, resume, failing logs,
-and the windowed exports (a valid COG among them)."""
+and the windowed exports (a valid COG among them; vectors the same as the whole map's)."""
 
 from __future__ import annotations
 
@@ -105,6 +105,64 @@ def test_windowed_exports_are_valid(local_city):
     assert any(f["properties"]["class"] == "drivable" for f in features)
     assert (city_dir / "map.png").stat().st_size > 0 and (city_dir / "map.rrd").stat().st_size > 0
     assert (city_dir / "map_state" / "map.json").is_file()
+    # The vector formats among the defaults are written too (road edges: no lane classes here).
+    vectors = json.loads((city_dir / "vectors.geojson").read_text())["features"]
+    assert vectors and {f["properties"]["class"] for f in vectors} == {"road_edge"}
+    outputs = report["cities"][f"SIM-{SEED}"]["outputs"]
+    assert outputs["vectors"]["features"] == len(vectors) and outputs["osm"]["file"] == "map.osm"
+
+
+@pytest.fixture(scope="module")
+def hdmap_city(logs, tmp_path_factory):
+    """Two drives mapped with lane lines and crossings, exporting only the vectors."""
+    out = tmp_path_factory.mktemp("city-hdmap") / "out"
+    build = BuildOptions(bev_source="groundtruth", classes="hdmap", formats=("vectors", "osm"), origin=ORIGIN)
+    report = build_city([logs / "split" / "drive-1", logs / "split" / "drive-2"], out, CityOptions(build=build),
+                        progress=False)
+    return out / f"SIM-{SEED}", report["cities"][f"SIM-{SEED}"]
+
+
+def test_city_vectors_and_osm_read_back(hdmap_city):
+    lanelet2 = pytest.importorskip("lanelet2")
+    from hdmap.export.lanelet2 import projector
+    from hdmap.geometry.geo import GeoReference
+
+    city_dir, summary = hdmap_city
+    outputs = summary["outputs"]
+    collection = json.loads((city_dir / "vectors.geojson").read_text())
+    assert collection["type"] == "FeatureCollection" and len(collection["features"]) == outputs["vectors"]["features"]
+    classes = {f["properties"]["class"] for f in collection["features"]}
+    assert {"lane_white", "lane_yellow", "ped_crossing", "road_edge"} <= classes
+    lon, lat = np.array([xy for f in collection["features"] if f["geometry"]["type"] == "LineString"
+                         for xy in f["geometry"]["coordinates"]]).T
+    assert np.abs(lat - ORIGIN[0]).max() < 0.05 and np.abs(lon - ORIGIN[1]).max() < 0.05   # WGS84, near the origin
+    loaded = lanelet2.io.load(str(city_dir / "map.osm"), projector(GeoReference.from_origin(*ORIGIN)))
+    painted = [ls for ls in loaded.lineStringLayer if ls.attributes["type"] != "virtual"]
+    assert len(painted) == outputs["osm"]["line_strings"] > 0
+    assert len(loaded.laneletLayer) == outputs["osm"]["crosswalks"] > 0
+
+
+def test_city_vectors_are_the_whole_maps_whatever_the_windows(hdmap_city, tmp_path):
+    city_dir, summary = hdmap_city
+    # Several windows (256 cells) across the city map, lines and crossings straddling their borders.
+    assert max(summary["map"]["raster_px"]) > 2 * 256
+    merged = export_states(sorted((city_dir / "logs").iterdir()), tmp_path / "merged", ("vectors",))
+    assert merged["outputs"]["vectors"]["features"] == summary["outputs"]["vectors"]["features"]
+    assert (json.loads((city_dir / "vectors.geojson").read_text())
+            == json.loads((tmp_path / "merged" / "vectors.geojson").read_text()))
+
+
+def test_a_city_without_georeference_skips_the_vector_formats(logs, tmp_path, caplog):
+    build = BuildOptions(bev_source="groundtruth", formats=("png", "vectors", "osm"))
+    summary = build_city([logs / "split" / "drive-1"], tmp_path / "out", CityOptions(build=build),
+                         progress=False)["cities"][f"SIM-{SEED}"]
+    skipped = {"skipped": "no georeference; pass --origin LAT,LON"}
+    assert summary["georeference"] is None
+    assert summary["outputs"]["vectors"] == skipped and summary["outputs"]["osm"] == skipped
+    assert not list((tmp_path / "out" / f"SIM-{SEED}").glob("*.osm")) and summary["outputs"]["png"] == "map.png"
+    assert not (tmp_path / "out" / f"SIM-{SEED}" / "vectors.geojson").exists()
+    assert any("vectors skipped" in r.getMessage() for r in caplog.records)
+    assert any("osm skipped" in r.getMessage() for r in caplog.records)
 
 
 def test_ray_gives_the_same_map_whatever_the_workers(local_city, logs, ray_session, tmp_path):

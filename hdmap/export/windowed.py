@@ -6,7 +6,7 @@ the same crop and the same numbers, but hands it out in windows, computing each 
 probabilities with `MapRaster.from_map` on that tile alone (the per-cell math is the same,
 so a city's GeoTIFF equals the one `hdmap merge` writes for the same tiles). The working
 set is a bounded cache of tiles plus one window; what grows with the city is on disk (and
-the vector features of the GeoJSON).
+the vector features: the GeoJSON's regions, the HD-map elements).
 
 - GeoTIFF: written block by block into a tiled GeoTIFF, overviews built by GDAL from it,
   then copied into a Cloud Optimized GeoTIFF (GDAL's COG driver keeps those overviews).
@@ -14,6 +14,8 @@ the vector features of the GeoJSON).
   zooms halved from the four tiles below, read back from disk.
 - map.png: an overview picture, subsampled to at most `OVERVIEW_PX` a side.
 - GeoJSON: each tile's regions traced, then united across tile edges and simplified.
+- HD-map vectors (vectors.geojson, map.osm): `hdmap.vectorize.extract` by windows, which
+  gives the elements of the whole raster whatever the windows.
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ from hdmap.export.vector import clean_regions, mask_polygons, region_features, r
 from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.fusion import FusionConfig, enough_evidence
 from hdmap.mapping.store import Key, TileStore
+from hdmap.vectorize.elements import MapVectors
+from hdmap.vectorize.extract import WindowedRaster, vectorize_windows
+from hdmap.vectorize.lines import LineSettings
 
 OVERVIEW_PX = 4096   # longest side of map.png and of the map in the recording
 CACHE_TILES = 64     # tiles' probabilities kept in memory (about 0.8 MB each with 2 classes)
@@ -399,6 +404,21 @@ def write_geojson_windowed(raster: StoreRaster, path: Path, georef: GeoReference
     return len(feats)
 
 
+# -- HD-map vectors ------------------------------------------------------------------------
+def vectorize_windowed(raster: StoreRaster, window_px: int = TILE_PX,
+                       settings: LineSettings | None = None) -> MapVectors:
+    """`hdmap.vectorize.extract.vectorize_raster` of the city map (lane lines, crossings,
+    road edges in city metres), read by windows of `window_px` cells plus a margin."""
+
+    def read(row0: int, col0: int, rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
+        win = raster.window(row0, col0, rows, cols)
+        return win.probabilities, win.observed
+
+    windows = WindowedRaster(read, raster.shape, raster.classes, raster.city_transform(), raster.resolution_m,
+                             raster.fusion.threshold, window_px, tuple(raster.blocks(window_px)))
+    return vectorize_windows(windows, settings)
+
+
 # -- accuracy ------------------------------------------------------------------------------
 def drivable_accuracy_windowed(raster: StoreRaster, areas: list[np.ndarray]) -> dict[str, float | int | None]:
     """`hdmap.build.drivable_accuracy` of the city map against drivable polygons (city
@@ -423,5 +443,5 @@ def drivable_accuracy_windowed(raster: StoreRaster, areas: list[np.ndarray]) -> 
             "tp": tp, "fp": fp, "fn": fn}
 
 
-__all__ = ["OVERVIEW_PX", "StoreRaster", "drivable_accuracy_windowed", "overview", "write_geojson_windowed",
-           "write_geotiff_windowed", "write_picture_png", "write_tiles_windowed"]
+__all__ = ["OVERVIEW_PX", "StoreRaster", "drivable_accuracy_windowed", "overview", "vectorize_windowed",
+           "write_geojson_windowed", "write_geotiff_windowed", "write_picture_png", "write_tiles_windowed"]

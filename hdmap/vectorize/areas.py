@@ -1,13 +1,22 @@
 """Crossings (polygons) and road edges (polylines) from raster layers, and the observed
 region they are kept inside.
 
-Road edges are the boundary of the drivable mask. Where the drivable area runs out of the
-observed cells the mask's outline is the edge of the map, not of the road; both the
+Regions are unions of cell polygons (`cell_polygons`, in cell coordinates, so pieces of
+neighbouring windows meet exactly), made canonical before they are simplified: the same
+cells give the same polygons however they were cut into windows.
+
+Road edges are the boundary of the drivable region. Where the drivable area runs out of the
+observed cells the region's outline is the edge of the map, not of the road; both the
 extracted edges and the truth (`hdmap.vectorize.truth`) are therefore cut to the observed
 region shrunk by `EDGE_MARGIN_M`, which drops those outline parts.
+
+Scores read the probabilities through a `Sampler`, so the raster they come from may be
+read window by window.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 import shapely
@@ -21,23 +30,55 @@ from hdmap.vectorize.elements import Crossing, RoadEdge
 EDGE_MARGIN_M = 0.5
 MIN_CROSSING_M2 = 2.0
 MIN_EDGE_M = 1.0
+SIMPLIFY_M = 0.2  # tolerance of crossing and drivable outlines
 
 
-def mask_regions(mask: np.ndarray, transform: Affine, simplify_m: float = 0.0) -> shapely.Geometry:
-    """The union of `mask`'s cells as a valid (multi)polygon in metres (empty if none)."""
+# (rows, cols) int arrays of cells inside the raster -> (N,) the layer's probability there,
+# 0 where unobserved.
+Sampler = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def cell_polygons(mask: np.ndarray, row0: int = 0, col0: int = 0) -> list[shapely.Polygon]:
+    """The outlines of `mask`'s 4-connected regions in cell coordinates (x = column, y =
+    row; (row0, col0) is the mask's first cell): pieces for `region_of`."""
     if not mask.any():
+        return []
+    shapes = features.shapes(mask.astype(np.uint8), mask=mask, connectivity=4,
+                             transform=Affine.translation(col0, row0))
+    return [shape(g) for g, v in shapes if v == 1]
+
+
+def region_of(pieces: list[shapely.Polygon], transform: Affine, simplify_m: float = 0.0) -> shapely.Geometry:
+    """The union of cell polygons (`cell_polygons`) as a valid (multi)polygon in metres
+    (empty if none), simplified by `simplify_m`.
+
+    Before it is simplified the union is made canonical (rings from their least vertex,
+    parts in order, collinear vertices dropped): pieces cut at window edges leave vertices
+    there, and Douglas-Peucker's result depends on the vertices it starts from.
+    """
+    if not pieces:
         return shapely.Polygon()
-    shapes = features.shapes(mask.astype(np.uint8), mask=mask, connectivity=4, transform=transform)
-    geom = shapely.make_valid(shapely.unary_union([shape(g) for g, v in shapes if v == 1]))
+    cells = shapely.normalize(shapely.make_valid(shapely.union_all(pieces)))
+    cells = shapely.normalize(shapely.simplify(cells, 0.0, preserve_topology=False))
+    geom = shapely.transform(cells, lambda xy: np.column_stack(apply(transform, xy[:, 0], xy[:, 1])))
     if simplify_m:
         geom = shapely.make_valid(geom.simplify(simplify_m, preserve_topology=True))
     return geom
 
 
+def mask_regions(mask: np.ndarray, transform: Affine, simplify_m: float = 0.0) -> shapely.Geometry:
+    """The union of `mask`'s cells as a valid (multi)polygon in metres (empty if none)."""
+    return region_of(cell_polygons(mask), transform, simplify_m)
+
+
+def shrunk(region: shapely.Geometry, margin_m: float = EDGE_MARGIN_M) -> shapely.Geometry:
+    """`region` shrunk by `margin_m`."""
+    return shapely.make_valid(region.buffer(-margin_m, join_style="mitre")) if margin_m else region
+
+
 def observed_region(observed: np.ndarray, transform: Affine, margin_m: float = EDGE_MARGIN_M) -> shapely.Geometry:
     """The observed cells as a polygon, shrunk by `margin_m`: where elements are compared."""
-    region = mask_regions(observed, transform)
-    return shapely.make_valid(region.buffer(-margin_m, join_style="mitre")) if margin_m else region
+    return shrunk(mask_regions(observed, transform), margin_m)
 
 
 def polygons_of(geom: shapely.Geometry) -> list[shapely.Polygon]:
@@ -69,25 +110,41 @@ def apply(transform: Affine, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, 
     return t.a * x + t.b * y + t.c, t.d * x + t.e * y + t.f
 
 
-def _mean_at(layer: np.ndarray, xy: np.ndarray, transform: Affine) -> np.ndarray:
+def cells_at(xy: np.ndarray, transform: Affine, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, cols, inside) of the cells under points `xy` ((N, 2) metres); `inside`: the
+    points over the raster of `shape`."""
     cols, rows = apply(~transform, xy[:, 0], xy[:, 1])
     cols, rows = np.floor(cols).astype(int), np.floor(rows).astype(int)
-    inside = (rows >= 0) & (rows < layer.shape[0]) & (cols >= 0) & (cols < layer.shape[1])
-    out = np.zeros(len(xy))
-    out[inside] = np.nan_to_num(layer[rows[inside], cols[inside]], nan=0.0)
-    return out
+    inside = (rows >= 0) & (rows < shape[0]) & (cols >= 0) & (cols < shape[1])
+    return rows, cols, inside
 
 
-def extract_crossings(prob: np.ndarray, observed: np.ndarray, transform: Affine, threshold: float = 0.5,
-                      simplify_m: float = 0.2) -> list[Crossing]:
-    """Crossing polygons: connected regions above the threshold (>= 2 m2), simplified,
-    counter-clockwise; score = the mean probability inside."""
-    mask = observed & (np.nan_to_num(prob, nan=0.0) > threshold)
+def cells_inside(poly: shapely.Polygon, transform: Affine, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the raster's cells whose centres lie inside `poly`."""
+    inv = ~transform
+    x0, y0, x1, y1 = poly.bounds
+    c0, r0 = apply(inv, np.array([x0]), np.array([y1]))
+    c1, r1 = apply(inv, np.array([x1]), np.array([y0]))
+    c0, r0, c1, r1 = float(c0[0]), float(r0[0]), float(c1[0]), float(r1[0])
+    rows = np.arange(max(int(np.floor(min(r0, r1))), 0), min(int(np.ceil(max(r0, r1))), shape[0]))
+    cols = np.arange(max(int(np.floor(min(c0, c1))), 0), min(int(np.ceil(max(c0, c1))), shape[1]))
+    rr, cc = np.meshgrid(rows, cols, indexing="ij")
+    x, y = apply(transform, cc.ravel() + 0.5, rr.ravel() + 0.5)
+    inside = shapely.contains_xy(poly, x, y)
+    return rr.ravel()[inside], cc.ravel()[inside]
+
+
+def crossings_in(region: shapely.Geometry, sample: Sampler, transform: Affine,
+                 shape: tuple[int, int]) -> list[Crossing]:
+    """Crossing polygons: the parts of the crossing region (the cells above the threshold,
+    simplified) of at least `MIN_CROSSING_M2`, counter-clockwise; score = the mean
+    probability over the cells whose centres lie inside."""
     out = []
-    for poly in polygons_of(mask_regions(mask, transform, simplify_m)):
+    for poly in polygons_of(region):
         if poly.area < MIN_CROSSING_M2:
             continue
-        out.append(crossing_of(poly, _score_inside(prob, poly, transform)))
+        values = sample(*cells_inside(poly, transform, shape))
+        out.append(crossing_of(poly, float(values.mean()) if len(values) else 0.0))
     return out
 
 
@@ -98,46 +155,33 @@ def crossing_of(poly: shapely.Polygon, score: float = 1.0, min_hole_m2: float = 
     return Crossing(np.asarray(poly.exterior.coords)[:-1], min(max(score, 0.0), 1.0), holes)
 
 
-def _score_inside(prob: np.ndarray, poly: shapely.Polygon, transform: Affine) -> float:
-    """Mean probability over the cells whose centres lie inside `poly`."""
-    inv = ~transform
-    x0, y0, x1, y1 = poly.bounds
-    c0, r0 = apply(inv, np.array([x0]), np.array([y1]))
-    c1, r1 = apply(inv, np.array([x1]), np.array([y0]))
-    c0, r0, c1, r1 = float(c0[0]), float(r0[0]), float(c1[0]), float(r1[0])
-    rows = np.arange(max(int(np.floor(min(r0, r1))), 0), min(int(np.ceil(max(r0, r1))), prob.shape[0]))
-    cols = np.arange(max(int(np.floor(min(c0, c1))), 0), min(int(np.ceil(max(c0, c1))), prob.shape[1]))
-    if not len(rows) or not len(cols):
-        return 0.0
-    rr, cc = np.meshgrid(rows, cols, indexing="ij")
-    x, y = apply(transform, cc.ravel() + 0.5, rr.ravel() + 0.5)
-    inside = shapely.contains_xy(poly, x, y)
-    values = np.nan_to_num(prob[rr.ravel()[inside], cc.ravel()[inside]], nan=0.0)
-    return float(values.mean()) if len(values) else 0.0
-
-
-def extract_road_edges(prob: np.ndarray, observed: np.ndarray, transform: Affine, threshold: float = 0.5,
-                       simplify_m: float = 0.2, region: shapely.Geometry | None = None) -> list[RoadEdge]:
-    """Road edges: the outline of the drivable mask inside `region` (default: the observed
-    region, `observed_region`); score = the mean drivable contrast across the edge
-    (|p inside - p outside| 0.4 m either side)."""
-    mask = observed & (np.nan_to_num(prob, nan=0.0) > threshold)
-    drivable = mask_regions(mask, transform, simplify_m)
-    region = observed_region(observed, transform) if region is None else region
+def road_edges_in(drivable: shapely.Geometry, region: shapely.Geometry, sample: Sampler, transform: Affine,
+                  shape: tuple[int, int]) -> list[RoadEdge]:
+    """Road edges: the outline of the drivable region inside `region` (the observed region,
+    `observed_region`); score = the mean drivable contrast across the edge (|p inside -
+    p outside| 0.4 m either side), the probabilities of all edges sampled at once."""
     rings = outline(drivable)
     if not rings or region.is_empty:
         return []
-    out = []
-    for line in lines_of(shapely.intersection(shapely.union_all(rings), region)):
-        if line.length < MIN_EDGE_M:
-            continue
+    lines = [line for line in lines_of(shapely.intersection(shapely.union_all(rings), region))
+             if line.length >= MIN_EDGE_M]
+    if not lines:
+        return []
+    inner, outer = [], []
+    for line in lines:
         xy = np.asarray(line.coords)
         pts = np.asarray([line.interpolate(s).coords[0] for s in np.arange(0.0, line.length, 1.0)])
         t = np.gradient(xy, axis=0)
         t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
         normals = np.column_stack([-t[:, 1], t[:, 0]])
         idx = np.argmin(np.linalg.norm(xy[None] - pts[:, None], axis=2), axis=1)
-        a = _mean_at(prob, pts + 0.4 * normals[idx], transform)
-        b = _mean_at(prob, pts - 0.4 * normals[idx], transform)
-        out.append(RoadEdge(xy, float(np.clip(np.mean(np.abs(a - b)), 0.0, 1.0))))
-    return out
+        inner.append(pts + 0.4 * normals[idx])
+        outer.append(pts - 0.4 * normals[idx])
+    points = np.concatenate(inner + outer)
+    rows, cols, inside = cells_at(points, transform, shape)
+    values = np.zeros(len(points))
+    values[inside] = sample(rows[inside], cols[inside])
+    half = len(points) // 2
+    split = np.cumsum([len(a) for a in inner])[:-1]
+    return [RoadEdge(np.asarray(line.coords), float(np.clip(np.mean(np.abs(a - b)), 0.0, 1.0)))
+            for line, a, b in zip(lines, np.split(values[:half], split), np.split(values[half:], split), strict=True)]

@@ -1,44 +1,164 @@
-"""All vector elements of a fused map (or of any raster of class probabilities)."""
+"""All vector elements of a raster of class probabilities, read window by window.
+
+A map too large for memory (a city's, `hdmap.export.windowed`) is vectorised by windows
+whose cores partition it, and the elements do not depend on the windows: a map in memory
+is the one-window case (`vectorize_raster`).
+
+Pass 1 reads each core with a margin of `MARGIN_M` around it (when there are lane lines):
+- lane lines: each paint layer is thinned in the window and the skeleton cells of its core
+  kept. Zhang's thinning and the distance transform look only as far as the paint is
+  wide, so for paint narrower than the margin these are the cells (and widths) of the
+  whole raster's skeleton; the cores' cells are traced, joined and classified together
+  (`hdmap.vectorize.lines`), as one raster's are.
+- crossings and road edges: each core's cells as polygons in cell coordinates, united over
+  the cores into the whole raster's regions (`hdmap.vectorize.areas.region_of`).
+Pass 2 samples the probabilities that the scores need, reading only the windows that hold
+them.
+
+The working set is one window; what grows with the map is its elements (skeleton cells,
+region outlines).
+"""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
 import numpy as np
+import shapely
 from rasterio.transform import Affine
 
 from hdmap.data.groundtruth import DRIVABLE, LANE_CLASSES, PED_CROSSING
 from hdmap.export.raster import MapRaster
-from hdmap.vectorize.areas import extract_crossings, extract_road_edges
+from hdmap.vectorize.areas import SIMPLIFY_M, Sampler, cell_polygons, crossings_in, region_of, road_edges_in, shrunk
 from hdmap.vectorize.elements import MapVectors
-from hdmap.vectorize.lines import LineSettings, extract_lines
+from hdmap.vectorize.lines import LineSettings, Skeleton, lane_lines
+
+MARGIN_M = 5.0  # paint narrower than this thins in a window as in the whole raster
+
+# (row0, col0, rows, cols) -> ((C, rows, cols) float32 probabilities, NaN where unobserved;
+# (rows, cols) bool observed cells).
+WindowReader = Callable[[int, int, int, int], tuple[np.ndarray, np.ndarray]]
+Window = tuple[int, int, int, int]
+
+
+@dataclass(frozen=True)
+class WindowedRaster:
+    """A raster of class probabilities handed out in windows.
+
+    Attributes:
+        read: the cells of a window inside the raster (`WindowReader`).
+        shape: (rows, cols) of the raster.
+        classes: layer names; lane_white / lane_yellow give lane lines, ped_crossing
+            crossings, drivable road edges.
+        transform: affine from (col, row) pixel corners to city metres.
+        resolution_m: cell size.
+        threshold: probability above which a cell is the class.
+        window_px: side of the cores, a grid from cell (0, 0) (smaller at the right and
+            bottom edges).
+        cores: (row0, col0, rows, cols) of the grid's cores to read; the others hold no
+            observed cell (None: all of them).
+    """
+
+    read: WindowReader
+    shape: tuple[int, int]
+    classes: tuple[str, ...]
+    transform: Affine
+    resolution_m: float
+    threshold: float = 0.5
+    window_px: int = 256
+    cores: tuple[Window, ...] | None = None
+
+    def grid_windows(self) -> Iterator[Window]:
+        """(row0, col0, rows, cols) of all the grid's windows, row by row."""
+        h, w, n = *self.shape, self.window_px
+        for row0 in range(0, h, n):
+            for col0 in range(0, w, n):
+                yield row0, col0, min(n, h - row0), min(n, w - col0)
+
+    def sampler(self, layer: str) -> Sampler:
+        """Probabilities of `layer` at given cells, each grid window that holds some read once."""
+        index, n = self.classes.index(layer), self.window_px
+        per_row = -(-self.shape[1] // n)
+
+        def sample(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+            out = np.zeros(len(rows), np.float32)
+            windows = (rows // n) * per_row + cols // n
+            order = np.argsort(windows, kind="stable")
+            ids, starts = np.unique(windows[order], return_index=True)
+            for wid, cells in zip(ids, np.split(order, starts[1:]), strict=True):
+                row0, col0 = int(wid // per_row) * n, int(wid % per_row) * n
+                probs, _ = self.read(row0, col0, min(n, self.shape[0] - row0), min(n, self.shape[1] - col0))
+                out[cells] = np.nan_to_num(probs[index, rows[cells] - row0, cols[cells] - col0], nan=0.0)
+            return out
+
+        return sample
+
+
+def vectorize_windows(raster: WindowedRaster, settings: LineSettings | None = None) -> MapVectors:
+    """Lane lines, crossings and road edges of the classes present among `raster.classes`
+    (a class set without them gives none of those), the same whatever the windows."""
+    lanes = {color: name for color, name in LANE_CLASSES.items() if name in raster.classes}
+    used = [name for name in (*lanes.values(), PED_CROSSING, DRIVABLE) if name in raster.classes]
+    margin = math.ceil(MARGIN_M / raster.resolution_m) if lanes else 0
+    skeletons: dict[str, list[Skeleton]] = {color: [] for color in lanes}
+    crossing_cells: list[shapely.Polygon] = []
+    drivable_cells: list[shapely.Polygon] = []
+    observed_cells: list[shapely.Polygon] = []
+    h, w = raster.shape
+    for row0, col0, rows, cols in raster.cores if raster.cores is not None else raster.grid_windows():
+        a0, b0 = max(row0 - margin, 0), max(col0 - margin, 0)
+        a1, b1 = min(row0 + rows + margin, h), min(col0 + cols + margin, w)
+        probs, observed = raster.read(a0, b0, a1 - a0, b1 - b0)
+        p = {name: np.nan_to_num(probs[raster.classes.index(name)], nan=0.0) for name in used}
+        above = {name: observed & (layer > raster.threshold) for name, layer in p.items()}
+        core = (slice(row0 - a0, row0 - a0 + rows), slice(col0 - b0, col0 - b0 + cols))
+        for color, name in lanes.items():
+            skeletons[color].append(Skeleton.of(above[name], p[name], a0, b0).inside(row0, col0, rows, cols))
+        if PED_CROSSING in used:
+            crossing_cells += cell_polygons(above[PED_CROSSING][core], row0, col0)
+        if DRIVABLE in used:
+            drivable_cells += cell_polygons(above[DRIVABLE][core], row0, col0)
+            observed_cells += cell_polygons(observed[core], row0, col0)
+    t, r = raster.transform, raster.resolution_m
+    lines = []
+    for color in lanes:
+        lines += lane_lines(Skeleton.union(skeletons[color]), color, t, r, settings)
+    crossings = (crossings_in(region_of(crossing_cells, t, SIMPLIFY_M), raster.sampler(PED_CROSSING), t, raster.shape)
+                 if PED_CROSSING in used else [])
+    edges = (road_edges_in(region_of(drivable_cells, t, SIMPLIFY_M), shrunk(region_of(observed_cells, t)),
+                           raster.sampler(DRIVABLE), t, raster.shape)
+             if DRIVABLE in used else [])
+    return MapVectors(lines, crossings, edges)
 
 
 def vectorize_layers(probabilities: np.ndarray, observed: np.ndarray, classes: tuple[str, ...], transform: Affine,
-                     resolution_m: float, threshold: float = 0.5, settings: LineSettings | None = None) -> MapVectors:
-    """Lane lines, crossings and road edges of the classes present among `classes`.
+                     resolution_m: float, threshold: float = 0.5, settings: LineSettings | None = None,
+                     window_px: int | None = None) -> MapVectors:
+    """Lane lines, crossings and road edges of layers in memory.
 
     Args:
         probabilities: (C, H, W) class probabilities, NaN where unobserved.
         observed: (H, W) bool.
-        classes: layer names; lane_white / lane_yellow give lane lines, ped_crossing
-            crossings, drivable road edges (a class set without them gives none of those).
+        classes: layer names (see `WindowedRaster.classes`).
         transform: affine from (col, row) pixel corners to city metres.
         resolution_m: cell size.
         threshold: probability above which a cell is the class.
         settings: lane-line tuning.
+        window_px: vectorise by windows of this side (None: one window); the same elements.
     """
-    lanes = []
-    for color, name in LANE_CLASSES.items():
-        if name in classes:
-            lanes += extract_lines(probabilities[classes.index(name)], observed, color, transform, resolution_m,
-                                   threshold, settings)
-    crossings = (extract_crossings(probabilities[classes.index(PED_CROSSING)], observed, transform, threshold)
-                 if PED_CROSSING in classes else [])
-    edges = (extract_road_edges(probabilities[classes.index(DRIVABLE)], observed, transform, threshold)
-             if DRIVABLE in classes else [])
-    return MapVectors(lanes, crossings, edges)
+    shape = observed.shape
+
+    def read(row0: int, col0: int, rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
+        return (probabilities[:, row0:row0 + rows, col0:col0 + cols], observed[row0:row0 + rows, col0:col0 + cols])
+
+    return vectorize_windows(WindowedRaster(read, shape, classes, transform, resolution_m, threshold,
+                                            window_px or max(shape)), settings)
 
 
-def vectorize_raster(raster: MapRaster, settings: LineSettings | None = None) -> MapVectors:
+def vectorize_raster(raster: MapRaster, settings: LineSettings | None = None,
+                     window_px: int | None = None) -> MapVectors:
     """The vector elements of an exported map (city metres)."""
     return vectorize_layers(raster.probabilities, raster.observed, raster.classes, raster.city_transform(),
-                            raster.resolution_m, raster.threshold, settings)
+                            raster.resolution_m, raster.threshold, settings, window_px)

@@ -1,9 +1,10 @@
 """Lane lines from a raster layer: thin, trace, join, classify, simplify.
 
 1. The class mask (probability above the threshold, observed) is thinned to a one-cell
-   skeleton (scikit-image's `skeletonize`, Zhang's method) and traced into pixel paths
-   from their end points, in raster order, so the result does not depend on anything
-   but the raster.
+   skeleton (scikit-image's `skeletonize`, Zhang's method) and its cells are traced into
+   paths from their end points, in raster order. The trace reads the cells alone, so the
+   result depends on nothing but the raster, and a skeleton gathered window by window
+   (`hdmap.vectorize.extract`) gives the lines of the whole one.
 2. Paths are joined end to end (dashes across their gaps, pieces across small breaks)
    when the next piece continues the line: a gap of at most `max_gap_m`, a chord within
    20 degrees of both pieces' directions and little sideways offset; the cheapest joins
@@ -59,39 +60,84 @@ class LineSettings:
     simplify_m: float = 0.08
 
 
-def trace_skeleton(mask: np.ndarray) -> list[np.ndarray]:
-    """Thin `mask` and trace it: (N, 2) int (row, col) pixel paths, each walked from an end
-    point where it has one. Branches become separate paths."""
-    skel = skeletonize(mask.astype(bool))
-    if not skel.any():
+@dataclass(frozen=True, eq=False)
+class Skeleton:
+    """A paint mask thinned to one-cell lines, as its cells.
+
+    Attributes:
+        cells: (N, 2) int64 (row, col) of the skeleton's cells.
+        prob: (N,) float32 paint probability at each.
+        dist: (N,) float32 distance from each to the nearest cell without paint (cells).
+    """
+
+    cells: np.ndarray
+    prob: np.ndarray
+    dist: np.ndarray
+
+    @classmethod
+    def of(cls, mask: np.ndarray, prob: np.ndarray, row0: int = 0, col0: int = 0) -> Skeleton:
+        """Thin `mask` ((H, W) bool; `prob` its (H, W) probabilities, no NaN), Zhang's
+        method; cells numbered from (row0, col0) at the mask's first cell."""
+        skel = skeletonize(mask.astype(bool))
+        dist = cv2.distanceTransform(np.pad(mask.astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+        rows, cols = np.nonzero(skel)
+        return cls(np.column_stack([rows + row0, cols + col0]).astype(np.int64), prob[rows, cols], dist[rows, cols])
+
+    def inside(self, row0: int, col0: int, rows: int, cols: int) -> Skeleton:
+        """The cells in [row0, row0 + rows) x [col0, col0 + cols)."""
+        r, c = self.cells[:, 0], self.cells[:, 1]
+        keep = (r >= row0) & (r < row0 + rows) & (c >= col0) & (c < col0 + cols)
+        return Skeleton(self.cells[keep], self.prob[keep], self.dist[keep])
+
+    @classmethod
+    def union(cls, parts: list[Skeleton]) -> Skeleton:
+        """The cells of disjoint parts (e.g. of windows' cores) together."""
+        if not parts:
+            return cls(np.zeros((0, 2), np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32))
+        return cls(np.concatenate([p.cells for p in parts]), np.concatenate([p.prob for p in parts]),
+                   np.concatenate([p.dist for p in parts]))
+
+
+def trace_cells(cells: np.ndarray) -> list[np.ndarray]:
+    """Trace skeleton cells ((N, 2) int (row, col)) into paths: index arrays into `cells`,
+    each walked from an end point where it has one, the end points in raster order first.
+    Branches become separate paths. Only the cells matter, not how they were gathered:
+    the cells of a skeleton's windows trace as the whole skeleton does."""
+    if not len(cells):
         return []
-    padded = np.pad(skel, 1)
-    degree = cv2.filter2D(padded.astype(np.uint8), -1, np.ones((3, 3), np.float32),
-                          borderType=cv2.BORDER_CONSTANT).astype(np.int32) - 1
-    rows, cols = np.nonzero(padded)
-    order = np.lexsort((cols, rows))
-    rows, cols = rows[order], cols[order]
-    ends = degree[rows, cols] <= 1
-    starts = [(int(r), int(c)) for r, c in zip(rows[ends], cols[ends], strict=True)]
-    starts += [(int(r), int(c)) for r, c in zip(rows[~ends], cols[~ends], strict=True)]
-    remaining = padded.copy()
+    order = np.lexsort((cells[:, 1], cells[:, 0]))
+    rows = cells[order, 0] - cells[:, 0].min() + 1
+    cols = cells[order, 1] - cells[:, 1].min() + 1
+    # Keys in raster order; the stride leaves a free column each side, so no neighbour
+    # of a cell wraps onto another row.
+    stride = int(cols.max()) + 2
+    keys = rows * stride + cols
+    offsets = [dr * stride + dc for dr, dc in _NEIGHBOURS]
+    degree = np.zeros(len(keys), np.int64)
+    for off in offsets:
+        at = np.minimum(np.searchsorted(keys, keys + off), len(keys) - 1)
+        degree += keys[at] == keys + off
+    ends = degree <= 1
+    starts = np.concatenate([np.flatnonzero(ends), np.flatnonzero(~ends)]).tolist()
+    index = dict(zip(keys.tolist(), range(len(keys)), strict=True))
+    remaining = [True] * len(keys)
     paths = []
     for start in starts:
         if not remaining[start]:
             continue
-        path = [start]
+        path, key = [start], int(keys[start])
         remaining[start] = False
-        r, c = start
         while True:
-            for dr, dc in _NEIGHBOURS:
-                if remaining[r + dr, c + dc]:
-                    r, c = r + dr, c + dc
+            for off in offsets:
+                j = index.get(key + off)
+                if j is not None and remaining[j]:
                     break
             else:
                 break
-            remaining[r, c] = False
-            path.append((r, c))
-        paths.append(np.asarray(path, dtype=np.int64) - 1)
+            remaining[j] = False
+            path.append(j)
+            key += off
+        paths.append(order[np.asarray(path)])
     return paths
 
 
@@ -104,20 +150,18 @@ class _Piece:
     cells: int
 
 
-def _pieces(mask: np.ndarray, prob: np.ndarray, transform: Affine, resolution_m: float,
-            settings: LineSettings) -> list[_Piece]:
-    dist = cv2.distanceTransform(np.pad(mask.astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+def _pieces(skeleton: Skeleton, transform: Affine, resolution_m: float, settings: LineSettings) -> list[_Piece]:
     out = []
-    for path in trace_skeleton(mask):
-        xy = _to_metres(path, transform)
+    for path in trace_cells(skeleton.cells):
+        xy = _to_metres(skeleton.cells[path], transform)
         length = _length(xy)
         if length + resolution_m < settings.min_piece_m:
             continue
-        r, c = path[:, 0], path[:, 1]
+        dist, prob = skeleton.dist[path], skeleton.prob[path]
         # The skeleton stops about half the paint's width short of each end.
-        half_width = float(np.median(dist[r, c])) * resolution_m
-        out.append(_Piece(xy, length + 2 * half_width, float(prob[r, c].sum()),
-                          float((2 * dist[r, c] - 1).clip(1).sum()) * resolution_m, len(path)))
+        half_width = float(np.median(dist)) * resolution_m
+        out.append(_Piece(xy, length + 2 * half_width, float(prob.sum()),
+                          float((2 * dist - 1).clip(1).sum()) * resolution_m, len(path)))
     return out
 
 
@@ -211,26 +255,22 @@ def _chain_line(chain: list[tuple[int, bool]], pieces: list[_Piece]) -> np.ndarr
     return np.concatenate(parts)
 
 
-def extract_lines(prob: np.ndarray, observed: np.ndarray, color: str, transform: Affine, resolution_m: float,
-                  threshold: float = 0.5, settings: LineSettings | None = None) -> list[LaneLine]:
-    """The lane lines of one colour's probability layer.
+def lane_lines(skeleton: Skeleton, color: str, transform: Affine, resolution_m: float,
+               settings: LineSettings | None = None) -> list[LaneLine]:
+    """The lane lines of one colour's paint skeleton.
 
     Args:
-        prob: (H, W) probability of the class (NaN where unobserved).
-        observed: (H, W) bool cells with evidence.
+        skeleton: the thinned paint mask (`Skeleton.of`, or the union of windows' parts).
         color: "white" or "yellow".
         transform: affine from (col, row) pixel corners to city metres.
         resolution_m: cell size.
-        threshold: probability above which a cell is paint.
         settings: tuning (`LineSettings` defaults).
 
     Returns:
         Lines in a deterministic order (their traced order), simplified.
     """
     settings = settings or LineSettings()
-    p = np.nan_to_num(prob, nan=0.0)
-    mask = observed & (p > threshold)
-    pieces = _pieces(mask, p, transform, resolution_m, settings)
+    pieces = _pieces(skeleton, transform, resolution_m, settings)
     lines = []
     for chain in _join(pieces, settings):
         xy = _chain_line(chain, pieces)
