@@ -19,6 +19,7 @@ from hdmap.cli.options import (
     backend_option,
     bev_source_option,
     camera_option,
+    classes_option,
     device_option,
     every_option,
     formats_option,
@@ -75,6 +76,7 @@ build_group.add_command(city_command)
 @camera_option
 @every_option
 @bev_source_option
+@classes_option
 @formats_option
 @origin_option
 @fusion_option
@@ -83,7 +85,7 @@ build_group.add_command(city_command)
 @backend_option
 @device_option
 @json_option
-def sequence_command(log, weights, out, camera, every, bev_source, formats, origin, fusion_path,
+def sequence_command(log, weights, out, camera, every, bev_source, classes, formats, origin, fusion_path,
                      batch_size, threads, backend, device, as_json) -> None:
     """Build the map of LOG (Argoverse 2, Argoverse 1 or simulated)."""
     if not Path(log).is_dir():
@@ -92,7 +94,7 @@ def sequence_command(log, weights, out, camera, every, bev_source, formats, orig
     from hdmap.build import BuildOptions, build_sequence
 
     out = out or Path("hdmap-out") / Path(log).name
-    options = BuildOptions(weights=weights, camera=camera, every=every, bev_source=bev_source,
+    options = BuildOptions(weights=weights, camera=camera, every=every, bev_source=bev_source, classes=classes,
                            formats=formats, origin=origin, fusion=load_fusion_config(fusion_path),
                            batch_size=batch_size,
                            threads=threads, backend=backend, device=device)

@@ -10,6 +10,7 @@ import click
 from hdmap.cli.options import (
     bev_source_option,
     camera_option,
+    classes_option,
     every_option,
     formats_option,
     fusion_option,
@@ -36,6 +37,7 @@ from hdmap.export import parse_formats
 @camera_option
 @every_option
 @bev_source_option
+@classes_option
 @formats_option
 @origin_option
 @fusion_option
@@ -43,15 +45,15 @@ from hdmap.export import parse_formats
               help="Network threads (and Ray CPUs) per task [1: the map is then the same bit for bit "
                    "whatever the engine and the workers].")
 @json_option
-def city_command(logs, out, engine, address, workers, city, weights, camera, every, bev_source, formats, origin,
-                 fusion_path, threads, as_json) -> None:
+def city_command(logs, out, engine, address, workers, city, weights, camera, every, bev_source, classes, formats,
+                 origin, fusion_path, threads, as_json) -> None:
     """Build the city maps of LOGS (log folders or folders of logs, e.g. an Argoverse 2
     split): each city's map in DIR/<city>/, each log's state in DIR/<city>/logs/<log_id>/.
     A rerun reuses the logs already built."""
     from hdmap.build import BuildOptions
     from hdmap.city import CityOptions, build_city
 
-    build = BuildOptions(weights=weights, camera=camera, every=every, bev_source=bev_source,
+    build = BuildOptions(weights=weights, camera=camera, every=every, bev_source=bev_source, classes=classes,
                          formats=parse_formats(formats), origin=parse_origin(origin),
                          fusion=load_fusion_config(fusion_path), threads=threads)
     options = CityOptions(build=build, engine=engine, address=address, workers=workers, city=city)

@@ -39,6 +39,11 @@ bev_source_option = click.option(
     "--bev-source", type=click.Choice(["model", "groundtruth"]), default="model", show_default=True,
     help="Fuse network predictions, or ground-truth BEVs from the logs' maps and cuboids.")
 
+classes_option = click.option(
+    "--classes", default=None, metavar="SET",
+    help="Class set of the ground-truth BEVs with --bev-source groundtruth: default (drivable, vehicle) "
+         "or hdmap (adds white and yellow lane lines and crossings) [default].")
+
 fusion_option = click.option("--fusion", "fusion_path", default=None, help="Fusion TOML [configs/fusion.toml].")
 
 device_option = click.option(

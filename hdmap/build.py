@@ -58,6 +58,8 @@ class BuildOptions:
         threads: threads of the network and image resampling (None: hdmap.threads' default).
         backend: network backend, "auto", "torch" or "onnx" (hdmap.backends).
         device: "auto", "cpu" or "cuda" (hdmap.devices) for the network.
+        classes: class set of ground-truth BEVs (`hdmap.data.groundtruth.CLASS_SETS`; None:
+            "default"). Only for bev_source "groundtruth": a network's classes are its own.
     """
 
     weights: Path | None = None
@@ -71,6 +73,11 @@ class BuildOptions:
     threads: int | None = None
     backend: str = "auto"
     device: str = "cpu"
+    classes: str | None = None
+
+    @property
+    def groundtruth_classes(self) -> str:
+        return self.classes or "default"
 
     def __post_init__(self) -> None:
         # Checked here, before any work: a bad option found after all frames wastes the run.
@@ -82,6 +89,11 @@ class BuildOptions:
             raise ConfigError(f"--device {self.device!r}: expected one of {DEVICES}")
         if self.bev_source not in ("model", "groundtruth"):
             raise ConfigError(f"bev source {self.bev_source!r}; expected 'model' or 'groundtruth'")
+        if self.classes is not None:
+            if self.bev_source != "groundtruth":
+                raise ConfigError(f"--classes {self.classes}: only for --bev-source groundtruth; a network's "
+                                  "classes come from its weights")
+            class_set(self.classes)  # raises for an unknown set, naming the known ones
         unknown = [f for f in self.formats if f not in FORMATS]
         if unknown or not self.formats:
             raise ConfigError(f"formats {unknown or list(self.formats)}: expected a non-empty subset of {FORMATS}")
@@ -175,7 +187,7 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
     if options.bev_source == "groundtruth":
         if vector_map is None and sequence.annotations is None:
             raise FormatError(f"{log_dir}: --bev-source groundtruth needs a log with a map or annotations")
-        classes = tuple(c.name for c in class_set("default"))
+        classes = tuple(c.name for c in class_set(options.groundtruth_classes))
     else:
         from hdmap.predict import Predictor
 
@@ -212,8 +224,9 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
             summary.update(_map_summary(raster, fuser.map))
             if vector_map is not None and DRIVABLE in classes:
                 summary["accuracy"] = drivable_accuracy(raster, vector_map)
-                from hdmap.vectorize.evaluate import map_vector_ap
+            from hdmap.vectorize.evaluate import map_vector_ap, metric_classes
 
+            if vector_map is not None and metric_classes(classes):
                 summary["vector_ap"] = map_vector_ap(raster, vector_map)
             summary["outputs"] = {**written, "map_state": STATE_DIR, "summary": "summary.json"}
             summary["georeference"] = georef_dict(georef)
@@ -256,6 +269,11 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
     per_frame_iou: list[float] = []
     rasterizer: GroundTruthRasterizer | None = None
     total = sequence.count(options.every)
+    from hdmap.vectorize.evaluate import BevFrame, frame_vector_ap, metric_classes, sampled_frames
+
+    # The frames of the per-frame vector AP, copied as they pass: a bounded few, not the log.
+    sampled = set(sampled_frames(total, options.every)) if vector_map is not None and metric_classes(classes) else set()
+    kept: list[BevFrame] = []
     bar = tqdm(total=total, desc=f"building {sequence.log_id}", unit="frame", disable=not progress)
 
     def write(item: tuple[CameraFrame, np.ndarray, np.ndarray]) -> None:
@@ -264,6 +282,9 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
         t = time.perf_counter()
         fuser.add(probabilities, visible, frame.city_SE3_cam, frame.timestamp_ns)
         timings["fuse"] += time.perf_counter() - t
+        if frame.index in sampled:
+            kept.append(BevFrame(frame.index, probabilities.copy(), visible.copy(), frame.city_SE3_cam,
+                                 frame.timestamp_ns))
         t = time.perf_counter()
         if predictor is not None and vector_map is not None and drivable is not None:
             if rasterizer is None or not same_camera(rasterizer.camera, frame.camera):
@@ -285,7 +306,8 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
                 yield frame, predictor.warp(frame.image, frame.camera), predictor.warp.visible(grid, frame.camera)
     else:
         def inputs() -> Iterator[tuple[CameraFrame, np.ndarray, np.ndarray]]:
-            for frame, labels in labelled_frames(sequence, class_set("default"), grid, every=options.every):
+            for frame, labels in labelled_frames(sequence, class_set(options.groundtruth_classes), grid,
+                                                 every=options.every):
                 yield frame, labels.masks.astype(np.float32), labels.visible
 
     writer: Worker[tuple[CameraFrame, np.ndarray, np.ndarray]] = Worker(write, depth=PIPELINE_DEPTH)
@@ -325,6 +347,10 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
     }
     if per_frame_iou:
         summary["per_frame"] = {"drivable_iou_mean": float(np.mean(per_frame_iou)), "frames": len(per_frame_iou)}
+    if sampled:
+        t = time.perf_counter()
+        summary["per_frame_vector_ap"] = frame_vector_ap(kept, classes, vector_map, options.fusion)
+        summary["timings_s"]["per_frame_vector_ap"] = time.perf_counter() - t
     return summary
 
 

@@ -46,7 +46,10 @@ from hdmap.config import to_dict
 from hdmap.data import expand_logs, open_sequence
 from hdmap.errors import ConfigError, FormatError, HdmapError
 from hdmap.export import windowed
+from hdmap.export.lanelet2 import write_lanelet2
 from hdmap.export.rerun import record_city
+from hdmap.export.vector import write_vectors_geojson
+from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.store import StateIndex, TileStore, check_mergeable, merge_block, plan_blocks
 from hdmap.outputs import OUTPUT_FORMAT, SUMMARY, OutputFolder, is_hdmap_output, write_json
 from hdmap.threads import available_cores, configure_threads
@@ -58,7 +61,7 @@ LOGS_DIR = "logs"
 STATE_DIR = "map_state"
 LOG_FORMATS = ("png",)  # a log's own folder: its state, and a picture to look at
 # The options a finished log's state must have been built with to be reused.
-STATE_OPTIONS = ("camera", "every", "bev_source", "origin", "fusion")
+STATE_OPTIONS = ("camera", "every", "bev_source", "classes", "origin", "fusion")
 RAY_OBJECT_STORE_BYTES = 256 * 2**20  # the tasks pass paths, not arrays: a small store suffices
 
 
@@ -486,6 +489,7 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
         else:
             written["geojson"] = {"file": "map.geojson",
                                   "features": windowed.write_geojson_windowed(raster, folder / "map.geojson", georef)}
+    written.update(_write_vectors(raster, folder, formats, georef))
     truth, trajectories = _log_maps_and_paths(logs, options.build.camera)
     if "rrd" in formats:
         r = raster.resolution_m
@@ -503,6 +507,27 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
         summary["accuracy"] = {**windowed.drivable_accuracy_windowed(raster, truth),
                                "against": "the union of the logs' drivable areas"}
     return {"written": written, "summary": summary}
+
+
+def _write_vectors(raster: windowed.StoreRaster, folder: Path, formats: tuple[str, ...],
+                   georef: GeoReference | None) -> dict[str, Any]:
+    """vectors.geojson and map.osm, of the HD-map elements vectorised by windows; both are
+    in WGS84, so a city without a georeference skips them."""
+    wanted = {fmt: name for fmt, name in (("vectors", "vectors.geojson"), ("osm", "map.osm")) if fmt in formats}
+    if not wanted:
+        return {}
+    if georef is None:
+        for fmt in wanted:
+            log.warning("%s skipped: the city has no georeference (pass --origin LAT,LON)", fmt)
+        return {fmt: {"skipped": "no georeference; pass --origin LAT,LON"} for fmt in wanted}
+    vectors = windowed.vectorize_windowed(raster)
+    written: dict[str, Any] = {}
+    if "vectors" in wanted:
+        written["vectors"] = {"file": wanted["vectors"],
+                              "features": write_vectors_geojson(vectors, folder / wanted["vectors"], georef)}
+    if "osm" in wanted:
+        written["osm"] = {"file": wanted["osm"], **write_lanelet2(vectors, folder / wanted["osm"], georef)}
+    return written
 
 
 def _log_maps_and_paths(logs: list[LogEntry], camera: str | None) -> tuple[list[np.ndarray], dict[str, np.ndarray]]:

@@ -19,7 +19,7 @@ from hdmap.build import BuildOptions, build_sequence, export_states, load_state
 from hdmap.cli.main import cli
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import class_set, labelled_frames
-from hdmap.errors import CorruptFileError, FormatError, MissingFileError
+from hdmap.errors import ConfigError, CorruptFileError, FormatError, MissingFileError
 from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.fusion import Fuser, FusionConfig
 from hdmap.model import FTVP
@@ -394,3 +394,30 @@ def test_an_empty_union_reports_the_iou_as_absent(tmp_path, capsys):
                "per_frame": {"drivable_iou_mean": None}, "outputs": {}}
     print_report(summary, tmp_path)
     assert "drivable IoU against the log's map: n/a (mean per-frame n/a)" in capsys.readouterr().out
+
+
+def test_groundtruth_build_with_the_hdmap_classes_maps_lane_lines_and_crossings(sim_log, tmp_path):
+    out = tmp_path / "map"
+    summary = build_sequence(sim_log, out, BuildOptions(bev_source="groundtruth", classes="hdmap", origin=ORIGIN,
+                                                        formats=("vectors",)), progress=False)
+    assert set(summary["map"]["class_area_m2"]) == {c.name for c in class_set("hdmap")}
+    assert summary["map"]["class_area_m2"]["lane_white"] > 0
+    assert summary["config"]["classes"] == "hdmap"
+    features = json.loads((out / "vectors.geojson").read_text())["features"]
+    kinds = {f["properties"]["class"] for f in features}
+    assert {"lane_white", "road_edge"} <= kinds
+    # The default set has no lane layers, so the same log gives road edges only.
+    default = build_sequence(sim_log, tmp_path / "default", BuildOptions(bev_source="groundtruth", origin=ORIGIN,
+                                                                         formats=("vectors",)), progress=False)
+    assert "lane_white" not in default["map"]["class_area_m2"]
+
+
+def test_classes_are_refused_with_a_network_or_unknown(sim_log, tmp_path):
+    with pytest.raises(ConfigError, match="only for --bev-source groundtruth"):
+        BuildOptions(classes="hdmap")
+    with pytest.raises(ConfigError, match="unknown class set 'roads'"):
+        BuildOptions(bev_source="groundtruth", classes="roads")
+    result = CliRunner().invoke(cli, ["build", "sequence", str(sim_log), "--classes", "hdmap",
+                                      "--out", str(tmp_path / "m")])
+    assert result.exit_code == 1 and "only for --bev-source groundtruth" in result.output
+    assert not (tmp_path / "m").exists()
