@@ -25,7 +25,9 @@ from hdmap.cli.options import backend_option, device_option, json_option, thread
 @json_option
 def eval_command(logs, weights, every, out, pictures, threads, backend, device, as_json) -> None:
     """Evaluate on LOGS (log folders or folders of logs): dataset-level IoU and average
-    precision per class on visible cells, and the paper's per-image protocol."""
+    precision per class on visible cells, and the paper's per-image protocol; for logs
+    with a map, the Chamfer AP of the vector elements of the fused map and of single
+    frames."""
     from hdmap.data import expand_logs
     from hdmap.evaluate import evaluate
     from hdmap.predict import Predictor
@@ -42,5 +44,27 @@ def eval_command(logs, weights, every, out, pictures, threads, backend, device, 
         pp = v["paper_protocol"]
         click.echo(f"  {name:<12} {v['iou']:6.3f} {v['ap']:6.3f}                   "
                    f"{pp['mean_iou']:6.3f} {pp['mean_precision']:6.3f}")
+    if summary["vector_ap"]:
+        _echo_vector_ap(summary["vector_ap"])
     if summary["pictures"]:
         click.echo(f"{len(summary['pictures'])} pictures written to {summary['pictures_dir']}/")
+
+
+def _echo_vector_ap(vector_ap: dict) -> None:
+    """A table of the whole-map and per-frame mean AP per log and class."""
+    def ap(value: float | None) -> str:
+        return f"{value:6.3f}" if value is not None else f"{'-':>6}"
+
+    pooled = vector_ap["pooled"]
+    classes = list(pooled["whole_map"]["classes"])
+    click.echo("vector AP (Chamfer, mean over 0.5/1/1.5 m) of the whole map and of single frames:")
+    click.echo(f"  {'log':<24}" + "".join(f"   {name:>13}" for name in ["mAP", *classes]))
+    click.echo(f"  {'':<24}" + f"   {'whole':>6} {'frame':>6}" * (len(classes) + 1))
+    rows = [(v["log_id"], v) for v in vector_ap["logs"].values()] + [("pooled", pooled)]
+    for name, v in rows:
+        whole, frames = v["whole_map"], v["per_frame"]
+        pairs = [(whole["mean_ap"], frames["mean_ap"])]
+        pairs += [(whole["classes"][c]["mean_ap"], frames["classes"][c]["mean_ap"]) for c in classes]
+        click.echo(f"  {name[:24]:<24}" + "".join(f"   {ap(a)} {ap(b)}" for a, b in pairs))
+    means = vector_ap["mean_ap"]
+    click.echo(f"  {'mean of the logs':<24}   {ap(means['whole_map'])} {ap(means['per_frame'])}")

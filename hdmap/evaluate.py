@@ -1,8 +1,10 @@
-"""Evaluate a checkpoint on logs: metrics per class and side-by-side pictures."""
+"""Evaluate a checkpoint on logs: metrics per class, the vector AP of the fused map and
+of single frames, and side-by-side pictures."""
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -10,12 +12,36 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from hdmap.config import to_dict
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.errors import ConfigError, FormatError
+from hdmap.mapping.fusion import Fuser, FusionConfig
 from hdmap.metrics import SegmentationMetrics
 from hdmap.predict import Predictor
+from hdmap.vectorize.evaluate import (
+    BevFrame,
+    VectorPair,
+    frame_pairs,
+    frames_scored,
+    map_pair,
+    map_truth,
+    metric_classes,
+    observed_raster,
+    sampled_frames,
+    score_pairs,
+)
 from hdmap.visualize import bev_to_rgb
+
+
+@dataclass(frozen=True)
+class _LogVectors:
+    """What the vector AP keeps of one log: its map's pair, its frames' pairs, which frames."""
+
+    log_id: str
+    whole_map: VectorPair
+    frames: list[VectorPair]
+    frames_scored: dict[str, Any]
 
 
 def side_by_side(image: np.ndarray, probabilities: np.ndarray, masks: np.ndarray, visible: np.ndarray,
@@ -52,7 +78,9 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
 
     Returns:
         The metrics (`SegmentationMetrics.summary`) plus `weights`, `config`, `logs`,
-        `pictures` (the paths written) and `pictures_dir` (absolute; None without pictures).
+        `pictures` (the paths written), `pictures_dir` (absolute; None without pictures)
+        and `vector_ap` (`_vector_summary`; None where no log has a map, or the classes
+        give no vector elements).
 
     Raises:
         ConfigError: `out` exists and is not a folder, or `pictures` is negative.
@@ -65,18 +93,31 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
     classes = class_set(predictor.config.classes)
     metrics = SegmentationMetrics(tuple(c.name for c in classes))
     written: list[str] = []
+    fusion = FusionConfig()
+    vector_logs: dict[str, _LogVectors] = {}
     for path in logs:
         sequence = open_sequence(path)
         if sequence.vector_map is None and sequence.annotations is None:
             raise FormatError(f"{path}: evaluation needs a log with a map and/or annotations")
         n = sequence.count(every)
         chosen = set(np.linspace(0, n - 1, min(pictures, n)).round().astype(int).tolist()) if out else set()
+        # The log's predictions fused as a build fuses them, and a few frames kept to be
+        # scored alone, for the vector AP of the map and of the frames.
+        fuser = (Fuser.new_map(metrics.classes, fusion, city=sequence.city)
+                 if sequence.vector_map is not None and metric_classes(metrics.classes) else None)
+        sampled = set(sampled_frames(n, every)) if fuser is not None else set()
+        kept: list[BevFrame] = []
         labelled = labelled_frames(sequence, classes, predictor.grid, every=every)
         predictions = predictor.predict_with(labelled)
         for k, (frame, labels, prediction) in enumerate(tqdm(predictions, total=n, desc=f"evaluating {sequence.log_id}",
                                                              unit="frame", leave=False)):
             visible = labels.visible & prediction.visible
             metrics.update(prediction.probabilities, labels.masks, visible)
+            if fuser is not None:
+                fuser.add(prediction.probabilities, prediction.visible, frame.city_SE3_cam, frame.timestamp_ns)
+                if frame.index in sampled:
+                    kept.append(BevFrame(frame.index, prediction.probabilities.copy(), prediction.visible.copy(),
+                                         frame.city_SE3_cam, frame.timestamp_ns))
             if k in chosen:
                 picture = side_by_side(frame.image, prediction.probabilities, labels.masks, visible,
                                        metrics.classes)
@@ -86,10 +127,47 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
                 cv2.imwrite(str(tmp), picture[:, :, ::-1])
                 os.replace(tmp, target)
                 written.append(str(target))
+        raster = observed_raster(fuser.map, fusion) if fuser is not None else None
+        if raster is not None:
+            truth = map_truth(sequence.vector_map)
+            vector_logs[str(path)] = _LogVectors(sequence.log_id, map_pair(raster, truth),
+                                                 frame_pairs(kept, metrics.classes, truth, fusion),
+                                                 frames_scored(kept))
     summary = metrics.summary()
     summary["weights"] = str(predictor.weights)
     summary["config"] = predictor.config.name
     summary["logs"] = [str(p) for p in logs]
     summary["pictures"] = written
     summary["pictures_dir"] = str(Path(out).resolve()) if written else None
+    summary["vector_ap"] = (_vector_summary(vector_logs, metric_classes(metrics.classes), fusion) if vector_logs
+                            else None)
     return summary
+
+
+def _vector_summary(logs: dict[str, _LogVectors], classes: tuple[str, ...], fusion: FusionConfig) -> dict[str, Any]:
+    """The vector AP of each log's fused map and of its sampled frames, and over the logs.
+
+    Args:
+        logs: per log folder, its pairs.
+        classes: the metric classes the predictions can produce.
+        fusion: the fusion parameters of the maps.
+
+    Returns:
+        `logs`: per log folder {"log_id", "whole_map", "per_frame"} (`score_pairs`
+        results; per_frame with `frames`); `mean_ap`: {"whole_map", "per_frame"}, the mean
+        of the logs' mean AP (None where no log has one); `pooled`: {"whole_map",
+        "per_frame"}, all logs' pairs scored together; `fusion`: the fusion parameters.
+    """
+    per_log = {}
+    for path, log in logs.items():
+        per_frame = score_pairs(log.frames, classes)
+        per_frame["frames"] = log.frames_scored
+        per_log[path] = {"log_id": log.log_id, "whole_map": score_pairs([log.whole_map], classes),
+                         "per_frame": per_frame}
+    means = {}
+    for kind in ("whole_map", "per_frame"):
+        values = [v[kind]["mean_ap"] for v in per_log.values() if v[kind]["mean_ap"] is not None]
+        means[kind] = float(np.mean(values)) if values else None
+    pooled = {"whole_map": score_pairs([log.whole_map for log in logs.values()], classes),
+              "per_frame": score_pairs([p for log in logs.values() for p in log.frames], classes)}
+    return {"logs": per_log, "mean_ap": means, "pooled": pooled, "fusion": to_dict(fusion)}

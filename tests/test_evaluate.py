@@ -1,9 +1,11 @@
-"""`hdmap eval` writes its pictures only into its output folder, under names it owns."""
+"""`hdmap eval`: its pictures only in its output folder, under names it owns; the vector AP
+of the fused map and of single frames."""
 
 from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -54,3 +56,39 @@ def test_no_pictures_no_folder(tmp_path):
     summary = evaluate([EXAMPLE], Predictor(None), every=50, pictures=0, out=tmp_path / "e")
     assert summary["pictures"] == [] and summary["pictures_dir"] is None
     assert not (tmp_path / "e").exists()
+
+
+def test_vector_ap_of_the_fused_map_and_of_single_frames_per_log_and_pooled(sim_log):
+    summary = evaluate([EXAMPLE, sim_log], Predictor(None), every=10, pictures=0)
+    vector_ap = summary["vector_ap"]
+    logs = vector_ap["logs"]
+    assert set(logs) == {str(EXAMPLE), str(sim_log)}
+    example = logs[str(EXAMPLE)]
+    assert example["log_id"] == "sim-0042"
+    assert example["per_frame"]["frames"] == {"count": 10, "indices": list(range(0, 100, 10))}
+    for log in logs.values():
+        for kind in ("whole_map", "per_frame"):
+            assert set(log[kind]["classes"]) == {"road_edge"}          # the shipped weights: drivable, vehicle
+            assert log[kind]["classes"]["road_edge"]["truth"] > 0 and 0.0 <= log[kind]["mean_ap"] <= 1.0
+    # Over the logs: the mean of their mean AP, and their pairs pooled (truth of all logs).
+    for kind in ("whole_map", "per_frame"):
+        assert vector_ap["mean_ap"][kind] == pytest.approx(np.mean([v[kind]["mean_ap"] for v in logs.values()]))
+        pooled = vector_ap["pooled"][kind]["classes"]["road_edge"]
+        assert pooled["truth"] == sum(v[kind]["classes"]["road_edge"]["truth"] for v in logs.values())
+    assert vector_ap["pooled"]["per_frame"]["pairs"] == 10 + 4
+    assert summary["classes"] and summary["frames"] == 14              # the segmentation metrics stay
+
+
+def test_cli_prints_the_vector_ap_table(tmp_path):
+    result = CliRunner().invoke(cli, ["eval", str(EXAMPLE), "--every", "50", "--pictures", "0",
+                                      "--out", str(tmp_path / "e")])
+    assert result.exit_code == 0, result.output
+    table = [line for line in result.output[result.output.index("vector AP"):].splitlines() if line.strip()]
+    assert table[1].split() == ["log", "mAP", "road_edge"]
+    assert table[3].split()[0] == "sim-0042" and len(table[3].split()) == 5
+    assert table[-1].startswith("  mean of the logs")
+
+
+def test_a_log_without_a_map_has_no_vector_ap(av1_log):
+    summary = evaluate([av1_log], Predictor(None), pictures=0)
+    assert summary["vector_ap"] is None and summary["frames"] > 0

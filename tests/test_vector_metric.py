@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from shapely.geometry import LineString
 
+from hdmap.errors import ConfigError
 from hdmap.vectorize.elements import Crossing, LaneLine, MapVectors, RoadEdge
-from hdmap.vectorize.metric import Instance, average_precision, chamfer, resample, vector_ap
+from hdmap.vectorize.metric import Instance, average_precision, chamfer, pooled_vector_ap, resample, vector_ap
 
 
 def hand_made_map(dx: float = 0.0) -> MapVectors:
@@ -99,3 +100,52 @@ def test_wrong_style_is_counted_in_the_attributes_not_in_the_ap():
 def test_average_precision_is_the_area_under_the_monotone_curve():
     assert average_precision(np.array([1.0, 0.0, 1.0]), 2) == pytest.approx(0.5 + 0.5 * 2 / 3)
     assert average_precision(np.array([]), 3) == 0.0
+
+
+def edges(*ys: float, score: float = 1.0, x0: float = 0.0) -> MapVectors:
+    """Road edges 20 m long along x (from `x0`), one at each y."""
+    return MapVectors([], [], [RoadEdge(np.array([[x0, y], [x0 + 20.0, y]]), score) for y in ys])
+
+
+def test_pooling_one_pair_is_the_single_pair_metric():
+    pred = MapVectors(hand_made_map(0.7).lane_lines, [], edges(-1.0, 20.0, score=0.5).road_edges)
+    pooled = pooled_vector_ap([(pred, hand_made_map())])
+    assert pooled == vector_ap(pred, hand_made_map())
+    assert pooled["pairs"] == 1 and 0.0 < pooled["mean_ap"] < 1.0
+
+
+def test_pairs_are_ranked_together_not_averaged():
+    # Pair 0: one edge found (score 0.5). Pair 1: a wrong edge ranked first (0.9), then the
+    # right one (0.2). Apart their APs are 1 and 0.5; pooled, the ranking is FP, TP, TP of
+    # 2 truths: precision 2/3 at both recalls.
+    pairs = [(edges(0.0, score=0.5), edges(0.0)),
+             (MapVectors([], [], edges(20.0, score=0.9).road_edges + edges(10.0, score=0.2).road_edges),
+              edges(10.0))]
+    result = pooled_vector_ap(pairs)
+    assert result["classes"]["road_edge"]["mean_ap"] == pytest.approx(2 / 3)
+    assert result["classes"]["road_edge"]["truth"] == 2 and result["classes"]["road_edge"]["predicted"] == 3
+    assert result["pairs"] == 2
+    # The same as one map holding both pairs, far enough apart not to share a window.
+    far = 1000.0
+    one_map = (MapVectors([], [], [*pairs[0][0].road_edges,
+                                   *(RoadEdge(e.points_m + [far, 0.0], e.score) for e in pairs[1][0].road_edges)]),
+               MapVectors([], [], [*pairs[0][1].road_edges, *edges(10.0, x0=far).road_edges]))
+    assert vector_ap(*one_map)["classes"]["road_edge"]["ap"] == result["classes"]["road_edge"]["ap"]
+
+
+def test_a_prediction_never_matches_the_truth_of_another_pair():
+    # Pair 0 predicts exactly where pair 1's truth lies (same window, same place), not
+    # where its own truth is: a false positive, and both truths are missed.
+    pairs = [(edges(0.0), edges(10.0)), (MapVectors(), edges(0.0))]
+    result = pooled_vector_ap(pairs)["classes"]["road_edge"]
+    assert result["mean_ap"] == 0.0 and result["truth"] == 2 and result["predicted"] == 1
+    # Matched within one pair, the same prediction finds its truth.
+    assert vector_ap(edges(0.0), edges(0.0))["classes"]["road_edge"]["mean_ap"] == 1.0
+
+
+def test_only_the_classes_asked_for_are_scored():
+    result = pooled_vector_ap([(hand_made_map(), hand_made_map())], classes=("road_edge",))
+    assert set(result["classes"]) == {"road_edge"} and result["mean_ap"] == 1.0
+    assert result["lane_attributes"]["color_accuracy"] is None        # no lane class scored
+    with pytest.raises(ConfigError, match="lane_red"):
+        pooled_vector_ap([], classes=("lane_red",))

@@ -1,7 +1,10 @@
-"""Scoring a fused map's vector elements against the log's own map, inside the observed area."""
+"""Scoring vector elements against the log's own map, inside the observed area: of a
+fused map (whole-map AP), and of single frames each made into a one-frame map by the same
+fusion and export code (per-frame AP, the protocol of the field's benchmarks)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -11,42 +14,167 @@ from shapely.geometry import LineString
 from hdmap.data.groundtruth import DRIVABLE, LANE_WHITE, LANE_YELLOW, PED_CROSSING
 from hdmap.data.records import VectorMap
 from hdmap.export.raster import MapRaster
+from hdmap.geometry.se3 import SE3
+from hdmap.mapping.fusion import Fuser, FusionConfig, enough_evidence
+from hdmap.mapping.tiles import TiledMap
 from hdmap.vectorize.areas import MIN_EDGE_M, crossing_of, lines_of, observed_region, polygons_of
-from hdmap.vectorize.elements import LaneLine, MapVectors
+from hdmap.vectorize.elements import LaneLine, MapVectors, RoadEdge
 from hdmap.vectorize.extract import vectorize_raster
-from hdmap.vectorize.metric import vector_ap
+from hdmap.vectorize.metric import pooled_vector_ap
 from hdmap.vectorize.truth import truth_vectors
 
 # Which metric classes a map's layers can produce.
 _SOURCES = {"lane_white": LANE_WHITE, "lane_yellow": LANE_YELLOW, "ped_crossing": PED_CROSSING, "road_edge": DRIVABLE}
+
+MAX_FRAMES = 20  # frames scored per log by the per-frame AP: enough for a stable mean, cheap to vectorize
+
+
+@dataclass(frozen=True)
+class VectorPair:
+    """A map's (or a frame's) elements and the truth, both clipped to its observed region.
+
+    Attributes:
+        predicted: the extracted elements.
+        truth: the log map's elements of the classes the map can produce.
+        observed_area_m2: the area of the region.
+    """
+
+    predicted: MapVectors
+    truth: MapVectors
+    observed_area_m2: float
+
+
+@dataclass(frozen=True, eq=False)
+class BevFrame:
+    """One frame's BEV as it is fused (`Fuser.add`'s arguments), kept to score it alone.
+
+    Attributes:
+        index: position of the frame in its sequence.
+        probabilities: (C, H, W) float32 class probabilities on the BevGrid.
+        visible: (H, W) bool, cells inside the camera's field of view.
+        city_SE3_cam: the camera pose.
+        timestamp_ns: the frame's time.
+    """
+
+    index: int
+    probabilities: np.ndarray
+    visible: np.ndarray
+    city_SE3_cam: SE3
+    timestamp_ns: int
+
+
+def metric_classes(layers: tuple[str, ...]) -> tuple[str, ...]:
+    """The metric classes (`hdmap.vectorize.metric.CLASSES`) a map of `layers` can produce."""
+    return tuple(cls for cls, layer in _SOURCES.items() if layer in layers)
+
+
+def sampled_frames(count: int, every: int = 1, max_frames: int = MAX_FRAMES) -> list[int]:
+    """Sequence indices of at most `max_frames` frames evenly spaced among the `count`
+    frames `Sequence.frames(every=every)` visits, first and last included."""
+    positions = np.unique(np.linspace(0, count - 1, min(max_frames, count)).round().astype(int))
+    return [int(k) * every for k in positions]
+
+
+def map_truth(vector_map: VectorMap) -> MapVectors:
+    """All of `vector_map`'s elements (`truth_vectors` inside a box around the map),
+    built once and clipped to each region scored: building them dedupes and joins every
+    lane boundary of the map, which costs far more than scoring a frame."""
+    points = [a[:, :2] for a in vector_map.drivable_areas if len(a)]
+    points += [line[:, :2] for lane in vector_map.lane_segments
+               for line in (lane.left_boundary_m, lane.right_boundary_m) if len(line)]
+    points += [edge[:, :2] for pair in vector_map.pedestrian_crossings for edge in pair if len(edge)]
+    if not points:
+        return MapVectors()
+    xy = np.concatenate(points)
+    return truth_vectors(vector_map, shapely.box(*(xy.min(axis=0) - 1.0), *(xy.max(axis=0) + 1.0)))
+
+
+def map_pair(raster: MapRaster, truth: MapVectors, vectors: MapVectors | None = None) -> VectorPair:
+    """`raster`'s elements (`vectors`, extracted when not given) and the map's (`truth`,
+    of `map_truth`), both clipped to the raster's observed region; truth of classes the
+    raster has no layer for is left out."""
+    keep = metric_classes(raster.classes)
+    if "lane_white" not in keep and "lane_yellow" not in keep:
+        truth = MapVectors([], truth.crossings, truth.road_edges)
+    if "ped_crossing" not in keep:
+        truth = MapVectors(truth.lane_lines, [], truth.road_edges)
+    region = observed_region(raster.observed, raster.city_transform())
+    vectors = vectors if vectors is not None else vectorize_raster(raster)
+    return VectorPair(_clip(vectors, region), _clip(truth, region, edges=True), region.area)
+
+
+def score_pairs(pairs: list[VectorPair], classes: tuple[str, ...]) -> dict[str, Any]:
+    """`hdmap.vectorize.metric.pooled_vector_ap` of `pairs` for the metric `classes`,
+    plus `observed_area_m2`, the pairs' regions summed."""
+    result = pooled_vector_ap([(p.predicted, p.truth) for p in pairs], classes=classes)
+    result["observed_area_m2"] = round(sum(p.observed_area_m2 for p in pairs), 1)
+    return result
 
 
 def map_vector_ap(raster: MapRaster, vector_map: VectorMap, vectors: MapVectors | None = None) -> dict[str, Any]:
     """Whole-map Chamfer AP (`hdmap.vectorize.metric.vector_ap`) of `raster`'s elements
     (`vectors`, extracted when not given) against `vector_map`, both clipped to the
     observed region. Classes the raster has no layer for are left out."""
-    region = observed_region(raster.observed, raster.city_transform())
-    vectors = vectors if vectors is not None else vectorize_raster(raster)
-    clipped = _clip(vectors, region)
-    truth = truth_vectors(vector_map, region)
-    keep = {cls for cls, layer in _SOURCES.items() if layer in raster.classes}
-    if "lane_white" not in keep and "lane_yellow" not in keep:
-        truth = MapVectors([], truth.crossings, truth.road_edges)
-    if "ped_crossing" not in keep:
-        truth = MapVectors(truth.lane_lines, [], truth.road_edges)
-    result = vector_ap(clipped, truth)
-    result["classes"] = {k: v for k, v in result["classes"].items() if k in keep}
-    means = [v["mean_ap"] for v in result["classes"].values() if v["mean_ap"] is not None]
-    result["mean_ap"] = sum(means) / len(means) if means else None
-    result["observed_area_m2"] = round(region.area, 1)
+    return score_pairs([map_pair(raster, map_truth(vector_map), vectors)], metric_classes(raster.classes))
+
+
+def observed_raster(tiled_map: TiledMap, config: FusionConfig) -> MapRaster | None:
+    """`MapRaster.from_map`, or None where no cell has enough evidence (nothing to score)."""
+    if not any(enough_evidence(t.weight, t.count, config).any() for t in tiled_map.tiles.values()):
+        return None
+    return MapRaster.from_map(tiled_map, config)
+
+
+def frame_pairs(frames: list[BevFrame], classes: tuple[str, ...], truth: MapVectors,
+                config: FusionConfig) -> list[VectorPair]:
+    """Each frame made into a one-frame map (fused and exported with `config`, as the
+    whole map is) and `map_pair` of it against `truth` (`map_truth`). A frame without a
+    cell of enough evidence observed nothing: its pair is empty."""
+    pairs = []
+    for frame in frames:
+        fuser = Fuser.new_map(classes, config)
+        fuser.add(frame.probabilities, frame.visible, frame.city_SE3_cam, frame.timestamp_ns)
+        raster = observed_raster(fuser.map, config)
+        pairs.append(VectorPair(MapVectors(), MapVectors(), 0.0) if raster is None else map_pair(raster, truth))
+    return pairs
+
+
+def frame_vector_ap(frames: list[BevFrame], classes: tuple[str, ...], vector_map: VectorMap,
+                    config: FusionConfig) -> dict[str, Any]:
+    """Per-frame Chamfer AP: `frame_pairs` pooled (`hdmap.vectorize.metric.pooled_vector_ap`).
+
+    Args:
+        frames: the frames scored (e.g. those of `sampled_frames`).
+        classes: the layers of their probabilities.
+        vector_map: the log's map.
+        config: the fusion parameters of the whole map.
+
+    Returns:
+        The keys of `map_vector_ap` (`observed_area_m2` summed over the frames), plus
+        `frames` (`frames_scored`).
+    """
+    result = score_pairs(frame_pairs(frames, classes, map_truth(vector_map), config), metric_classes(classes))
+    result["frames"] = frames_scored(frames)
     return result
 
 
-def _clip(vectors: MapVectors, region: shapely.Geometry) -> MapVectors:
-    """Elements cut to `region` (extracted edges already are)."""
+def frames_scored(frames: list[BevFrame]) -> dict[str, Any]:
+    """Which frames a per-frame AP scored: {"count", "indices"}."""
+    return {"count": len(frames), "indices": [f.index for f in frames]}
+
+
+def _clip(vectors: MapVectors, region: shapely.Geometry, edges: bool = False) -> MapVectors:
+    """Elements cut to `region`; road edges only with `edges` (extracted ones already are),
+    for the truth: cut as one network, as `truth_vectors` cuts the drivable outline, so
+    their scores (truth has none) are not kept."""
     lanes = [LaneLine(np.asarray(p.coords), ln.color, ln.style, ln.score) for ln in vectors.lane_lines
              if len(ln.points_m) > 1
              for p in lines_of(shapely.intersection(LineString(ln.points_m), region)) if p.length >= MIN_EDGE_M]
     crossings = [crossing_of(p, c.score) for c in vectors.crossings
                  for p in polygons_of(shapely.intersection(c.polygon(), region)) if p.area >= 1.0]
-    return MapVectors(lanes, crossings, vectors.road_edges)
+    road_edges = vectors.road_edges
+    if edges:
+        network = shapely.union_all([LineString(e.points_m) for e in vectors.road_edges if len(e.points_m) > 1])
+        road_edges = [RoadEdge(np.asarray(p.coords)) for p in lines_of(shapely.intersection(network, region))
+                      if p.length >= MIN_EDGE_M]
+    return MapVectors(lanes, crossings, road_edges)

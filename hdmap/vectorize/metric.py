@@ -12,16 +12,22 @@
   the threshold and not taken yet, else a false positive. AP is the area under the
   precision-recall curve with precision made monotone (VOC "area", as MapTR).
 - A class without truth instances has no AP (None), neither 0 nor 1.
+- Pooled over pairs (`pooled_vector_ap`, the per-frame protocol of those benchmarks): the
+  predictions of all (predicted, truth) pairs are ranked together per class, but the
+  windows are keyed by the pair too, so a prediction is only ever matched against the
+  truth of its own pair. One pair is the whole-map case (`vector_ap`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import shapely
 from shapely.geometry import LineString
 
+from hdmap.errors import ConfigError
 from hdmap.vectorize.elements import ROAD_EDGE, MapVectors
 
 THRESHOLDS_M = (0.5, 1.0, 1.5)
@@ -33,7 +39,8 @@ CLASSES = ("lane_white", "lane_yellow", "ped_crossing", ROAD_EDGE)
 
 @dataclass(frozen=True, eq=False)
 class Instance:
-    """One piece of an element in one window: its polyline, class, score and attributes."""
+    """One piece of an element in one window of one (predicted, truth) pair: its
+    polyline, class, score and attributes."""
 
     line: shapely.Geometry  # a LineString, or a crossing's outline (MultiLineString with holes)
     points: np.ndarray      # (N, 2) resampled every SPACING_M
@@ -42,6 +49,7 @@ class Instance:
     window: tuple[int, int]
     color: str = ""
     style: str = ""
+    pair: int = 0
 
 
 def resample(xy: np.ndarray, spacing_m: float = SPACING_M) -> np.ndarray:
@@ -92,32 +100,34 @@ def _resample_all(geom: shapely.Geometry) -> np.ndarray:
     return np.concatenate([resample(np.asarray(g.coords)) for g in parts])
 
 
-def instances(vectors: MapVectors) -> list[Instance]:
-    """The window pieces of every element of `vectors`, in a deterministic order."""
+def instances(vectors: MapVectors, pair: int = 0) -> list[Instance]:
+    """The window pieces of every element of `vectors` (of pair number `pair`), in a
+    deterministic order."""
     out = []
     for ln in vectors.lane_lines:
         for g, w in _pieces(ln.points_m):
-            out.append(Instance(g, resample(np.asarray(g.coords)), ln.cls, ln.score, w, ln.color, ln.style))
+            out.append(Instance(g, resample(np.asarray(g.coords)), ln.cls, ln.score, w, ln.color, ln.style, pair))
     for c in vectors.crossings:
         for g, w in _area_pieces(c.polygon()):
-            out.append(Instance(g, _resample_all(g), "ped_crossing", c.score, w))
+            out.append(Instance(g, _resample_all(g), "ped_crossing", c.score, w, pair=pair))
     for e in vectors.road_edges:
         for g, w in _pieces(e.points_m):
-            out.append(Instance(g, resample(np.asarray(g.coords)), ROAD_EDGE, e.score, w))
+            out.append(Instance(g, resample(np.asarray(g.coords)), ROAD_EDGE, e.score, w, pair=pair))
     return out
 
 
-def _by_window(items: list[Instance]) -> dict[tuple[int, int], list[int]]:
-    out: dict[tuple[int, int], list[int]] = {}
+def _by_window(items: list[Instance]) -> dict[tuple[int, tuple[int, int]], list[int]]:
+    out: dict[tuple[int, tuple[int, int]], list[int]] = {}
     for i, x in enumerate(items):
-        out.setdefault(x.window, []).append(i)
+        out.setdefault((x.pair, x.window), []).append(i)
     return out
 
 
 def _distances(preds: list[Instance], truths: list[Instance]) -> list[list[tuple[float, int]]]:
-    """For each prediction, (Chamfer distance, truth index) to the truths of its window."""
+    """For each prediction, (Chamfer distance, truth index) to the truths of its window
+    in its own pair."""
     windows = _by_window(truths)
-    return [[(chamfer(p, truths[j]), j) for j in windows.get(p.window, [])] for p in preds]
+    return [[(chamfer(p, truths[j]), j) for j in windows.get((p.pair, p.window), [])] for p in preds]
 
 
 def average_precision(tp: np.ndarray, n_truth: int) -> float:
@@ -183,18 +193,41 @@ def _attributes(preds: list[Instance], truths: list[Instance], threshold_m: floa
             "placement_m": float(np.average(offsets, weights=weights))}
 
 
-def vector_ap(predicted: MapVectors, truth: MapVectors, thresholds: tuple[float, ...] = THRESHOLDS_M) -> dict:
-    """Chamfer AP of `predicted` against `truth` (both already clipped to one region).
+def vector_ap(predicted: MapVectors, truth: MapVectors, thresholds: tuple[float, ...] = THRESHOLDS_M,
+              classes: tuple[str, ...] = CLASSES) -> dict:
+    """Chamfer AP of `predicted` against `truth` (both already clipped to one region):
+    `pooled_vector_ap` of the one pair."""
+    return pooled_vector_ap([(predicted, truth)], thresholds, classes)
+
+
+def pooled_vector_ap(pairs: Sequence[tuple[MapVectors, MapVectors]], thresholds: tuple[float, ...] = THRESHOLDS_M,
+                     classes: tuple[str, ...] = CLASSES) -> dict:
+    """Chamfer AP of all (predicted, truth) pairs pooled: per class, the predictions of
+    every pair ranked together, each matched only against the truth of its own pair.
+
+    Args:
+        pairs: (predicted, truth) of each map or frame, both clipped to its region.
+        thresholds: Chamfer distances (metres) a match may have.
+        classes: the classes scored, a subset of `CLASSES` (those the maps can produce).
 
     Returns:
         `classes`: per class {"ap": {threshold: AP}, "mean_ap", "truth", "predicted"}
-        (instance counts); `mean_ap`: the mean over classes with truth of their mean AP;
-        `thresholds_m`; `lane_attributes` (`_attributes`).
+        (instance counts over all pairs); `mean_ap`: the mean over classes with truth of
+        their mean AP (None if none has); `pairs`; `thresholds_m`; `lane_attributes`
+        (`_attributes`, of the lane classes among `classes`).
+
+    Raises:
+        ConfigError: a class not in `CLASSES`.
     """
-    pred_inst, truth_inst = instances(predicted), instances(truth)
-    result: dict = {"thresholds_m": list(thresholds), "window_m": WINDOW_M, "spacing_m": SPACING_M, "classes": {}}
+    unknown = [c for c in classes if c not in CLASSES]
+    if unknown:
+        raise ConfigError(f"vector AP of classes {unknown}: expected a subset of {CLASSES}")
+    pred_inst = [x for k, (p, _) in enumerate(pairs) for x in instances(p, k)]
+    truth_inst = [x for k, (_, t) in enumerate(pairs) for x in instances(t, k)]
+    result: dict = {"thresholds_m": list(thresholds), "window_m": WINDOW_M, "spacing_m": SPACING_M,
+                    "pairs": len(pairs), "classes": {}}
     means = []
-    for cls in CLASSES:
+    for cls in classes:
         p = [x for x in pred_inst if x.cls == cls]
         t = [x for x in truth_inst if x.cls == cls]
         ap = class_ap(p, t, thresholds)
@@ -203,7 +236,7 @@ def vector_ap(predicted: MapVectors, truth: MapVectors, thresholds: tuple[float,
             means.append(mean)
         result["classes"][cls] = {"ap": ap, "mean_ap": mean, "truth": len(t), "predicted": len(p)}
     result["mean_ap"] = float(np.mean(means)) if means else None
-    lanes = ("lane_white", "lane_yellow")
+    lanes = tuple(c for c in ("lane_white", "lane_yellow") if c in classes)
     result["lane_attributes"] = _attributes([x for x in pred_inst if x.cls in lanes],
                                             [x for x in truth_inst if x.cls in lanes])
     return result
