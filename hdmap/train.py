@@ -21,7 +21,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +42,7 @@ from hdmap.metrics import SegmentationMetrics
 from hdmap.model.checkpoint import load_checkpoint, load_model, save_checkpoint
 from hdmap.model.config import ModelConfig, load_model_config
 from hdmap.model.ftvp import FTVP
-from hdmap.model.losses import dice_weights, ftvp_loss, positive_weights
+from hdmap.model.losses import bce_class_weights, dice_weights, ftvp_loss, positive_weights
 from hdmap.outputs import FileLock
 from hdmap.predict import InputWarp, images_to_tensor
 from hdmap.threads import configure_threads
@@ -66,6 +66,10 @@ class TrainConfig:
         device: "auto" (CUDA where available), "cpu" or "cuda".
         precision: mixed precision on CUDA: "auto" (bfloat16 where supported, else float16
             with a GradScaler), "bfloat16", "float16" or "float32" (off). CPU runs float32.
+        class_weights: {class: weight} multiplying those classes' BCE terms (others 1;
+            `hdmap.model.losses.bce_class_weights`). A training matter, not the network's:
+            a fine-tuning stage may change it and still start from (`--init`) weights of
+            the same model config.
     """
 
     epochs: int = 12
@@ -82,6 +86,7 @@ class TrainConfig:
     workers: int = 2
     device: str = "auto"
     precision: str = "auto"
+    class_weights: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.device not in DEVICES:
@@ -422,6 +427,8 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
     pos_weight = positive_weights(torch.tensor(freq, dtype=torch.float32)).to(device)
     dice = dice_weights(train_set.classes, model_config.thin_classes, model_config.dice_weight)
     dice = dice.to(device) if dice is not None else None
+    class_weights = bce_class_weights(train_set.classes, cfg.class_weights)
+    class_weights = class_weights.to(device) if class_weights is not None else None
     global_batch = cfg.batch_size * ranks.world
     steps_per_epoch = len(train_set) // global_batch
     if steps_per_epoch == 0:
@@ -458,7 +465,8 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
             images = colour_jitter(images, generator, cfg, global_batch, mine.start)
             images, masks, valid = (t.to(device, non_blocking=True) for t in (images, masks, valid))
             with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
-                loss, parts = ftvp_loss(net(images), masks, valid, pos_weight, model_config.cycle_weight, dice)
+                loss, parts = ftvp_loss(net(images), masks, valid, pos_weight, model_config.cycle_weight, dice,
+                                        class_weights)
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.step(optimizer)

@@ -11,6 +11,10 @@ shifted by a cell. The classes named in `ModelConfig.thin_classes` therefore add
 Dice loss (1 - 2|P.T| / (|P| + |T|) over the batch's valid cells, per class), which
 scores each class's overlap as a whole, whatever its size. Configs without thin classes
 (the shipped cpu_default) train exactly as before.
+
+The BCE is a mean over classes, so each class's share of the gradient falls as classes are
+added: `TrainConfig.class_weights` multiplies chosen classes' terms (a vehicle weight of
+2.5 in the 5-class hdmap set gives vehicles the half share they had among 2 classes).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F  # noqa: N812
 
+from hdmap.errors import ConfigError
 from hdmap.model.ftvp import FTVPOutput
 
 
@@ -27,13 +32,16 @@ def positive_weights(frequencies: torch.Tensor) -> torch.Tensor:
 
 
 def segmentation_loss(logits: torch.Tensor, masks: torch.Tensor, valid: torch.Tensor,
-                      pos_weight: torch.Tensor) -> torch.Tensor:
+                      pos_weight: torch.Tensor, class_weights: torch.Tensor | None = None) -> torch.Tensor:
     """Mean weighted BCE over valid cells. logits (B, C, h, w) are upsampled bilinearly
-    to the masks' size (B, C, H, W); valid is (B, H, W)."""
+    to the masks' size (B, C, H, W); valid is (B, H, W); `class_weights` (C,) multiplies
+    each class's term (`bce_class_weights`; None: all 1)."""
     if logits.shape[-2:] != masks.shape[-2:]:
         logits = F.interpolate(logits, size=masks.shape[-2:], mode="bilinear", align_corners=False)
     per_cell = F.binary_cross_entropy_with_logits(logits, masks, pos_weight=pos_weight.view(1, -1, 1, 1),
                                                   reduction="none")
+    if class_weights is not None:
+        per_cell = per_cell * class_weights.view(1, -1, 1, 1)
     weight = valid.unsqueeze(1).to(per_cell.dtype)
     return (per_cell * weight).sum() / (weight.sum() * masks.shape[1]).clamp_min(1.0)
 
@@ -67,13 +75,33 @@ def dice_weights(classes: tuple[str, ...], thin_classes: tuple[str, ...], weight
     return w if bool((w > 0).any()) else None
 
 
+def bce_class_weights(classes: tuple[str, ...], weights: dict[str, float]) -> torch.Tensor | None:
+    """(C,) BCE weights of `classes`: `weights[c]` where given, else 1; None when `weights`
+    is empty (the loss is then exactly the unweighted one).
+
+    Raises:
+        ConfigError: a class not in `classes`, or a weight that is not positive.
+    """
+    if not weights:
+        return None
+    unknown = sorted(set(weights) - set(classes))
+    if unknown:
+        raise ConfigError(f"class_weights for {unknown}: not classes of this model; expected some of {list(classes)}")
+    bad = {c: w for c, w in weights.items() if not (isinstance(w, int | float) and w > 0)}
+    if bad:
+        raise ConfigError(f"class_weights {bad}: expected positive numbers")
+    return torch.tensor([float(weights.get(c, 1.0)) for c in classes], dtype=torch.float32)
+
+
 def ftvp_loss(output: FTVPOutput, masks: torch.Tensor, valid: torch.Tensor, pos_weight: torch.Tensor,
-              cycle_weight: float, dice: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+              cycle_weight: float, dice: torch.Tensor | None = None,
+              class_weights: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """-> (total, parts): the sum of the main and side heads' losses + cycle_weight * cycle;
-    with `dice` (per-class weights, `dice_weights`), each head adds its soft Dice loss."""
+    with `dice` (per-class weights, `dice_weights`), each head adds its soft Dice loss;
+    `class_weights` weighs each class's BCE (`bce_class_weights`)."""
 
     def head(logits: torch.Tensor) -> torch.Tensor:
-        loss = segmentation_loss(logits, masks, valid, pos_weight)
+        loss = segmentation_loss(logits, masks, valid, pos_weight, class_weights)
         return loss if dice is None else loss + soft_dice_loss(logits, masks, valid, dice)
 
     main = head(output.logits)

@@ -1,0 +1,52 @@
+"""Per-class BCE weights (`TrainConfig.class_weights`): a training setting that weighs
+classes' terms, leaves the unweighted loss exact, and lets a fine-tuning stage start from
+weights of the same network."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from hdmap.errors import ConfigError
+from hdmap.model.config import load_model_config
+from hdmap.model.losses import bce_class_weights, positive_weights, segmentation_loss
+from hdmap.train import load_train_config
+
+CLASSES = ("drivable", "vehicle", "lane_white", "lane_yellow", "ped_crossing")
+
+
+def test_no_weights_leave_the_loss_exactly_as_before():
+    assert bce_class_weights(CLASSES, {}) is None
+    torch.manual_seed(0)
+    logits, masks = torch.randn(2, 5, 8, 8), (torch.rand(2, 5, 8, 8) > 0.7).float()
+    valid = torch.ones(2, 8, 8, dtype=torch.bool)
+    pos = positive_weights(torch.full((5,), 0.1))
+    ones = bce_class_weights(CLASSES, {"vehicle": 1.0})
+    assert segmentation_loss(logits, masks, valid, pos, ones).item() == segmentation_loss(logits, masks, valid, pos).item()
+
+
+def test_a_weight_multiplies_that_class_term_only():
+    """Two classes with known per-class BCE: the loss is the class-weighted mean."""
+    logits = torch.zeros(1, 2, 4, 4)                 # p = 0.5 everywhere: BCE log 2 per cell
+    masks = torch.zeros(1, 2, 4, 4)                  # all negative: pos_weight plays no part
+    valid = torch.ones(1, 4, 4, dtype=torch.bool)
+    pos = torch.ones(2)
+    plain = segmentation_loss(logits, masks, valid, pos).item()
+    weighted = segmentation_loss(logits, masks, valid, pos, bce_class_weights(("drivable", "vehicle"),
+                                                                              {"vehicle": 3.0})).item()
+    assert plain == pytest.approx(torch.log(torch.tensor(2.0)).item(), rel=1e-6)
+    assert weighted == pytest.approx(plain * (1 + 3) / 2, rel=1e-6)
+
+
+def test_unknown_classes_and_non_positive_weights_are_refused():
+    with pytest.raises(ConfigError, match=r"class_weights for \['truck'\].*expected some of \['drivable'"):
+        bce_class_weights(CLASSES, {"truck": 2.0})
+    with pytest.raises(ConfigError, match="expected positive numbers"):
+        bce_class_weights(CLASSES, {"vehicle": 0})
+
+
+def test_the_stage_2_config_is_the_stage_1_network_with_vehicles_weighted():
+    """`--init` needs the same model config; only the [train] table differs."""
+    assert load_model_config("cpu_hdmap_stage2") == load_model_config("cpu_hdmap")
+    assert load_train_config("cpu_hdmap_stage2").class_weights == {"vehicle": 2.5}
+    assert load_train_config("cpu_hdmap").class_weights == {}
