@@ -17,6 +17,7 @@ on leave neither a ghost nor a trail. The log-odds sums are kept for them too.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 
 import cv2
@@ -25,8 +26,8 @@ import numpy as np
 from hdmap.errors import ConfigError, FormatError
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
-from hdmap.mapping.tiles import TiledMap
-from hdmap.mapping.warp import city_SE3_bev, warp_to_tiles
+from hdmap.mapping.tiles import Tile, TiledMap
+from hdmap.mapping.warp import TilePatch, cell_from_map_pixel, footprint_polygon, resample, tile_patches
 
 DYNAMIC_CLASSES = ("vehicle", "pedestrian", "large_vehicle", "bicycle", "bus", "trailer", "motorcycle")
 
@@ -125,6 +126,55 @@ def enough_evidence(weight: np.ndarray, count: np.ndarray, config: FusionConfig)
     return seen & (mean >= config.min_mean_weight) & (weight >= config.min_weight)
 
 
+# Row bands of the visible cells whose layers are computed, each over its own bounding
+# box: the view is a wedge, and writing the interleaved layers costs more than their maths.
+# Four bands compute 35 of the 54 thousand cells of the camera's bounding box, 10 to 20 %
+# faster than one; more bands cost more in numpy calls than they save.
+LAYER_BANDS = 4
+
+
+@dataclass(frozen=True, eq=False)
+class _Window:
+    """A block of BEV cells whose layers are computed every frame.
+
+    Attributes:
+        rows, cols: the block.
+        start: where its cells begin in the view's packed per-class buffers.
+        weight: (h, w) float32 confidence over the block (contiguous).
+        prior_term: (C, h, w) float32 -w logit(prior) over the block; None when every
+            prior is 0.5 (the term is zero).
+    """
+
+    rows: slice
+    cols: slice
+    start: int
+    weight: np.ndarray
+    prior_term: np.ndarray | None
+
+    def of(self, packed: np.ndarray) -> np.ndarray:
+        """(C, h, w) view of the block in (C, cells) `packed`."""
+        return packed[:, self.start:self.start + self.weight.size].reshape(-1, *self.weight.shape)
+
+
+@dataclass(frozen=True, eq=False)
+class _View:
+    """What the frames of one visibility mask share (a log's camera rarely changes).
+
+    Attributes:
+        visible: (H, W) bool, the mask (a copy).
+        weight: (H, W) float32 `confidence_weights`.
+        windows: blocks covering the visible cells, the only ones with evidence.
+        cells: cells of all windows.
+        footprint: (K, 2) `footprint_polygon` of the mask.
+    """
+
+    visible: np.ndarray
+    weight: np.ndarray
+    windows: tuple[_Window, ...]
+    cells: int
+    footprint: np.ndarray
+
+
 class Fuser:
     """Adds frames to a map. `add` is the only writer of map tiles during a build."""
 
@@ -134,10 +184,22 @@ class Fuser:
         self.grid = grid or BevGrid()
         self._prior_logit = logit(np.array(tiled_map.priors, dtype=np.float32))
         self._dynamic = tiled_map.dynamic_index
-        self._weights: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
-        self._p: np.ndarray | None = None          # reused buffers of `layers`
-        self._evidence: np.ndarray | None = None
-        self._footprints: dict[bytes, np.ndarray] = {}
+        self._views: dict[bytes, _View] = {}
+        self._view: _View | None = None      # the view `_groups` and the window buffers are for
+        self._clipped = self._logit = np.empty((0, 0), np.float32)    # the windows' maths, packed
+        c, d = len(tiled_map.classes), len(self._dynamic)
+        # The layers `Tile.sums` adds, interleaved in groups of at most 4 channels (what one
+        # cv2.warpAffine resamples). Reused, so they stay in cache for the warp: cv2.merge
+        # writes past the cache, and resampling its output took three times as long.
+        sizes = [min(4, c + 1 + d - k) for k in range(0, c + 1 + d, 4)]
+        self._groups = [np.zeros((*self.grid.shape, k), np.float32) for k in sizes]
+        self._capacity = 0                   # cells of the per-frame scratch below, grown on demand
+        self._warped: list[np.ndarray] = []
+        self._w = self._inverse_w = self._p = np.empty(0, np.float32)
+        self._seen = self._newer = np.empty(0, bool)
+        # Per tile, its latest_t array (weakly: a merge replaces it) and an upper bound on
+        # its times: a frame at least as new skips the per-cell time comparison.
+        self._newest_t: dict[tuple[int, int], tuple[weakref.ref[np.ndarray], int]] = {}
         self.frames = 0
 
     @classmethod
@@ -147,52 +209,73 @@ class Fuser:
                      config.tile_px, city)
         return cls(m, config)
 
-    def _weight(self, visible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The (H, W) confidence of a visibility mask and its (C, H, W) prior term
-        -w logit(prior), both cached per mask (a log's camera rarely changes)."""
+    def _view_of(self, visible: np.ndarray) -> _View:
+        """The cached `_View` of a visibility mask, with the layer groups and the window's
+        buffers prepared for it."""
+        view = self._view
+        if view is not None and np.array_equal(view.visible, visible):
+            return view
         key = np.packbits(visible).tobytes()
-        cached = self._weights.get(key)
-        if cached is None:
-            w = confidence_weights(self.grid, visible, self.config)
-            cached = self._weights[key] = (w, (-self._prior_logit[:, None, None] * w).astype(np.float32))
-        return cached
+        view = self._views.get(key)
+        if view is None:
+            view = self._views[key] = self._new_view(np.array(visible, bool))
+        # Cells outside the window stay zero; the weight channel is the same every frame.
+        c = len(self.map.classes)
+        for group in self._groups:
+            group.fill(0.0)
+        self._groups[c // 4][:, :, c % 4] = view.weight
+        self._clipped, self._logit = np.empty((c, view.cells), np.float32), np.empty((c, view.cells), np.float32)
+        self._view = view
+        return view
 
-    def _footprint(self, visible: np.ndarray) -> np.ndarray:
-        """(K, 2) convex hull (row, col) of the visible cells: only its bounding box in
-        each tile is resampled."""
-        key = np.packbits(visible).tobytes()
-        hull = self._footprints.get(key)
-        if hull is None:
-            rows, cols = np.nonzero(visible)
-            if len(rows) == 0:
-                hull = np.zeros((0, 2))
-            else:
-                corners = np.concatenate([np.stack([rows + dr, cols + dc], axis=1)
-                                          for dr in (-0.5, 0.5) for dc in (-0.5, 0.5)]).astype(np.float32)
-                hull = cv2.convexHull(corners).reshape(-1, 2).astype(np.float64)
-            self._footprints[key] = hull
-        return hull
+    def _new_view(self, visible: np.ndarray) -> _View:
+        w = confidence_weights(self.grid, visible, self.config)
+        windows = []
+        cells = 0
+        rows = np.flatnonzero(visible.any(axis=1))
+        if len(rows):
+            edges = np.linspace(rows[0], rows[-1] + 1, LAYER_BANDS + 1).round().astype(int)
+            for r0, r1 in zip(edges[:-1].tolist(), edges[1:].tolist(), strict=True):
+                cols = np.flatnonzero(visible[r0:r1].any(axis=0))
+                if len(cols) == 0:
+                    continue
+                block = (slice(r0, r1), slice(int(cols[0]), int(cols[-1]) + 1))
+                weight = np.ascontiguousarray(w[block])
+                prior_term = None
+                if np.any(self._prior_logit != 0):
+                    prior_term = (-self._prior_logit[:, None, None] * weight).astype(np.float32)
+                windows.append(_Window(*block, cells, weight, prior_term))
+                cells += weight.size
+        return _View(visible, w, tuple(windows), cells, footprint_polygon(visible))
 
-    def layers(self, probabilities: np.ndarray, visible: np.ndarray) -> np.ndarray:
-        """(H, W, C + 1 + D) float32, laid out as `Tile.sums`: weighted evidence per class,
-        the weight, and the weighted probabilities of the dynamic classes (divided by the
-        resampled weight after warping, so cells outside the view do not bleed into the
-        latest layer)."""
+    def _fill_layers(self, probabilities: np.ndarray, view: _View) -> None:
+        """Write the frame's layers into `_groups`, laid out as `Tile.sums`: weighted
+        evidence per class, the weight, and the weighted probabilities of the dynamic
+        classes (divided by the resampled weight after warping, so cells outside the view
+        do not bleed into the latest layer)."""
         eps = self.config.eps
-        w, prior_term = self._weight(visible)
-        # Planar maths in reused buffers (contiguous, no allocation: a fifth of the time of
-        # the same expression with temporaries), then one interleave into (H, W, K) for OpenCV.
-        if self._p is None or self._p.shape != probabilities.shape:
-            self._p, self._evidence = np.empty_like(probabilities, np.float32), np.empty_like(probabilities, np.float32)
-        p, evidence = self._p, self._evidence
-        np.clip(probabilities, eps, 1 - eps, out=p)
+        c = len(self.map.classes)
+        # Planar maths with the windows packed end to end in reused contiguous buffers
+        # (one numpy call for all of them); each class's last operation writes straight
+        # into its interleaved channel.
+        p, evidence = self._clipped, self._logit
+        for window in view.windows:
+            np.clip(probabilities[:, window.rows, window.cols], eps, 1 - eps, out=window.of(p))
         np.subtract(1.0, p, out=evidence)
         np.divide(p, evidence, out=evidence)
         np.log(evidence, out=evidence)              # logit(p)
-        np.multiply(evidence, w, out=evidence)
-        np.add(evidence, prior_term, out=evidence)  # w (logit(p) - logit(prior))
-        planes = [*evidence, w, *(p[k] * w for k in self._dynamic)]
-        return cv2.merge(planes).reshape(*w.shape, len(planes))
+        for window in view.windows:
+            rows, cols, w = window.rows, window.cols, window.weight
+            window_p, window_evidence = window.of(p), window.of(evidence)
+            for k in range(c):
+                channel = self._groups[k // 4][rows, cols, k % 4]
+                if window.prior_term is None:
+                    np.multiply(window_evidence[k], w, out=channel)
+                else:                                   # w (logit(p) - logit(prior))
+                    np.multiply(window_evidence[k], w, out=window_evidence[k])
+                    np.add(window_evidence[k], window.prior_term[k], out=channel)
+            for j, k in enumerate(self._dynamic, start=c + 1):
+                np.multiply(window_p[k], w, out=self._groups[j // 4][rows, cols, j % 4])
 
     def add(self, probabilities: np.ndarray, visible: np.ndarray, city_SE3_cam: SE3,  # noqa: N803
             timestamp_ns: int) -> None:
@@ -200,39 +283,110 @@ class Fuser:
         `city_SE3_cam`, with its (H, W) visibility mask.
 
         Raises:
-            FormatError: the layers do not match the map's classes, or some probability
-                is NaN or infinite.
+            FormatError: the layers do not match the map's classes or the grid, or some
+                probability is NaN or infinite.
         """
-        c, d = len(self.map.classes), len(self._dynamic)
+        c = len(self.map.classes)
         if probabilities.shape[0] != c:
             raise FormatError(f"{probabilities.shape[0]} layers for map classes {self.map.classes}")
+        if probabilities.shape[1:] != self.grid.shape or visible.shape != self.grid.shape:
+            raise FormatError(f"BEV {probabilities.shape[1:]} and visibility mask {visible.shape}: expected "
+                              f"the fusion grid's {self.grid.shape}")
         # Clipping keeps NaN, and the unclamped sums would carry it into every later frame
         # and every merge: refuse it here (about 20 us per 2 x 256 x 256 frame).
         if not np.isfinite(probabilities).all():
             bad = probabilities.size - int(np.count_nonzero(np.isfinite(probabilities)))
             raise FormatError(f"frame at {timestamp_ns} ns: {bad} of {probabilities.size} BEV probabilities "
                               f"are NaN or infinite (a broken checkpoint?); expected values in [0, 1]")
-        layers = self.layers(probabilities, visible)
-        pose = city_SE3_bev(city_SE3_cam)
-        threshold = self.config.observed_weight
-        footprint = self._footprint(visible)
-        for patch in warp_to_tiles([layers], self.grid, pose, self.map.tile_px, self.map.resolution_m, footprint):
-            tile = self.map.tile(patch.key)
-            values = patch.values[0]
-            block = (patch.rows, patch.cols)
-            tile.sums[block] += values
-            w = cv2.extractChannel(values, c)  # contiguous planes for the per-cell logic
-
-            seen = w >= threshold
-            tile.count[block] += seen
-            if d:
-                latest_t = tile.latest_t[block]
-                newer = seen & (timestamp_ns >= latest_t)
-                latest_t[newer] = timestamp_ns
-                inverse_w = 1.0 / np.maximum(w, 1e-6)
-                latest = tile.latest[block]
-                for k in range(d):
-                    p = cv2.extractChannel(values, c + 1 + k) * inverse_w
-                    np.copyto(latest[:, :, k], np.minimum(p, 1.0), where=newer)
+        view = self._view_of(visible)
+        self._fill_layers(probabilities, view)
+        cell_from_pixel = cell_from_map_pixel(self.grid, city_SE3_cam, self.map.resolution_m)
+        self._add_patches(tile_patches(view.footprint, cell_from_pixel, self.map.tile_px), timestamp_ns)
         self.frames += 1
 
+    def _scratch(self, cells: int) -> None:
+        """Make the per-frame buffers hold at least `cells` cells."""
+        if cells <= self._capacity:
+            return
+        cells = max(cells, 2 * self._capacity)
+        self._warped = [np.empty(cells * group.shape[2], np.float32) for group in self._groups]
+        self._w, self._inverse_w = np.empty(cells, np.float32), np.empty(cells, np.float32)
+        self._p = np.empty((len(self._dynamic), cells), np.float32)
+        self._seen, self._newer = np.empty(cells, bool), np.empty(cells, bool)
+        self._capacity = cells
+
+    def _resampled_channel(self, j: int, out: np.ndarray) -> np.ndarray:
+        """Layer channel j of all the frame's patches (resampled, end to end) into `out`."""
+        group = self._warped[j // 4][:len(out) * self._groups[j // 4].shape[2]]
+        return cv2.extractChannel(group.reshape(1, len(out), -1), j % 4, dst=out.reshape(1, -1)).reshape(-1)
+
+    def _newest(self, key: tuple[int, int], tile: Tile) -> int:
+        """An upper bound on the tile's latest times: the newest frame this fuser added to
+        it, or their maximum for a tile it has not touched or whose times array was
+        replaced (`Tile.merge` makes a new one). Sound while `add` is the only writer of
+        the tiles' times."""
+        cached = self._newest_t.get(key)
+        if cached is not None and cached[0]() is tile.latest_t:
+            return cached[1]
+        return int(tile.latest_t.max())
+
+    def _add_patches(self, patches: list[TilePatch], timestamp_ns: int) -> None:
+        """Resample the layers into the frame's patches and add them to their tiles: sums,
+        count of the cells observed (weight at least `observed_weight`) and the latest view
+        of the dynamic classes where this frame is at least as new as the cell's latest.
+
+        The patches lie end to end in the scratch buffers, so the maths that needs no tile
+        runs once per frame rather than once per patch (each numpy call has a fixed cost).
+        All patches are resampled first, while the layers are still in cache, then each
+        tile block is updated in one go.
+        """
+        if not patches:
+            return
+        c, d = len(self.map.classes), len(self._dynamic)
+        shapes = [(p.rows.stop - p.rows.start, p.cols.stop - p.cols.start) for p in patches]
+        ends = np.cumsum([h * w for h, w in shapes]).tolist()
+        total = ends[-1]
+        self._scratch(total)
+        warped = []
+        for patch, (h, w), end in zip(patches, shapes, ends, strict=True):
+            start = end - h * w
+            warped.append([resample(group, patch, buffer[start * group.shape[2]:end * group.shape[2]].reshape(h, w, -1))
+                           for group, buffer in zip(self._groups, self._warped, strict=True)])
+        weight = self._resampled_channel(c, self._w[:total])
+        seen = np.greater_equal(weight, self.config.observed_weight, out=self._seen[:total])
+        if d:
+            inverse_w = np.maximum(weight, 1e-6, out=self._inverse_w[:total])
+            np.divide(1.0, inverse_w, out=inverse_w)
+            latest_p = self._p[:, :total]
+            for k in range(d):
+                p = self._resampled_channel(c + 1 + k, latest_p[k])
+                np.multiply(p, inverse_w, out=p)
+                np.minimum(p, 1.0, out=p)
+        for patch, values, (h, w), end in zip(patches, warped, shapes, ends, strict=True):
+            tile = self.map.tile(patch.key)
+            if len(values) == 1:
+                # OpenCV adds these strided blocks a third faster than numpy (same sums).
+                block = tile.sums[patch.rows, patch.cols]
+                cv2.add(block, values[0], dst=block)
+            else:                                # groups are strided along the channels: numpy
+                for i, group_values in enumerate(values):
+                    block = tile.sums[patch.rows, patch.cols, 4 * i:4 * i + group_values.shape[2]]
+                    np.add(block, group_values, out=block)
+            start = end - h * w
+            patch_seen = seen[start:end].reshape(h, w)
+            count = tile.count[patch.rows, patch.cols]
+            np.add(count, patch_seen.view(np.uint8), out=count)     # bool operands take a slower cast
+            if not d:
+                continue
+            latest_t = tile.latest_t[patch.rows, patch.cols]
+            newest = self._newest(patch.key, tile)
+            if timestamp_ns >= newest:          # frames in time order: every cell seen is newer
+                newer = patch_seen
+            else:
+                newer = np.less_equal(latest_t, timestamp_ns, out=self._newer[start:end].reshape(h, w))
+                np.logical_and(newer, patch_seen, out=newer)
+            np.copyto(latest_t, timestamp_ns, where=newer)
+            self._newest_t[patch.key] = (weakref.ref(tile.latest_t), max(newest, timestamp_ns))
+            latest = tile.latest[patch.rows, patch.cols]
+            for k in range(d):
+                np.copyto(latest[:, :, k], latest_p[k, start:end].reshape(h, w), where=newer)

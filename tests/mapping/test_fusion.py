@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER
@@ -14,7 +14,15 @@ from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
 from hdmap.mapping.fusion import Fuser, FusionConfig, confidence_weights, enough_evidence
 from hdmap.mapping.tiles import TiledMap
-from hdmap.mapping.warp import city_from_tile_pixel, city_SE3_bev, city_to_tile_pixel, tile_of
+from hdmap.mapping.warp import (
+    cell_from_map_pixel,
+    city_from_tile_pixel,
+    city_SE3_bev,
+    city_to_tile_pixel,
+    footprint_polygon,
+    tile_of,
+    tile_patches,
+)
 
 GRID = BevGrid()
 CAMERA = AV2_RING_FRONT_CENTER
@@ -60,6 +68,40 @@ def test_tile_pixel_round_trip(x, y):
     assert np.all(px > -0.5 - 1e-6) and np.all(px < 255.5 + 1e-6)
     back = px[0] @ city_from_tile_pixel(key, 256, 0.15625)[:2, :2].T + city_from_tile_pixel(key, 256, 0.15625)[:2, 2]
     np.testing.assert_allclose(back, [x, y], atol=1e-6)
+
+
+@given(st.floats(-np.pi, np.pi), st.floats(-100, 100), st.floats(-100, 100), st.sampled_from([64, 100, 256]),
+       st.sampled_from([16, 64]), st.booleans())
+@settings(max_examples=40, deadline=None)
+def test_patches_are_disjoint_and_cover_every_map_cell_of_the_footprint(yaw, x, y, tile_px, band_px, partial):
+    visible = GRID.visibility_mask(CAMERA)
+    if partial:
+        visible[:, :120] = False
+    footprint = footprint_polygon(visible)
+    cell_from_pixel = cell_from_map_pixel(GRID, cam_pose(yaw, x, y), 0.15625)
+    patches = tile_patches(footprint, cell_from_pixel, tile_px, band_px)
+    covered = set()
+    for patch in patches:
+        assert 0 <= patch.rows.start < patch.rows.stop <= tile_px and 0 <= patch.cols.start < patch.cols.stop <= tile_px
+        assert patch.rows.stop - patch.rows.start <= band_px
+        tx, ty = patch.key
+        rows, cols = range(patch.rows.start, patch.rows.stop), range(patch.cols.start, patch.cols.stop)
+        cells = {(tx * tile_px + col, -(ty + 1) * tile_px + row) for row in rows for col in cols}   # map pixels
+        assert not cells & covered                                                  # disjoint
+        covered |= cells
+        # Its map: the block's pixel (0, 0) is the map pixel at its corner.
+        corner = cell_from_pixel @ [tx * tile_px + patch.cols.start, -(ty + 1) * tile_px + patch.rows.start, 1.0]
+        np.testing.assert_allclose(patch.src_from_dst[:, 2], corner[:2], atol=1e-9)
+    # Every map cell whose centre maps into the footprint polygon is covered.
+    polygon = (footprint[:, ::-1] - cell_from_pixel[:2, 2]) @ np.linalg.inv(cell_from_pixel[:2, :2]).T
+    lo, hi = np.floor(polygon.min(0)).astype(int), np.ceil(polygon.max(0)).astype(int)
+    xs, ys = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))
+    points = np.stack([xs.ravel(), ys.ravel()], axis=1)
+    edges = np.roll(polygon, -1, axis=0) - polygon
+    side = edges[:, 0] * (points[:, None, 1] - polygon[:, 1]) - edges[:, 1] * (points[:, None, 0] - polygon[:, 0])
+    inside = (side >= -1e-9).all(axis=1) | (side <= 1e-9).all(axis=1)
+    assert inside.sum() > 1000
+    assert {tuple(p) for p in points[inside].tolist()} <= covered
 
 
 def test_bev_frame_is_the_ground_projection_of_the_camera():
@@ -312,6 +354,38 @@ def test_a_state_with_non_finite_sums_does_not_export():
     tile.sums[3, 3, 0] = np.nan
     with pytest.raises(FormatError, match="NaN or infinite sums"):
         MapRaster.from_map(fuser.map, FusionConfig())
+
+
+def test_a_frame_that_sees_nothing_changes_nothing():
+    fuser = Fuser.new_map(CLASSES, FusionConfig())
+    fuser.add(np.full((2, *GRID.shape), 0.9, np.float32), np.zeros(GRID.shape, bool), cam_pose(0.0, 0.0, 0.0), 0)
+    assert not fuser.map.tiles and fuser.frames == 1
+
+
+def test_an_older_frame_after_a_merge_keeps_the_newer_merged_views():
+    """The fuser skips the per-cell time comparison for frames newer than all it added to
+    a tile; a merge brings newer times in, which it must notice."""
+    frames = random_frames(3, seed=4)
+    (p0, vis, pose, _), (p1, *_), (p2, *_) = frames
+    fused, other, reference = (Fuser.new_map(CLASSES, FusionConfig()) for _ in range(3))
+    fused.add(p0, vis, pose, 10)
+    other.add(p1, vis, pose, 20)
+    fused.map.merge(other.map)
+    fused.add(p2, vis, pose, 15)
+    for probabilities, t in ((p0, 10), (p1, 20), (p2, 15)):
+        reference.add(probabilities, vis, pose, t)
+    assert set(fused.map.tiles) == set(reference.map.tiles)
+    for key, tile in reference.map.tiles.items():
+        np.testing.assert_array_equal(fused.map.tiles[key].latest_t, tile.latest_t)
+        np.testing.assert_array_equal(fused.map.tiles[key].latest, tile.latest)
+        np.testing.assert_array_equal(fused.map.tiles[key].count, tile.count)
+    assert any((tile.latest_t == 20).any() for tile in fused.map.tiles.values())
+
+
+def test_a_bev_of_another_grid_is_refused():
+    fuser = Fuser.new_map(CLASSES, FusionConfig())
+    with pytest.raises(FormatError, match=r"BEV \(128, 128\) .* expected the fusion grid's \(256, 256\)"):
+        fuser.add(np.zeros((2, 128, 128), np.float32), np.ones((128, 128), bool), cam_pose(0.0, 0.0, 0.0), 0)
 
 
 def test_layers_that_do_not_match_the_classes_are_refused():
