@@ -24,8 +24,8 @@ from hdmap.vectorize.evaluate import (
     VectorPair,
     frame_pairs,
     frames_scored,
+    map_elements,
     map_pair,
-    map_truth,
     metric_classes,
     observed_raster,
     sampled_frames,
@@ -129,7 +129,7 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
                 written.append(str(target))
         raster = observed_raster(fuser.map, fusion) if fuser is not None else None
         if raster is not None:
-            truth = map_truth(sequence.vector_map)
+            truth = map_elements(sequence.vector_map)
             vector_logs[str(path)] = _LogVectors(sequence.log_id, map_pair(raster, truth),
                                                  frame_pairs(kept, metrics.classes, truth, fusion),
                                                  frames_scored(kept))

@@ -25,7 +25,7 @@ from rasterio.transform import Affine
 from shapely.geometry import LineString, shape
 from shapely.geometry.polygon import orient
 
-from hdmap.vectorize.elements import Crossing, RoadEdge
+from hdmap.vectorize.elements import Crossing, LaneLine, MapVectors, RoadEdge
 
 EDGE_MARGIN_M = 0.5
 MIN_CROSSING_M2 = 2.0
@@ -185,3 +185,20 @@ def road_edges_in(drivable: shapely.Geometry, region: shapely.Geometry, sample: 
     split = np.cumsum([len(a) for a in inner])[:-1]
     return [RoadEdge(np.asarray(line.coords), float(np.clip(np.mean(np.abs(a - b)), 0.0, 1.0)))
             for line, a, b in zip(lines, np.split(values[:half], split), np.split(values[half:], split), strict=True)]
+
+
+def clipped(vectors: MapVectors, region: shapely.Geometry, edges: bool = False) -> MapVectors:
+    """Elements cut to `region`; road edges only with `edges` (extracted ones already are),
+    for the truth: cut as one network, as `hdmap.vectorize.truth` cuts the drivable outline, so
+    their scores (truth has none) are not kept."""
+    lanes = [LaneLine(np.asarray(p.coords), ln.color, ln.style, ln.score) for ln in vectors.lane_lines
+             if len(ln.points_m) > 1
+             for p in lines_of(shapely.intersection(LineString(ln.points_m), region)) if p.length >= MIN_EDGE_M]
+    crossings = [crossing_of(p, c.score) for c in vectors.crossings
+                 for p in polygons_of(shapely.intersection(c.polygon(), region)) if p.area >= 1.0]
+    road_edges = vectors.road_edges
+    if edges:
+        network = shapely.union_all([LineString(e.points_m) for e in vectors.road_edges if len(e.points_m) > 1])
+        road_edges = [RoadEdge(np.asarray(p.coords)) for p in lines_of(shapely.intersection(network, region))
+                      if p.length >= MIN_EDGE_M]
+    return MapVectors(lanes, crossings, road_edges)

@@ -8,8 +8,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import shapely
-from shapely.geometry import LineString
 
 from hdmap.data.groundtruth import DRIVABLE, LANE_WHITE, LANE_YELLOW, PED_CROSSING
 from hdmap.data.records import VectorMap
@@ -17,11 +15,11 @@ from hdmap.export.raster import MapRaster
 from hdmap.geometry.se3 import SE3
 from hdmap.mapping.fusion import Fuser, FusionConfig, enough_evidence
 from hdmap.mapping.tiles import TiledMap
-from hdmap.vectorize.areas import MIN_EDGE_M, crossing_of, lines_of, observed_region, polygons_of
-from hdmap.vectorize.elements import LaneLine, MapVectors, RoadEdge
+from hdmap.vectorize.areas import clipped, observed_region
+from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import vectorize_raster
 from hdmap.vectorize.metric import pooled_vector_ap
-from hdmap.vectorize.truth import truth_vectors
+from hdmap.vectorize.truth import map_elements
 
 # Which metric classes a map's layers can produce.
 _SOURCES = {"lane_white": LANE_WHITE, "lane_yellow": LANE_YELLOW, "ped_crossing": PED_CROSSING, "road_edge": DRIVABLE}
@@ -75,23 +73,9 @@ def sampled_frames(count: int, every: int = 1, max_frames: int = MAX_FRAMES) -> 
     return [int(k) * every for k in positions]
 
 
-def map_truth(vector_map: VectorMap) -> MapVectors:
-    """All of `vector_map`'s elements (`truth_vectors` inside a box around the map),
-    built once and clipped to each region scored: building them dedupes and joins every
-    lane boundary of the map, which costs far more than scoring a frame."""
-    points = [a[:, :2] for a in vector_map.drivable_areas if len(a)]
-    points += [line[:, :2] for lane in vector_map.lane_segments
-               for line in (lane.left_boundary_m, lane.right_boundary_m) if len(line)]
-    points += [edge[:, :2] for pair in vector_map.pedestrian_crossings for edge in pair if len(edge)]
-    if not points:
-        return MapVectors()
-    xy = np.concatenate(points)
-    return truth_vectors(vector_map, shapely.box(*(xy.min(axis=0) - 1.0), *(xy.max(axis=0) + 1.0)))
-
-
 def map_pair(raster: MapRaster, truth: MapVectors, vectors: MapVectors | None = None) -> VectorPair:
     """`raster`'s elements (`vectors`, extracted when not given) and the map's (`truth`,
-    of `map_truth`), both clipped to the raster's observed region; truth of classes the
+    of `map_elements`), both clipped to the raster's observed region; truth of classes the
     raster has no layer for is left out."""
     keep = metric_classes(raster.classes)
     if "lane_white" not in keep and "lane_yellow" not in keep:
@@ -100,7 +84,7 @@ def map_pair(raster: MapRaster, truth: MapVectors, vectors: MapVectors | None = 
         truth = MapVectors(truth.lane_lines, [], truth.road_edges)
     region = observed_region(raster.observed, raster.city_transform())
     vectors = vectors if vectors is not None else vectorize_raster(raster)
-    return VectorPair(_clip(vectors, region), _clip(truth, region, edges=True), region.area)
+    return VectorPair(clipped(vectors, region), clipped(truth, region, edges=True), region.area)
 
 
 def score_pairs(pairs: list[VectorPair], classes: tuple[str, ...]) -> dict[str, Any]:
@@ -115,7 +99,7 @@ def map_vector_ap(raster: MapRaster, vector_map: VectorMap, vectors: MapVectors 
     """Whole-map Chamfer AP (`hdmap.vectorize.metric.vector_ap`) of `raster`'s elements
     (`vectors`, extracted when not given) against `vector_map`, both clipped to the
     observed region. Classes the raster has no layer for are left out."""
-    return score_pairs([map_pair(raster, map_truth(vector_map), vectors)], metric_classes(raster.classes))
+    return score_pairs([map_pair(raster, map_elements(vector_map), vectors)], metric_classes(raster.classes))
 
 
 def observed_raster(tiled_map: TiledMap, config: FusionConfig) -> MapRaster | None:
@@ -128,7 +112,7 @@ def observed_raster(tiled_map: TiledMap, config: FusionConfig) -> MapRaster | No
 def frame_pairs(frames: list[BevFrame], classes: tuple[str, ...], truth: MapVectors,
                 config: FusionConfig) -> list[VectorPair]:
     """Each frame made into a one-frame map (fused and exported with `config`, as the
-    whole map is) and `map_pair` of it against `truth` (`map_truth`). A frame without a
+    whole map is) and `map_pair` of it against `truth` (`map_elements`). A frame without a
     cell of enough evidence observed nothing: its pair is empty."""
     pairs = []
     for frame in frames:
@@ -153,7 +137,7 @@ def frame_vector_ap(frames: list[BevFrame], classes: tuple[str, ...], vector_map
         The keys of `map_vector_ap` (`observed_area_m2` summed over the frames), plus
         `frames` (`frames_scored`).
     """
-    result = score_pairs(frame_pairs(frames, classes, map_truth(vector_map), config), metric_classes(classes))
+    result = score_pairs(frame_pairs(frames, classes, map_elements(vector_map), config), metric_classes(classes))
     result["frames"] = frames_scored(frames)
     return result
 
@@ -161,20 +145,3 @@ def frame_vector_ap(frames: list[BevFrame], classes: tuple[str, ...], vector_map
 def frames_scored(frames: list[BevFrame]) -> dict[str, Any]:
     """Which frames a per-frame AP scored: {"count", "indices"}."""
     return {"count": len(frames), "indices": [f.index for f in frames]}
-
-
-def _clip(vectors: MapVectors, region: shapely.Geometry, edges: bool = False) -> MapVectors:
-    """Elements cut to `region`; road edges only with `edges` (extracted ones already are),
-    for the truth: cut as one network, as `truth_vectors` cuts the drivable outline, so
-    their scores (truth has none) are not kept."""
-    lanes = [LaneLine(np.asarray(p.coords), ln.color, ln.style, ln.score) for ln in vectors.lane_lines
-             if len(ln.points_m) > 1
-             for p in lines_of(shapely.intersection(LineString(ln.points_m), region)) if p.length >= MIN_EDGE_M]
-    crossings = [crossing_of(p, c.score) for c in vectors.crossings
-                 for p in polygons_of(shapely.intersection(c.polygon(), region)) if p.area >= 1.0]
-    road_edges = vectors.road_edges
-    if edges:
-        network = shapely.union_all([LineString(e.points_m) for e in vectors.road_edges if len(e.points_m) > 1])
-        road_edges = [RoadEdge(np.asarray(p.coords)) for p in lines_of(shapely.intersection(network, region))
-                      if p.length >= MIN_EDGE_M]
-    return MapVectors(lanes, crossings, road_edges)

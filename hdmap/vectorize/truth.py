@@ -9,7 +9,8 @@
   into one painted area (what a raster can tell apart).
 - Road edges: the outline of the union of the drivable areas (shared borders of
   neighbouring areas are not edges).
-All clipped to a region (the observed area of a map or frame).
+`map_elements` builds them for the whole map; `truth_vectors` clips them to a region (the
+observed area of a map or frame).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from shapely.geometry import LineString
 
 from hdmap.data.groundtruth import crossing_polygon
 from hdmap.data.records import LaneMark, VectorMap
-from hdmap.vectorize.areas import MIN_EDGE_M, crossing_of, lines_of, outline, polygons_of
+from hdmap.vectorize.areas import MIN_EDGE_M, clipped, crossing_of, outline, polygons_of
 from hdmap.vectorize.elements import LaneLine, MapVectors, RoadEdge
 
 DUPLICATE_M = 0.3   # boundaries closer than this everywhere are one line
@@ -75,26 +76,28 @@ def _join(lines: list[tuple[np.ndarray, LaneMark]]) -> list[tuple[np.ndarray, La
     return lines
 
 
+def map_elements(vector_map: VectorMap) -> MapVectors:
+    """All of the map's lane lines, crossings and road edges (city metres), unclipped.
+
+    Built once per map and cut to each region scored (`truth_vectors`): building dedupes
+    and joins every lane boundary of the map, which costs far more than a clip.
+    """
+    lanes = [LaneLine(xy, mark.color, mark.style) for xy, mark in _join(_dedupe(_boundaries(vector_map)))
+             if len(xy) > 1 and LineString(xy).length >= MIN_EDGE_M]
+    crossings = []
+    polys = [crossing_polygon(e1, e2) for e1, e2 in vector_map.pedestrian_crossings if len(e1) >= 2 and len(e2) >= 2]
+    if polys:
+        crossings = [crossing_of(poly) for poly in polygons_of(shapely.union_all(polys)) if poly.area >= 1.0]
+    areas = [shapely.make_valid(shapely.Polygon(a[:, :2])) for a in vector_map.drivable_areas if len(a) >= 3]
+    edges = []
+    if areas:
+        edges = [RoadEdge(np.asarray(ring.coords)) for ring in outline(shapely.union_all(areas))
+                 if ring.length >= MIN_EDGE_M]
+    return MapVectors(lanes, crossings, edges)
+
+
 def truth_vectors(vector_map: VectorMap, region: shapely.Geometry) -> MapVectors:
     """The map's lane lines, crossings and road edges inside `region` (city metres)."""
     if region.is_empty:
         return MapVectors()
-    lanes = []
-    for xy, mark in _join(_dedupe(_boundaries(vector_map))):
-        for part in lines_of(shapely.intersection(LineString(xy), region)):
-            if part.length >= MIN_EDGE_M:
-                lanes.append(LaneLine(np.asarray(part.coords), mark.color, mark.style))
-    crossings = []
-    polys = [crossing_polygon(e1, e2) for e1, e2 in vector_map.pedestrian_crossings if len(e1) >= 2 and len(e2) >= 2]
-    if polys:
-        for poly in polygons_of(shapely.intersection(shapely.union_all(polys), region)):
-            if poly.area >= 1.0:
-                crossings.append(crossing_of(poly))
-    areas = [shapely.make_valid(shapely.Polygon(a[:, :2])) for a in vector_map.drivable_areas if len(a) >= 3]
-    edges = []
-    if areas:
-        rings = outline(shapely.union_all(areas))
-        for part in lines_of(shapely.intersection(shapely.union_all(rings), region)):
-            if part.length >= MIN_EDGE_M:
-                edges.append(RoadEdge(np.asarray(part.coords)))
-    return MapVectors(lanes, crossings, edges)
+    return clipped(map_elements(vector_map), region, edges=True)

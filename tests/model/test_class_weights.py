@@ -22,7 +22,8 @@ def test_no_weights_leave_the_loss_exactly_as_before():
     valid = torch.ones(2, 8, 8, dtype=torch.bool)
     pos = positive_weights(torch.full((5,), 0.1))
     ones = bce_class_weights(CLASSES, {"vehicle": 1.0})
-    assert segmentation_loss(logits, masks, valid, pos, ones).item() == segmentation_loss(logits, masks, valid, pos).item()
+    plain = segmentation_loss(logits, masks, valid, pos).item()
+    assert segmentation_loss(logits, masks, valid, pos, ones).item() == plain
 
 
 def test_a_weight_multiplies_that_class_term_only():

@@ -11,7 +11,7 @@ from hdmap.build import BuildOptions, build_sequence
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.mapping.fusion import FusionConfig
-from hdmap.vectorize.evaluate import MAX_FRAMES, BevFrame, frame_pairs, frame_vector_ap, map_truth, sampled_frames
+from hdmap.vectorize.evaluate import MAX_FRAMES, BevFrame, frame_pairs, frame_vector_ap, map_elements, sampled_frames
 
 HDMAP_CLASSES = tuple(c.name for c in class_set("hdmap"))
 
@@ -45,7 +45,7 @@ def test_groundtruth_frames_score_high_against_their_own_truth(sim_frames):
     assert all(v["truth"] > 0 for v in result["classes"].values())
     assert result["mean_ap"] > 0.8
     # Each frame is scored inside its own view (at most the 40 m x 40 m grid), not the map's.
-    areas = [p.observed_area_m2 for p in frame_pairs(frames, HDMAP_CLASSES, map_truth(vector_map), FusionConfig())]
+    areas = [p.observed_area_m2 for p in frame_pairs(frames, HDMAP_CLASSES, map_elements(vector_map), FusionConfig())]
     assert all(100.0 < a < 1600.0 for a in areas)
 
 
