@@ -23,9 +23,10 @@ from hdmap.threads import configure_threads
 @click.option("--scale", "camera_scale", type=float, default=None,
               help="Image size relative to the real 1550x2048 ring_front_center camera [0.25].")
 @click.option("--traffic", type=int, default=None, help="Moving vehicles [25].")
-@click.option("--layout", type=click.Choice(["grid", "varied"]), default=None,
-              help="World style: a jittered grid, or varied junctions, medians and lane counts "
-                   "with camera and palette jitter [grid].")
+@click.option("--layout", type=click.Choice(["grid", "varied", "detailed"]), default=None,
+              help="World style: a jittered grid; varied junctions, medians and lane counts "
+                   "with camera and palette jitter; or detailed: varied plus turn pockets, lane "
+                   "drops, bus bays, parking lots and driveways [grid].")
 @click.option("--from-log", "from_log", type=click.Path(path_type=str), default=None,
               help="Render images for this real Argoverse 2 log (poses, map and cuboids kept).")
 @threads_option

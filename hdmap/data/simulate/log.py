@@ -24,6 +24,7 @@ from hdmap.data import argoverse2
 from hdmap.data.annotations import Annotations
 from hdmap.data.groundtruth import GroundTruthRasterizer, class_set
 from hdmap.data.records import Cuboids
+from hdmap.data.simulate.features import DetailedConfig, generate_detailed_world
 from hdmap.data.simulate.motion import add_traffic, drive, ego_trajectory, random_route
 from hdmap.data.simulate.render import Palette, Renderer, Scene
 from hdmap.data.simulate.world import (
@@ -89,11 +90,13 @@ class SimulationConfig:
         speed_mps: cruise speed of the ego.
         traffic: moving vehicles.
         jpeg_quality: 0..100.
-        layout: "grid" (the world of `world`, the logs of earlier versions) or "varied"
+        layout: "grid" (the world of `world`, the logs of earlier versions), "varied"
             (the world of `varied`: junctions at any angle, divided roads, 1-4 lanes; with
-            per-log camera jitter and a wider palette).
+            per-log camera jitter and a wider palette) or "detailed" (the varied world
+            plus the road features of `detailed`, camera and palette as "varied").
         world: the grid city.
         varied: the varied city.
+        detailed: the features of a detailed city.
     """
 
     seed: int = 0
@@ -107,6 +110,7 @@ class SimulationConfig:
     world: WorldConfig = field(default_factory=WorldConfig)
     layout: str = "grid"
     varied: VariedConfig = field(default_factory=VariedConfig)
+    detailed: DetailedConfig = field(default_factory=DetailedConfig)
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -216,6 +220,8 @@ def simulate_log(out: Path, config: SimulationConfig | None = None, preview: boo
     world_seed = int(rng.integers(2**31))
     if cfg.layout == "varied":
         world = generate_varied_world(world_seed, cfg.varied, city=simulated_city(cfg.seed))
+    elif cfg.layout == "detailed":
+        world = generate_detailed_world(world_seed, cfg.varied, cfg.detailed, city=simulated_city(cfg.seed))
     else:
         world = generate_world(world_seed, cfg.world, city=simulated_city(cfg.seed))
     start_ns = START_NS + cfg.drive * DRIVE_INTERVAL_NS
@@ -231,7 +237,7 @@ def simulate_log(out: Path, config: SimulationConfig | None = None, preview: boo
     add_traffic(world, drive_rng, ego_drive, duration_s + 0.2, cfg.traffic)
     camera = AV2_RING_FRONT_CENTER
     palette = Palette.random
-    if cfg.layout == "varied":
+    if cfg.layout in ("varied", "detailed"):
         camera = jittered_camera(camera, np.random.default_rng([cfg.seed, cfg.drive, 1]))
         palette = Palette.varied
     camera = camera.scaled(cfg.camera_scale)
@@ -257,6 +263,8 @@ def simulate_log(out: Path, config: SimulationConfig | None = None, preview: boo
         settings = asdict(cfg)
         if cfg.drive == 0:
             del settings["drive"]  # drive 0 logs stay byte for byte what they were
+        if cfg.layout != "detailed":
+            del settings["detailed"]  # grid and varied logs stay what they were
         if cfg.layout == "grid":
             del settings["layout"], settings["varied"]  # so do grid logs
         size, previewed = _finish(tmp, {"simulator": settings}, preview)

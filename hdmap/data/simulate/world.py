@@ -1,6 +1,6 @@
 """A procedural city, deterministic by seed, as vector data.
 
-Two layouts. "grid" (`generate_world`): a jittered grid of intersections joined by
+Three layouts. "grid" (`generate_world`): a jittered grid of intersections joined by
 straight and curved roads of one or two lanes per direction. "varied"
 (`generate_varied_world`): junctions of 2 to 5 arms at any angle (T, Y, skewed, offset)
 from a thinned Delaunay graph of scattered nodes, roads of 1 to 4 lanes per direction
@@ -9,12 +9,15 @@ with kerb radii of 3-15 m. Everything the renderer draws and the log stores deri
 the world: drivable polygons (each one simple, as the Argoverse 2 map archive stores
 them; a raised median is the gap between two of them, a hole in their union), lane
 segments with their markings, sidewalks, crossings, buildings, and parked or moving
-vehicles. Traffic drives on the right.
+vehicles. Traffic drives on the right. "detailed"
+(`hdmap.data.simulate.features.generate_detailed_world`): the varied city plus turn
+pockets, lane drops, bus bays, parking lots and driveways.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import Delaunay
@@ -26,7 +29,10 @@ from hdmap.data.records import LaneSegment, VectorMap
 from hdmap.data.simulate.paths import Path2D
 from hdmap.errors import ConfigError
 
-LAYOUTS = ("grid", "varied")
+if TYPE_CHECKING:
+    from hdmap.data.simulate.features import DetailedFeatures
+
+LAYOUTS = ("grid", "varied", "detailed")
 LANE_WIDTH_M = 3.5
 PARKING_WIDTH_M = 2.4
 SIDEWALK_WIDTH_M = 2.8
@@ -153,11 +159,13 @@ class World:
         buildings: roadside structures.
         city: city code written into the log, `SIM-<seed>` (see `simulated_city`).
         actors: vehicles.
-        layout: "grid" or "varied" (see the module docstring).
+        layout: "grid", "varied" or "detailed" (see the module docstring).
         junction_reach_m: (K,) distance from each node to where its roads begin (varied
             layout; the grid derives it from the road widths, `node_radius_m`).
         kerb_radius_m: (K,) corner radius of each junction (varied layout).
         medians: raised median islands (varied layout).
+        features: the turn pockets, lane drops, bus stops, parking lots and driveways of
+            a detailed city (`hdmap.data.simulate.features.DetailedFeatures`), else None.
     """
 
     nodes: np.ndarray
@@ -174,6 +182,7 @@ class World:
     junction_reach_m: np.ndarray | None = None
     kerb_radius_m: np.ndarray | None = None
     medians: list[Polygon] = field(default_factory=list)
+    features: DetailedFeatures | None = None
 
     def node_reach_m(self, node: int) -> float:
         """Distance from node `node` to where its roads leave the junction."""
