@@ -9,8 +9,9 @@ from pathlib import Path
 import click
 
 from hdmap.config import from_dict, packaged_config, read_toml
-from hdmap.errors import ConfigError
+from hdmap.errors import ConfigError, MissingFileError
 from hdmap.export import FORMATS
+from hdmap.shipped import resolve_weights
 from hdmap.threads import available_cores, check_threads
 
 json_option = click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
@@ -30,8 +31,17 @@ threads_option = click.option(
     "--threads", type=int, default=None, metavar="N", callback=_threads_callback,
     help=f"Threads of the network and image processing [the cores this process may use: {available_cores()}].")
 
-weights_option = click.option("--weights", type=click.Path(path_type=Path), default=None,
-                              help="Checkpoint [the shipped CPU-default weights].")
+def _weights_callback(ctx: click.Context, param: click.Parameter, value: Path | None) -> Path | None:
+    if value is None:
+        return None
+    try:
+        return resolve_weights(value)
+    except MissingFileError as err:
+        raise click.BadParameter(str(err)) from err
+
+
+weights_option = click.option("--weights", type=click.Path(path_type=Path), default=None, callback=_weights_callback,
+                              help="Checkpoint, or the name of shipped weights (hdmap/weights) [cpu_default].")
 
 every_option = click.option("--every", type=int, default=1, show_default=True, help="Fuse every n-th frame.")
 

@@ -26,8 +26,9 @@ from hdmap.devices import select_device
 from hdmap.errors import ConfigError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
-from hdmap.model.checkpoint import default_weights, load_model
+from hdmap.model.checkpoint import load_model
 from hdmap.model.config import InputConfig, ModelConfig
+from hdmap.shipped import resolve_weights
 from hdmap.threads import configure_threads
 
 T = TypeVar("T")
@@ -100,7 +101,8 @@ class Predictor:
     """Loads a checkpoint and predicts BEVs for frames.
 
     Args:
-        weights: checkpoint path; None for the shipped CPU-default weights.
+        weights: checkpoint path or shipped weights' name (`resolve_weights`); None for
+            the shipped CPU-default weights.
         config: if given, the checkpoint must have been trained with it.
         batch_size: frames per forward pass.
         threads: threads of torch, OpenCV and ONNX Runtime (None: hdmap.threads'
@@ -114,7 +116,7 @@ class Predictor:
     def __init__(self, weights: Path | None = None, config: ModelConfig | None = None,
                  batch_size: int = 1, threads: int | None = None, backend: str = "auto",
                  device: str = "cpu"):
-        self.weights = Path(weights) if weights is not None else default_weights()
+        self.weights = resolve_weights(weights)
         self.model, payload = load_model(self.weights, expected=config)
         self.config: ModelConfig = self.model.config
         self.classes = self.model.classes

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import re
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -15,14 +14,9 @@ from hdmap.config import from_dict, to_dict
 from hdmap.errors import ConfigError, CorruptFileError, MissingFileError
 from hdmap.model.config import ModelConfig
 from hdmap.model.ftvp import FTVP
+from hdmap.shipped import default_weights  # noqa: F401 - re-exported
 
 FORMAT = "hdmap-ftvp-1"
-DEFAULT_WEIGHTS = "cpu_default.pt"
-
-
-def default_weights() -> Path:
-    """The shipped weights of the CPU default (hdmap/weights/cpu_default.pt)."""
-    return Path(str(resources.files("hdmap").joinpath("weights", DEFAULT_WEIGHTS)))
 
 
 def save_checkpoint(path: Path, model: FTVP, *, epoch: int, metrics: dict[str, Any],
