@@ -5,10 +5,11 @@
 Measures, the same way for every source (from the map archive's drivable areas and lane
 segments, plus a drive): carriageway width across each lane, lanes per direction, lane
 width, junction arms and the angles between neighbouring arms, and the drivable share of
-the 40 x 40 m BEV every 5 m along a drive. Sources: N "grid" worlds, N "varied" worlds
-(both driven by the simulator's own routes) and the real log's map with its own poses.
-Writes `stats.json`, `stats.md` (a table of medians and ranges) and `stats.png`
-(histograms: grid blue, varied orange, Argoverse 2 black) into `--out`, and prints the table.
+the 40 x 40 m BEV every 5 m along a drive. Sources: N "grid" worlds, N "varied" worlds,
+N "detailed" worlds (all driven by the simulator's own routes) and the real log's map with
+its own poses. Writes `stats.json`, `stats.md` (a table of medians and ranges) and
+`stats.png` (histograms: grid blue, varied orange, detailed green, Argoverse 2 black) into
+`--out`, and prints the table.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from shapely.ops import unary_union
 from hdmap.data import argoverse2
 from hdmap.data.groundtruth import GroundTruthRasterizer, class_set
 from hdmap.data.records import VectorMap
+from hdmap.data.simulate.features import generate_detailed_world
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER, START_NS
 from hdmap.data.simulate.motion import drive, ego_trajectory, random_route
 from hdmap.data.simulate.world import World, generate_varied_world, generate_world
@@ -169,7 +171,7 @@ def table(sources: dict[str, dict[str, list[float]]]) -> str:
     return "\n".join(rows)
 
 
-COLOURS = {"grid": (200, 90, 20), "varied": (20, 130, 240), "av2": (0, 0, 0)}  # BGR
+COLOURS = {"grid": (200, 90, 20), "varied": (20, 130, 240), "detailed": (40, 160, 40), "av2": (0, 0, 0)}  # BGR
 
 
 def picture(sources: dict[str, dict[str, list[float]]], path: Path) -> None:
@@ -216,6 +218,7 @@ def main() -> None:
     sources = {
         "grid": _merge([world_stats(generate_world(s), s) for s in range(args.worlds)]),
         "varied": _merge([world_stats(generate_varied_world(s), s) for s in range(args.worlds)]),
+        "detailed": _merge([world_stats(generate_detailed_world(s), s) for s in range(args.worlds)]),
         "av2": _merge([av2_stats(args.av2_log.resolve())]),
     }
     args.out.mkdir(parents=True, exist_ok=True)
