@@ -15,7 +15,7 @@ from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER
 from hdmap.errors import ConfigError
 from hdmap.model import FTVP
 from hdmap.model.checkpoint import load_model, save_checkpoint
-from hdmap.model.config import InputConfig, ModelConfig
+from hdmap.model.config import InputConfig, ModelConfig, load_model_config
 from hdmap.predict import InputWarp, Predictor, images_to_tensor
 
 
@@ -95,6 +95,18 @@ def test_onnx_backend_matches_eager_on_the_example_log(onnx_cache):
     np.testing.assert_allclose(batched.probabilities([onnx.warp(f.image, f.camera) for f in frames[:3]]),
                                eager.probabilities([eager.warp(f.image, f.camera) for f in frames[:3]]),
                                atol=1e-4)
+
+
+def test_the_shipped_hdmap_weights_predict_the_hdmap_classes_alike_in_both_backends(onnx_cache):
+    eager = Predictor("cpu_hdmap", backend="torch")
+    onnx = Predictor("cpu_hdmap", backend="onnx")
+    assert eager.config == load_model_config("cpu_hdmap")
+    assert eager.classes == ("drivable", "vehicle", "lane_white", "lane_yellow", "ped_crossing")
+    frames = list(open_sequence(EXAMPLE_LOG).frames(stop=40, every=20))
+    for (_, a), (_, b) in zip(eager.predict(frames), onnx.predict(frames), strict=True):
+        assert a.probabilities.shape == (5, 256, 256)
+        np.testing.assert_allclose(b.probabilities, a.probabilities, atol=1e-4)
+        np.testing.assert_array_equal(b.probabilities > 0.5, a.probabilities > 0.5)
 
 
 def test_onnx_cache_is_rebuilt_when_the_checkpoint_changes_or_the_file_is_corrupt(tmp_path, grid_model_config):
