@@ -37,13 +37,21 @@ def logit(p: np.ndarray | float) -> np.ndarray:
     return np.log(p / (1 - p), dtype=np.float32)
 
 
+# Painted lines and crossings are thin: the network gives their cells moderate probabilities
+# (0.35-0.5) frame after frame, which at prior 0.5 add up to "no line", so whole lines went
+# missing from the fused map (cpu_hdmap on validation seeds 6000..6003: whole-map vector mAP
+# 0.522 at 0.5, 0.560 at 0.35, 0.536 at 0.2; checked on the unseen seeds 7000..7005 after).
+PAINT_PRIORS = {"lane_white": 0.35, "lane_yellow": 0.35, "ped_crossing": 0.35}
+
+
 @dataclass(frozen=True)
 class FusionConfig:
     """Attributes:
         resolution_m, tile_px: map cell size and tile side (cells).
         eps: probabilities are clipped to [eps, 1 - eps] (|logit| <= 3.9 for 0.02).
-        priors: prior probability per class name (default 0.5: a cell nobody saw is
-            undecided, and the network's own 0.5 threshold stays the decision boundary).
+        priors: prior probability per class name (0.5 where not given: a cell nobody saw
+            is undecided, and the network's own 0.5 threshold stays the decision boundary);
+            the default gives the painted classes `PAINT_PRIORS`.
         near_m, far_weight: confidence 1 up to near_m from the camera, then linear down to
             far_weight at the far edge of the BEV.
         observed_weight: a cell counts as observed by a frame when its resampled weight
@@ -66,7 +74,7 @@ class FusionConfig:
     resolution_m: float = 0.15625
     tile_px: int = 256
     eps: float = 0.02
-    priors: dict[str, float] = field(default_factory=dict)
+    priors: dict[str, float] = field(default_factory=lambda: dict(PAINT_PRIORS))
     near_m: float = 10.0
     far_weight: float = 0.25
     observed_weight: float = 0.1
