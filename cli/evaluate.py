@@ -44,6 +44,13 @@ def eval_command(logs, weights, every, out, pictures, threads, backend, device, 
         pp = v["paper_protocol"]
         click.echo(f"  {name:<12} {v['iou']:6.3f} {v['ap']:6.3f}                   "
                    f"{pp['mean_iou']:6.3f} {pp['mean_precision']:6.3f}")
+    if len(summary["per_log"]) > 1:
+        names = list(summary["classes"])
+        click.echo("IoU per log:")
+        click.echo(f"  {'log':<24} {'frames':>6}" + "".join(f" {name[:12]:>12}" for name in names))
+        for log in summary["per_log"].values():
+            click.echo(f"  {log['log_id'][:24]:<24} {log['frames']:>6}"
+                       + "".join(f" {log['classes'][name]['iou']:12.3f}" for name in names))
     if summary["vector_ap"]:
         _echo_vector_ap(summary["vector_ap"])
     if summary["pictures"]:

@@ -77,7 +77,9 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
         out: folder for the pictures, created when the first one is written.
 
     Returns:
-        The metrics (`SegmentationMetrics.summary`) plus `weights`, `config`, `logs`,
+        The metrics (`SegmentationMetrics.summary`, pooled over all frames) plus `weights`,
+        `config`, `logs`, `per_log` (per log folder: `log_id`, `frames` and per class its
+        `iou`, `tp`, `fp`, `fn`: the worst log is what pooling hides),
         `pictures` (the paths written), `pictures_dir` (absolute; None without pictures)
         and `vector_ap` (`_vector_summary`; None where no log has a map, or the classes
         give no vector elements).
@@ -95,6 +97,7 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
     written: list[str] = []
     fusion = FusionConfig()
     vector_logs: dict[str, _LogVectors] = {}
+    per_log: dict[str, dict[str, Any]] = {}
     for path in logs:
         sequence = open_sequence(path)
         if sequence.vector_map is None and sequence.annotations is None:
@@ -107,12 +110,14 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
                  if sequence.vector_map is not None and metric_classes(metrics.classes) else None)
         sampled = set(sampled_frames(n, every)) if fuser is not None else set()
         kept: list[BevFrame] = []
+        log_metrics = SegmentationMetrics(metrics.classes)
         labelled = labelled_frames(sequence, classes, predictor.grid, every=every)
         predictions = predictor.predict_with(labelled)
         for k, (frame, labels, prediction) in enumerate(tqdm(predictions, total=n, desc=f"evaluating {sequence.log_id}",
                                                              unit="frame", leave=False)):
             visible = labels.visible & prediction.visible
             metrics.update(prediction.probabilities, labels.masks, visible)
+            log_metrics.update(prediction.probabilities, labels.masks, visible)
             if fuser is not None:
                 fuser.add(prediction.probabilities, prediction.visible, frame.city_SE3_cam, frame.timestamp_ns)
                 if frame.index in sampled:
@@ -127,6 +132,9 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
                 cv2.imwrite(str(tmp), picture[:, :, ::-1])
                 os.replace(tmp, target)
                 written.append(str(target))
+        per_log[str(path)] = {"log_id": sequence.log_id, "frames": log_metrics.frames,
+                              "classes": {name: {k: v[k] for k in ("iou", "tp", "fp", "fn")}
+                                          for name, v in log_metrics.summary()["classes"].items()}}
         raster = observed_raster(fuser.map, fusion) if fuser is not None else None
         if raster is not None:
             truth = map_elements(sequence.vector_map)
@@ -137,6 +145,7 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
     summary["weights"] = str(predictor.weights)
     summary["config"] = predictor.config.name
     summary["logs"] = [str(p) for p in logs]
+    summary["per_log"] = per_log
     summary["pictures"] = written
     summary["pictures_dir"] = str(Path(out).resolve()) if written else None
     summary["vector_ap"] = (_vector_summary(vector_logs, metric_classes(metrics.classes), fusion) if vector_logs

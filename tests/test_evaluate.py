@@ -58,6 +58,19 @@ def test_no_pictures_no_folder(tmp_path):
     assert not (tmp_path / "e").exists()
 
 
+def test_per_log_iou_adds_up_to_the_pooled_counts(sim_log):
+    summary = evaluate([EXAMPLE, sim_log], Predictor(None), every=25, pictures=0)
+    per_log = summary["per_log"]
+    assert [v["log_id"] for v in per_log.values()] == ["sim-0042", sim_log.name]
+    assert sum(v["frames"] for v in per_log.values()) == summary["frames"]
+    for name, pooled in summary["classes"].items():
+        for count in ("tp", "fp", "fn"):
+            assert sum(v["classes"][name][count] for v in per_log.values()) == pooled[count]
+        for log in per_log.values():
+            c = log["classes"][name]
+            assert c["iou"] == pytest.approx(c["tp"] / (c["tp"] + c["fp"] + c["fn"]))
+
+
 def test_vector_ap_of_the_fused_map_and_of_single_frames_per_log_and_pooled(sim_log):
     summary = evaluate([EXAMPLE, sim_log], Predictor(None), every=10, pictures=0)
     vector_ap = summary["vector_ap"]
