@@ -110,13 +110,12 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
                  if sequence.vector_map is not None and metric_classes(metrics.classes) else None)
         sampled = set(sampled_frames(n, every)) if fuser is not None else set()
         kept: list[BevFrame] = []
-        log_metrics = SegmentationMetrics(metrics.classes)
+        log_metrics = SegmentationMetrics(metrics.classes, metrics.threshold)
         labelled = labelled_frames(sequence, classes, predictor.grid, every=every)
         predictions = predictor.predict_with(labelled)
         for k, (frame, labels, prediction) in enumerate(tqdm(predictions, total=n, desc=f"evaluating {sequence.log_id}",
                                                              unit="frame", leave=False)):
             visible = labels.visible & prediction.visible
-            metrics.update(prediction.probabilities, labels.masks, visible)
             log_metrics.update(prediction.probabilities, labels.masks, visible)
             if fuser is not None:
                 fuser.add(prediction.probabilities, prediction.visible, frame.city_SE3_cam, frame.timestamp_ns)
@@ -132,6 +131,7 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
                 cv2.imwrite(str(tmp), picture[:, :, ::-1])
                 os.replace(tmp, target)
                 written.append(str(target))
+        metrics.merge(log_metrics)
         per_log[str(path)] = {"log_id": sequence.log_id, "frames": log_metrics.frames,
                               "classes": {name: {k: v[k] for k in ("iou", "tp", "fp", "fn")}
                                           for name, v in log_metrics.summary()["classes"].items()}}

@@ -77,6 +77,21 @@ class SegmentationMetrics:
                 s.image_iou.append(tp / (tp + fp + fn))
                 s.image_precision.append(tp / (tp + fp) if tp + fp else 0.0)
 
+    def merge(self, other: SegmentationMetrics) -> None:
+        """Add the frames `other` accumulated (same classes and threshold), as if they had
+        been updated here in order."""
+        if other.classes != self.classes or other.threshold != self.threshold:
+            raise ValueError(f"cannot merge metrics of {other.classes} at {other.threshold} into "
+                             f"{self.classes} at {self.threshold}")
+        self.frames += other.frames
+        for name, s in self._stats.items():
+            o = other._stats[name]
+            s.tp, s.fp, s.fn = s.tp + o.tp, s.fp + o.fp, s.fn + o.fn
+            s.positives += o.positives
+            s.negatives += o.negatives
+            s.image_iou.extend(o.image_iou)
+            s.image_precision.extend(o.image_precision)
+
     def summary(self) -> dict:
         per_class = {}
         for name, s in self._stats.items():

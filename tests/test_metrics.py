@@ -52,3 +52,16 @@ def test_average_precision():
 def test_shape_mismatch_is_an_error():
     with pytest.raises(ValueError, match="shapes differ"):
         SegmentationMetrics(("a", "b")).update(np.zeros((1, 2, 2)), np.zeros((2, 2, 2), bool), np.ones((2, 2), bool))
+
+
+def test_merged_metrics_equal_one_accumulation_of_all_frames():
+    rng = np.random.default_rng(3)
+    frames = [(rng.random((2, 8, 8)), rng.random((2, 8, 8)) > 0.6, rng.random((8, 8)) > 0.2) for _ in range(5)]
+    whole, first, second = (SegmentationMetrics(("a", "b")) for _ in range(3))
+    for k, frame in enumerate(frames):
+        whole.update(*frame)
+        (first if k < 2 else second).update(*frame)
+    first.merge(second)
+    assert first.summary() == whole.summary()
+    with pytest.raises(ValueError, match="cannot merge"):
+        first.merge(SegmentationMetrics(("a",)))
