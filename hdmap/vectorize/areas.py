@@ -189,8 +189,8 @@ def road_edges_in(drivable: shapely.Geometry, region: shapely.Geometry, sample: 
 
 def clipped(vectors: MapVectors, region: shapely.Geometry, edges: bool = False) -> MapVectors:
     """Elements cut to `region`; road edges only with `edges` (extracted ones already are),
-    for the truth: cut as one network, as `hdmap.vectorize.truth` cuts the drivable outline, so
-    their scores (truth has none) are not kept."""
+    for the truth (`hdmap.vectorize.truth.map_elements`): its drivable outline cut as one
+    network, so their scores (truth has none) are not kept."""
     lanes = [LaneLine(np.asarray(p.coords), ln.color, ln.style, ln.score) for ln in vectors.lane_lines
              if len(ln.points_m) > 1
              for p in lines_of(shapely.intersection(LineString(ln.points_m), region)) if p.length >= MIN_EDGE_M]

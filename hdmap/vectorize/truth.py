@@ -9,8 +9,8 @@
   into one painted area (what a raster can tell apart).
 - Road edges: the outline of the union of the drivable areas (shared borders of
   neighbouring areas are not edges).
-`map_elements` builds them for the whole map; `truth_vectors` clips them to a region (the
-observed area of a map or frame).
+`map_elements` builds them for the whole map, once; `hdmap.vectorize.areas.clipped` cuts
+them to each region scored (the observed area of a map or frame).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from shapely.geometry import LineString
 
 from hdmap.data.groundtruth import crossing_polygon
 from hdmap.data.records import LaneMark, VectorMap
-from hdmap.vectorize.areas import MIN_EDGE_M, clipped, crossing_of, outline, polygons_of
+from hdmap.vectorize.areas import MIN_EDGE_M, crossing_of, outline, polygons_of
 from hdmap.vectorize.elements import LaneLine, MapVectors, RoadEdge
 
 DUPLICATE_M = 0.3   # boundaries closer than this everywhere are one line
@@ -79,7 +79,7 @@ def _join(lines: list[tuple[np.ndarray, LaneMark]]) -> list[tuple[np.ndarray, La
 def map_elements(vector_map: VectorMap) -> MapVectors:
     """All of the map's lane lines, crossings and road edges (city metres), unclipped.
 
-    Built once per map and cut to each region scored (`truth_vectors`): building dedupes
+    Built once per map and cut to each region scored (`areas.clipped`): building dedupes
     and joins every lane boundary of the map, which costs far more than a clip.
     """
     lanes = [LaneLine(xy, mark.color, mark.style) for xy, mark in _join(_dedupe(_boundaries(vector_map)))
@@ -95,9 +95,3 @@ def map_elements(vector_map: VectorMap) -> MapVectors:
                  if ring.length >= MIN_EDGE_M]
     return MapVectors(lanes, crossings, edges)
 
-
-def truth_vectors(vector_map: VectorMap, region: shapely.Geometry) -> MapVectors:
-    """The map's lane lines, crossings and road edges inside `region` (city metres)."""
-    if region.is_empty:
-        return MapVectors()
-    return clipped(map_elements(vector_map), region, edges=True)
