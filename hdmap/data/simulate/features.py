@@ -46,6 +46,7 @@ from hdmap.data.simulate.world import (
     World,
     _band,
     _centre_mark,
+    _junction_polygon,
     _junction_reach,
     _largest,
     _parked_vehicles,
@@ -416,7 +417,7 @@ def generate_detailed_world(seed: int, config: VariedConfig | None = None, featu
             medians.append(_band(island, -m, m))
     for k in range(len(nodes)):
         arms = [(plan, _path_from(plan.road, k)) for plan in plans if k in (plan.road.start, plan.road.end)]
-        junction = junction_polygon(nodes[k], [(p, *plan.end_widths(k)) for plan, p in arms], reach[k], kerb_r[k])
+        junction = _junction_polygon(nodes[k], [(p, *plan.end_widths(k)) for plan, p in arms], reach[k], kerb_r[k])
         drivable.append(junction)
         owners.append(("junction", k))
         kerbs.append(junction.buffer(KERB_WIDTH_M, join_style="mitre"))
@@ -778,16 +779,6 @@ def _building_behind(rng: np.random.Generator, plan: RoadPlan, way: Driveway, st
     tone = rng.uniform(0.35, 0.85)
     color = tuple(int(np.clip(255 * tone * c, 0, 255)) for c in rng.uniform(0.85, 1.15, 3))
     return Building(np.asarray(poly.exterior.coords)[:-1], float(rng.uniform(3.5, 9.0)), color)
-
-
-def junction_polygon(node_xy: np.ndarray, arms: list[tuple[Path2D, float, float]], reach_m: float,
-                     kerb_radius_m: float) -> Polygon:
-    """`world._junction_polygon` for arms of unequal sides: each arm is (path leaving the
-    junction, left kerb distance, right kerb distance) where it meets the junction."""
-    stubs = [_band(p.sub(0.0, min(reach_m + 0.3, p.length_m)), -right, left) for p, left, right in arms]
-    union = unary_union(stubs + [Point(node_xy).buffer(1.0)])
-    closed = union.buffer(kerb_radius_m, quad_segs=8).buffer(-kerb_radius_m, quad_segs=8)
-    return _largest(closed if not closed.is_empty else union).simplify(0.02)
 
 
 def detailed_lanes_and_crossings(plans: list[RoadPlan], pockets: list[TurnPocket]):

@@ -388,7 +388,8 @@ def generate_varied_world(seed: int, config: VariedConfig | None = None, city: s
         if r.median == "raised" and island is not None:
             medians.append(_band(island, -m, m))
     for k in range(len(nodes)):
-        junction = _junction_polygon(nodes[k], [(r, _path_from(r, k)) for r in roads if k in (r.start, r.end)],
+        junction = _junction_polygon(nodes[k], [(_path_from(r, k), r.half_width_m, r.half_width_m)
+                                                for r in roads if k in (r.start, r.end)],
                                      reach[k], kerb_r[k])
         drivable.append(junction)
         kerbs.append(junction.buffer(KERB_WIDTH_M, join_style="mitre"))
@@ -591,12 +592,14 @@ def _junction_reach(nodes: np.ndarray, roads: list[Road], kerb_r: np.ndarray) ->
     return reach, radius
 
 
-def _junction_polygon(node_xy: np.ndarray, arms: list[tuple[Road, Path2D]], reach_m: float,
+def _junction_polygon(node_xy: np.ndarray, arms: list[tuple[Path2D, float, float]], reach_m: float,
                       kerb_radius_m: float) -> Polygon:
     """A junction: the full-width stubs of its arms out to `reach_m`, closed by the kerb
     radius (a dilation then an erosion fills each corner between two arms with an arc of
-    that radius and leaves convex corners as they are); one simple polygon."""
-    stubs = [_band(p.sub(0.0, min(reach_m + 0.3, p.length_m)), -r.half_width_m, r.half_width_m) for r, p in arms]
+    that radius and leaves convex corners as they are); one simple polygon. Each arm is
+    (path leaving the junction, left kerb distance, right kerb distance) where it meets
+    the junction."""
+    stubs = [_band(p.sub(0.0, min(reach_m + 0.3, p.length_m)), -right, left) for p, left, right in arms]
     union = unary_union(stubs + [Point(node_xy).buffer(1.0)])
     closed = union.buffer(kerb_radius_m, quad_segs=8).buffer(-kerb_radius_m, quad_segs=8)
     return _largest(closed if not closed.is_empty else union).simplify(0.02)
