@@ -63,7 +63,7 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str, **overrides: Any)
     values.update({k: v for k, v in overrides.items() if v is not None})
     try:
         return cls(**values)
-    except TypeError as err:
+    except (TypeError, ConfigError) as err:     # a bad value found by the dataclass's own checks too
         raise ConfigError(f"{source}: {err}") from err
 
 

@@ -402,3 +402,12 @@ def test_bad_fusion_values_are_refused_by_name(key, value):
         FusionConfig(**{key: value})
     with pytest.raises(ConfigError, match="priors.drivable"):
         FusionConfig(priors={"drivable": 1.0})
+
+
+def test_a_bad_value_in_a_fusion_file_names_the_file(tmp_path):
+    path = tmp_path / "fusion.toml"
+    path.write_text("threshold = 2.0\n")
+    from hdmap.cli.options import load_fusion_config
+
+    with pytest.raises(ConfigError, match=r"fusion.toml: fusion config: threshold = 2.0; expected in \(0, 1\)"):
+        load_fusion_config(str(path))
