@@ -149,15 +149,15 @@ class _Window:
         rows, cols: the block.
         start: where its cells begin in the view's packed per-class buffers.
         weight: (h, w) float32 confidence over the block (contiguous).
-        prior_term: (C, h, w) float32 -w logit(prior) over the block; None when every
-            prior is 0.5 (the term is zero).
+        prior_terms: per class, (h, w) float32 -w logit(prior) over the block; None for
+            a class whose prior is 0.5 (the term is zero).
     """
 
     rows: slice
     cols: slice
     start: int
     weight: np.ndarray
-    prior_term: np.ndarray | None
+    prior_terms: tuple[np.ndarray | None, ...]
 
     def of(self, packed: np.ndarray) -> np.ndarray:
         """(C, h, w) view of the block in (C, cells) `packed`."""
@@ -249,10 +249,9 @@ class Fuser:
                     continue
                 block = (slice(r0, r1), slice(int(cols[0]), int(cols[-1]) + 1))
                 weight = np.ascontiguousarray(w[block])
-                prior_term = None
-                if np.any(self._prior_logit != 0):
-                    prior_term = (-self._prior_logit[:, None, None] * weight).astype(np.float32)
-                windows.append(_Window(*block, cells, weight, prior_term))
+                prior_terms = tuple((-prior * weight).astype(np.float32) if prior != 0 else None
+                                    for prior in self._prior_logit.tolist())
+                windows.append(_Window(*block, cells, weight, prior_terms))
                 cells += weight.size
         return _View(visible, w, tuple(windows), cells, footprint_polygon(visible))
 
@@ -277,11 +276,12 @@ class Fuser:
             window_p, window_evidence = window.of(p), window.of(evidence)
             for k in range(c):
                 channel = self._groups[k // 4][rows, cols, k % 4]
-                if window.prior_term is None:
+                prior_term = window.prior_terms[k]
+                if prior_term is None:
                     np.multiply(window_evidence[k], w, out=channel)
                 else:                                   # w (logit(p) - logit(prior))
                     np.multiply(window_evidence[k], w, out=window_evidence[k])
-                    np.add(window_evidence[k], window.prior_term[k], out=channel)
+                    np.add(window_evidence[k], prior_term, out=channel)
             for j, k in enumerate(self._dynamic, start=c + 1):
                 np.multiply(window_p[k], w, out=self._groups[j // 4][rows, cols, j % 4])
 
