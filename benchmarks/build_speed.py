@@ -51,10 +51,11 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--threads", type=int, default=None, help="[the cores this process may use]")
     parser.add_argument("--backend", default="auto", choices=["auto", "torch", "onnx"])
+    parser.add_argument("--streams", type=int, default=None, help="[one per thread on ONNX Runtime]")
     parser.add_argument("--no-load", action="store_true", help="Skip the rounds beside a busy process.")
     args = parser.parse_args()
     options = BuildOptions(batch_size=args.batch_size, origin=(40.44, -79.99), threads=args.threads,
-                           backend=args.backend)
+                           backend=args.backend, streams=args.streams)
     one_build(args.log, options)  # warm-up: the ONNX export cache, page cache, lazy imports
     runs: dict[str, list[dict]] = {"idle": [], "loaded": []}
     for _ in range(args.rounds):

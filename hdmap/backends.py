@@ -63,6 +63,7 @@ _ATOL = 1e-4                                # export check: largest probability 
 
 class Backend(Protocol):
     name: str
+    streams: int  # calls that may run at once, from as many threads (`ordered_map`), to advantage
 
     def __call__(self, images: torch.Tensor) -> np.ndarray:
         """(B, 3, H, W) float in [0, 1] -> (B, C, S, S) float32 probabilities."""
@@ -79,6 +80,7 @@ class TorchBackend:
     """
 
     name = "torch"
+    streams = 1  # torch's intra-op pool is the process's: one call at a time uses it all
 
     def __init__(self, model: FTVP, optimize: bool = True):
         self.model = model
@@ -102,6 +104,7 @@ class CudaBackend:
     are oneDNN's, CPU only) in float32, so GPU maps equal CPU maps to rounding."""
 
     name = "torch-cuda"
+    streams = 1
 
     def __init__(self, model: FTVP, device: torch.device):
         self.device = device
@@ -114,14 +117,29 @@ class CudaBackend:
 
 
 class OnnxBackend:
-    """ONNX Runtime on the CPU, with the thread policy's session options."""
+    """ONNX Runtime on the CPU, with the thread policy's session options.
+
+    Args:
+        model_bytes: the ONNX model.
+        threads: threads in all (None: the policy's default).
+        source: where the model came from (for messages).
+        streams: calls meant to run at once from as many threads (a session may be run
+            concurrently); each gets `threads // streams` intra-op threads. On 2 cores two
+            one-thread calls give 1.35x the frames/s of one two-thread call: a run of the
+            CPU default's small layers leaves its second thread idle much of the time
+            (benchmarks/predict_speed.py, "streams").
+    """
 
     name = "onnx"
 
-    def __init__(self, model_bytes: bytes, threads: int | None, source: str = "model"):
+    def __init__(self, model_bytes: bytes, threads: int | None, source: str = "model", streams: int = 1):
         import onnxruntime as ort
 
-        self.session = ort.InferenceSession(model_bytes, ort_session_options(threads),
+        from hdmap.threads import default_threads
+
+        self.streams = max(1, int(streams))
+        per_call = max(1, (threads or default_threads()) // self.streams)
+        self.session = ort.InferenceSession(model_bytes, ort_session_options(per_call),
                                             providers=["CPUExecutionProvider"])
         self.input_name = self.session.get_inputs()[0].name
         self.source = source
@@ -279,9 +297,11 @@ def auto_backend() -> str:
 
 
 def make_backend(name: str, model: FTVP, weights: Path, threads: int | None,
-                 device: torch.device | None = None) -> Backend:
+                 device: torch.device | None = None, streams: int = 1) -> Backend:
     """The backend `name` ("auto", "torch" or "onnx") for `model`, loaded from `weights`,
-    on `device` (the CPU by default; on CUDA the network runs in torch).
+    on `device` (the CPU by default; on CUDA the network runs in torch). `streams`: calls
+    the caller will run at once (ONNX Runtime splits `threads` among them; torch backends
+    run one at a time, their `streams` is 1).
 
     Raises:
         ConfigError: an unknown name; "onnx" without onnxruntime/onnx, when the model
@@ -308,12 +328,12 @@ def make_backend(name: str, model: FTVP, weights: Path, threads: int | None,
     try:
         data, path = cached_onnx(weights, model)
         try:
-            return OnnxBackend(data, threads, source=str(path) if path else "memory")
+            return OnnxBackend(data, threads, source=str(path) if path else "memory", streams=streams)
         except Exception as err:  # onnxruntime's errors derive from Exception only
             # An entry that passed its digest but does not load (e.g. another onnxruntime).
             log.warning("%s: cached ONNX model does not load (%s); exporting it again", path, err)
             data, path = cached_onnx(weights, model, force=True)
-            return OnnxBackend(data, threads, source=str(path) if path else "memory")
+            return OnnxBackend(data, threads, source=str(path) if path else "memory", streams=streams)
     except ConfigError as err:
         if name == "onnx":
             raise ConfigError(f"{weights}: {err}") from err

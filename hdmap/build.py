@@ -11,10 +11,11 @@ import json
 import logging
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from rasterio import features
@@ -27,7 +28,7 @@ from hdmap.data.records import CameraFrame, VectorMap
 from hdmap.devices import DEVICES, select_device
 from hdmap.errors import ConfigError, FormatError, HdmapError
 from hdmap.export import FORMATS
-from hdmap.export.files import export_raster
+from hdmap.export.files import export_raster, needs_vectors
 from hdmap.export.raster import MapRaster
 from hdmap.export.rerun import RerunRecorder
 from hdmap.geometry.geo import GeoReference
@@ -35,9 +36,10 @@ from hdmap.geometry.grid import BevGrid
 from hdmap.mapping.fusion import DYNAMIC_CLASSES, Fuser, FusionConfig
 from hdmap.mapping.tiles import TiledMap
 from hdmap.outputs import OutputFolder
-from hdmap.pipeline import Worker, prefetch
+from hdmap.pipeline import Worker, ordered_map, prefetch
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 STATE_DIR = "map_state"
 PIPELINE_DEPTH = 4  # frames queued between reader, network and writer
@@ -58,6 +60,8 @@ class BuildOptions:
         threads: threads of the network and image resampling (None: hdmap.threads' default).
         backend: network backend, "auto", "torch" or "onnx" (hdmap.backends).
         device: "auto", "cpu" or "cuda" (hdmap.devices) for the network.
+        streams: batches in the network at once (None: one per thread where the backend
+            gains from it, ONNX Runtime on the CPU; `hdmap.predict.Predictor`).
         classes: class set of ground-truth BEVs (`hdmap.data.groundtruth.CLASS_SETS`; None:
             "default"). Only for bev_source "groundtruth": a network's classes are its own.
     """
@@ -73,6 +77,7 @@ class BuildOptions:
     threads: int | None = None
     backend: str = "auto"
     device: str = "cpu"
+    streams: int | None = None
     classes: str | None = None
 
     @property
@@ -87,6 +92,9 @@ class BuildOptions:
             raise ConfigError(f"--batch-size {self.batch_size}: expected a whole number of frames >= 1")
         if self.device not in DEVICES:
             raise ConfigError(f"--device {self.device!r}: expected one of {DEVICES}")
+        if self.streams is not None and (isinstance(self.streams, bool) or not isinstance(self.streams, int)
+                                         or self.streams < 1):
+            raise ConfigError(f"streams {self.streams!r}: expected a whole number of batches >= 1")
         if self.bev_source not in ("model", "groundtruth"):
             raise ConfigError(f"bev source {self.bev_source!r}; expected 'model' or 'groundtruth'")
         if self.classes is not None:
@@ -194,40 +202,52 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
         device = select_device(options.device)
         batch_size = options.batch_size or (CUDA_BATCH if device.type == "cuda" else 1)
         predictor = Predictor(options.weights, batch_size=batch_size, threads=options.threads,
-                              backend=options.backend, device=options.device)
+                              backend=options.backend, device=options.device, streams=options.streams)
         classes = predictor.classes
     fuser = Fuser.new_map(classes, options.fusion, city=sequence.city)
     fuser.map.logs.append(sequence.log_id)
+    from hdmap.vectorize.evaluate import frame_vector_ap, map_vector_ap, metric_classes
+    from hdmap.vectorize.extract import vectorize_raster
+    from hdmap.vectorize.truth import map_elements
+
+    # The log map's elements, built once for the whole-map and the per-frame vector AP.
+    truth = map_elements(vector_map) if vector_map is not None and metric_classes(classes) else None
 
     out = Path(out)
     recorder = None
-    with output:
+    with output, ThreadPoolExecutor(max_workers=1, thread_name_prefix="hdmap-score") as pool:
         tmp = output.staging
         try:
             output.require_space(expected_output_bytes(sequence, classes, options))
             if "rrd" in options.formats:
                 recorder = RerunRecorder(tmp / "map.rrd", classes, georef, sequence.log_id)
-            summary = _run(sequence, predictor, fuser, recorder, grid, vector_map, options, progress, classes)
+            summary, kept = _run(sequence, predictor, fuser, recorder, grid, vector_map, truth, options, progress,
+                                 classes)
             if fuser.frames == 0:
                 raise FormatError(f"{log_dir}: no frame could be used ({len(sequence.skipped)} skipped: "
                                   f"{sequence.skipped[0].reason if sequence.skipped else 'none read'})")
+            # The per-frame vector AP (GEOS, which releases the GIL) beside the exports.
+            per_frame_ap = pool.submit(_timed_call, frame_vector_ap, kept, classes, vector_map, options.fusion,
+                                       truth) if kept else None
             t0 = time.perf_counter()
             fuser.map.save(tmp / STATE_DIR,
                            extra={"georeference": georef_dict(georef), "fusion": to_dict(options.fusion)})
             raster = MapRaster.from_map(fuser.map, options.fusion)
-            written = export_raster(raster, tmp, options.formats, georef)
+            # Extracted once: for the exports, the recording and the vector AP.
+            vectors = vectorize_raster(raster) if truth is not None or needs_vectors(raster, options.formats) else None
+            written = export_raster(raster, tmp, options.formats, georef, vectors)
             if recorder is not None:
-                recorder.close(raster)
+                recorder.close(raster, vectors=vectors)
                 recorder = None
                 written["rrd"] = "map.rrd"
             summary["timings_s"]["export"] = time.perf_counter() - t0
             summary.update(_map_summary(raster, fuser.map))
             if vector_map is not None and DRIVABLE in classes:
                 summary["accuracy"] = drivable_accuracy(raster, vector_map)
-            from hdmap.vectorize.evaluate import map_vector_ap, metric_classes
-
-            if vector_map is not None and metric_classes(classes):
-                summary["vector_ap"] = map_vector_ap(raster, vector_map)
+            if truth is not None:
+                summary["vector_ap"] = map_vector_ap(raster, vector_map, vectors, truth)
+            if per_frame_ap is not None:
+                summary["per_frame_vector_ap"], summary["timings_s"]["per_frame_vector_ap"] = per_frame_ap.result()
             summary["outputs"] = {**written, "map_state": STATE_DIR, "summary": "summary.json"}
             summary["georeference"] = georef_dict(georef)
             summary["config"] = {"log": str(log_dir), "out": str(out), **to_dict(options),
@@ -240,6 +260,13 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
             if recorder is not None:
                 recorder.abort()
             raise
+
+
+def _timed_call(fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
+    """(fn(*args), seconds it took)."""
+    t = time.perf_counter()
+    result = fn(*args)
+    return result, time.perf_counter() - t
 
 
 def _timed(items: Iterator, timings: dict[str, float], key: str) -> Iterator:
@@ -255,24 +282,28 @@ def _timed(items: Iterator, timings: dict[str, float], key: str) -> Iterator:
         yield item
 
 
-def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map, options: BuildOptions,
-         progress: bool, classes: tuple[str, ...]) -> dict[str, Any]:
+def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map, truth, options: BuildOptions,
+         progress: bool, classes: tuple[str, ...]) -> tuple[dict[str, Any], list]:
     """The frame loop, pipelined (hdmap.pipeline): a reader thread loads, decodes and
     resamples the next frames (or rasterises their ground truth), the caller's thread runs
     the network, and a writer thread fuses, scores and records the frames behind it.
     Timings are per stage, each measured in its own thread: `read` (reader), `wait_input` +
     `predict` + `wait_output` (the caller's, adding up to `loop`), `fuse`,
-    `per_frame_accuracy`, `record` (writer); stages in different threads overlap."""
+    `per_frame_accuracy`, `record` (writer); stages in different threads overlap.
+
+    Returns the summary of the loop and the frames kept for the per-frame vector AP
+    (`truth`: the map's elements; None keeps none)."""
     timings = dict.fromkeys(("read", "wait_input", "predict", "wait_output", "fuse", "per_frame_accuracy",
                              "record"), 0.0)
     drivable = classes.index(DRIVABLE) if DRIVABLE in classes else None
     per_frame_iou: list[float] = []
     rasterizer: GroundTruthRasterizer | None = None
     total = sequence.count(options.every)
-    from hdmap.vectorize.evaluate import BevFrame, frame_vector_ap, metric_classes, sampled_frames
+    from hdmap.vectorize.evaluate import BevFrame, sampled_frames
 
-    # The frames of the per-frame vector AP, copied as they pass: a bounded few, not the log.
-    sampled = set(sampled_frames(total, options.every)) if vector_map is not None and metric_classes(classes) else set()
+    # The frames of the per-frame vector AP (`truth`: the map's elements, None where none
+    # are scored), copied as they pass: a bounded few, not the log.
+    sampled = set(sampled_frames(total, options.every)) if truth is not None else set()
     kept: list[BevFrame] = []
     bar = tqdm(total=total, desc=f"building {sequence.log_id}", unit="frame", disable=not progress)
 
@@ -289,8 +320,8 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
         if predictor is not None and vector_map is not None and drivable is not None:
             if rasterizer is None or not same_camera(rasterizer.camera, frame.camera):
                 rasterizer = GroundTruthRasterizer(grid, frame.camera, class_set("default")[:1])
-            truth = rasterizer(frame.city_SE3_ego, vector_map, None).masks[0]
-            iou = _frame_iou(probabilities[drivable] > options.fusion.threshold, truth, visible)
+            road = rasterizer(frame.city_SE3_ego, vector_map, None).masks[0]
+            iou = _frame_iou(probabilities[drivable] > options.fusion.threshold, road, visible)
             if iou is not None:
                 per_frame_iou.append(iou)
         timings["per_frame_accuracy"] += time.perf_counter() - t
@@ -313,15 +344,20 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
     writer: Worker[tuple[CameraFrame, np.ndarray, np.ndarray]] = Worker(write, depth=PIPELINE_DEPTH)
     loop_start = time.perf_counter()
     try:
-        batch: list[tuple[CameraFrame, np.ndarray, np.ndarray]] = []
         stream = _timed(prefetch(_timed(inputs(), timings, "read"), depth=PIPELINE_DEPTH), timings, "wait_input")
-        for item in stream:
-            batch.append(item)
-            if predictor is None or len(batch) == predictor.batch_size:
-                _predict_and_submit(batch, predictor, writer, timings)
-                batch = []
-        if batch:
-            _predict_and_submit(batch, predictor, writer, timings)
+        size = predictor.batch_size if predictor is not None else 1
+        streams = predictor.streams if predictor is not None else 1
+        # The network on `streams` batches at once (one per core, on ONNX Runtime), results
+        # in frame order. Time in `results` is waiting for inputs (counted by `stream`,
+        # subtracted below) or for the network.
+        results = ordered_map(lambda batch: _predict(batch, predictor), _batches(stream, size), streams)
+        t_results = timings["wait_input"]
+        for _, predicted in _timed(results, timings, "predict"):
+            for result in predicted:
+                t = time.perf_counter()
+                writer.submit(result)
+                timings["wait_output"] += time.perf_counter() - t
+        timings["predict"] -= timings["wait_input"] - t_results
         t = time.perf_counter()
         writer.close()
         timings["wait_output"] += time.perf_counter() - t
@@ -347,28 +383,29 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
     }
     if per_frame_iou:
         summary["per_frame"] = {"drivable_iou_mean": float(np.mean(per_frame_iou)), "frames": len(per_frame_iou)}
-    if sampled:
-        t = time.perf_counter()
-        summary["per_frame_vector_ap"] = frame_vector_ap(kept, classes, vector_map, options.fusion)
-        summary["timings_s"]["per_frame_vector_ap"] = time.perf_counter() - t
-    return summary
+    return summary, kept
 
 
-def _predict_and_submit(batch: list[tuple[CameraFrame, np.ndarray, np.ndarray]], predictor, writer: Worker,
-                        timings: dict[str, float]) -> None:
-    """Run the network on a batch of (frame, input image, visible) (for ground truth the
-    second item already is the BEV) and hand each result to the writer."""
-    t = time.perf_counter()
+def _batches(items: Iterator[T], size: int) -> Iterator[list[T]]:
+    """`items` in lists of `size` (the last one shorter)."""
+    batch: list[T] = []
+    for item in items:
+        batch.append(item)
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def _predict(batch: list[tuple[CameraFrame, np.ndarray, np.ndarray]],
+             predictor) -> list[tuple[CameraFrame, np.ndarray, np.ndarray]]:
+    """The network on a batch of (frame, input image, visible): (frame, probabilities,
+    visible) each. For ground truth (no predictor) the second item already is the BEV."""
     if predictor is None:
-        results = batch
-    else:
-        probabilities = predictor.probabilities([image for _, image, _ in batch])
-        results = [(frame, p, visible) for (frame, _, visible), p in zip(batch, probabilities, strict=True)]
-    timings["predict"] += time.perf_counter() - t
-    for result in results:
-        t = time.perf_counter()
-        writer.submit(result)
-        timings["wait_output"] += time.perf_counter() - t
+        return batch
+    probabilities = predictor.probabilities([image for _, image, _ in batch])
+    return [(frame, p, visible) for (frame, _, visible), p in zip(batch, probabilities, strict=True)]
 
 
 def _map_summary(raster: MapRaster, tiled_map: TiledMap) -> dict[str, Any]:
@@ -411,10 +448,13 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
         tmp = output.staging
         merged.save(tmp / STATE_DIR, extra={"georeference": georef_dict(georef), "fusion": to_dict(fusion)})
         raster = MapRaster.from_map(merged, fusion)
-        written = export_raster(raster, tmp, formats, georef)
+        from hdmap.vectorize.extract import vectorize_raster
+
+        vectors = vectorize_raster(raster) if needs_vectors(raster, formats) else None  # once for all formats
+        written = export_raster(raster, tmp, formats, georef, vectors)
         if "rrd" in formats:
             recorder = RerunRecorder(tmp / "map.rrd", merged.classes, georef, "+".join(merged.logs))
-            recorder.close(raster)
+            recorder.close(raster, vectors=vectors)
             written["rrd"] = "map.rrd"
         summary = {"states": [str(s) for s in states], "logs": merged.logs, **_map_summary(raster, merged),
                    "outputs": {**written, "map_state": STATE_DIR}, "georeference": georef_dict(georef)}

@@ -6,17 +6,21 @@ and fusing and recording (numpy, OpenCV, Rerun) all release the GIL for most of 
 time, so plain threads overlap them. Queues are bounded, so memory stays a few frames
 deep whatever the log's length. An exception in a worker thread is raised in the caller's
 thread, at the next item (reading) or at `close` (writing), and a caller that stops early
-stops the workers.
+stops the workers. `ordered_map` runs one stage on several threads at once (the network,
+one frame per core), its results in the input's order.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
+R = TypeVar("R")
 
 _DONE = object()
 _POLL_S = 0.1
@@ -70,6 +74,34 @@ def prefetch(items: Iterable[T], depth: int = 4, name: str = "hdmap-reader") -> 
     finally:
         stop.set()
         thread.join()
+
+
+def ordered_map(fn: Callable[[T], R], items: Iterable[T], workers: int,
+                name: str = "hdmap-network") -> Iterator[tuple[T, R]]:
+    """(item, fn(item)) for each of `items`, in their order, with up to `workers` calls
+    of `fn` running at once on a thread pool (`workers` <= 1: in the caller's thread).
+
+    `items` is consumed in the caller's thread, `workers` items ahead of what has been
+    yielded. An exception of `fn` is raised here, at its item; stopping early cancels the
+    calls not started and waits for those running.
+    """
+    if workers <= 1:
+        for item in items:
+            yield item, fn(item)
+        return
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=name)
+    pending: deque[tuple[T, Future]] = deque()
+    try:
+        for item in items:
+            pending.append((item, pool.submit(fn, item)))
+            if len(pending) >= workers:
+                first, future = pending.popleft()
+                yield first, future.result()
+        while pending:
+            first, future = pending.popleft()
+            yield first, future.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 class Worker(Generic[T]):

@@ -111,11 +111,15 @@ class Predictor:
             or "onnx" (hdmap.backends).
         device: "auto" (CUDA where available), "cpu" or "cuda" (hdmap.devices); on CUDA the
             network runs in torch, and batches of `batch_size` frames pay.
+        streams: calls of `probabilities` the caller runs at once from its own threads
+            (`hdmap.pipeline.ordered_map`); None: one per thread where the backend gains
+            from it (ONNX Runtime on the CPU), else 1. `self.streams` is what the backend
+            took: a caller that calls from one thread passes 1.
     """
 
     def __init__(self, weights: Path | None = None, config: ModelConfig | None = None,
                  batch_size: int = 1, threads: int | None = None, backend: str = "auto",
-                 device: str = "cpu"):
+                 device: str = "cpu", streams: int | None = 1):
         self.weights = resolve_weights(weights)
         self.model, payload = load_model(self.weights, expected=config)
         self.config: ModelConfig = self.model.config
@@ -129,7 +133,10 @@ class Predictor:
         self.warp = InputWarp(self.config.input)
         self.thread_policy = configure_threads(threads)
         self.device = select_device(device)
-        self.backend = make_backend(backend, self.model, self.weights, self.thread_policy.threads, self.device)
+        threads = self.thread_policy.threads
+        self.backend = make_backend(backend, self.model, self.weights, threads, self.device,
+                                    streams=threads if streams is None else max(1, int(streams)))
+        self.streams = self.backend.streams
 
     @torch.inference_mode()
     def probabilities(self, images: list[np.ndarray]) -> np.ndarray:

@@ -421,3 +421,24 @@ def test_classes_are_refused_with_a_network_or_unknown(sim_log, tmp_path):
                                       "--out", str(tmp_path / "m")])
     assert result.exit_code == 1 and "only for --bev-source groundtruth" in result.output
     assert not (tmp_path / "m").exists()
+
+
+def test_networks_in_flight_side_by_side_give_the_same_map_as_one_at_a_time(tmp_path):
+    """`streams`: frames run through ONNX Runtime two at a time, fused in frame order."""
+    pytest.importorskip("onnxruntime")
+    maps = {}
+    for streams in (1, 2):
+        options = BuildOptions(streams=streams, threads=2, backend="onnx", formats=("geotiff",), every=5)
+        summary = build_sequence(example_log(), tmp_path / f"s{streams}", options, progress=False)
+        assert summary["frames"]["used"] == 20
+        with np.load(tmp_path / f"s{streams}" / "map_state/tiles.npz") as z:
+            maps[streams] = {name: z[name] for name in z.files}
+    assert sorted(maps[1]) == sorted(maps[2])
+    for name in maps[1]:
+        np.testing.assert_array_equal(maps[1][name], maps[2][name])
+
+
+def test_streams_must_be_a_positive_whole_number():
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ConfigError, match="streams"):
+            BuildOptions(streams=bad)

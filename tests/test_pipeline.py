@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from hdmap.pipeline import Worker, prefetch
+from hdmap.pipeline import Worker, ordered_map, prefetch
 
 
 def test_prefetch_keeps_order_and_stays_bounded():
@@ -92,3 +92,57 @@ def test_abort_drops_what_waits():
     assert len(seen) < 5 or seen == list(range(5))
     with pytest.raises(RuntimeError, match="aborted"):
         worker.submit(9)
+
+
+def test_ordered_map_runs_calls_at_once_and_yields_in_input_order():
+    running, most = 0, 0
+    lock = threading.Lock()
+
+    def slow_square(x):
+        nonlocal running, most
+        with lock:
+            running += 1
+            most = max(most, running)
+        time.sleep(0.02 * (5 - x % 5))          # later items finish first
+        with lock:
+            running -= 1
+        return x * x
+
+    got = list(ordered_map(slow_square, range(12), workers=3))
+    assert got == [(x, x * x) for x in range(12)]
+    assert most == 3                             # three in flight, never more
+
+
+def test_ordered_map_with_one_worker_stays_in_the_callers_thread():
+    caller = threading.get_ident()
+    assert [r for _, r in ordered_map(lambda _: threading.get_ident(), range(3), workers=1)] == [caller] * 3
+
+
+def test_an_error_in_ordered_map_is_raised_at_its_item_and_stops_the_pool():
+    def fail_on_three(x):
+        if x == 3:
+            raise ValueError("frame 3 is bad")
+        return x
+
+    got = []
+    with pytest.raises(ValueError, match="frame 3"):
+        for item, _ in ordered_map(fail_on_three, range(100), workers=2, name="test-net"):
+            got.append(item)
+    assert got == [0, 1, 2]
+    time.sleep(0.05)
+    assert not any(t.name.startswith("test-net") for t in threading.enumerate())
+
+
+def test_stopping_ordered_map_early_consumes_only_what_is_in_flight():
+    taken = []
+
+    def items():
+        for i in range(1000):
+            taken.append(i)
+            yield i
+
+    stream = ordered_map(lambda x: x, items(), workers=2, name="test-net")
+    assert [next(stream) for _ in range(3)] == [(0, 0), (1, 1), (2, 2)]
+    stream.close()
+    assert len(taken) <= 3 + 2
+    assert not any(t.name.startswith("test-net") for t in threading.enumerate())

@@ -13,19 +13,33 @@ from hdmap.export.png import write_map_png, write_tiles
 from hdmap.export.raster import MapRaster
 from hdmap.export.vector import write_geojson, write_vectors_geojson
 from hdmap.geometry.geo import GeoReference
+from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import vectorize_raster
 
 log = logging.getLogger(__name__)
 
 
+def draws_vectors(raster: MapRaster) -> bool:
+    """Whether the pictures of `raster` show its vector elements: maps with lane-line
+    layers do (pictures of the other class sets stay as they were)."""
+    return bool(set(LANE_CLASSES.values()) & set(raster.classes))
+
+
+def needs_vectors(raster: MapRaster, formats: tuple[str, ...]) -> bool:
+    """Whether `export_raster(raster, ..., formats)` uses the raster's vector elements."""
+    return draws_vectors(raster) or bool({"vectors", "osm"} & set(formats))
+
+
 def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
-                  georef: GeoReference | None) -> dict[str, Any]:
-    """Write the raster exports (everything but rrd) into `out`; returns what was written."""
+                  georef: GeoReference | None, vectors: MapVectors | None = None) -> dict[str, Any]:
+    """Write the raster exports (everything but rrd) into `out`; returns what was written.
+
+    `vectors`: `vectorize_raster(raster)` where the caller already has it (extracted here
+    when needed and not given)."""
     written: dict[str, Any] = {}
-    # Vector elements: for their own formats, and drawn on the pictures of maps that have
-    # lane-line layers (pictures of the other class sets stay as they were).
-    draw = bool(set(LANE_CLASSES.values()) & set(raster.classes))
-    vectors = vectorize_raster(raster) if draw or {"vectors", "osm"} & set(formats) else None
+    draw = draws_vectors(raster)
+    if vectors is None and needs_vectors(raster, formats):
+        vectors = vectorize_raster(raster)
     if "png" in formats:
         write_map_png(raster, out / "map.png", vectors=vectors if draw else None)
         written["png"] = "map.png"
@@ -55,4 +69,4 @@ def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
     return written
 
 
-__all__ = ["export_raster"]
+__all__ = ["draws_vectors", "export_raster", "needs_vectors"]

@@ -183,8 +183,9 @@ class RerunRecorder:
             rec.log("geo/ego", rr.GeoPoints(lat_lon=[[lat, lon]], radii=rr.Radius.ui_points(8.0),
                                             colors=[(255, 80, 0)]))
 
-    def close(self, raster: MapRaster | None, max_side_px: int = 4096) -> None:
-        """Log the stitched map and the trajectory (static), finish the file."""
+    def close(self, raster: MapRaster | None, max_side_px: int = 4096, vectors: MapVectors | None = None) -> None:
+        """Log the stitched map and the trajectory (static), finish the file. `vectors`:
+        `vectorize_raster(raster)` where the caller has it (extracted here if needed)."""
         rec = self.rec
         if self.positions:
             path = np.array(self.positions)
@@ -208,7 +209,8 @@ class RerunRecorder:
                                            vertex_normals=np.tile([0.0, 0.0, 1.0], (len(vertices), 1))),
                     static=True)
             if set(LANE_CLASSES.values()) & set(raster.classes):
-                log_vectors(rec, vectorize_raster(raster), np.array(self.positions).reshape(-1, 3))
+                log_vectors(rec, vectors if vectors is not None else vectorize_raster(raster),
+                            np.array(self.positions).reshape(-1, 3))
         # Bounded: on a full or failing disk the file writer stops, and an unbounded flush
         # could wait for it forever (deaf to Ctrl-C).
         try:

@@ -95,11 +95,14 @@ def score_pairs(pairs: list[VectorPair], classes: tuple[str, ...]) -> dict[str, 
     return result
 
 
-def map_vector_ap(raster: MapRaster, vector_map: VectorMap, vectors: MapVectors | None = None) -> dict[str, Any]:
+def map_vector_ap(raster: MapRaster, vector_map: VectorMap, vectors: MapVectors | None = None,
+                  truth: MapVectors | None = None) -> dict[str, Any]:
     """Whole-map Chamfer AP (`hdmap.vectorize.metric.vector_ap`) of `raster`'s elements
-    (`vectors`, extracted when not given) against `vector_map`, both clipped to the
-    observed region. Classes the raster has no layer for are left out."""
-    return score_pairs([map_pair(raster, map_elements(vector_map), vectors)], metric_classes(raster.classes))
+    (`vectors`, extracted when not given) against `vector_map` (`truth`: its
+    `map_elements`, built when not given), both clipped to the observed region. Classes
+    the raster has no layer for are left out."""
+    truth = truth if truth is not None else map_elements(vector_map)
+    return score_pairs([map_pair(raster, truth, vectors)], metric_classes(raster.classes))
 
 
 def observed_raster(tiled_map: TiledMap, config: FusionConfig) -> MapRaster | None:
@@ -124,7 +127,7 @@ def frame_pairs(frames: list[BevFrame], classes: tuple[str, ...], truth: MapVect
 
 
 def frame_vector_ap(frames: list[BevFrame], classes: tuple[str, ...], vector_map: VectorMap,
-                    config: FusionConfig) -> dict[str, Any]:
+                    config: FusionConfig, truth: MapVectors | None = None) -> dict[str, Any]:
     """Per-frame Chamfer AP: `frame_pairs` pooled (`hdmap.vectorize.metric.pooled_vector_ap`).
 
     Args:
@@ -132,12 +135,14 @@ def frame_vector_ap(frames: list[BevFrame], classes: tuple[str, ...], vector_map
         classes: the layers of their probabilities.
         vector_map: the log's map.
         config: the fusion parameters of the whole map.
+        truth: `map_elements(vector_map)` where the caller has it (built when not given).
 
     Returns:
         The keys of `map_vector_ap` (`observed_area_m2` summed over the frames), plus
         `frames` (`frames_scored`).
     """
-    result = score_pairs(frame_pairs(frames, classes, map_elements(vector_map), config), metric_classes(classes))
+    truth = truth if truth is not None else map_elements(vector_map)
+    result = score_pairs(frame_pairs(frames, classes, truth, config), metric_classes(classes))
     result["frames"] = frames_scored(frames)
     return result
 

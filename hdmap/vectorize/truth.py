@@ -40,16 +40,17 @@ def _boundaries(vector_map: VectorMap) -> list[tuple[np.ndarray, LaneMark]]:
 
 
 def _dedupe(lines: list[tuple[np.ndarray, LaneMark]]) -> list[tuple[np.ndarray, LaneMark]]:
-    kept: list[tuple[np.ndarray, LaneMark]] = []
-    geoms: list[LineString] = []
-    for xy, mark in lines:
-        g = LineString(xy)
-        if any(k[1].color == mark.color and g.hausdorff_distance(h) < DUPLICATE_M
-               for k, h in zip(kept, geoms, strict=True)):
-            continue
-        kept.append((xy, mark))
-        geoms.append(g)
-    return kept
+    """`lines` without those within `DUPLICATE_M` (Hausdorff) of an earlier kept line of
+    their colour. Only lines whose boxes come that close can be, so an STRtree of the
+    boxes picks the candidates (the pairwise test alone is quadratic in the map's lines)."""
+    geoms = [LineString(xy) for xy, _ in lines]
+    tree = shapely.STRtree(geoms)
+    kept = np.zeros(len(lines), bool)
+    for i, (g, (_, mark)) in enumerate(zip(geoms, lines, strict=True)):
+        near = tree.query(shapely.box(*g.bounds).buffer(DUPLICATE_M, join_style="mitre"))
+        kept[i] = not any(j < i and kept[j] and lines[j][1].color == mark.color
+                          and g.hausdorff_distance(geoms[j]) < DUPLICATE_M for j in sorted(near))
+    return [line for line, keep in zip(lines, kept, strict=True) if keep]
 
 
 def _join(lines: list[tuple[np.ndarray, LaneMark]]) -> list[tuple[np.ndarray, LaneMark]]:
