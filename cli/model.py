@@ -1,4 +1,5 @@
-"""`hdmap model info`: parameters and FLOPs of a model config."""
+"""`hdmap model info`: parameters and FLOPs of a model config; `pack`: shipped-size
+checkpoints; `fit-lines`: how a checkpoint's lane paint is read into styled lines."""
 
 from __future__ import annotations
 
@@ -66,7 +67,8 @@ def pack_command(checkpoint: Path, out: Path, full: bool) -> None:
     from hdmap.model.checkpoint import load_model, save_checkpoint
 
     model, payload = load_model(checkpoint)
-    keep = {k: payload[k] for k in ("train_config", "class_frequencies", "train_logs", "val_logs") if k in payload}
+    keep = {k: payload[k] for k in ("train_config", "class_frequencies", "train_logs", "val_logs", "line_settings")
+            if k in payload}
     if "history" in payload:
         keep["history"] = [{"epoch": h["epoch"], "loss": h["loss"].get("total"),
                             "val_iou": {c: v["iou"] for c, v in h["val"]["classes"].items()}}
@@ -75,3 +77,65 @@ def pack_command(checkpoint: Path, out: Path, full: bool) -> None:
                     half=not full)
     click.echo(f"{out}: {out.stat().st_size / 1e6:.1f} MB, epoch {payload['epoch'] + 1}, "
                f"{'float32' if full else 'float16'}")
+
+
+@model_group.command("fit-lines")
+@click.argument("checkpoint", type=click.Path(path_type=Path))
+@click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--out", "out", required=True, type=click.Path(path_type=Path),
+              help="The checkpoint to write: CHECKPOINT with the fitted settings (a new file).")
+@click.option("--every", default=1, show_default=True, help="Fuse every n-th frame of each log.")
+@json_option
+def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every: int, as_json: bool) -> None:
+    """Fit the widths that tell dashed, solid and double lane lines apart in the maps
+    CHECKPOINT builds, on LOGS (validation logs with a map: never those you report
+    figures on), and write CHECKPOINT with them as --out. Builds, eval and exports with
+    the new file read its lines that way (hdmap.vectorize.fit)."""
+    import tempfile
+
+    import torch
+
+    from hdmap.build import BuildOptions, build_sequence, load_state
+    from hdmap.config import from_dict, to_dict
+    from hdmap.data import expand_logs, open_sequence
+    from hdmap.errors import FormatError, OutputError
+    from hdmap.export.raster import MapRaster
+    from hdmap.mapping.fusion import FusionConfig
+    from hdmap.model.checkpoint import load_model, save_checkpoint
+    from hdmap.shipped import resolve_weights
+    from hdmap.vectorize.fit import LaneMap, fit_line_settings
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, line_settings
+    from hdmap.vectorize.truth import map_elements
+
+    weights = resolve_weights(checkpoint)
+    if out.exists():
+        raise OutputError(f"{out}: exists; fit-lines writes a new checkpoint (remove it or pick another name)")
+    model, payload = load_model(weights)
+    base = line_settings(payload.get(LINE_SETTINGS_KEY), str(weights))
+    maps = []
+    with tempfile.TemporaryDirectory(prefix="hdmap-fit-lines-") as tmp:
+        for k, log_dir in enumerate(expand_logs(list(logs))):
+            vector_map = open_sequence(log_dir).vector_map
+            if vector_map is None:
+                raise FormatError(f"{log_dir}: the log has no map; fit-lines needs the true lines")
+            build_sequence(log_dir, Path(tmp) / f"log{k}", BuildOptions(weights=weights, every=every, formats=("png",)),
+                           progress=not as_json)
+            tiled_map, meta = load_state(Path(tmp) / f"log{k}")
+            fusion = from_dict(FusionConfig, meta.get("fusion") or {}, f"{log_dir} (fusion)")
+            maps.append(LaneMap.of(MapRaster.from_map(tiled_map, fusion), map_elements(vector_map)))
+    try:
+        settings, report = fit_line_settings(maps, base)
+    except ValueError as err:
+        raise FormatError(f"{', '.join(map(str, logs))}: {err}") from err
+    extra = {k: v for k, v in payload.items() if k not in ("format", "model", "config", "epoch", "metrics")}
+    extra[LINE_SETTINGS_KEY] = to_dict(settings)
+    half = any(v.dtype == torch.float16 for v in payload["model"].values())  # packed weights stay packed
+    save_checkpoint(out, model, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=extra, half=half)
+    report.update({"checkpoint": str(weights), "out": str(out), "logs": [str(p) for p in logs]})
+    if as_json:
+        click.echo(json.dumps(report, indent=2))
+        return
+    b, a = report["before"], report["after"]
+    click.echo(f"{out}: dashed below {settings.dashed_width_m:.2f} m, double above {settings.double_width_m:.2f} m; "
+               f"style right for {a['style_accuracy']:.1%} of {a['matched_length_m']:.0f} m of matched lane line "
+               f"on these logs (was {b['style_accuracy']:.1%})")

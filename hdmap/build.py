@@ -208,10 +208,12 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
     fuser.map.logs.append(sequence.log_id)
     from hdmap.vectorize.evaluate import frame_vector_ap, map_vector_ap, metric_classes
     from hdmap.vectorize.extract import vectorize_raster
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LineSettings
     from hdmap.vectorize.truth import map_elements
 
     # The log map's elements, built once for the whole-map and the per-frame vector AP.
     truth = map_elements(vector_map) if vector_map is not None and metric_classes(classes) else None
+    lines = predictor.line_settings if predictor is not None else LineSettings()
 
     out = Path(out)
     recorder = None
@@ -228,13 +230,15 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
                                   f"{sequence.skipped[0].reason if sequence.skipped else 'none read'})")
             # The per-frame vector AP (GEOS, which releases the GIL) beside the exports.
             per_frame_ap = pool.submit(_timed_call, frame_vector_ap, kept, classes, vector_map, options.fusion,
-                                       truth) if kept else None
+                                       truth, lines) if kept else None
             t0 = time.perf_counter()
-            fuser.map.save(tmp / STATE_DIR,
-                           extra={"georeference": georef_dict(georef), "fusion": to_dict(options.fusion)})
+            extra = {"georeference": georef_dict(georef), "fusion": to_dict(options.fusion),
+                     LINE_SETTINGS_KEY: to_dict(lines)}
+            fuser.map.save(tmp / STATE_DIR, extra=extra)
             raster = MapRaster.from_map(fuser.map, options.fusion)
             # Extracted once: for the exports, the recording and the vector AP.
-            vectors = vectorize_raster(raster) if truth is not None or needs_vectors(raster, options.formats) else None
+            vectors = (vectorize_raster(raster, lines) if truth is not None or needs_vectors(raster, options.formats)
+                       else None)
             written = export_raster(raster, tmp, options.formats, georef, vectors)
             if recorder is not None:
                 recorder.close(raster, vectors=vectors)
@@ -437,6 +441,10 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
     merged, meta = load_state(states[0])
     georef = georef_from_dict(meta.get("georeference"))
     fusion = from_dict(FusionConfig, meta.get("fusion") or {}, f"{states[0]} (fusion)")
+    from hdmap.vectorize.extract import vectorize_raster
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, line_settings
+
+    lines = line_settings(meta.get(LINE_SETTINGS_KEY), str(states[0]))  # as the first state's build read them
     for path in states[1:]:
         other, other_meta = load_state(path)
         if other_meta.get("georeference") != meta.get("georeference") and origin is None:
@@ -446,11 +454,10 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
         georef = GeoReference.from_origin(*origin)
     with output:
         tmp = output.staging
-        merged.save(tmp / STATE_DIR, extra={"georeference": georef_dict(georef), "fusion": to_dict(fusion)})
+        merged.save(tmp / STATE_DIR, extra={"georeference": georef_dict(georef), "fusion": to_dict(fusion),
+                                            LINE_SETTINGS_KEY: to_dict(lines)})
         raster = MapRaster.from_map(merged, fusion)
-        from hdmap.vectorize.extract import vectorize_raster
-
-        vectors = vectorize_raster(raster) if needs_vectors(raster, formats) else None  # once for all formats
+        vectors = vectorize_raster(raster, lines) if needs_vectors(raster, formats) else None  # once for all formats
         written = export_raster(raster, tmp, formats, georef, vectors)
         if "rrd" in formats:
             recorder = RerunRecorder(tmp / "map.rrd", merged.classes, georef, "+".join(merged.logs))

@@ -53,6 +53,7 @@ from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.store import StateIndex, TileStore, check_mergeable, merge_block, plan_blocks
 from hdmap.outputs import OUTPUT_FORMAT, SUMMARY, OutputFolder, is_hdmap_output, write_json
 from hdmap.threads import available_cores, configure_threads
+from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LineSettings, line_settings
 
 log = logging.getLogger(__name__)
 
@@ -357,11 +358,13 @@ def _build_one_city(city: str, logs: list[LogEntry], out: Path, options: CityOpt
         store = TileStore.create(output.staging / STATE_DIR, states[0].layout)
         keys = _merge(states, store, engine, progress, city)
         georef = georeference_for(city, options.build.origin) if options.build.origin else _common_georef(states)
+        lines = _line_settings(states[0].folder)
         store.finish([s.logs[0] for s in states], keys,
-                     {"georeference": georef_dict(georef), "fusion": to_dict(options.build.fusion)})
+                     {"georeference": georef_dict(georef), "fusion": to_dict(options.build.fusion),
+                      LINE_SETTINGS_KEY: to_dict(lines)})
         merge_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        exported = _export(store, output.staging, options, georef, [e for e in logs if e in done], progress)
+        exported = _export(store, output.staging, options, georef, [e for e in logs if e in done], progress, lines)
         export_s = time.perf_counter() - t0
         for state in states:
             _add_log_figures(per_log[state.logs[0]], state.folder.parent)
@@ -464,9 +467,19 @@ def _add_log_figures(entry: dict[str, Any], folder: Path) -> None:
         entry["drivable_iou"] = summary["accuracy"]["drivable_iou"]
 
 
+def _line_settings(state_folder: Path) -> LineSettings:
+    """The lane-line settings a log's build read its weights' paint with (all logs of a
+    city are built with the same weights)."""
+    import json
+
+    meta = state_folder / "map.json"
+    return line_settings(json.loads(meta.read_text()).get(LINE_SETTINGS_KEY), str(meta))
+
+
 def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: list[LogEntry],
-            progress: bool) -> dict[str, Any]:
-    """The city's exports from the store, by windows; its map figures and accuracy."""
+            progress: bool, lines: LineSettings | None = None) -> dict[str, Any]:
+    """The city's exports from the store, by windows (lane lines read with `lines`); its
+    map figures and accuracy."""
     formats = options.build.formats
     raster = windowed.StoreRaster(store, options.build.fusion, progress=progress)
     written: dict[str, Any] = {}
@@ -489,7 +502,7 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
         else:
             written["geojson"] = {"file": "map.geojson",
                                   "features": windowed.write_geojson_windowed(raster, folder / "map.geojson", georef)}
-    written.update(_write_vectors(raster, folder, formats, georef))
+    written.update(_write_vectors(raster, folder, formats, georef, lines))
     truth, trajectories = _log_maps_and_paths(logs, options.build.camera)
     if "rrd" in formats:
         r = raster.resolution_m
@@ -510,7 +523,7 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
 
 
 def _write_vectors(raster: windowed.StoreRaster, folder: Path, formats: tuple[str, ...],
-                   georef: GeoReference | None) -> dict[str, Any]:
+                   georef: GeoReference | None, lines: LineSettings | None = None) -> dict[str, Any]:
     """vectors.geojson and map.osm, of the HD-map elements vectorised by windows; both are
     in WGS84, so a city without a georeference skips them."""
     wanted = {fmt: name for fmt, name in (("vectors", "vectors.geojson"), ("osm", "map.osm")) if fmt in formats}
@@ -520,7 +533,7 @@ def _write_vectors(raster: windowed.StoreRaster, folder: Path, formats: tuple[st
         for fmt in wanted:
             log.warning("%s skipped: the city has no georeference (pass --origin LAT,LON)", fmt)
         return {fmt: {"skipped": "no georeference; pass --origin LAT,LON"} for fmt in wanted}
-    vectors = windowed.vectorize_windowed(raster)
+    vectors = windowed.vectorize_windowed(raster, settings=lines)
     written: dict[str, Any] = {}
     if "vectors" in wanted:
         written["vectors"] = {"file": wanted["vectors"],

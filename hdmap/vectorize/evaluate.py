@@ -18,6 +18,7 @@ from hdmap.mapping.tiles import TiledMap
 from hdmap.vectorize.areas import clipped, observed_region
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import vectorize_raster
+from hdmap.vectorize.lines import LineSettings
 from hdmap.vectorize.metric import pooled_vector_ap
 from hdmap.vectorize.truth import map_elements
 
@@ -73,17 +74,18 @@ def sampled_frames(count: int, every: int = 1, max_frames: int = MAX_FRAMES) -> 
     return [int(k) * every for k in positions]
 
 
-def map_pair(raster: MapRaster, truth: MapVectors, vectors: MapVectors | None = None) -> VectorPair:
-    """`raster`'s elements (`vectors`, extracted when not given) and the map's (`truth`,
-    of `map_elements`), both clipped to the raster's observed region; truth of classes the
-    raster has no layer for is left out."""
+def map_pair(raster: MapRaster, truth: MapVectors, vectors: MapVectors | None = None,
+             settings: LineSettings | None = None) -> VectorPair:
+    """`raster`'s elements (`vectors`, extracted with `settings` when not given) and the
+    map's (`truth`, of `map_elements`), both clipped to the raster's observed region; truth
+    of classes the raster has no layer for is left out."""
     keep = metric_classes(raster.classes)
     if "lane_white" not in keep and "lane_yellow" not in keep:
         truth = MapVectors([], truth.crossings, truth.road_edges)
     if "ped_crossing" not in keep:
         truth = MapVectors(truth.lane_lines, [], truth.road_edges)
     region = observed_region(raster.observed, raster.city_transform())
-    vectors = vectors if vectors is not None else vectorize_raster(raster)
+    vectors = vectors if vectors is not None else vectorize_raster(raster, settings)
     return VectorPair(clipped(vectors, region), clipped(truth, region, edges=True), region.area)
 
 
@@ -113,21 +115,23 @@ def observed_raster(tiled_map: TiledMap, config: FusionConfig) -> MapRaster | No
 
 
 def frame_pairs(frames: list[BevFrame], classes: tuple[str, ...], truth: MapVectors,
-                config: FusionConfig) -> list[VectorPair]:
-    """Each frame made into a one-frame map (fused and exported with `config`, as the
-    whole map is) and `map_pair` of it against `truth` (`map_elements`). A frame without a
-    cell of enough evidence observed nothing: its pair is empty."""
+                config: FusionConfig, settings: LineSettings | None = None) -> list[VectorPair]:
+    """Each frame made into a one-frame map (fused with `config` and vectorised with
+    `settings`, as the whole map is) and `map_pair` of it against `truth` (`map_elements`).
+    A frame without a cell of enough evidence observed nothing: its pair is empty."""
     pairs = []
     for frame in frames:
         fuser = Fuser.new_map(classes, config)
         fuser.add(frame.probabilities, frame.visible, frame.city_SE3_cam, frame.timestamp_ns)
         raster = observed_raster(fuser.map, config)
-        pairs.append(VectorPair(MapVectors(), MapVectors(), 0.0) if raster is None else map_pair(raster, truth))
+        pairs.append(VectorPair(MapVectors(), MapVectors(), 0.0) if raster is None
+                     else map_pair(raster, truth, settings=settings))
     return pairs
 
 
 def frame_vector_ap(frames: list[BevFrame], classes: tuple[str, ...], vector_map: VectorMap,
-                    config: FusionConfig, truth: MapVectors | None = None) -> dict[str, Any]:
+                    config: FusionConfig, truth: MapVectors | None = None,
+                    settings: LineSettings | None = None) -> dict[str, Any]:
     """Per-frame Chamfer AP: `frame_pairs` pooled (`hdmap.vectorize.metric.pooled_vector_ap`).
 
     Args:
@@ -136,13 +140,14 @@ def frame_vector_ap(frames: list[BevFrame], classes: tuple[str, ...], vector_map
         vector_map: the log's map.
         config: the fusion parameters of the whole map.
         truth: `map_elements(vector_map)` where the caller has it (built when not given).
+        settings: lane-line extraction of the whole map (`LineSettings` defaults if None).
 
     Returns:
         The keys of `map_vector_ap` (`observed_area_m2` summed over the frames), plus
         `frames` (`frames_scored`).
     """
     truth = truth if truth is not None else map_elements(vector_map)
-    result = score_pairs(frame_pairs(frames, classes, truth, config), metric_classes(classes))
+    result = score_pairs(frame_pairs(frames, classes, truth, config, settings), metric_classes(classes))
     result["frames"] = frames_scored(frames)
     return result
 

@@ -10,7 +10,10 @@
    20 degrees of both pieces' directions and little sideways offset; the cheapest joins
    are made first.
 3. Each joined line is classified: dashed when the paint covers less than
-   `solid_coverage` of its length; double when its paint is wider than
+   `solid_coverage` of its length, or is narrower than `dashed_width_m` (a network tends
+   to draw a dashed line as an unbroken but fainter, thinner one; 0, for sharp maps such
+   as ground truth, turns this off: `hdmap.vectorize.fit` sets it for a network's
+   weights); double when its paint is wider than
    `double_width_m` (a double line whose two stripes blur into one band), or when two
    lines of one colour run side by side closer than `double_spacing_m` (two resolved
    stripes, merged into their middle line).
@@ -28,6 +31,7 @@ from rasterio.transform import Affine
 from shapely.geometry import LineString
 from skimage.morphology import skeletonize
 
+from hdmap.errors import ConfigError
 from hdmap.vectorize.elements import LaneLine
 
 # Neighbour offsets, 4-neighbours first: a walk prefers them, which keeps the staircase
@@ -44,7 +48,9 @@ class LineSettings:
         max_gap_m: longest gap bridged between two pieces of a line (US dashes are 3 m
             every 12 m, the simulator's every 9 m: gaps of 9 and 6 m).
         solid_coverage: a line whose paint covers less of its length is dashed.
-        double_width_m: paint wider than this (median over the line) is a double line.
+        dashed_width_m: paint narrower than this (mean over the line) is dashed however
+            much of the line it covers (0: no such rule).
+        double_width_m: paint wider than this (mean over the line) is a double line.
         double_spacing_m: two lines of one colour this close, side by side, are the two
             stripes of one double line.
         min_line_m: joined lines shorter than this are dropped.
@@ -54,10 +60,41 @@ class LineSettings:
     min_piece_m: float = 0.6
     max_gap_m: float = 10.0
     solid_coverage: float = 0.75
+    dashed_width_m: float = 0.0
     double_width_m: float = 0.24
     double_spacing_m: float = 0.45
     min_line_m: float = 1.0
     simplify_m: float = 0.08
+
+    def __post_init__(self) -> None:
+        for name in ("min_piece_m", "max_gap_m", "solid_coverage", "dashed_width_m", "double_width_m",
+                     "double_spacing_m", "min_line_m", "simplify_m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value) or value < 0:
+                raise ConfigError(f"line settings: {name} = {value!r}; expected a finite number >= 0")
+        if self.dashed_width_m > self.double_width_m:
+            raise ConfigError(f"line settings: dashed_width_m {self.dashed_width_m} is above double_width_m "
+                              f"{self.double_width_m}; a line cannot be narrower than the one and wider than "
+                              f"the other")
+
+
+LINE_SETTINGS_KEY = "line_settings"  # where checkpoints and map states keep them
+
+
+def line_settings(data: dict | None, source: str) -> LineSettings:
+    """The `LineSettings` of a checkpoint's or map state's `LINE_SETTINGS_KEY` entry
+    (None: the defaults, for sharp maps).
+
+    Raises:
+        ConfigError: unknown keys or bad values, naming `source`.
+    """
+    from hdmap.config import from_dict
+
+    if data is None:
+        return LineSettings()
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: {LINE_SETTINGS_KEY} is {type(data).__name__}; expected a table of settings")
+    return from_dict(LineSettings, data, f"{source} ({LINE_SETTINGS_KEY})")
 
 
 @dataclass(frozen=True, eq=False)
@@ -281,7 +318,8 @@ def lane_lines(skeleton: Skeleton, color: str, transform: Affine, resolution_m: 
         cells = sum(m.cells for m in members)
         coverage = min(sum(m.paint_m for m in members) / max(length, 1e-9), 1.0)
         width = sum(m.width_sum for m in members) / cells
-        style = "solid" if coverage >= settings.solid_coverage else "dashed"
+        dashed = coverage < settings.solid_coverage or width < settings.dashed_width_m
+        style = "dashed" if dashed else "solid"
         if width > settings.double_width_m:
             style = f"double_{style}"
         lines.append(LaneLine(xy, color, style, sum(m.score_sum for m in members) / cells))

@@ -89,3 +89,23 @@ def test_demo(tmp_path):
     assert result.exit_code == 0, result.output
     assert (tmp_path / "demo" / "map" / "map.png").is_file()
     assert "hdmap view" in result.output
+
+
+def test_fit_lines_writes_the_checkpoint_with_the_widths_that_read_styles_best(tmp_path):
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LineSettings
+
+    example = PROJECT_ROOT / "examples" / "sim-0042"
+    out = tmp_path / "fitted.pt"
+    result = CliRunner().invoke(cli, ["model", "fit-lines", "cpu_hdmap", str(example), "--every", "8",
+                                      "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output[result.output.index("{"):])
+    assert report["after"]["style_accuracy"] >= report["before"]["style_accuracy"]
+    assert report["after"]["matched_length_m"] > 50.0
+    payload = load_checkpoint(out)
+    assert LineSettings(**payload[LINE_SETTINGS_KEY]).dashed_width_m == report["settings"]["dashed_width_m"]
+    shipped = load_checkpoint(PROJECT_ROOT / "hdmap" / "weights" / "cpu_hdmap.pt")
+    for name, tensor in shipped["model"].items():          # the weights themselves are untouched
+        assert payload["model"][name].dtype == tensor.dtype and bool((payload["model"][name] == tensor).all())
+    again = CliRunner().invoke(cli, ["model", "fit-lines", "cpu_hdmap", str(example), "--out", str(out)])
+    assert again.exit_code != 0 and "exists" in again.output

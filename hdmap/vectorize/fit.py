@@ -1,0 +1,110 @@
+"""Fitting how lane lines are read from a network's maps: the style rules of `LineSettings`.
+
+The default rules suit sharp paint (ground truth, or a network that draws it crisply): a
+dashed line has gaps, a double line is wider than a single one. A trained network blurs:
+the CPU models draw a dashed line as an unbroken but thinner band (about 0.35 m wide at
+p > 0.5 on fused maps, against 0.65 m for a solid one), and every line wider than the
+0.24 m a double line's two stripes cover. So the widths that tell the styles apart are a
+property of the weights, fitted on maps those weights built from validation logs (never
+the logs a figure is then reported on) and stored with them (`LINE_SETTINGS_KEY` in the
+checkpoint: `hdmap model fit-lines`).
+
+The fit is a grid search of `dashed_width_m` and `double_width_m` for the largest share of
+matched lane-line length whose style is right (`hdmap.vectorize.metric`'s
+`lane_attributes`), pooled over the maps; ties go to the smaller widths (the search order).
+The skeleton of each map is traced once; only the classification runs per candidate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from hdmap.data.groundtruth import LANE_CLASSES
+from hdmap.export.raster import MapRaster
+from hdmap.vectorize.areas import clipped, observed_region
+from hdmap.vectorize.elements import MapVectors
+from hdmap.vectorize.lines import LineSettings, Skeleton, lane_lines
+from hdmap.vectorize.metric import pooled_vector_ap
+
+DASHED_WIDTHS_M = tuple(np.round(np.arange(0.0, 0.81, 0.05), 2).tolist())
+DOUBLE_WIDTHS_M = tuple(np.round(np.arange(0.25, 1.21, 0.05), 2).tolist())
+
+
+@dataclass(frozen=True, eq=False)
+class LaneMap:
+    """What the fit needs of one map: its paint skeletons and the true lines around them.
+
+    Attributes:
+        skeletons: {colour: `Skeleton` of that colour's paint} of the whole map.
+        region: the observed region (city metres) the lines are compared inside.
+        truth: the log map's lane lines (`map_elements`), clipped to `region`.
+        transform, resolution_m: the raster's geometry.
+    """
+
+    skeletons: dict[str, Skeleton]
+    region: Any
+    truth: MapVectors
+    transform: Any
+    resolution_m: float
+
+    @classmethod
+    def of(cls, raster: MapRaster, truth: MapVectors) -> LaneMap:
+        """The lane map of a fused `raster` against the map's elements `truth` (unclipped)."""
+        region = observed_region(raster.observed, raster.city_transform())
+        skeletons = {}
+        for color, name in LANE_CLASSES.items():
+            if name in raster.classes:
+                p = np.nan_to_num(raster.probabilities[raster.classes.index(name)], nan=0.0)
+                skeletons[color] = Skeleton.of(raster.observed & (p > raster.threshold), p)
+        lanes = MapVectors([ln for ln in truth.lane_lines if ln.color in skeletons], [], [])
+        return cls(skeletons, region, clipped(lanes, region), raster.city_transform(), raster.resolution_m)
+
+    def lines(self, settings: LineSettings) -> MapVectors:
+        """The map's lane lines read with `settings`, clipped to its region."""
+        found = [line for color, skeleton in self.skeletons.items()
+                 for line in lane_lines(skeleton, color, self.transform, self.resolution_m, settings)]
+        return clipped(MapVectors(found, [], []), self.region)
+
+
+def style_accuracy(maps: list[LaneMap], settings: LineSettings) -> dict[str, float | None]:
+    """`lane_attributes` (matched length, colour, style, placement) of `maps` read with
+    `settings`, pooled."""
+    classes = tuple(sorted({LANE_CLASSES[c] for m in maps for c in m.skeletons}))
+    if not classes:
+        return {"matched_length_m": 0.0, "color_accuracy": None, "style_accuracy": None, "placement_m": None}
+    return pooled_vector_ap([(m.lines(settings), m.truth) for m in maps], classes=classes)["lane_attributes"]
+
+
+def fit_line_settings(maps: list[LaneMap], base: LineSettings | None = None,
+                      dashed_widths_m: tuple[float, ...] = DASHED_WIDTHS_M,
+                      double_widths_m: tuple[float, ...] = DOUBLE_WIDTHS_M) -> tuple[LineSettings, dict[str, Any]]:
+    """The `dashed_width_m` and `double_width_m` (from the grids; the others as in `base`)
+    that read the styles of `maps` best.
+
+    Returns:
+        (settings, report): the report has "before" and "after" (`style_accuracy` of
+        `base` and of the fit), "candidates" (how many were tried) and "settings".
+
+    Raises:
+        ValueError: no map holds a matched lane line (nothing to fit on).
+    """
+    base = base or LineSettings()
+    before = style_accuracy(maps, base)
+    if not before["matched_length_m"]:
+        raise ValueError("no lane line of these maps matches the logs' own; nothing to fit the styles on")
+    best, best_acc, tried = base, before["style_accuracy"] or 0.0, 0
+    for double in double_widths_m:
+        for dashed in dashed_widths_m:
+            if dashed > double:
+                continue
+            candidate = replace(base, dashed_width_m=float(dashed), double_width_m=float(double))
+            tried += 1
+            acc = style_accuracy(maps, candidate)["style_accuracy"] or 0.0
+            if acc > best_acc + 1e-9:
+                best, best_acc = candidate, acc
+    after = style_accuracy(maps, best)
+    return best, {"before": before, "after": after, "candidates": tried,
+                  "settings": {"dashed_width_m": best.dashed_width_m, "double_width_m": best.double_width_m}}
