@@ -104,14 +104,14 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     from hdmap.model.checkpoint import load_model, save_checkpoint
     from hdmap.shipped import resolve_weights
     from hdmap.vectorize.fit import LaneMap, fit_line_settings
-    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, line_settings
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
     from hdmap.vectorize.truth import map_elements
 
     weights = resolve_weights(checkpoint)
     if out.exists():
         raise OutputError(f"{out}: exists; fit-lines writes a new checkpoint (remove it or pick another name)")
     model, payload = load_model(weights)
-    base = line_settings(payload.get(LINE_SETTINGS_KEY), str(weights))
+    base = lane_reading(payload.get(LINE_SETTINGS_KEY), str(weights))
     maps = []
     with tempfile.TemporaryDirectory(prefix="hdmap-fit-lines-") as tmp:
         for k, log_dir in enumerate(expand_logs(list(logs))):
@@ -124,11 +124,11 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
             fusion = from_dict(FusionConfig, meta.get("fusion") or {}, f"{log_dir} (fusion)")
             maps.append(LaneMap.of(MapRaster.from_map(tiled_map, fusion), map_elements(vector_map)))
     try:
-        settings, report = fit_line_settings(maps, base)
+        reading, report = fit_line_settings(maps, base)
     except ValueError as err:
         raise FormatError(f"{', '.join(map(str, logs))}: {err}") from err
     extra = {k: v for k, v in payload.items() if k not in ("format", "model", "config", "epoch", "metrics")}
-    extra[LINE_SETTINGS_KEY] = to_dict(settings)
+    extra[LINE_SETTINGS_KEY] = to_dict(reading)
     half = any(v.dtype == torch.float16 for v in payload["model"].values())  # packed weights stay packed
     save_checkpoint(out, model, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=extra, half=half)
     report.update({"checkpoint": str(weights), "out": str(out), "logs": [str(p) for p in logs]})
@@ -136,6 +136,7 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
         click.echo(json.dumps(report, indent=2))
         return
     b, a = report["before"], report["after"]
-    click.echo(f"{out}: dashed below {settings.dashed_width_m:.2f} m, double above {settings.double_width_m:.2f} m; "
-               f"style right for {a['style_accuracy']:.1%} of {a['matched_length_m']:.0f} m of matched lane line "
-               f"on these logs (was {b['style_accuracy']:.1%})")
+    widths = "; ".join(f"{color}: dashed below {s.dashed_width_m:.2f} m, double above {s.double_width_m:.2f} m"
+                       for color, s in (("white", reading.white), ("yellow", reading.yellow)))
+    click.echo(f"{out}: {widths}; style right for {a['style_accuracy']:.1%} of {a['matched_length_m']:.0f} m of "
+               f"matched lane line on these logs (was {b['style_accuracy']:.1%})")

@@ -208,12 +208,12 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
     fuser.map.logs.append(sequence.log_id)
     from hdmap.vectorize.evaluate import frame_vector_ap, map_vector_ap, metric_classes
     from hdmap.vectorize.extract import vectorize_raster
-    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LineSettings
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LaneReading
     from hdmap.vectorize.truth import map_elements
 
     # The log map's elements, built once for the whole-map and the per-frame vector AP.
     truth = map_elements(vector_map) if vector_map is not None and metric_classes(classes) else None
-    lines = predictor.line_settings if predictor is not None else LineSettings()
+    lines = predictor.lane_reading if predictor is not None else LaneReading()
 
     out = Path(out)
     recorder = None
@@ -442,9 +442,9 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
     georef = georef_from_dict(meta.get("georeference"))
     fusion = from_dict(FusionConfig, meta.get("fusion") or {}, f"{states[0]} (fusion)")
     from hdmap.vectorize.extract import vectorize_raster
-    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, line_settings
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
 
-    lines = line_settings(meta.get(LINE_SETTINGS_KEY), str(states[0]))  # as the first state's build read them
+    lines = lane_reading(meta.get(LINE_SETTINGS_KEY), str(states[0]))  # as the first state's build read them
     for path in states[1:]:
         other, other_meta = load_state(path)
         if other_meta.get("georeference") != meta.get("georeference") and origin is None:

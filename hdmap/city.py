@@ -53,7 +53,7 @@ from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.store import StateIndex, TileStore, check_mergeable, merge_block, plan_blocks
 from hdmap.outputs import OUTPUT_FORMAT, SUMMARY, OutputFolder, is_hdmap_output, write_json
 from hdmap.threads import available_cores, configure_threads
-from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LineSettings, line_settings
+from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LaneReading, lane_reading
 
 log = logging.getLogger(__name__)
 
@@ -358,7 +358,7 @@ def _build_one_city(city: str, logs: list[LogEntry], out: Path, options: CityOpt
         store = TileStore.create(output.staging / STATE_DIR, states[0].layout)
         keys = _merge(states, store, engine, progress, city)
         georef = georeference_for(city, options.build.origin) if options.build.origin else _common_georef(states)
-        lines = _line_settings(states[0].folder)
+        lines = _lane_reading(states[0].folder)
         store.finish([s.logs[0] for s in states], keys,
                      {"georeference": georef_dict(georef), "fusion": to_dict(options.build.fusion),
                       LINE_SETTINGS_KEY: to_dict(lines)})
@@ -467,17 +467,17 @@ def _add_log_figures(entry: dict[str, Any], folder: Path) -> None:
         entry["drivable_iou"] = summary["accuracy"]["drivable_iou"]
 
 
-def _line_settings(state_folder: Path) -> LineSettings:
+def _lane_reading(state_folder: Path) -> LaneReading:
     """The lane-line settings a log's build read its weights' paint with (all logs of a
     city are built with the same weights)."""
     import json
 
     meta = state_folder / "map.json"
-    return line_settings(json.loads(meta.read_text()).get(LINE_SETTINGS_KEY), str(meta))
+    return lane_reading(json.loads(meta.read_text()).get(LINE_SETTINGS_KEY), str(meta))
 
 
 def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: list[LogEntry],
-            progress: bool, lines: LineSettings | None = None) -> dict[str, Any]:
+            progress: bool, lines: LaneReading | None = None) -> dict[str, Any]:
     """The city's exports from the store, by windows (lane lines read with `lines`); its
     map figures and accuracy."""
     formats = options.build.formats
@@ -523,7 +523,7 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
 
 
 def _write_vectors(raster: windowed.StoreRaster, folder: Path, formats: tuple[str, ...],
-                   georef: GeoReference | None, lines: LineSettings | None = None) -> dict[str, Any]:
+                   georef: GeoReference | None, lines: LaneReading | None = None) -> dict[str, Any]:
     """vectors.geojson and map.osm, of the HD-map elements vectorised by windows; both are
     in WGS84, so a city without a georeference skips them."""
     wanted = {fmt: name for fmt, name in (("vectors", "vectors.geojson"), ("osm", "map.osm")) if fmt in formats}

@@ -138,7 +138,7 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
         raster = observed_raster(fuser.map, fusion) if fuser is not None else None
         if raster is not None:
             truth = map_elements(sequence.vector_map)
-            lines = predictor.line_settings
+            lines = predictor.lane_reading
             vector_logs[str(path)] = _LogVectors(sequence.log_id, map_pair(raster, truth, settings=lines),
                                                  frame_pairs(kept, metrics.classes, truth, fusion, lines),
                                                  frames_scored(kept))

@@ -30,7 +30,7 @@ from hdmap.model.checkpoint import load_model
 from hdmap.model.config import InputConfig, ModelConfig
 from hdmap.shipped import resolve_weights
 from hdmap.threads import configure_threads
-from hdmap.vectorize.lines import LINE_SETTINGS_KEY, line_settings
+from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
 
 T = TypeVar("T")
 
@@ -127,7 +127,7 @@ class Predictor:
         self.classes = self.model.classes
         self.metrics = payload.get("metrics", {})
         # How to read these weights' lane paint into lines (`hdmap model fit-lines`).
-        self.line_settings = line_settings(payload.get(LINE_SETTINGS_KEY), str(self.weights))
+        self.lane_reading = lane_reading(payload.get(LINE_SETTINGS_KEY), str(self.weights))
         self.batch_size = max(1, int(batch_size))
         self.grid = BevGrid()
         if self.config.output_size != self.grid.rows:

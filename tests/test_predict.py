@@ -251,24 +251,26 @@ def test_the_line_settings_of_a_checkpoint_reach_the_map_state_and_its_exports(t
     """Weights fitted by `hdmap model fit-lines` carry how their paint is read; a build
     keeps that beside its map state, so `hdmap export` reads the lines the same way."""
     from hdmap.build import BuildOptions, build_sequence, export_states, load_state
-    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LineSettings
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LaneReading, LineSettings
 
     config = ModelConfig(name="lanes", classes="hdmap", input=InputConfig(), encoder_width=8,
                          decoder_channels=(16, 16, 8, 8, 4))
     torch.manual_seed(0)
-    fitted = {"dashed_width_m": 0.3, "double_width_m": 0.7}
+    fitted = {"white": {"dashed_width_m": 0.3, "double_width_m": 0.7}, "yellow": {"double_width_m": 0.5}}
     path = tmp_path / "lanes.pt"
     save_checkpoint(path, FTVP(config), epoch=0, metrics={}, extra={LINE_SETTINGS_KEY: fitted})
-    assert Predictor(path, backend="torch").line_settings == LineSettings(**fitted)
+    assert Predictor(path, backend="torch").lane_reading == LaneReading(LineSettings(**fitted["white"]),
+                                                                        LineSettings(**fitted["yellow"]))
     build_sequence(sim_log, tmp_path / "map", BuildOptions(weights=path, every=20, formats=("png",), backend="torch"),
                    progress=False)
     _, meta = load_state(tmp_path / "map")
-    assert {k: meta[LINE_SETTINGS_KEY][k] for k in fitted} == fitted
+    assert meta[LINE_SETTINGS_KEY]["white"]["dashed_width_m"] == 0.3
+    assert meta[LINE_SETTINGS_KEY]["yellow"]["double_width_m"] == 0.5
     export_states([tmp_path / "map" / "map_state"], tmp_path / "again", ("vectors",), origin=(40.44, -79.99))
     _, again = load_state(tmp_path / "again")
     assert again[LINE_SETTINGS_KEY] == meta[LINE_SETTINGS_KEY]
     # Checkpoints are untrusted: bad settings are refused, naming the file.
     bad = tmp_path / "bad.pt"
-    save_checkpoint(bad, FTVP(config), epoch=0, metrics={}, extra={LINE_SETTINGS_KEY: {"dashed_width_m": -1.0}})
+    save_checkpoint(bad, FTVP(config), epoch=0, metrics={}, extra={LINE_SETTINGS_KEY: {"white": {"dashed_width_m": -1.0}}})
     with pytest.raises(ConfigError, match=r"bad\.pt.*line_settings"):
         Predictor(bad, backend="torch")

@@ -52,7 +52,7 @@ from hdmap.mapping.fusion import FusionConfig, enough_evidence
 from hdmap.mapping.store import Key, TileStore
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import WindowedRaster, vectorize_windows
-from hdmap.vectorize.lines import LineSettings
+from hdmap.vectorize.lines import LaneReading, LineSettings
 
 OVERVIEW_PX = 4096   # longest side of map.png and of the map in the recording
 CACHE_TILES = 64     # tiles' probabilities kept in memory (about 0.8 MB each with 2 classes)
@@ -406,7 +406,7 @@ def write_geojson_windowed(raster: StoreRaster, path: Path, georef: GeoReference
 
 # -- HD-map vectors ------------------------------------------------------------------------
 def vectorize_windowed(raster: StoreRaster, window_px: int = TILE_PX,
-                       settings: LineSettings | None = None) -> MapVectors:
+                       settings: LineSettings | LaneReading | None = None) -> MapVectors:
     """`hdmap.vectorize.extract.vectorize_raster` of the city map (lane lines, crossings,
     road edges in city metres), read by windows of `window_px` cells plus a margin."""
 

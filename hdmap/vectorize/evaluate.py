@@ -18,7 +18,7 @@ from hdmap.mapping.tiles import TiledMap
 from hdmap.vectorize.areas import clipped, observed_region
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import vectorize_raster
-from hdmap.vectorize.lines import LineSettings
+from hdmap.vectorize.lines import LaneReading, LineSettings
 from hdmap.vectorize.metric import pooled_vector_ap
 from hdmap.vectorize.truth import map_elements
 
@@ -75,7 +75,7 @@ def sampled_frames(count: int, every: int = 1, max_frames: int = MAX_FRAMES) -> 
 
 
 def map_pair(raster: MapRaster, truth: MapVectors, vectors: MapVectors | None = None,
-             settings: LineSettings | None = None) -> VectorPair:
+             settings: LineSettings | LaneReading | None = None) -> VectorPair:
     """`raster`'s elements (`vectors`, extracted with `settings` when not given) and the
     map's (`truth`, of `map_elements`), both clipped to the raster's observed region; truth
     of classes the raster has no layer for is left out."""
@@ -115,7 +115,8 @@ def observed_raster(tiled_map: TiledMap, config: FusionConfig) -> MapRaster | No
 
 
 def frame_pairs(frames: list[BevFrame], classes: tuple[str, ...], truth: MapVectors,
-                config: FusionConfig, settings: LineSettings | None = None) -> list[VectorPair]:
+                config: FusionConfig,
+                settings: LineSettings | LaneReading | None = None) -> list[VectorPair]:
     """Each frame made into a one-frame map (fused with `config` and vectorised with
     `settings`, as the whole map is) and `map_pair` of it against `truth` (`map_elements`).
     A frame without a cell of enough evidence observed nothing: its pair is empty."""
@@ -131,7 +132,7 @@ def frame_pairs(frames: list[BevFrame], classes: tuple[str, ...], truth: MapVect
 
 def frame_vector_ap(frames: list[BevFrame], classes: tuple[str, ...], vector_map: VectorMap,
                     config: FusionConfig, truth: MapVectors | None = None,
-                    settings: LineSettings | None = None) -> dict[str, Any]:
+                    settings: LineSettings | LaneReading | None = None) -> dict[str, Any]:
     """Per-frame Chamfer AP: `frame_pairs` pooled (`hdmap.vectorize.metric.pooled_vector_ap`).
 
     Args:
@@ -140,7 +141,7 @@ def frame_vector_ap(frames: list[BevFrame], classes: tuple[str, ...], vector_map
         vector_map: the log's map.
         config: the fusion parameters of the whole map.
         truth: `map_elements(vector_map)` where the caller has it (built when not given).
-        settings: lane-line extraction of the whole map (`LineSettings` defaults if None).
+        settings: lane-line extraction of the whole map (`LaneReading`, or one `LineSettings`; defaults if None).
 
     Returns:
         The keys of `map_vector_ap` (`observed_area_m2` summed over the frames), plus

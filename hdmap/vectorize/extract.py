@@ -33,7 +33,7 @@ from hdmap.data.groundtruth import DRIVABLE, LANE_CLASSES, PED_CROSSING
 from hdmap.export.raster import MapRaster
 from hdmap.vectorize.areas import SIMPLIFY_M, Sampler, cell_polygons, crossings_in, region_of, road_edges_in, shrunk
 from hdmap.vectorize.elements import MapVectors
-from hdmap.vectorize.lines import LineSettings, Skeleton, lane_lines
+from hdmap.vectorize.lines import LaneReading, LineSettings, Skeleton, lane_lines
 
 MARGIN_M = 5.0  # paint narrower than this thins in a window as in the whole raster
 
@@ -96,9 +96,10 @@ class WindowedRaster:
         return sample
 
 
-def vectorize_windows(raster: WindowedRaster, settings: LineSettings | None = None) -> MapVectors:
+def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReading | None = None) -> MapVectors:
     """Lane lines, crossings and road edges of the classes present among `raster.classes`
-    (a class set without them gives none of those), the same whatever the windows."""
+    (a class set without them gives none of those), the same whatever the windows; lane
+    paint read with `settings` (one `LineSettings` for both colours, or per colour)."""
     lanes = {color: name for color, name in LANE_CLASSES.items() if name in raster.classes}
     used = [name for name in (*lanes.values(), PED_CROSSING, DRIVABLE) if name in raster.classes]
     margin = math.ceil(MARGIN_M / raster.resolution_m) if lanes else 0
@@ -122,9 +123,10 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | None = No
             drivable_cells += cell_polygons(above[DRIVABLE][core], row0, col0)
             observed_cells += cell_polygons(observed[core], row0, col0)
     t, r = raster.transform, raster.resolution_m
+    reading = LaneReading.of_settings(settings)
     lines = []
     for color in lanes:
-        lines += lane_lines(Skeleton.union(skeletons[color]), color, t, r, settings)
+        lines += lane_lines(Skeleton.union(skeletons[color]), color, t, r, reading.of(color))
     crossings = (crossings_in(region_of(crossing_cells, t, SIMPLIFY_M), raster.sampler(PED_CROSSING), t, raster.shape)
                  if PED_CROSSING in used else [])
     edges = (road_edges_in(region_of(drivable_cells, t, SIMPLIFY_M), shrunk(region_of(observed_cells, t)),
@@ -134,7 +136,7 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | None = No
 
 
 def vectorize_layers(probabilities: np.ndarray, observed: np.ndarray, classes: tuple[str, ...], transform: Affine,
-                     resolution_m: float, threshold: float = 0.5, settings: LineSettings | None = None,
+                     resolution_m: float, threshold: float = 0.5, settings: LineSettings | LaneReading | None = None,
                      window_px: int | None = None) -> MapVectors:
     """Lane lines, crossings and road edges of layers in memory.
 
@@ -157,7 +159,7 @@ def vectorize_layers(probabilities: np.ndarray, observed: np.ndarray, classes: t
                                             window_px or max(shape)), settings)
 
 
-def vectorize_raster(raster: MapRaster, settings: LineSettings | None = None,
+def vectorize_raster(raster: MapRaster, settings: LineSettings | LaneReading | None = None,
                      window_px: int | None = None) -> MapVectors:
     """The vector elements of an exported map (city metres)."""
     return vectorize_layers(raster.probabilities, raster.observed, raster.classes, raster.city_transform(),

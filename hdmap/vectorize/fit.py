@@ -9,10 +9,12 @@ property of the weights, fitted on maps those weights built from validation logs
 the logs a figure is then reported on) and stored with them (`LINE_SETTINGS_KEY` in the
 checkpoint: `hdmap model fit-lines`).
 
-The fit is a grid search of `dashed_width_m` and `double_width_m` for the largest share of
-matched lane-line length whose style is right (`hdmap.vectorize.metric`'s
-`lane_attributes`), pooled over the maps; ties go to the smaller widths (the search order).
-The skeleton of each map is traced once; only the classification runs per candidate.
+The fit is a grid search of `dashed_width_m` and `double_width_m`, for each colour apart
+(double lines are yellow centre lines: on the CPU models' maps a yellow line wider than
+0.5 m is one, a white one is not), for the largest share of matched lane-line length whose
+style is right (`hdmap.vectorize.metric`'s `lane_attributes`), pooled over the maps; ties
+go to the smaller widths (the search order). The skeleton of each map is thinned once;
+only tracing and classification run per candidate.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from hdmap.data.groundtruth import LANE_CLASSES
 from hdmap.export.raster import MapRaster
 from hdmap.vectorize.areas import clipped, observed_region
 from hdmap.vectorize.elements import MapVectors
-from hdmap.vectorize.lines import LineSettings, Skeleton, lane_lines
+from hdmap.vectorize.lines import LaneReading, LineSettings, Skeleton, lane_lines
 from hdmap.vectorize.metric import pooled_vector_ap
 
 DASHED_WIDTHS_M = tuple(np.round(np.arange(0.0, 0.81, 0.05), 2).tolist())
@@ -62,14 +64,21 @@ class LaneMap:
         lanes = MapVectors([ln for ln in truth.lane_lines if ln.color in skeletons], [], [])
         return cls(skeletons, region, clipped(lanes, region), raster.city_transform(), raster.resolution_m)
 
-    def lines(self, settings: LineSettings) -> MapVectors:
+    def lines(self, settings: LineSettings | LaneReading) -> MapVectors:
         """The map's lane lines read with `settings`, clipped to its region."""
+        reading = LaneReading.of_settings(settings)
         found = [line for color, skeleton in self.skeletons.items()
-                 for line in lane_lines(skeleton, color, self.transform, self.resolution_m, settings)]
+                 for line in lane_lines(skeleton, color, self.transform, self.resolution_m, reading.of(color))]
         return clipped(MapVectors(found, [], []), self.region)
 
+    def only(self, color: str) -> LaneMap:
+        """This map with the lines of `color` alone."""
+        truth = MapVectors([ln for ln in self.truth.lane_lines if ln.color == color], [], [])
+        skeletons = {c: k for c, k in self.skeletons.items() if c == color}
+        return LaneMap(skeletons, self.region, truth, self.transform, self.resolution_m)
 
-def style_accuracy(maps: list[LaneMap], settings: LineSettings) -> dict[str, float | None]:
+
+def style_accuracy(maps: list[LaneMap], settings: LineSettings | LaneReading) -> dict[str, float | None]:
     """`lane_attributes` (matched length, colour, style, placement) of `maps` read with
     `settings`, pooled."""
     classes = tuple(sorted({LANE_CLASSES[c] for m in maps for c in m.skeletons}))
@@ -78,33 +87,45 @@ def style_accuracy(maps: list[LaneMap], settings: LineSettings) -> dict[str, flo
     return pooled_vector_ap([(m.lines(settings), m.truth) for m in maps], classes=classes)["lane_attributes"]
 
 
-def fit_line_settings(maps: list[LaneMap], base: LineSettings | None = None,
+def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
                       dashed_widths_m: tuple[float, ...] = DASHED_WIDTHS_M,
-                      double_widths_m: tuple[float, ...] = DOUBLE_WIDTHS_M) -> tuple[LineSettings, dict[str, Any]]:
-    """The `dashed_width_m` and `double_width_m` (from the grids; the others as in `base`)
-    that read the styles of `maps` best.
+                      double_widths_m: tuple[float, ...] = DOUBLE_WIDTHS_M) -> tuple[LaneReading, dict[str, Any]]:
+    """Per colour, the `dashed_width_m` and `double_width_m` (from the grids; the other
+    settings as in `base`) that read the styles of `maps` best.
 
     Returns:
-        (settings, report): the report has "before" and "after" (`style_accuracy` of
-        `base` and of the fit), "candidates" (how many were tried) and "settings".
+        (reading, report): the report has "before" and "after" (`style_accuracy` of `base`
+        and of the fit, all colours pooled), per colour the same with its "settings", and
+        "candidates" (how many were tried).
 
     Raises:
         ValueError: no map holds a matched lane line (nothing to fit on).
     """
-    base = base or LineSettings()
+    base = base or LaneReading()
     before = style_accuracy(maps, base)
     if not before["matched_length_m"]:
         raise ValueError("no lane line of these maps matches the logs' own; nothing to fit the styles on")
-    best, best_acc, tried = base, before["style_accuracy"] or 0.0, 0
-    for double in double_widths_m:
-        for dashed in dashed_widths_m:
-            if dashed > double:
-                continue
-            candidate = replace(base, dashed_width_m=float(dashed), double_width_m=float(double))
-            tried += 1
-            acc = style_accuracy(maps, candidate)["style_accuracy"] or 0.0
-            if acc > best_acc + 1e-9:
-                best, best_acc = candidate, acc
-    after = style_accuracy(maps, best)
-    return best, {"before": before, "after": after, "candidates": tried,
-                  "settings": {"dashed_width_m": best.dashed_width_m, "double_width_m": best.double_width_m}}
+    fitted, report, tried = {}, {}, 0
+    for color in ("white", "yellow"):
+        alone = [m.only(color) for m in maps if color in m.skeletons]
+        best = base.of(color)
+        start = style_accuracy(alone, best) if alone else {"matched_length_m": 0.0}
+        if not start["matched_length_m"]:   # nothing of this colour to fit on: keep what it was
+            fitted[color] = best
+            continue
+        best_acc = start["style_accuracy"] or 0.0
+        for double in double_widths_m:
+            for dashed in dashed_widths_m:
+                if dashed > double:
+                    continue
+                candidate = replace(base.of(color), dashed_width_m=float(dashed), double_width_m=float(double))
+                tried += 1
+                acc = style_accuracy(alone, candidate)["style_accuracy"] or 0.0
+                if acc > best_acc + 1e-9:
+                    best, best_acc = candidate, acc
+        fitted[color] = best
+        report[color] = {"before": start, "after": style_accuracy(alone, best),
+                         "settings": {"dashed_width_m": best.dashed_width_m, "double_width_m": best.double_width_m}}
+    reading = LaneReading(**fitted)
+    report.update({"before": before, "after": style_accuracy(maps, reading), "candidates": tried})
+    return reading, report

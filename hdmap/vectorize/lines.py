@@ -22,7 +22,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -78,12 +78,37 @@ class LineSettings:
                               f"the other")
 
 
-LINE_SETTINGS_KEY = "line_settings"  # where checkpoints and map states keep them
+@dataclass(frozen=True)
+class LaneReading:
+    """How each colour's paint is read into lines: white and yellow paint blur alike in a
+    network's maps but mean different things (double lines are yellow centre lines), so
+    the style widths are fitted per colour (`hdmap.vectorize.fit`).
+
+    Attributes:
+        white, yellow: the `LineSettings` of that colour.
+    """
+
+    white: LineSettings = field(default_factory=LineSettings)
+    yellow: LineSettings = field(default_factory=LineSettings)
+
+    def of(self, color: str) -> LineSettings:
+        return getattr(self, color)
+
+    @classmethod
+    def of_settings(cls, settings: LineSettings | LaneReading | None) -> LaneReading:
+        """`settings` per colour: one `LineSettings` for both colours, or None for the defaults."""
+        if isinstance(settings, LaneReading):
+            return settings
+        return cls() if settings is None else cls(settings, settings)
 
 
-def line_settings(data: dict | None, source: str) -> LineSettings:
-    """The `LineSettings` of a checkpoint's or map state's `LINE_SETTINGS_KEY` entry
-    (None: the defaults, for sharp maps).
+LINE_SETTINGS_KEY = "line_settings"  # where checkpoints and map states keep their LaneReading
+
+
+def lane_reading(data: dict | None, source: str) -> LaneReading:
+    """The `LaneReading` of a checkpoint's or map state's `LINE_SETTINGS_KEY` entry: a table
+    per colour ({"white": {...}, "yellow": {...}}), or one table for both; None: the
+    defaults, for sharp maps.
 
     Raises:
         ConfigError: unknown keys or bad values, naming `source`.
@@ -91,10 +116,13 @@ def line_settings(data: dict | None, source: str) -> LineSettings:
     from hdmap.config import from_dict
 
     if data is None:
-        return LineSettings()
+        return LaneReading()
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: {LINE_SETTINGS_KEY} is {type(data).__name__}; expected a table of settings")
-    return from_dict(LineSettings, data, f"{source} ({LINE_SETTINGS_KEY})")
+    where = f"{source} ({LINE_SETTINGS_KEY})"
+    if set(data) & {"white", "yellow"}:
+        return from_dict(LaneReading, data, where)
+    return LaneReading.of_settings(from_dict(LineSettings, data, where))
 
 
 @dataclass(frozen=True, eq=False)

@@ -92,7 +92,7 @@ def test_demo(tmp_path):
 
 
 def test_fit_lines_writes_the_checkpoint_with_the_widths_that_read_styles_best(tmp_path):
-    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LineSettings
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
 
     example = PROJECT_ROOT / "examples" / "sim-0042"
     out = tmp_path / "fitted.pt"
@@ -103,7 +103,10 @@ def test_fit_lines_writes_the_checkpoint_with_the_widths_that_read_styles_best(t
     assert report["after"]["style_accuracy"] >= report["before"]["style_accuracy"]
     assert report["after"]["matched_length_m"] > 50.0
     payload = load_checkpoint(out)
-    assert LineSettings(**payload[LINE_SETTINGS_KEY]).dashed_width_m == report["settings"]["dashed_width_m"]
+    reading = lane_reading(payload[LINE_SETTINGS_KEY], str(out))
+    for color in ("white", "yellow"):
+        if color in report:
+            assert reading.of(color).dashed_width_m == report[color]["settings"]["dashed_width_m"]
     shipped = load_checkpoint(PROJECT_ROOT / "hdmap" / "weights" / "cpu_hdmap.pt")
     for name, tensor in shipped["model"].items():          # the weights themselves are untouched
         assert payload["model"][name].dtype == tensor.dtype and bool((payload["model"][name] == tensor).all())

@@ -1,5 +1,6 @@
-"""Reading lane paint by width (`LineSettings.dashed_width_m`), the settings' checks, and
-fitting them to maps whose true styles are known (`hdmap.vectorize.fit`)."""
+"""Reading lane paint by width (`LineSettings.dashed_width_m`), per colour (`LaneReading`),
+the settings' checks, and fitting them to maps whose true styles are known
+(`hdmap.vectorize.fit`)."""
 
 from __future__ import annotations
 
@@ -10,20 +11,25 @@ from hdmap.errors import ConfigError
 from hdmap.vectorize.elements import LaneLine, MapVectors
 from hdmap.vectorize.extract import vectorize_raster
 from hdmap.vectorize.fit import LaneMap, fit_line_settings, style_accuracy
-from hdmap.vectorize.lines import LineSettings, line_settings
+from hdmap.vectorize.lines import LaneReading, LineSettings, lane_reading
 from tests.vectorize.test_vectorize import R, east_band, raster_of, row_y
 
 SHAPE = (160, 640)
 
 
 def blurred_map() -> tuple:
-    """What a blurring network makes of two white lines: the dashed one (row 40) as an
-    unbroken band 2 cells wide, the solid one (row 110) 5 cells wide; and their truth."""
-    paint = east_band(SHAPE, 39, 2, [(20, 600)]) + east_band(SHAPE, 108, 5, [(20, 600)])
-    raster = raster_of({"lane_white": paint})
+    """What a blurring network makes of two white lines, the dashed one (row 40) as an
+    unbroken band 2 cells wide, the solid one (row 110) 5 cells wide, and of a yellow
+    double line (row 75) 5 cells wide too; and their truth."""
+    white = east_band(SHAPE, 39, 2, [(20, 600)]) + east_band(SHAPE, 108, 5, [(20, 600)])
+    raster = raster_of({"lane_white": white, "lane_yellow": east_band(SHAPE, 73, 5, [(20, 600)])})
     x = np.array([20 * R, 600 * R])
-    truth = MapVectors([LaneLine(np.column_stack([x, np.full(2, row_y(40))]), "white", "dashed"),
-                        LaneLine(np.column_stack([x, np.full(2, row_y(110.5))]), "white", "solid")], [], [])
+
+    def line(row: float, color: str, style: str) -> LaneLine:
+        return LaneLine(np.column_stack([x, np.full(2, row_y(row))]), color, style)
+
+    truth = MapVectors([line(40, "white", "dashed"), line(110.5, "white", "solid"),
+                        line(75.5, "yellow", "double_solid")], [], [])
     return raster, truth
 
 
@@ -32,12 +38,21 @@ def styles(vectors: MapVectors) -> list[str]:
     return [ln.style for ln in sorted(vectors.lane_lines, key=lambda ln: -ln.points_m[:, 1].mean())]
 
 
+def test_each_colour_is_read_with_its_own_settings():
+    raster, _ = blurred_map()
+    one = LineSettings(dashed_width_m=0.3, double_width_m=0.9)
+    assert styles(vectorize_raster(raster, one)) == ["dashed", "solid", "solid"]
+    reading = LaneReading(white=one, yellow=LineSettings(dashed_width_m=0.3, double_width_m=0.5))
+    assert styles(vectorize_raster(raster, reading)) == ["dashed", "double_solid", "solid"]
+
+
 def test_the_width_rule_reads_a_thin_unbroken_line_as_dashed():
     raster, _ = blurred_map()
     # Widths measured on the skeleton: 2 cells -> 1 cell (0.16 m), 5 cells -> 5 cells (0.78 m).
-    assert styles(vectorize_raster(raster)) == ["solid", "double_solid"]
+    # Rows 40, 75 (yellow), 110.
+    assert styles(vectorize_raster(raster)) == ["solid", "double_solid", "double_solid"]
     fitted = LineSettings(dashed_width_m=0.3, double_width_m=0.9)
-    assert styles(vectorize_raster(raster, fitted)) == ["dashed", "solid"]
+    assert styles(vectorize_raster(raster, fitted))[::2] == ["dashed", "solid"]
 
 
 def test_a_gappy_line_stays_dashed_whatever_its_width():
@@ -54,27 +69,33 @@ def test_bad_settings_are_refused(bad):
 
 
 def test_settings_from_a_checkpoint_entry_name_their_file():
-    assert line_settings(None, "w.pt") == LineSettings()
-    assert line_settings({"dashed_width_m": 0.3, "double_width_m": 0.7}, "w.pt").dashed_width_m == 0.3
+    assert lane_reading(None, "w.pt") == LaneReading()
+    both = lane_reading({"dashed_width_m": 0.3, "double_width_m": 0.7}, "w.pt")      # one table: both colours
+    assert both.white == both.yellow == LineSettings(dashed_width_m=0.3, double_width_m=0.7)
+    apart = lane_reading({"white": {"dashed_width_m": 0.2}, "yellow": {"double_width_m": 0.5}}, "w.pt")
+    assert (apart.white.dashed_width_m, apart.yellow.double_width_m, apart.yellow.dashed_width_m) == (0.2, 0.5, 0.0)
     with pytest.raises(ConfigError, match=r"w\.pt.*line_settings"):
-        line_settings({"dashed_widht_m": 0.3}, "w.pt")
-    with pytest.raises(ConfigError, match=r"w\.pt.*line_settings"):
-        line_settings({"dashed_width_m": -1.0}, "w.pt")
+        lane_reading({"dashed_widht_m": 0.3}, "w.pt")
+    with pytest.raises(ConfigError, match=r"w\.pt.*line_settings.*yellow"):
+        lane_reading({"yellow": {"dashed_width_m": -1.0}}, "w.pt")
     with pytest.raises(ConfigError, match=r"w\.pt"):
-        line_settings([0.3], "w.pt")
+        lane_reading([0.3], "w.pt")
 
 
 def test_the_fit_finds_widths_that_read_both_styles_right():
     raster, truth = blurred_map()
     maps = [LaneMap.of(raster, truth)]
-    assert style_accuracy(maps, LineSettings())["style_accuracy"] == 0.0
-    settings, report = fit_line_settings(maps)
+    before = style_accuracy(maps, LineSettings())["style_accuracy"]
+    assert before == pytest.approx(1 / 3, abs=0.01)                 # only the yellow double is right
+    reading, report = fit_line_settings(maps)
     assert report["after"]["style_accuracy"] == pytest.approx(1.0)
-    assert report["before"]["style_accuracy"] == 0.0
-    assert 0.16 < settings.dashed_width_m <= 0.78 < settings.double_width_m
-    assert report["after"]["matched_length_m"] == pytest.approx(2 * 580 * R, abs=2.0)
+    assert report["before"]["style_accuracy"] == pytest.approx(before)
+    assert 0.16 < reading.white.dashed_width_m <= 0.78 < reading.white.double_width_m
+    assert reading.yellow.double_width_m < 0.78                    # the wide yellow band is a double line
+    assert report["after"]["matched_length_m"] == pytest.approx(3 * 580 * R, abs=3.0)
+    assert report["white"]["after"]["style_accuracy"] == report["yellow"]["after"]["style_accuracy"] == 1.0
     # Ties go to the smallest widths of the grids: the fit is deterministic.
-    assert fit_line_settings(maps)[0] == settings
+    assert fit_line_settings(maps)[0] == reading
 
 
 def test_the_fit_refuses_maps_without_a_matched_line():
