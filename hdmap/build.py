@@ -28,7 +28,7 @@ from hdmap.data.records import CameraFrame, VectorMap
 from hdmap.devices import DEVICES, select_device
 from hdmap.errors import ConfigError, FormatError, HdmapError
 from hdmap.export import FORMATS
-from hdmap.export.files import export_raster, needs_vectors
+from hdmap.export.files import RASTER_ONLY_FORMATS, export_raster, needs_vectors
 from hdmap.export.raster import MapRaster
 from hdmap.export.rerun import RerunRecorder
 from hdmap.geometry.geo import GeoReference
@@ -217,7 +217,7 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
 
     out = Path(out)
     recorder = None
-    with output, ThreadPoolExecutor(max_workers=1, thread_name_prefix="hdmap-score") as pool:
+    with output, ThreadPoolExecutor(max_workers=3, thread_name_prefix="hdmap-export") as pool:
         tmp = output.staging
         try:
             output.require_space(expected_output_bytes(sequence, classes, options))
@@ -228,7 +228,8 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
             if fuser.frames == 0:
                 raise FormatError(f"{log_dir}: no frame could be used ({len(sequence.skipped)} skipped: "
                                   f"{sequence.skipped[0].reason if sequence.skipped else 'none read'})")
-            # The per-frame vector AP (GEOS, which releases the GIL) beside the exports.
+            # Scoring and the writers that need no vector elements run on the pool, beside the
+            # extraction of those elements (GEOS, GDAL, OpenCV and numpy release the GIL).
             per_frame_ap = pool.submit(_timed_call, frame_vector_ap, kept, classes, vector_map, options.fusion,
                                        truth, lines) if kept else None
             t0 = time.perf_counter()
@@ -236,20 +237,26 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
                      LINE_SETTINGS_KEY: to_dict(lines)}
             fuser.map.save(tmp / STATE_DIR, extra=extra)
             raster = MapRaster.from_map(fuser.map, options.fusion)
+            early = tuple(f for f in options.formats if f in RASTER_ONLY_FORMATS)
+            early_written = pool.submit(export_raster, raster, tmp, early, georef) if early else None
             # Extracted once: for the exports, the recording and the vector AP.
             vectors = (vectorize_raster(raster, lines) if truth is not None or needs_vectors(raster, options.formats)
                        else None)
-            written = export_raster(raster, tmp, options.formats, georef, vectors)
+            whole_ap = pool.submit(map_vector_ap, raster, vector_map, vectors, truth) if truth is not None else None
+            written = export_raster(raster, tmp, tuple(f for f in options.formats if f not in early), georef, vectors)
+            if early_written is not None:
+                written.update(early_written.result())
             if recorder is not None:
                 recorder.close(raster, vectors=vectors)
                 recorder = None
                 written["rrd"] = "map.rrd"
+            written = {f: written[f] for f in FORMATS if f in written}
             summary["timings_s"]["export"] = time.perf_counter() - t0
             summary.update(_map_summary(raster, fuser.map))
             if vector_map is not None and DRIVABLE in classes:
                 summary["accuracy"] = drivable_accuracy(raster, vector_map)
-            if truth is not None:
-                summary["vector_ap"] = map_vector_ap(raster, vector_map, vectors, truth)
+            if whole_ap is not None:
+                summary["vector_ap"] = whole_ap.result()
             if per_frame_ap is not None:
                 summary["per_frame_vector_ap"], summary["timings_s"]["per_frame_vector_ap"] = per_frame_ap.result()
             summary["outputs"] = {**written, "map_state": STATE_DIR, "summary": "summary.json"}

@@ -18,6 +18,8 @@ from hdmap.vectorize.extract import vectorize_raster
 
 log = logging.getLogger(__name__)
 
+RASTER_ONLY_FORMATS = ("geotiff", "geojson")  # written from the raster alone, no vector elements
+
 
 def draws_vectors(raster: MapRaster) -> bool:
     """Whether the pictures of `raster` show its vector elements: maps with lane-line
@@ -69,4 +71,4 @@ def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
     return written
 
 
-__all__ = ["draws_vectors", "export_raster", "needs_vectors"]
+__all__ = ["RASTER_ONLY_FORMATS", "draws_vectors", "export_raster", "needs_vectors"]
