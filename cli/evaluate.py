@@ -32,7 +32,7 @@ def eval_command(logs, weights, every, out, pictures, threads, backend, device, 
     from hdmap.evaluate import evaluate
     from hdmap.predict import Predictor
 
-    predictor = Predictor(weights, batch_size=4, threads=threads, backend=backend, device=device)
+    predictor = Predictor(weights, batch_size=4, threads=threads, backend=backend, device=device, streams=None)
     summary = evaluate(expand_logs(list(logs)), predictor, every=every, pictures=pictures, out=out)
     if as_json:
         click.echo(json.dumps(summary, indent=2))

@@ -15,7 +15,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 from rasterio import features
@@ -36,10 +36,9 @@ from hdmap.geometry.grid import BevGrid
 from hdmap.mapping.fusion import DYNAMIC_CLASSES, Fuser, FusionConfig
 from hdmap.mapping.tiles import TiledMap
 from hdmap.outputs import OutputFolder
-from hdmap.pipeline import Worker, ordered_map, prefetch
+from hdmap.pipeline import Worker, batched, ordered_map, prefetch
 
 log = logging.getLogger(__name__)
-T = TypeVar("T")
 
 STATE_DIR = "map_state"
 PIPELINE_DEPTH = 4  # frames queued between reader, network and writer
@@ -361,7 +360,7 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
         # The network on `streams` batches at once (one per core, on ONNX Runtime), results
         # in frame order. Time in `results` is waiting for inputs (counted by `stream`,
         # subtracted below) or for the network.
-        results = ordered_map(lambda batch: _predict(batch, predictor), _batches(stream, size), streams)
+        results = ordered_map(lambda batch: _predict(batch, predictor), batched(stream, size), streams)
         t_results = timings["wait_input"]
         for _, predicted in _timed(results, timings, "predict"):
             for result in predicted:
@@ -395,18 +394,6 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
     if per_frame_iou:
         summary["per_frame"] = {"drivable_iou_mean": float(np.mean(per_frame_iou)), "frames": len(per_frame_iou)}
     return summary, kept
-
-
-def _batches(items: Iterator[T], size: int) -> Iterator[list[T]]:
-    """`items` in lists of `size` (the last one shorter)."""
-    batch: list[T] = []
-    for item in items:
-        batch.append(item)
-        if len(batch) == size:
-            yield batch
-            batch = []
-    if batch:
-        yield batch
 
 
 def _predict(batch: list[tuple[CameraFrame, np.ndarray, np.ndarray]],

@@ -76,6 +76,18 @@ def prefetch(items: Iterable[T], depth: int = 4, name: str = "hdmap-reader") -> 
         thread.join()
 
 
+def batched(items: Iterable[T], size: int) -> Iterator[list[T]]:
+    """`items` in lists of `size` (the last one shorter)."""
+    batch: list[T] = []
+    for item in items:
+        batch.append(item)
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
 def ordered_map(fn: Callable[[T], R], items: Iterable[T], workers: int,
                 name: str = "hdmap-network") -> Iterator[tuple[T, R]]:
     """(item, fn(item)) for each of `items`, in their order, with up to `workers` calls

@@ -28,6 +28,7 @@ from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
 from hdmap.model.checkpoint import load_model
 from hdmap.model.config import InputConfig, ModelConfig
+from hdmap.pipeline import batched, ordered_map
 from hdmap.shipped import resolve_weights
 from hdmap.threads import configure_threads
 from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
@@ -152,18 +153,14 @@ class Predictor:
             yield frame, prediction
 
     def predict_with(self, items: Iterable[tuple[CameraFrame, T]]) -> Iterator[tuple[CameraFrame, T, BevPrediction]]:
-        """Like `predict`, carrying a companion of each frame (e.g. its labels) along."""
-        batch: list[tuple[CameraFrame, T]] = []
-        for item in items:
-            batch.append(item)
-            if len(batch) == self.batch_size:
-                yield from self._run(batch)
-                batch = []
-        if batch:
-            yield from self._run(batch)
+        """Like `predict`, carrying a companion of each frame (e.g. its labels) along;
+        `streams` batches in the network at once (`hdmap.pipeline.ordered_map`), in order."""
+        yield from (result for batch, predicted in ordered_map(self._run, batched(items, self.batch_size),
+                                                                  self.streams)
+                    for result in predicted)
 
-    def _run(self, items: list[tuple[CameraFrame, T]]) -> Iterator[tuple[CameraFrame, T, BevPrediction]]:
+    def _run(self, items: list[tuple[CameraFrame, T]]) -> list[tuple[CameraFrame, T, BevPrediction]]:
         probs = self.probabilities([self.warp(f.image, f.camera) for f, _ in items])
-        for (frame, extra), p in zip(items, probs, strict=True):
-            yield frame, extra, BevPrediction(p, self.warp.visible(self.grid, frame.camera), self.classes,
-                                              frame.timestamp_ns)
+        return [(frame, extra, BevPrediction(p, self.warp.visible(self.grid, frame.camera), self.classes,
+                                             frame.timestamp_ns))
+                for (frame, extra), p in zip(items, probs, strict=True)]
