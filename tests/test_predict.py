@@ -271,6 +271,22 @@ def test_the_line_settings_of_a_checkpoint_reach_the_map_state_and_its_exports(t
     assert again[LINE_SETTINGS_KEY] == meta[LINE_SETTINGS_KEY]
     # Checkpoints are untrusted: bad settings are refused, naming the file.
     bad = tmp_path / "bad.pt"
-    save_checkpoint(bad, FTVP(config), epoch=0, metrics={}, extra={LINE_SETTINGS_KEY: {"white": {"dashed_width_m": -1.0}}})
+    save_checkpoint(bad, FTVP(config), epoch=0, metrics={},
+                    extra={LINE_SETTINGS_KEY: {"white": {"dashed_width_m": -1.0}}})
     with pytest.raises(ConfigError, match=r"bad\.pt.*line_settings"):
         Predictor(bad, backend="torch")
+
+
+def test_frames_in_flight_are_one_per_thread_on_onnx_runtime_and_one_on_torch(tmp_path, grid_model_config):
+    torch.manual_seed(0)
+    path = tmp_path / "w.pt"
+    save_checkpoint(path, FTVP(grid_model_config), epoch=0, metrics={})
+    assert Predictor(path, backend="onnx", threads=2, streams=None).streams == 2
+    assert Predictor(path, backend="onnx", threads=2).streams == 1          # a caller on one thread
+    assert Predictor(path, backend="torch", threads=2, streams=None).streams == 1
+    # Two streams predict what one does, in the same order.
+    frames = list(open_sequence(Path(__file__).resolve().parents[1] / "examples" / "sim-0042").frames(stop=5))
+    one = [p.probabilities for _, p in Predictor(path, backend="onnx", threads=1).predict(frames)]
+    two = [p.probabilities for _, p in Predictor(path, backend="onnx", threads=2, streams=2).predict(frames)]
+    for a, b in zip(one, two, strict=True):
+        np.testing.assert_array_equal(a, b)
