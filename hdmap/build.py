@@ -212,7 +212,7 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
 
     # The log map's elements, built once for the whole-map and the per-frame vector AP.
     truth = map_elements(vector_map) if vector_map is not None and metric_classes(classes) else None
-    lines = predictor.lane_reading if predictor is not None else LaneReading()
+    reading = predictor.lane_reading if predictor is not None else LaneReading()  # how lane paint is read
 
     out = Path(out)
     recorder = None
@@ -230,16 +230,16 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
             # Scoring and the writers that need no vector elements run on the pool, beside the
             # extraction of those elements (GEOS, GDAL, OpenCV and numpy release the GIL).
             per_frame_ap = pool.submit(_timed_call, frame_vector_ap, kept, classes, vector_map, options.fusion,
-                                       truth, lines) if kept else None
+                                       truth, reading) if kept else None
             t0 = time.perf_counter()
             extra = {"georeference": georef_dict(georef), "fusion": to_dict(options.fusion),
-                     LINE_SETTINGS_KEY: to_dict(lines)}
+                     LINE_SETTINGS_KEY: to_dict(reading)}
             fuser.map.save(tmp / STATE_DIR, extra=extra)
             raster = MapRaster.from_map(fuser.map, options.fusion)
             early = tuple(f for f in options.formats if f in RASTER_ONLY_FORMATS)
             early_written = pool.submit(export_raster, raster, tmp, early, georef) if early else None
             # Extracted once: for the exports, the recording and the vector AP.
-            vectors = (vectorize_raster(raster, lines) if truth is not None or needs_vectors(raster, options.formats)
+            vectors = (vectorize_raster(raster, reading) if truth is not None or needs_vectors(raster, options.formats)
                        else None)
             whole_ap = pool.submit(map_vector_ap, raster, vector_map, vectors, truth) if truth is not None else None
             written = export_raster(raster, tmp, tuple(f for f in options.formats if f not in early), georef, vectors)
@@ -438,7 +438,7 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
     from hdmap.vectorize.extract import vectorize_raster
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
 
-    lines = lane_reading(meta.get(LINE_SETTINGS_KEY), str(states[0]))  # as the first state's build read them
+    reading = lane_reading(meta.get(LINE_SETTINGS_KEY), str(states[0]))  # as the first state's build read them
     for path in states[1:]:
         other, other_meta = load_state(path)
         if other_meta.get("georeference") != meta.get("georeference") and origin is None:
@@ -449,9 +449,9 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
     with output:
         tmp = output.staging
         merged.save(tmp / STATE_DIR, extra={"georeference": georef_dict(georef), "fusion": to_dict(fusion),
-                                            LINE_SETTINGS_KEY: to_dict(lines)})
+                                            LINE_SETTINGS_KEY: to_dict(reading)})
         raster = MapRaster.from_map(merged, fusion)
-        vectors = vectorize_raster(raster, lines) if needs_vectors(raster, formats) else None  # once for all formats
+        vectors = vectorize_raster(raster, reading) if needs_vectors(raster, formats) else None  # once for all formats
         written = export_raster(raster, tmp, formats, georef, vectors)
         if "rrd" in formats:
             recorder = RerunRecorder(tmp / "map.rrd", merged.classes, georef, "+".join(merged.logs))

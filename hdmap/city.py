@@ -358,13 +358,13 @@ def _build_one_city(city: str, logs: list[LogEntry], out: Path, options: CityOpt
         store = TileStore.create(output.staging / STATE_DIR, states[0].layout)
         keys = _merge(states, store, engine, progress, city)
         georef = georeference_for(city, options.build.origin) if options.build.origin else _common_georef(states)
-        lines = _lane_reading(states[0].folder)
+        reading = _lane_reading(states[0].folder)
         store.finish([s.logs[0] for s in states], keys,
                      {"georeference": georef_dict(georef), "fusion": to_dict(options.build.fusion),
-                      LINE_SETTINGS_KEY: to_dict(lines)})
+                      LINE_SETTINGS_KEY: to_dict(reading)})
         merge_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        exported = _export(store, output.staging, options, georef, [e for e in logs if e in done], progress, lines)
+        exported = _export(store, output.staging, options, georef, [e for e in logs if e in done], progress, reading)
         export_s = time.perf_counter() - t0
         for state in states:
             _add_log_figures(per_log[state.logs[0]], state.folder.parent)
@@ -477,8 +477,8 @@ def _lane_reading(state_folder: Path) -> LaneReading:
 
 
 def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: list[LogEntry],
-            progress: bool, lines: LaneReading | None = None) -> dict[str, Any]:
-    """The city's exports from the store, by windows (lane lines read with `lines`); its
+            progress: bool, reading: LaneReading | None = None) -> dict[str, Any]:
+    """The city's exports from the store, by windows (lane lines read with `reading`); its
     map figures and accuracy."""
     formats = options.build.formats
     raster = windowed.StoreRaster(store, options.build.fusion, progress=progress)
@@ -502,7 +502,7 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
         else:
             written["geojson"] = {"file": "map.geojson",
                                   "features": windowed.write_geojson_windowed(raster, folder / "map.geojson", georef)}
-    written.update(_write_vectors(raster, folder, formats, georef, lines))
+    written.update(_write_vectors(raster, folder, formats, georef, reading))
     truth, trajectories = _log_maps_and_paths(logs, options.build.camera)
     if "rrd" in formats:
         r = raster.resolution_m
@@ -523,7 +523,7 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
 
 
 def _write_vectors(raster: windowed.StoreRaster, folder: Path, formats: tuple[str, ...],
-                   georef: GeoReference | None, lines: LaneReading | None = None) -> dict[str, Any]:
+                   georef: GeoReference | None, reading: LaneReading | None = None) -> dict[str, Any]:
     """vectors.geojson and map.osm, of the HD-map elements vectorised by windows; both are
     in WGS84, so a city without a georeference skips them."""
     wanted = {fmt: name for fmt, name in (("vectors", "vectors.geojson"), ("osm", "map.osm")) if fmt in formats}
@@ -533,7 +533,7 @@ def _write_vectors(raster: windowed.StoreRaster, folder: Path, formats: tuple[st
         for fmt in wanted:
             log.warning("%s skipped: the city has no georeference (pass --origin LAT,LON)", fmt)
         return {fmt: {"skipped": "no georeference; pass --origin LAT,LON"} for fmt in wanted}
-    vectors = windowed.vectorize_windowed(raster, settings=lines)
+    vectors = windowed.vectorize_windowed(raster, settings=reading)
     written: dict[str, Any] = {}
     if "vectors" in wanted:
         written["vectors"] = {"file": wanted["vectors"],

@@ -138,9 +138,9 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
         raster = observed_raster(fuser.map, fusion) if fuser is not None else None
         if raster is not None:
             truth = map_elements(sequence.vector_map)
-            lines = predictor.lane_reading
-            vector_logs[str(path)] = _LogVectors(sequence.log_id, map_pair(raster, truth, settings=lines),
-                                                 frame_pairs(kept, metrics.classes, truth, fusion, lines),
+            reading = predictor.lane_reading
+            vector_logs[str(path)] = _LogVectors(sequence.log_id, map_pair(raster, truth, settings=reading),
+                                                 frame_pairs(kept, metrics.classes, truth, fusion, reading),
                                                  frames_scored(kept))
     summary = metrics.summary()
     summary["weights"] = str(predictor.weights)
