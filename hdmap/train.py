@@ -103,9 +103,21 @@ _COLLECTIVE_TIMEOUT_S = 4 * 3600
 
 
 def load_train_config(name_or_path: str | Path, **overrides: Any) -> TrainConfig:
-    """The [train] table of a model config file (defaults where absent)."""
+    """The [train] table of a model config file (defaults where absent).
+
+    Raises:
+        ConfigError: a bad value, naming the file; `class_weights` are checked against the
+            classes of the file's own [model] table here, before any data is read.
+    """
     path = config_path(name_or_path)
-    return from_dict(TrainConfig, read_toml(path).get("train", {}), f"{path} [train]", **overrides)
+    config = from_dict(TrainConfig, read_toml(path).get("train", {}), f"{path} [train]", **overrides)
+    if config.class_weights:
+        classes = tuple(c.name for c in class_set(load_model_config(path).classes))
+        try:
+            bce_class_weights(classes, config.class_weights)
+        except ConfigError as err:
+            raise ConfigError(f"{path} [train]: {err}") from err
+    return config
 
 
 @dataclass

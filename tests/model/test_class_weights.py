@@ -51,3 +51,12 @@ def test_the_stage_2_config_is_the_stage_1_network_with_vehicles_weighted():
     assert load_model_config("cpu_hdmap_stage2") == load_model_config("cpu_hdmap")
     assert load_train_config("cpu_hdmap_stage2").class_weights == {"vehicle": 2.5}
     assert load_train_config("cpu_hdmap").class_weights == {}
+
+
+def test_a_config_file_with_weights_for_foreign_classes_is_refused_naming_it(tmp_path):
+    config = tmp_path / "mine.toml"
+    config.write_text('[model]\nname = "mine"\nclasses = "default"\n\n[train.class_weights]\nlane_white = 2.0\n')
+    with pytest.raises(ConfigError, match=r"mine\.toml \[train\]: class_weights for \['lane_white'\]"):
+        load_train_config(config)
+    config.write_text('[model]\nname = "mine"\nclasses = "default"\n\n[train.class_weights]\nvehicle = 2.0\n')
+    assert load_train_config(config).class_weights == {"vehicle": 2.0}
