@@ -91,38 +91,22 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     CHECKPOINT builds, on LOGS (validation logs with a map: never those you report
     figures on), and write CHECKPOINT with them as --out. Builds, eval and exports with
     the new file read its lines that way (hdmap.vectorize.fit)."""
-    import tempfile
-
     import torch
 
-    from hdmap.build import BuildOptions, build_sequence, load_state
-    from hdmap.config import from_dict, to_dict
-    from hdmap.data import expand_logs, open_sequence
+    from hdmap.config import to_dict
+    from hdmap.data import expand_logs
     from hdmap.errors import FormatError, OutputError
-    from hdmap.export.raster import MapRaster
-    from hdmap.mapping.fusion import FusionConfig
     from hdmap.model.checkpoint import load_model, save_checkpoint
     from hdmap.shipped import resolve_weights
-    from hdmap.vectorize.fit import LaneMap, fit_line_settings
+    from hdmap.vectorize.fit import fit_line_settings, lane_maps
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
-    from hdmap.vectorize.truth import map_elements
 
     weights = resolve_weights(checkpoint)
     if out.exists():
         raise OutputError(f"{out}: exists; fit-lines writes a new checkpoint (remove it or pick another name)")
     model, payload = load_model(weights)
     base = lane_reading(payload.get(LINE_SETTINGS_KEY), str(weights))
-    maps = []
-    with tempfile.TemporaryDirectory(prefix="hdmap-fit-lines-") as tmp:
-        for k, log_dir in enumerate(expand_logs(list(logs))):
-            vector_map = open_sequence(log_dir).vector_map
-            if vector_map is None:
-                raise FormatError(f"{log_dir}: the log has no map; fit-lines needs the true lines")
-            build_sequence(log_dir, Path(tmp) / f"log{k}", BuildOptions(weights=weights, every=every, formats=("png",)),
-                           progress=not as_json)
-            tiled_map, meta = load_state(Path(tmp) / f"log{k}")
-            fusion = from_dict(FusionConfig, meta.get("fusion") or {}, f"{log_dir} (fusion)")
-            maps.append(LaneMap.of(MapRaster.from_map(tiled_map, fusion), map_elements(vector_map)))
+    maps = lane_maps(weights, expand_logs(list(logs)), every, progress=not as_json)
     try:
         reading, report = fit_line_settings(maps, base)
     except ValueError as err:

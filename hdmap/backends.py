@@ -47,7 +47,7 @@ from hdmap.config import to_dict
 from hdmap.errors import ConfigError
 from hdmap.model.ftvp import FTVP
 from hdmap.model.inference import InferenceFTVP, fuse_for_inference
-from hdmap.threads import ort_session_options
+from hdmap.threads import default_threads, ort_session_options
 
 log = logging.getLogger(__name__)
 
@@ -134,8 +134,6 @@ class OnnxBackend:
 
     def __init__(self, model_bytes: bytes, threads: int | None, source: str = "model", streams: int = 1):
         import onnxruntime as ort
-
-        from hdmap.threads import default_threads
 
         self.streams = max(1, int(streams))
         per_call = max(1, (threads or default_threads()) // self.streams)

@@ -358,16 +358,15 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
         size = predictor.batch_size if predictor is not None else 1
         streams = predictor.streams if predictor is not None else 1
         # The network on `streams` batches at once (one per core, on ONNX Runtime), results
-        # in frame order. Time in `results` is waiting for inputs (counted by `stream`,
-        # subtracted below) or for the network.
+        # in frame order. `results` pulls its inputs from `stream`, so the time in it is the
+        # wait for inputs (all of `wait_input`, subtracted below) or for the network.
         results = ordered_map(lambda batch: _predict(batch, predictor), batched(stream, size), streams)
-        t_results = timings["wait_input"]
         for _, predicted in _timed(results, timings, "predict"):
             for result in predicted:
                 t = time.perf_counter()
                 writer.submit(result)
                 timings["wait_output"] += time.perf_counter() - t
-        timings["predict"] -= timings["wait_input"] - t_results
+        timings["predict"] -= timings["wait_input"]
         t = time.perf_counter()
         writer.close()
         timings["wait_output"] += time.perf_counter() - t

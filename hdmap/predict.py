@@ -155,9 +155,8 @@ class Predictor:
     def predict_with(self, items: Iterable[tuple[CameraFrame, T]]) -> Iterator[tuple[CameraFrame, T, BevPrediction]]:
         """Like `predict`, carrying a companion of each frame (e.g. its labels) along;
         `streams` batches in the network at once (`hdmap.pipeline.ordered_map`), in order."""
-        yield from (result for batch, predicted in ordered_map(self._run, batched(items, self.batch_size),
-                                                                  self.streams)
-                    for result in predicted)
+        for _, predicted in ordered_map(self._run, batched(items, self.batch_size), self.streams):
+            yield from predicted
 
     def _run(self, items: list[tuple[CameraFrame, T]]) -> list[tuple[CameraFrame, T, BevPrediction]]:
         probs = self.probabilities([self.warp(f.image, f.camera) for f, _ in items])

@@ -30,9 +30,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 from scipy.spatial import cKDTree
 
-from hdmap.data.groundtruth import LANE_CLASSES
 from hdmap.data.records import CameraFrame
 from hdmap.errors import OutputError
+from hdmap.export.files import draws_vectors
 from hdmap.export.png import VECTOR_COLORS, colorize
 from hdmap.export.raster import MapRaster
 from hdmap.geometry.geo import GeoReference
@@ -208,7 +208,7 @@ class RerunRecorder:
                                            vertex_texcoords=texcoords, albedo_texture=rgba,
                                            vertex_normals=np.tile([0.0, 0.0, 1.0], (len(vertices), 1))),
                     static=True)
-            if set(LANE_CLASSES.values()) & set(raster.classes):
+            if draws_vectors(raster):
                 log_vectors(rec, vectors if vectors is not None else vectorize_raster(raster),
                             np.array(self.positions).reshape(-1, 3))
         # Bounded: on a full or failing disk the file writer stops, and an unbounded flush

@@ -20,6 +20,7 @@ only tracing and classification run per candidate.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -76,6 +77,37 @@ class LaneMap:
         truth = MapVectors([ln for ln in self.truth.lane_lines if ln.color == color], [], [])
         skeletons = {c: k for c, k in self.skeletons.items() if c == color}
         return LaneMap(skeletons, self.region, truth, self.transform, self.resolution_m)
+
+
+def lane_maps(weights: Path, logs: list[Path], every: int = 1, progress: bool = True) -> list[LaneMap]:
+    """The `LaneMap` of each of `logs` as `weights` map it (`hdmap build sequence`, into a
+    temporary folder), against the log's own map.
+
+    Raises:
+        FormatError: a log without a map (no true lines to fit on).
+    """
+    import tempfile
+
+    from hdmap.build import BuildOptions, build_sequence, load_state
+    from hdmap.config import from_dict
+    from hdmap.data import open_sequence
+    from hdmap.errors import FormatError
+    from hdmap.mapping.fusion import FusionConfig
+    from hdmap.vectorize.truth import map_elements
+
+    maps = []
+    with tempfile.TemporaryDirectory(prefix="hdmap-fit-lines-") as tmp:
+        for k, log_dir in enumerate(logs):
+            vector_map = open_sequence(log_dir).vector_map
+            if vector_map is None:
+                raise FormatError(f"{log_dir}: the log has no map; fitting lane styles needs its true lines")
+            out = Path(tmp) / f"log{k}"
+            build_sequence(log_dir, out, BuildOptions(weights=weights, every=every, formats=("png",)),
+                           progress=progress)
+            tiled_map, meta = load_state(out)
+            fusion = from_dict(FusionConfig, meta.get("fusion") or {}, f"{out} (fusion)")
+            maps.append(LaneMap.of(MapRaster.from_map(tiled_map, fusion), map_elements(vector_map)))
+    return maps
 
 
 def style_accuracy(maps: list[LaneMap], settings: LineSettings | LaneReading) -> dict[str, float | None]:
