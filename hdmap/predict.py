@@ -39,8 +39,11 @@ T = TypeVar("T")
 class InputWarp:
     """Resamples images of any pinhole camera into the network's input camera.
 
-    The map is a scale and a shift: u_in = f_in / f_src (u_src - cx_src) + cx_in. A large
-    reduction first goes through an area resize, so that bilinear sampling does not alias.
+    Without rectification the map is a scale and a shift: u_in = f_in / f_src (u_src -
+    cx_src) + cx_in. With it (`InputConfig.rectify`), the homography of the rotation from
+    the frame's camera to the level input camera: u_in ~ K_in R_in^T R_src K_src^-1 u_src.
+    A large reduction first goes through an area resize, so that bilinear sampling does
+    not alias.
     """
 
     def __init__(self, config: InputConfig):
@@ -59,6 +62,12 @@ class InputWarp:
             pre = camera.scaled(2 * scale)
             image = cv2.resize(image, pre.size, interpolation=cv2.INTER_AREA)
             camera = pre
+        if cfg.rectify:
+            target = self.camera(camera)
+            rotation = target.ego_SE3_cam.rotation.T @ camera.ego_SE3_cam.rotation
+            homography = target.K @ rotation @ np.linalg.inv(camera.K)
+            return cv2.warpPerspective(image, homography, (cfg.width_px, cfg.height_px), flags=cv2.INTER_LINEAR,
+                                       borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
         sx, sy = cfg.focal_px / camera.fx_px, cfg.focal_px / camera.fy_px
         matrix = np.array([[sx, 0.0, cfg.cx_px - sx * camera.cx_px],
                            [0.0, sy, cfg.cy_px - sy * camera.cy_px]])

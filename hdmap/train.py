@@ -400,7 +400,9 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
     last = out / "last.pt"
     payload: dict[str, Any] = {}
     if init is not None and not resume:
-        model.load_state_dict(load_model(init, expected=model_config)[0].state_dict(), strict=True)
+        # Fine-tuning keeps the network and may change its input camera (rectification).
+        model.load_state_dict(load_model(init, expected=model_config, input_may_differ=True)[0].state_dict(),
+                              strict=True)
     if resume:
         ranks.barrier(device)  # rank 0 has cleaned the folder
         payload = load_checkpoint(last)

@@ -2,28 +2,48 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from hdmap.backends import OnnxBackend, TorchBackend, cached_onnx
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import class_set
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER
 from hdmap.errors import ConfigError
+from hdmap.geometry.camera import PinholeCamera
+from hdmap.geometry.se3 import SE3
 from hdmap.model import FTVP
 from hdmap.model.checkpoint import load_model, save_checkpoint
-from hdmap.model.config import InputConfig, ModelConfig, load_model_config
+from hdmap.model.config import LEVEL_EGO_R_CAM, InputConfig, ModelConfig, load_model_config
 from hdmap.predict import InputWarp, Predictor, images_to_tensor
 
 
-@pytest.mark.parametrize("scale", [0.25, 0.125, 1.0])
-def test_input_warp_puts_a_ground_point_where_the_input_camera_sees_it(scale):
-    source = AV2_RING_FRONT_CENTER.scaled(scale)
-    warp = InputWarp(InputConfig())
+def tilted(camera: PinholeCamera, yaw_deg: float, pitch_deg: float, roll_deg: float) -> PinholeCamera:
+    """`camera` turned about the ego's z and y axes and its own optical axis."""
+    turn = Rotation.from_euler("ZY", [yaw_deg, pitch_deg], degrees=True).as_matrix()
+    rotation = turn @ camera.ego_SE3_cam.rotation @ Rotation.from_euler("z", roll_deg, degrees=True).as_matrix()
+    return dataclasses.replace(camera, ego_SE3_cam=SE3(rotation, camera.ego_SE3_cam.translation))
+
+
+@pytest.mark.parametrize("scale, turn, rectify", [(0.25, (0, 0, 0), False), (0.125, (0, 0, 0), False),
+                                                  (1.0, (0, 0, 0), False), (0.25, (1.0, 3.0, -1.5), False),
+                                                  (0.25, (1.0, 3.0, -1.5), True), (0.125, (-1.0, -2.5, 1.0), True),
+                                                  (1.0, (0, 0, 0), True)])
+def test_input_warp_puts_a_ground_point_where_the_input_camera_sees_it(scale, turn, rectify):
+    source = tilted(AV2_RING_FRONT_CENTER.scaled(scale), *turn)
+    warp = InputWarp(InputConfig(rectify=rectify))
     target = warp.camera(source)
+    if rectify:  # the input camera looks level along the ego's x axis, from the same place
+        np.testing.assert_allclose(target.ego_SE3_cam.rotation, LEVEL_EGO_R_CAM, atol=1e-12)
+    else:
+        np.testing.assert_array_equal(target.ego_SE3_cam.rotation, source.ego_SE3_cam.rotation)
+    np.testing.assert_array_equal(target.ego_SE3_cam.translation, source.ego_SE3_cam.translation)
     point = np.array([[12.0, 1.5, 0.0]])            # ego frame, on the road ahead
     uv_src, _ = source.project_ego(point)
     uv_dst, _ = target.project_ego(point)
@@ -38,6 +58,19 @@ def test_input_warp_puts_a_ground_point_where_the_input_camera_sees_it(scale):
     centre = np.array([np.average(cols, weights=weights), np.average(rows, weights=weights)])
     # The dot's centre is rounded to a whole source pixel: allow that, scaled to the input.
     assert np.linalg.norm(centre - uv_dst[0]) < 0.7 * target.fx_px / source.fx_px + 0.3
+    if rectify and any(turn):
+        # A camera pitched by degrees: rectification moves the point by many input pixels.
+        unrectified, _ = InputWarp(InputConfig()).camera(source).project_ego(point)
+        assert np.linalg.norm(unrectified[0] - uv_dst[0]) > 5
+
+
+def test_rectified_input_of_a_level_camera_is_its_plain_resampling():
+    level = dataclasses.replace(AV2_RING_FRONT_CENTER.scaled(0.25),
+                                ego_SE3_cam=SE3(LEVEL_EGO_R_CAM, AV2_RING_FRONT_CENTER.ego_SE3_cam.translation))
+    image = np.random.default_rng(0).integers(0, 256, (level.height_px, level.width_px, 3), dtype=np.uint8)
+    image = cv2.GaussianBlur(image, (9, 9), 3)  # smooth, so that two bilinear samplers agree closely
+    plain, rectified = InputWarp(InputConfig())(image, level), InputWarp(InputConfig(rectify=True))(image, level)
+    assert np.abs(plain.astype(int) - rectified.astype(int)).max() <= 2
 
 
 def test_predictor_returns_probabilities_on_the_grid(tmp_path, sim_log, grid_model_config):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from hdmap.errors import ConfigError
 from hdmap.model import FTVP
 from hdmap.model.checkpoint import load_checkpoint
 from hdmap.model.losses import ftvp_loss, positive_weights, segmentation_loss
@@ -92,6 +94,22 @@ def test_train_can_start_from_a_checkpoint(tmp_path, sim_log, tiny_model_config)
     tuned = load_checkpoint(tmp_path / "b" / "last.pt")["model"]
     assert all(torch.equal(start[k], tuned[k]) for k in start if start[k].is_floating_point()
                and "running" not in k)
+
+
+def test_fine_tuning_may_move_the_input_camera_but_not_change_the_network(tmp_path, sim_log, tiny_model_config):
+    cfg = TrainConfig(epochs=1, batch_size=4, lr=1e-3, every=8, threads=1)
+    train([sim_log], [sim_log], tmp_path / "a", tiny_model_config, cfg, max_steps=0)
+    start = tmp_path / "a" / "last.pt"
+    rectified = dataclasses.replace(tiny_model_config, input=dataclasses.replace(tiny_model_config.input, rectify=True))
+    train([sim_log], [sim_log], tmp_path / "b", rectified, cfg, max_steps=0, init=start)
+    tuned = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert tuned["config"]["input"]["rectify"] is True
+    before = load_checkpoint(start)["model"]
+    assert all(torch.equal(before[k], tuned["model"][k]) for k in before if before[k].is_floating_point()
+               and "running" not in k)
+    wider = dataclasses.replace(tiny_model_config, encoder_width=2 * tiny_model_config.encoder_width)
+    with pytest.raises(ConfigError, match="encoder_width"):
+        train([sim_log], [sim_log], tmp_path / "c", wider, cfg, max_steps=0, init=start)
 
 
 def test_train_config_of_the_cpu_default():

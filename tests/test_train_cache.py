@@ -71,6 +71,8 @@ def test_a_key_change_builds_a_new_entry(sim_log, tiny_model_config, tmp_path):
     assert _entry(log, tiny_model_config, root, every=8).folder != first.folder  # every is in the key
     wider = dataclasses.replace(tiny_model_config, input=dataclasses.replace(tiny_model_config.input, cx_px=60.0))
     assert _entry(log, wider, root).folder != first.folder                      # so is the camera
+    level = dataclasses.replace(tiny_model_config, input=dataclasses.replace(tiny_model_config.input, rectify=True))
+    assert _entry(log, level, root).folder not in (first.folder, _entry(log, wider, root).folder)  # and rectify
     # A changed file of the log makes a new identity; the entries of the old one go.
     poses = log / "city_SE3_egovehicle.feather"
     os.utime(poses, ns=(poses.stat().st_atime_ns, poses.stat().st_mtime_ns + 10**9))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import re
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -95,13 +96,18 @@ def checkpoint_config(payload: dict[str, Any], path: Path) -> ModelConfig:
     return from_dict(ModelConfig, payload["config"], f"{path} (config)")
 
 
-def load_model(path: Path, expected: ModelConfig | None = None) -> tuple[FTVP, dict[str, Any]]:
+def load_model(path: Path, expected: ModelConfig | None = None, *,
+               input_may_differ: bool = False) -> tuple[FTVP, dict[str, Any]]:
     """Build the network of the checkpoint's config and load its weights strictly.
 
     With `expected`, a checkpoint trained for another config is an error that names both.
+    `input_may_differ` accepts another input camera (fine-tuning onto new input images,
+    e.g. rectified ones): the network itself must still be the same.
     """
     payload = load_checkpoint(path)
     config = checkpoint_config(payload, path)
+    if expected is not None and input_may_differ:
+        expected = replace(expected, input=config.input)
     if expected is not None and expected != config:
         diff = {k: (v, getattr(config, k)) for k, v in to_dict(expected).items() if to_dict(config)[k] != v}
         raise ConfigError(f"{path}: checkpoint was trained with config {config.name!r}, not {expected.name!r}; "

@@ -9,18 +9,29 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from hdmap.config import config_path, from_dict, read_toml
 from hdmap.errors import ConfigError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.se3 import SE3
+
+# A level camera looking along the ego's x axis: its x is the ego's -y (right), its y the
+# ego's -z (down), its z the ego's x (forward); columns are the camera axes in the ego.
+LEVEL_EGO_R_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
 @dataclass(frozen=True)
 class InputConfig:
     """The virtual pinhole camera the network sees: every frame is resampled into it.
 
-    Only intrinsics are fixed here; the orientation and position stay those of the
-    frame's camera, so the resampling is a pure scale and shift of the image.
+    The intrinsics are fixed here. The position stays that of the frame's camera (a
+    translation cannot be undone from one image). The orientation stays the frame's too,
+    unless `rectify`: then the input camera looks level along the ego's x axis (no pitch,
+    roll or yaw), and the resampling is the rotation's homography. A rotation is exact for
+    every scene point, so a camera mounted a few degrees off gives the network the image a
+    level one would have taken: far ground, where a degree of pitch moves a point by tens
+    of metres, means the same range in every log.
     """
 
     width_px: int = 256
@@ -28,8 +39,11 @@ class InputConfig:
     focal_px: float = 293.0
     cx_px: float = 128.0
     cy_px: float = 85.0
+    rectify: bool = False
 
     def camera(self, ego_SE3_cam: SE3, name: str = "network_input") -> PinholeCamera:  # noqa: N803
+        if self.rectify:
+            ego_SE3_cam = SE3(LEVEL_EGO_R_CAM, ego_SE3_cam.translation)
         return PinholeCamera(name=name, fx_px=self.focal_px, fy_px=self.focal_px, cx_px=self.cx_px,
                              cy_px=self.cy_px, width_px=self.width_px, height_px=self.height_px,
                              ego_SE3_cam=ego_SE3_cam)
