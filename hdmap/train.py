@@ -401,8 +401,11 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
     payload: dict[str, Any] = {}
     if init is not None and not resume:
         # Fine-tuning keeps the network and may change its input camera (rectification).
-        model.load_state_dict(load_model(init, expected=model_config, input_may_differ=True)[0].state_dict(),
-                              strict=True)
+        start, _ = load_model(init, expected=model_config, input_may_differ=True)
+        if start.config.input != model_config.input:
+            log.warning("%s: its weights saw input %s; fine-tuning them on input %s", init, start.config.input,
+                        model_config.input)
+        model.load_state_dict(start.state_dict(), strict=True)
     if resume:
         ranks.barrier(device)  # rank 0 has cleaned the folder
         payload = load_checkpoint(last)

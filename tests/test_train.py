@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import shutil
 
 import numpy as np
@@ -96,12 +97,15 @@ def test_train_can_start_from_a_checkpoint(tmp_path, sim_log, tiny_model_config)
                and "running" not in k)
 
 
-def test_fine_tuning_may_move_the_input_camera_but_not_change_the_network(tmp_path, sim_log, tiny_model_config):
+def test_fine_tuning_may_move_the_input_camera_but_not_change_the_network(tmp_path, sim_log, tiny_model_config,
+                                                                         caplog):
     cfg = TrainConfig(epochs=1, batch_size=4, lr=1e-3, every=8, threads=1)
     train([sim_log], [sim_log], tmp_path / "a", tiny_model_config, cfg, max_steps=0)
     start = tmp_path / "a" / "last.pt"
     rectified = dataclasses.replace(tiny_model_config, input=dataclasses.replace(tiny_model_config.input, rectify=True))
-    train([sim_log], [sim_log], tmp_path / "b", rectified, cfg, max_steps=0, init=start)
+    with caplog.at_level(logging.WARNING, logger="hdmap.train"):
+        train([sim_log], [sim_log], tmp_path / "b", rectified, cfg, max_steps=0, init=start)
+    assert "rectify=True" in caplog.text and str(start) in caplog.text  # the move is said, not silent
     tuned = load_checkpoint(tmp_path / "b" / "last.pt")
     assert tuned["config"]["input"]["rectify"] is True
     before = load_checkpoint(start)["model"]
