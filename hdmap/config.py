@@ -42,6 +42,16 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML ({err})") from err
 
 
+# Plain scalar fields take only values of their type (an int where a float is asked too):
+# a quoted "false" in a TOML file or a checkpoint is truthy and would pass silently.
+_SCALARS: dict[type, Any] = {
+    bool: lambda v: isinstance(v, bool),
+    int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+    float: lambda v: isinstance(v, int | float) and not isinstance(v, bool),
+    str: lambda v: isinstance(v, str),
+}
+
+
 def from_dict(cls: type[T], data: dict[str, Any], source: str, **overrides: Any) -> T:
     """Build dataclass `cls` from `data` (nested dataclasses from nested tables), then
     apply `overrides` (None values are ignored)."""
@@ -59,6 +69,8 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str, **overrides: Any)
             value = from_dict(hint, value, f"{source} [{name}]")
         elif isinstance(value, list):
             value = tuple(value)
+        elif hint in _SCALARS and not _SCALARS[hint](value):
+            raise ConfigError(f"{source}: {name} = {value!r}; expected {hint.__name__}")
         values[name] = value
     values.update({k: v for k, v in overrides.items() if v is not None})
     try:

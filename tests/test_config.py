@@ -7,6 +7,7 @@ import pytest
 from hdmap.config import from_dict, packaged_config, read_toml
 from hdmap.data.simulate.log import SimulationConfig
 from hdmap.errors import ConfigError, MissingFileError
+from hdmap.model.config import load_model_config
 
 
 def test_packaged_simulation_config_equals_the_dataclass_defaults():
@@ -39,3 +40,16 @@ def test_bad_toml_and_missing_file(tmp_path):
 def test_invalid_values_are_config_errors():
     with pytest.raises(ConfigError, match="frames"):
         from_dict(SimulationConfig, {"frames": 0}, "x")
+
+
+def test_scalar_values_of_another_type_are_refused_naming_the_source(tmp_path):
+    path = tmp_path / "model.toml"
+    path.write_text('[model]\nname = "m"\n\n[model.input]\nrectify = "false"\n')
+    with pytest.raises(ConfigError, match=r"model\.toml \[input\]: rectify = 'false'; expected bool"):
+        load_model_config(path)
+    with pytest.raises(ConfigError, match="frames = 2.5; expected int"):
+        from_dict(SimulationConfig, {"frames": 2.5}, "x")
+    with pytest.raises(ConfigError, match="frames = True; expected int"):
+        from_dict(SimulationConfig, {"frames": True}, "x")
+    path.write_text('[model]\nname = "m"\n\n[model.input]\nfocal_px = 300\n')
+    assert load_model_config(path).input.focal_px == 300  # an integer where a float is asked is fine

@@ -30,8 +30,8 @@ class InputConfig:
     unless `rectify`: then the input camera looks level along the ego's x axis (no pitch,
     roll or yaw), and the resampling is the rotation's homography. A rotation is exact for
     every scene point, so a camera mounted a few degrees off gives the network the image a
-    level one would have taken: far ground, where a degree of pitch moves a point by tens
-    of metres, means the same range in every log.
+    level one would have taken: far ground (25 m ahead, a degree of pitch moves it by 6-11
+    m) means the same range in every log.
     """
 
     width_px: int = 256
