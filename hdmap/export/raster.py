@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from rasterio.transform import Affine
@@ -37,6 +38,15 @@ class MapRaster:
     @property
     def observed(self) -> np.ndarray:
         return self.count > 0
+
+    @cached_property
+    def observed_region(self):  # -> shapely.Geometry (shapely is imported where used)
+        """The observed cells as a polygon in city metres, shrunk by the edge margin
+        (`hdmap.vectorize.areas.observed_region`): where elements are extracted and
+        compared. Kept: the vector exports, the road edges and the vector AP all need it."""
+        from hdmap.vectorize.areas import observed_region
+
+        return observed_region(self.observed, self.city_transform())
 
     def mask(self, name: str) -> np.ndarray:
         """(H, W) bool: observed cells above the threshold for class `name`."""

@@ -15,7 +15,7 @@ from hdmap.export.raster import MapRaster
 from hdmap.geometry.se3 import SE3
 from hdmap.mapping.fusion import Fuser, FusionConfig, enough_evidence
 from hdmap.mapping.tiles import TiledMap
-from hdmap.vectorize.areas import clipped, observed_region
+from hdmap.vectorize.areas import clipped
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import vectorize_raster
 from hdmap.vectorize.lines import LaneReading, LineSettings
@@ -84,7 +84,7 @@ def map_pair(raster: MapRaster, truth: MapVectors, vectors: MapVectors | None = 
         truth = MapVectors([], truth.crossings, truth.road_edges)
     if "ped_crossing" not in keep:
         truth = MapVectors(truth.lane_lines, [], truth.road_edges)
-    region = observed_region(raster.observed, raster.city_transform())
+    region = raster.observed_region
     vectors = vectors if vectors is not None else vectorize_raster(raster, settings)
     return VectorPair(clipped(vectors, region), clipped(truth, region, edges=True), region.area)
 

@@ -96,10 +96,13 @@ class WindowedRaster:
         return sample
 
 
-def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReading | None = None) -> MapVectors:
+def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReading | None = None,
+                      region: shapely.Geometry | None = None) -> MapVectors:
     """Lane lines, crossings and road edges of the classes present among `raster.classes`
     (a class set without them gives none of those), the same whatever the windows; lane
-    paint read with `settings` (one `LineSettings` for both colours, or per colour)."""
+    paint read with `settings` (one `LineSettings` for both colours, or per colour).
+    `region`: the raster's `observed_region` where the caller has it (else made from the
+    windows)."""
     lanes = {color: name for color, name in LANE_CLASSES.items() if name in raster.classes}
     used = [name for name in (*lanes.values(), PED_CROSSING, DRIVABLE) if name in raster.classes]
     margin = math.ceil(MARGIN_M / raster.resolution_m) if lanes else 0
@@ -121,7 +124,8 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReadi
             crossing_cells += cell_polygons(above[PED_CROSSING][core], row0, col0)
         if DRIVABLE in used:
             drivable_cells += cell_polygons(above[DRIVABLE][core], row0, col0)
-            observed_cells += cell_polygons(observed[core], row0, col0)
+            if region is None:
+                observed_cells += cell_polygons(observed[core], row0, col0)
     t, r = raster.transform, raster.resolution_m
     reading = LaneReading.of_settings(settings)
     lines = []
@@ -129,15 +133,16 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReadi
         lines += lane_lines(Skeleton.union(skeletons[color]), color, t, r, reading.of(color))
     crossings = (crossings_in(region_of(crossing_cells, t, SIMPLIFY_M), raster.sampler(PED_CROSSING), t, raster.shape)
                  if PED_CROSSING in used else [])
-    edges = (road_edges_in(region_of(drivable_cells, t, SIMPLIFY_M), shrunk(region_of(observed_cells, t)),
-                           raster.sampler(DRIVABLE), t, raster.shape)
+    if DRIVABLE in used and region is None:
+        region = shrunk(region_of(observed_cells, t))
+    edges = (road_edges_in(region_of(drivable_cells, t, SIMPLIFY_M), region, raster.sampler(DRIVABLE), t, raster.shape)
              if DRIVABLE in used else [])
     return MapVectors(lines, crossings, edges)
 
 
 def vectorize_layers(probabilities: np.ndarray, observed: np.ndarray, classes: tuple[str, ...], transform: Affine,
                      resolution_m: float, threshold: float = 0.5, settings: LineSettings | LaneReading | None = None,
-                     window_px: int | None = None) -> MapVectors:
+                     window_px: int | None = None, region: shapely.Geometry | None = None) -> MapVectors:
     """Lane lines, crossings and road edges of layers in memory.
 
     Args:
@@ -149,6 +154,7 @@ def vectorize_layers(probabilities: np.ndarray, observed: np.ndarray, classes: t
         threshold: probability above which a cell is the class.
         settings: lane-line tuning.
         window_px: vectorise by windows of this side (None: one window); the same elements.
+        region: the observed region (`observed_region`) where the caller has it.
     """
     shape = observed.shape
 
@@ -156,11 +162,11 @@ def vectorize_layers(probabilities: np.ndarray, observed: np.ndarray, classes: t
         return (probabilities[:, row0:row0 + rows, col0:col0 + cols], observed[row0:row0 + rows, col0:col0 + cols])
 
     return vectorize_windows(WindowedRaster(read, shape, classes, transform, resolution_m, threshold,
-                                            window_px or max(shape)), settings)
+                                            window_px or max(shape)), settings, region)
 
 
 def vectorize_raster(raster: MapRaster, settings: LineSettings | LaneReading | None = None,
                      window_px: int | None = None) -> MapVectors:
     """The vector elements of an exported map (city metres)."""
     return vectorize_layers(raster.probabilities, raster.observed, raster.classes, raster.city_transform(),
-                            raster.resolution_m, raster.threshold, settings, window_px)
+                            raster.resolution_m, raster.threshold, settings, window_px, raster.observed_region)

@@ -19,7 +19,8 @@ only tracing and classification run per candidate.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import itertools
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -27,13 +28,16 @@ import numpy as np
 
 from hdmap.data.groundtruth import LANE_CLASSES
 from hdmap.export.raster import MapRaster
-from hdmap.vectorize.areas import clipped, observed_region
+from hdmap.vectorize.areas import clipped
 from hdmap.vectorize.elements import MapVectors
-from hdmap.vectorize.lines import LaneReading, LineSettings, Skeleton, lane_lines
-from hdmap.vectorize.metric import pooled_vector_ap
+from hdmap.vectorize.lines import LaneReading, LineSettings, Skeleton, TracedLine, line_styles, read_lines, traced_lines
+from hdmap.vectorize.metric import AttributeSums, lane_attribute_sums
 
 DASHED_WIDTHS_M = tuple(np.round(np.arange(0.0, 0.81, 0.05), 2).tolist())
 DOUBLE_WIDTHS_M = tuple(np.round(np.arange(0.25, 1.21, 0.05), 2).tolist())
+# A network fills most of a dashed line's gaps: on fused maps of the shipped cpu_hdmap its
+# paint covers 0.55 to 0.95 of the line, a solid line's all of it (10 tuning worlds).
+SOLID_COVERAGES = (0.75, 0.80, 0.85, 0.90, 0.93, 0.95, 0.97, 0.99)
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,11 +56,17 @@ class LaneMap:
     truth: MapVectors
     transform: Any
     resolution_m: float
+    # {(colour, tracing settings): traced lines}: the fit varies only the style rules, so
+    # each skeleton is traced and joined once.
+    _traced: dict = field(default_factory=dict, repr=False)
+    # {styles of all traced lines: AttributeSums}: most candidates of a fit label the lines
+    # as another one did, and then score the same.
+    _sums: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def of(cls, raster: MapRaster, truth: MapVectors) -> LaneMap:
         """The lane map of a fused `raster` against the map's elements `truth` (unclipped)."""
-        region = observed_region(raster.observed, raster.city_transform())
+        region = raster.observed_region
         skeletons = {}
         for color, name in LANE_CLASSES.items():
             if name in raster.classes:
@@ -68,15 +78,33 @@ class LaneMap:
     def lines(self, settings: LineSettings | LaneReading) -> MapVectors:
         """The map's lane lines read with `settings`, clipped to its region."""
         reading = LaneReading.of_settings(settings)
-        found = [line for color, skeleton in self.skeletons.items()
-                 for line in lane_lines(skeleton, color, self.transform, self.resolution_m, reading.of(color))]
+        found = [line for color in self.skeletons for line in read_lines(self.traced(color, reading.of(color)), color,
+                                                                        reading.of(color))]
         return clipped(MapVectors(found, [], []), self.region)
+
+    def attribute_sums(self, settings: LineSettings | LaneReading) -> AttributeSums:
+        """The lane attributes of the map read with `settings` against its truth, as sums."""
+        reading = LaneReading.of_settings(settings)
+        key = tuple((color, reading.of(color).double_spacing_m, reading.of(color).simplify_m,
+                     *line_styles(self.traced(color, reading.of(color)), reading.of(color)))
+                    for color in self.skeletons)
+        if key not in self._sums:
+            classes = tuple(LANE_CLASSES[c] for c in self.skeletons)
+            self._sums[key] = lane_attribute_sums(self.lines(reading), self.truth, classes)
+        return self._sums[key]
+
+    def traced(self, color: str, settings: LineSettings) -> list[TracedLine]:
+        """The traced lines of `color`'s paint (`traced_lines`), kept for the next call."""
+        key = (color, settings.min_piece_m, settings.max_gap_m, settings.min_line_m)
+        if key not in self._traced:
+            self._traced[key] = traced_lines(self.skeletons[color], self.transform, self.resolution_m, settings)
+        return self._traced[key]
 
     def only(self, color: str) -> LaneMap:
         """This map with the lines of `color` alone."""
         truth = MapVectors([ln for ln in self.truth.lane_lines if ln.color == color], [], [])
         skeletons = {c: k for c, k in self.skeletons.items() if c == color}
-        return LaneMap(skeletons, self.region, truth, self.transform, self.resolution_m)
+        return LaneMap(skeletons, self.region, truth, self.transform, self.resolution_m, self._traced)
 
 
 def lane_maps(weights: Path, logs: list[Path], every: int = 1, progress: bool = True) -> list[LaneMap]:
@@ -113,17 +141,20 @@ def lane_maps(weights: Path, logs: list[Path], every: int = 1, progress: bool = 
 def style_accuracy(maps: list[LaneMap], settings: LineSettings | LaneReading) -> dict[str, float | None]:
     """`lane_attributes` (matched length, colour, style, placement) of `maps` read with
     `settings`, pooled."""
-    classes = tuple(sorted({LANE_CLASSES[c] for m in maps for c in m.skeletons}))
-    if not classes:
-        return {"matched_length_m": 0.0, "color_accuracy": None, "style_accuracy": None, "placement_m": None}
-    return pooled_vector_ap([(m.lines(settings), m.truth) for m in maps], classes=classes)["lane_attributes"]
+    return sum((m.attribute_sums(settings) for m in maps), AttributeSums()).as_dict()
 
 
 def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
                       dashed_widths_m: tuple[float, ...] = DASHED_WIDTHS_M,
-                      double_widths_m: tuple[float, ...] = DOUBLE_WIDTHS_M) -> tuple[LaneReading, dict[str, Any]]:
-    """Per colour, the `dashed_width_m` and `double_width_m` (from the grids; the other
-    settings as in `base`) that read the styles of `maps` best.
+                      double_widths_m: tuple[float, ...] = DOUBLE_WIDTHS_M,
+                      coverages: tuple[float, ...] = SOLID_COVERAGES) -> tuple[LaneReading, dict[str, Any]]:
+    """Per colour, the `dashed_width_m`, `double_width_m` and `solid_coverage` (from the
+    grids; the other settings as in `base`) that read the styles of `maps` best.
+
+    The search tries every combination (coverage, then double width, then dashed width,
+    each from the smallest); a candidate must score strictly better than the best so far,
+    so ties keep the smaller values and the fit is deterministic. Each map scores a
+    labelling of its lines once (`LaneMap.attribute_sums`), which keeps the full grid cheap.
 
     Returns:
         (reading, report): the report has "before" and "after" (`style_accuracy` of `base`
@@ -146,18 +177,19 @@ def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
             fitted[color] = best
             continue
         best_acc = start["style_accuracy"] or 0.0
-        for double in double_widths_m:
-            for dashed in dashed_widths_m:
-                if dashed > double:
-                    continue
-                candidate = replace(base.of(color), dashed_width_m=float(dashed), double_width_m=float(double))
-                tried += 1
-                acc = style_accuracy(alone, candidate)["style_accuracy"] or 0.0
-                if acc > best_acc + 1e-9:
-                    best, best_acc = candidate, acc
+        for coverage, double, dashed in itertools.product(coverages, double_widths_m, dashed_widths_m):
+            if dashed > double:
+                continue
+            candidate = replace(best, solid_coverage=float(coverage), dashed_width_m=float(dashed),
+                                double_width_m=float(double))
+            tried += 1
+            acc = style_accuracy(alone, candidate)["style_accuracy"] or 0.0
+            if acc > best_acc + 1e-9:
+                best, best_acc = candidate, acc
         fitted[color] = best
         report[color] = {"before": start, "after": style_accuracy(alone, best),
-                         "settings": {"dashed_width_m": best.dashed_width_m, "double_width_m": best.double_width_m}}
+                         "settings": {"dashed_width_m": best.dashed_width_m, "double_width_m": best.double_width_m,
+                                      "solid_coverage": best.solid_coverage}}
     reading = LaneReading(**fitted)
     report.update({"before": before, "after": style_accuracy(maps, reading), "candidates": tried})
     return reading, report

@@ -320,6 +320,69 @@ def _chain_line(chain: list[tuple[int, bool]], pieces: list[_Piece]) -> np.ndarr
     return np.concatenate(parts)
 
 
+@dataclass(frozen=True, eq=False)
+class TracedLine:
+    """A joined line of one colour's paint before it is classified: what the style rules read.
+
+    Attributes:
+        points_m: (N, 2) city metres along the skeleton.
+        coverage: share of its length the paint covers (1 for an unbroken line).
+        width_m: mean paint width.
+        score: mean paint probability along its skeleton.
+    """
+
+    points_m: np.ndarray
+    coverage: float
+    width_m: float
+    score: float
+
+
+def traced_lines(skeleton: Skeleton, transform: Affine, resolution_m: float,
+                 settings: LineSettings | None = None) -> list[TracedLine]:
+    """Steps 1 and 2: the skeleton's paths, joined into lines (at least `min_line_m` long),
+    in their traced order. Only `min_piece_m`, `max_gap_m` and `min_line_m` of `settings`
+    matter here, so a fit of the style rules traces once (`hdmap.vectorize.fit`)."""
+    settings = settings or LineSettings()
+    pieces = _pieces(skeleton, transform, resolution_m, settings)
+    out = []
+    for chain in _join(pieces, settings):
+        xy = _chain_line(chain, pieces)
+        length = _length(xy)
+        if length < settings.min_line_m:
+            continue
+        members = [pieces[i] for i, _ in chain]
+        cells = sum(m.cells for m in members)
+        coverage = min(sum(m.paint_m for m in members) / max(length, 1e-9), 1.0)
+        out.append(TracedLine(xy, coverage, sum(m.width_sum for m in members) / cells,
+                              sum(m.score_sum for m in members) / cells))
+    return out
+
+
+def line_styles(traced: list[TracedLine], settings: LineSettings | None = None) -> list[str]:
+    """Step 3: the style of each traced line by the rules of `settings` (before stripes are
+    merged into double lines): dashed when its paint covers less than `solid_coverage` of it
+    or is narrower than `dashed_width_m`, double when wider than `double_width_m`."""
+    settings = settings or LineSettings()
+    styles = []
+    for t in traced:
+        dashed = t.coverage < settings.solid_coverage or t.width_m < settings.dashed_width_m
+        style = "dashed" if dashed else "solid"
+        styles.append(f"double_{style}" if t.width_m > settings.double_width_m else style)
+    return styles
+
+
+def read_lines(traced: list[TracedLine], color: str, settings: LineSettings | None = None,
+               styles: list[str] | None = None) -> list[LaneLine]:
+    """Steps 3 and 4: traced lines of `color` classified by the style rules of `settings`
+    (or given their `styles`, `line_styles`), side-by-side stripes merged into double
+    lines, simplified."""
+    settings = settings or LineSettings()
+    styles = line_styles(traced, settings) if styles is None else styles
+    lines = [LaneLine(t.points_m, color, style, t.score) for t, style in zip(traced, styles, strict=True)]
+    lines = merge_doubles(lines, settings.double_spacing_m)
+    return [LaneLine(simplify(ln.points_m, settings.simplify_m), ln.color, ln.style, ln.score) for ln in lines]
+
+
 def lane_lines(skeleton: Skeleton, color: str, transform: Affine, resolution_m: float,
                settings: LineSettings | None = None) -> list[LaneLine]:
     """The lane lines of one colour's paint skeleton.
@@ -334,25 +397,7 @@ def lane_lines(skeleton: Skeleton, color: str, transform: Affine, resolution_m: 
     Returns:
         Lines in a deterministic order (their traced order), simplified.
     """
-    settings = settings or LineSettings()
-    pieces = _pieces(skeleton, transform, resolution_m, settings)
-    lines = []
-    for chain in _join(pieces, settings):
-        xy = _chain_line(chain, pieces)
-        length = _length(xy)
-        if length < settings.min_line_m:
-            continue
-        members = [pieces[i] for i, _ in chain]
-        cells = sum(m.cells for m in members)
-        coverage = min(sum(m.paint_m for m in members) / max(length, 1e-9), 1.0)
-        width = sum(m.width_sum for m in members) / cells
-        dashed = coverage < settings.solid_coverage or width < settings.dashed_width_m
-        style = "dashed" if dashed else "solid"
-        if width > settings.double_width_m:
-            style = f"double_{style}"
-        lines.append(LaneLine(xy, color, style, sum(m.score_sum for m in members) / cells))
-    lines = merge_doubles(lines, settings.double_spacing_m)
-    return [LaneLine(simplify(ln.points_m, settings.simplify_m), ln.color, ln.style, ln.score) for ln in lines]
+    return read_lines(traced_lines(skeleton, transform, resolution_m, settings), color, settings)
 
 
 def simplify(xy: np.ndarray, tolerance_m: float) -> np.ndarray:
@@ -365,6 +410,10 @@ def merge_doubles(lines: list[LaneLine], spacing_m: float) -> list[LaneLine]:
     """Pairs of single lines of one colour running side by side (most of the shorter one
     within `spacing_m` of the longer) -> one double line along their middle."""
     order = sorted(range(len(lines)), key=lambda i: -_length(lines[i].points_m))
+    # Bounding boxes grown by the spacing: lines whose boxes miss each other cannot be stripes
+    # of one double line, so most pairs are skipped before any distance is computed.
+    boxes = np.array([[*ln.points_m.min(axis=0) - spacing_m, *ln.points_m.max(axis=0) + spacing_m]
+                      if len(ln.points_m) else [np.inf, np.inf, -np.inf, -np.inf] for ln in lines]).reshape(-1, 4)
     used: set[int] = set()
     out: list[LaneLine] = []
     for i in order:
@@ -373,9 +422,12 @@ def merge_doubles(lines: list[LaneLine], spacing_m: float) -> list[LaneLine]:
         a = lines[i]
         la = LineString(a.points_m) if len(a.points_m) > 1 else None
         partner = None
+        near_box = (boxes[:, 0] <= boxes[i, 2]) & (boxes[:, 2] >= boxes[i, 0]) & \
+            (boxes[:, 1] <= boxes[i, 3]) & (boxes[:, 3] >= boxes[i, 1])
         for j in order:
             b = lines[j]
-            if j == i or j in used or b.color != a.color or a.is_double or b.is_double or la is None:
+            if j == i or j in used or b.color != a.color or a.is_double or b.is_double or la is None \
+                    or not near_box[j]:
                 continue
             pts = shapely.points(_resample(b.points_m, 0.25))
             near = shapely.distance(pts, la) <= spacing_m

@@ -21,7 +21,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
@@ -168,29 +168,49 @@ def class_ap(preds: list[Instance], truths: list[Instance], thresholds: tuple[fl
     return out
 
 
-def _attributes(preds: list[Instance], truths: list[Instance], threshold_m: float = 1.0) -> dict[str, float | None]:
+@dataclass
+class AttributeSums:
+    """The sums `lane_attributes` are made of; those of separate pairs add up to their pooled
+    ones (a match never crosses pairs), so a fit can score each map apart and keep it."""
+
+    length: float = 0.0
+    color: float = 0.0
+    style: float = 0.0
+    offsets: list[float] = field(default_factory=list)
+    weights: list[float] = field(default_factory=list)
+
+    def __add__(self, other: AttributeSums) -> AttributeSums:
+        return AttributeSums(self.length + other.length, self.color + other.color, self.style + other.style,
+                             self.offsets + other.offsets, self.weights + other.weights)
+
+    def as_dict(self) -> dict[str, float | None]:
+        if not self.length:
+            return {"matched_length_m": 0.0, "color_accuracy": None, "style_accuracy": None, "placement_m": None}
+        return {"matched_length_m": round(self.length, 1), "color_accuracy": self.color / self.length,
+                "style_accuracy": self.style / self.length,
+                "placement_m": float(np.average(self.offsets, weights=self.weights))}
+
+
+def attribute_sums(preds: list[Instance], truths: list[Instance], threshold_m: float = 1.0) -> AttributeSums:
     """Lane lines of both colours matched one to one within `threshold_m` (closest first):
-    the share of matched truth length whose colour and style the prediction got right,
-    and how far the predicted line lies from the true one (mean distance of its points)."""
+    the matched truth length, the part of it whose colour and style the prediction got
+    right, and how far each predicted line lies from the true one (mean distance of its
+    points, weighted by its length)."""
     pairs = sorted((d, i, j) for i, cand in enumerate(_distances(preds, truths)) for d, j in cand if d <= threshold_m)
     used_p, used_t = set(), set()
-    length = color = style = 0.0
-    offsets, weights = [], []
+    sums = AttributeSums()
     for _, i, j in pairs:
         if i in used_p or j in used_t:
             continue
         used_p.add(i)
         used_t.add(j)
         t, p = truths[j], preds[i]
-        length += t.line.length
-        color += t.line.length * (p.color == t.color)
-        style += t.line.length * (p.style == t.style)
-        offsets.append(float(shapely.distance(shapely.points(p.points), t.line).mean()))
-        weights.append(p.line.length)
-    if not length:
-        return {"matched_length_m": 0.0, "color_accuracy": None, "style_accuracy": None, "placement_m": None}
-    return {"matched_length_m": round(length, 1), "color_accuracy": color / length, "style_accuracy": style / length,
-            "placement_m": float(np.average(offsets, weights=weights))}
+        sums.length += t.line.length
+        sums.color += t.line.length * (p.color == t.color)
+        sums.style += t.line.length * (p.style == t.style)
+        sums.offsets.append(float(shapely.distance(shapely.points(p.points), t.line).mean()))
+        sums.weights.append(p.line.length)
+    return sums
 
 
 def vector_ap(predicted: MapVectors, truth: MapVectors, thresholds: tuple[float, ...] = THRESHOLDS_M,
@@ -236,7 +256,18 @@ def pooled_vector_ap(pairs: Sequence[tuple[MapVectors, MapVectors]], thresholds:
             means.append(mean)
         result["classes"][cls] = {"ap": ap, "mean_ap": mean, "truth": len(t), "predicted": len(p)}
     result["mean_ap"] = float(np.mean(means)) if means else None
-    lanes = tuple(c for c in ("lane_white", "lane_yellow") if c in classes)
-    result["lane_attributes"] = _attributes([x for x in pred_inst if x.cls in lanes],
-                                            [x for x in truth_inst if x.cls in lanes])
+    result["lane_attributes"] = _lane_sums(pred_inst, truth_inst, classes).as_dict()
     return result
+
+
+def lane_attribute_sums(predicted: MapVectors, truth: MapVectors,
+                        classes: tuple[str, ...] = ("lane_white", "lane_yellow")) -> AttributeSums:
+    """The `AttributeSums` of one (predicted, truth) pair's lane lines of `classes`, without
+    the APs (what a fit of the style rules scores, candidate after candidate)."""
+    return _lane_sums(instances(MapVectors(predicted.lane_lines, [], [])),
+                      instances(MapVectors(truth.lane_lines, [], [])), classes)
+
+
+def _lane_sums(preds: list[Instance], truths: list[Instance], classes: tuple[str, ...]) -> AttributeSums:
+    lanes = tuple(c for c in ("lane_white", "lane_yellow") if c in classes)
+    return attribute_sums([x for x in preds if x.cls in lanes], [x for x in truths if x.cls in lanes])

@@ -103,3 +103,47 @@ def test_the_fit_refuses_maps_without_a_matched_line():
     far = MapVectors([LaneLine(np.array([[0.0, 0.0], [50.0, 0.0]]), "white", "solid")], [], [])
     with pytest.raises(ValueError, match="nothing to fit"):
         fit_line_settings([LaneMap.of(raster, far)])
+
+
+def half_filled_map() -> tuple:
+    """What a network makes of a dashed white line whose gaps it mostly fills (row 40: as
+    wide as the solid line, 5 cells, with 1.25 m gaps every 8.3 m: paint over about 87 % of
+    it) beside a solid one (row 110); and their truth."""
+    spans = [(20 + k * 53, 65 + k * 53) for k in range(11)]
+    white = east_band(SHAPE, 38, 5, spans) + east_band(SHAPE, 108, 5, [(20, 603)])
+    raster = raster_of({"lane_white": white})
+    x = np.array([20 * R, 603 * R])
+    truth = MapVectors([LaneLine(np.column_stack([x, np.full(2, row_y(r))]), "white", style)
+                        for r, style in ((40.5, "dashed"), (110.5, "solid"))], [], [])
+    return raster, truth
+
+
+def test_a_line_whose_gaps_are_mostly_filled_is_read_dashed_by_a_fitted_coverage():
+    raster, truth = half_filled_map()
+    wide = LineSettings(double_width_m=0.9)
+    assert styles(vectorize_raster(raster, wide)) == ["solid", "solid"]       # 87 % covered: above 75 %
+    maps = [LaneMap.of(raster, truth)]
+    assert style_accuracy(maps, wide)["style_accuracy"] == pytest.approx(0.5, abs=0.02)
+    reading, report = fit_line_settings(maps)
+    assert report["after"]["style_accuracy"] == pytest.approx(1.0)
+    # Widths cannot tell the two apart (both 5 cells); the coverage does.
+    assert 0.87 < reading.white.solid_coverage <= 0.99
+    assert report["white"]["settings"]["solid_coverage"] == reading.white.solid_coverage
+    assert styles(vectorize_raster(raster, reading)) == ["dashed", "solid"]
+
+
+def test_the_fit_scores_as_the_full_metric_does():
+    """`style_accuracy` adds per-map sums kept by labelling; it must equal scoring all maps
+    pooled with `pooled_vector_ap` afresh."""
+    from hdmap.vectorize.metric import pooled_vector_ap
+
+    maps = [LaneMap.of(*blurred_map()), LaneMap.of(*half_filled_map())]
+    for reading in (LineSettings(), LineSettings(dashed_width_m=0.3, double_width_m=0.9, solid_coverage=0.95),
+                    LaneReading(LineSettings(solid_coverage=0.9), LineSettings(double_width_m=0.5))):
+        fresh = pooled_vector_ap([(m.lines(reading), m.truth) for m in maps],
+                                 classes=("lane_white", "lane_yellow"))["lane_attributes"]
+        got = style_accuracy(maps, reading)
+        assert got["matched_length_m"] == fresh["matched_length_m"]
+        assert got["style_accuracy"] == pytest.approx(fresh["style_accuracy"], abs=1e-12)
+        assert got["placement_m"] == pytest.approx(fresh["placement_m"], abs=1e-12)
+        assert style_accuracy(maps, reading) == got                   # the kept sums, again
