@@ -87,9 +87,9 @@ def pack_command(checkpoint: Path, out: Path, full: bool) -> None:
 @click.option("--every", default=1, show_default=True, help="Fuse every n-th frame of each log.")
 @json_option
 def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every: int, as_json: bool) -> None:
-    """Fit the widths that tell dashed, solid and double lane lines apart in the maps
-    CHECKPOINT builds, on LOGS (validation logs with a map: never those you report
-    figures on), and write CHECKPOINT with them as --out. Builds, eval and exports with
+    """Fit the paint coverage and widths that tell dashed, solid and double lane lines
+    apart in the maps CHECKPOINT builds, on LOGS (validation or tuning logs with a map:
+    never those you report figures on), and write CHECKPOINT with them as --out. Builds, eval and exports with
     the new file read its lines that way (hdmap.vectorize.fit)."""
     import torch
 
@@ -120,7 +120,8 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
         click.echo(json.dumps(report, indent=2))
         return
     b, a = report["before"], report["after"]
-    widths = "; ".join(f"{color}: dashed below {s.dashed_width_m:.2f} m, double above {s.double_width_m:.2f} m"
-                       for color, s in (("white", reading.white), ("yellow", reading.yellow)))
+    widths = "; ".join(f"{color}: dashed below {s.solid_coverage:.0%} coverage or {s.dashed_width_m:.2f} m wide, "
+                       f"double above {s.double_width_m:.2f} m" for color, s in (("white", reading.white),
+                                                                                ("yellow", reading.yellow)))
     click.echo(f"{out}: {widths}; style right for {a['style_accuracy']:.1%} of {a['matched_length_m']:.0f} m of "
                f"matched lane line on these logs (was {b['style_accuracy']:.1%})")
