@@ -186,13 +186,16 @@ class _View:
 class Fuser:
     """Adds frames to a map. `add` is the only writer of map tiles during a build."""
 
-    def __init__(self, tiled_map: TiledMap, config: FusionConfig, grid: BevGrid | None = None):
+    def __init__(self, tiled_map: TiledMap, config: FusionConfig, grid: BevGrid | None = None,
+                 views: dict | None = None):
+        """`views`: a cache of visibility masks' `_View`s to share with other fusers of the
+        same classes, config and grid (one-frame maps, one per scored frame, see them all)."""
         self.map = tiled_map
         self.config = config
         self.grid = grid or BevGrid()
         self._prior_logit = logit(np.array(tiled_map.priors, dtype=np.float32))
         self._dynamic = tiled_map.dynamic_index
-        self._views: dict[bytes, _View] = {}
+        self._views: dict[bytes, _View] = views if views is not None else {}
         self._view: _View | None = None      # the view `_groups` and the window buffers are for
         self._clipped = self._logit = np.empty((0, 0), np.float32)    # the windows' maths, packed
         c, d = len(tiled_map.classes), len(self._dynamic)
@@ -211,11 +214,12 @@ class Fuser:
         self.frames = 0
 
     @classmethod
-    def new_map(cls, classes: tuple[str, ...], config: FusionConfig, city: str = "") -> Fuser:
+    def new_map(cls, classes: tuple[str, ...], config: FusionConfig, city: str = "",
+                views: dict | None = None) -> Fuser:
         dynamic = tuple(c for c in classes if c in DYNAMIC_CLASSES)
         m = TiledMap(classes, dynamic, tuple(config.prior(c) for c in classes), config.resolution_m,
                      config.tile_px, city)
-        return cls(m, config)
+        return cls(m, config, views=views)
 
     def _view_of(self, visible: np.ndarray) -> _View:
         """The cached `_View` of a visibility mask, with the layer groups and the window's

@@ -114,20 +114,24 @@ def observed_raster(tiled_map: TiledMap, config: FusionConfig) -> MapRaster | No
     return MapRaster.from_map(tiled_map, config)
 
 
+def frame_pair(frame: BevFrame, classes: tuple[str, ...], truth: MapVectors, config: FusionConfig,
+               settings: LineSettings | LaneReading | None = None, views: dict | None = None) -> VectorPair:
+    """One frame made into a one-frame map (fused with `config` and vectorised with
+    `settings`, as the whole map is) and `map_pair` of it against `truth` (`map_elements`).
+    A frame without a cell of enough evidence observed nothing: its pair is empty.
+    `views`: the fusion's view cache, shared by the frames of one camera (`Fuser`)."""
+    fuser = Fuser.new_map(classes, config, views=views)
+    fuser.add(frame.probabilities, frame.visible, frame.city_SE3_cam, frame.timestamp_ns)
+    raster = observed_raster(fuser.map, config)
+    return VectorPair(MapVectors(), MapVectors(), 0.0) if raster is None else map_pair(raster, truth, settings=settings)
+
+
 def frame_pairs(frames: list[BevFrame], classes: tuple[str, ...], truth: MapVectors,
                 config: FusionConfig,
                 settings: LineSettings | LaneReading | None = None) -> list[VectorPair]:
-    """Each frame made into a one-frame map (fused with `config` and vectorised with
-    `settings`, as the whole map is) and `map_pair` of it against `truth` (`map_elements`).
-    A frame without a cell of enough evidence observed nothing: its pair is empty."""
-    pairs = []
-    for frame in frames:
-        fuser = Fuser.new_map(classes, config)
-        fuser.add(frame.probabilities, frame.visible, frame.city_SE3_cam, frame.timestamp_ns)
-        raster = observed_raster(fuser.map, config)
-        pairs.append(VectorPair(MapVectors(), MapVectors(), 0.0) if raster is None
-                     else map_pair(raster, truth, settings=settings))
-    return pairs
+    """`frame_pair` of each frame."""
+    views: dict = {}
+    return [frame_pair(frame, classes, truth, config, settings, views) for frame in frames]
 
 
 def frame_vector_ap(frames: list[BevFrame], classes: tuple[str, ...], vector_map: VectorMap,
@@ -148,8 +152,13 @@ def frame_vector_ap(frames: list[BevFrame], classes: tuple[str, ...], vector_map
         `frames` (`frames_scored`).
     """
     truth = truth if truth is not None else map_elements(vector_map)
-    result = score_pairs(frame_pairs(frames, classes, truth, config, settings), metric_classes(classes))
-    result["frames"] = frames_scored(frames)
+    return score_frames(frame_pairs(frames, classes, truth, config, settings), [f.index for f in frames], classes)
+
+
+def score_frames(pairs: list[VectorPair], indices: list[int], classes: tuple[str, ...]) -> dict[str, Any]:
+    """`frame_vector_ap`'s result from the frames' pairs (`frame_pair`) and their indices."""
+    result = score_pairs(pairs, metric_classes(classes))
+    result["frames"] = {"count": len(indices), "indices": list(indices)}
     return result
 
 
