@@ -85,9 +85,8 @@ class LaneMap:
     def attribute_sums(self, settings: LineSettings | LaneReading) -> AttributeSums:
         """The lane attributes of the map read with `settings` against its truth, as sums."""
         reading = LaneReading.of_settings(settings)
-        key = tuple((color, reading.of(color).double_spacing_m, reading.of(color).simplify_m,
-                     *line_styles(self.traced(color, reading.of(color)), reading.of(color)))
-                    for color in self.skeletons)
+        key = tuple((*_tracing(color, s), s.double_spacing_m, s.simplify_m, *line_styles(self.traced(color, s), s))
+                    for color, s in ((color, reading.of(color)) for color in self.skeletons))
         if key not in self._sums:
             classes = tuple(LANE_CLASSES[c] for c in self.skeletons)
             self._sums[key] = lane_attribute_sums(self.lines(reading), self.truth, classes)
@@ -95,7 +94,7 @@ class LaneMap:
 
     def traced(self, color: str, settings: LineSettings) -> list[TracedLine]:
         """The traced lines of `color`'s paint (`traced_lines`), kept for the next call."""
-        key = (color, settings.min_piece_m, settings.max_gap_m, settings.min_line_m)
+        key = _tracing(color, settings)
         if key not in self._traced:
             self._traced[key] = traced_lines(self.skeletons[color], self.transform, self.resolution_m, settings)
         return self._traced[key]
@@ -105,6 +104,11 @@ class LaneMap:
         truth = MapVectors([ln for ln in self.truth.lane_lines if ln.color == color], [], [])
         skeletons = {c: k for c, k in self.skeletons.items() if c == color}
         return LaneMap(skeletons, self.region, truth, self.transform, self.resolution_m, self._traced)
+
+
+def _tracing(color: str, settings: LineSettings) -> tuple:
+    """What `traced_lines` of a colour depends on."""
+    return color, settings.min_piece_m, settings.max_gap_m, settings.min_line_m
 
 
 def lane_maps(weights: Path, logs: list[Path], every: int = 1, progress: bool = True) -> list[LaneMap]:

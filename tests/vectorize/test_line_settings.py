@@ -147,3 +147,13 @@ def test_the_fit_scores_as_the_full_metric_does():
         assert got["style_accuracy"] == pytest.approx(fresh["style_accuracy"], abs=1e-12)
         assert got["placement_m"] == pytest.approx(fresh["placement_m"], abs=1e-12)
         assert style_accuracy(maps, reading) == got                   # the kept sums, again
+
+
+def test_the_kept_scores_tell_tracing_settings_apart():
+    """Scores are kept per labelling of the traced lines; two tracings (here `min_piece_m`)
+    that happen to give the same labels are still two entries, each scored afresh."""
+    raster, truth = blurred_map()
+    m = LaneMap.of(raster, truth)
+    one, other = LineSettings(min_piece_m=0.6), LineSettings(min_piece_m=0.7)
+    assert style_accuracy([m], one) == style_accuracy([m], other)     # the same lines either way
+    assert len(m._sums) == 2
