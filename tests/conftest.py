@@ -69,6 +69,15 @@ def write_jpeg(path: Path, width: int, height: int, rgb=(200, 30, 40)) -> Path:
     return path
 
 
+@pytest.fixture(params=["onnx", "torch"])
+def each_backend(request, monkeypatch) -> str:
+    """Runs a test once per CPU inference backend, as what "auto" means (HDMAP_BACKEND,
+    inherited by subprocesses): the tests that run the network through a build or an eval
+    pass with both. (`HDMAP_BACKEND=torch python -m pytest` runs the whole suite on one.)"""
+    monkeypatch.setenv("HDMAP_BACKEND", request.param)
+    return request.param
+
+
 @pytest.fixture(scope="session")
 def make_jpeg():
     """`make_jpeg(path, width, height, rgb=...)` writes a solid-colour JPEG."""

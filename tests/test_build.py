@@ -139,6 +139,7 @@ def test_merging_two_halves_of_a_log_equals_the_whole(sim_log, tmp_path):
         np.testing.assert_array_equal(merged.tiles[key].latest, tile.latest)
 
 
+@pytest.mark.usefixtures("each_backend")
 def test_model_build_with_a_checkpoint(sim_log, tmp_path, grid_model_config):
     torch.manual_seed(0)
     weights = tmp_path / "w.pt"
@@ -310,6 +311,7 @@ def test_builds_are_deterministic(sim_log, tmp_path):
             np.testing.assert_array_equal(x[name], y[name])
 
 
+@pytest.mark.usefixtures("each_backend")
 def test_argoverse1_log_builds_with_the_model(av1_log, tmp_path, grid_model_config):
     torch.manual_seed(0)
     weights = tmp_path / "w.pt"
@@ -364,6 +366,7 @@ def test_a_build_that_maps_nothing_fails_and_says_why(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.usefixtures("each_backend")
 def test_the_argoverse1_test_log_maps_cells_not_nan(av1_log, tmp_path):
     """Its 4 frames at 3 poses gave each cell at most 2 views: the former minimum summed
     confidence (4) left every cell NaN, with exit 0."""

@@ -58,6 +58,7 @@ def test_no_pictures_no_folder(tmp_path):
     assert not (tmp_path / "e").exists()
 
 
+@pytest.mark.usefixtures("each_backend")
 def test_per_log_iou_adds_up_to_the_pooled_counts(sim_log):
     summary = evaluate([EXAMPLE, sim_log], Predictor(None), every=25, pictures=0)
     per_log = summary["per_log"]
@@ -71,6 +72,7 @@ def test_per_log_iou_adds_up_to_the_pooled_counts(sim_log):
             assert c["iou"] == pytest.approx(c["tp"] / (c["tp"] + c["fp"] + c["fn"]))
 
 
+@pytest.mark.usefixtures("each_backend")
 def test_vector_ap_of_the_fused_map_and_of_single_frames_per_log_and_pooled(sim_log):
     summary = evaluate([EXAMPLE, sim_log], Predictor(None), every=10, pictures=0)
     vector_ap = summary["vector_ap"]
