@@ -4,9 +4,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
 from rasterio.transform import Affine
+
+if TYPE_CHECKING:
+    import shapely
 
 from hdmap.errors import FormatError
 from hdmap.mapping.fusion import FusionConfig, enough_evidence, logit
@@ -40,7 +44,7 @@ class MapRaster:
         return self.count > 0
 
     @cached_property
-    def observed_region(self):  # -> shapely.Geometry (shapely is imported where used)
+    def observed_region(self) -> shapely.Geometry:
         """The observed cells as a polygon in city metres, shrunk by the edge margin
         (`hdmap.vectorize.areas.observed_region`): where elements are extracted and
         compared. Kept: the vector exports, the road edges and the vector AP all need it."""
