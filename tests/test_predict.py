@@ -139,7 +139,11 @@ def test_the_shipped_hdmap_weights_predict_the_hdmap_classes_alike_in_both_backe
     for (_, a), (_, b) in zip(eager.predict(frames), onnx.predict(frames), strict=True):
         assert a.probabilities.shape == (5, 256, 256)
         np.testing.assert_allclose(b.probabilities, a.probabilities, atol=1e-4)
-        np.testing.assert_array_equal(b.probabilities > 0.5, a.probabilities > 0.5)
+        # Masks agree wherever rounding cannot decide: a cell within the tolerance of the
+        # threshold may fall either side (one of 1.6 M did with the stage 7 weights).
+        undecided = np.abs(a.probabilities - 0.5) <= 1e-4
+        np.testing.assert_array_equal((b.probabilities > 0.5)[~undecided], (a.probabilities > 0.5)[~undecided])
+        assert undecided.mean() < 1e-3                           # 0.03 % of cells here
 
 
 def test_onnx_cache_is_rebuilt_when_the_checkpoint_changes_or_the_file_is_corrupt(tmp_path, grid_model_config):
