@@ -8,7 +8,12 @@ cells give the same polygons however they were cut into windows.
 Road edges are the boundary of the drivable region. Where the drivable area runs out of the
 observed cells the region's outline is the edge of the map, not of the road; both the
 extracted edges and the truth (`hdmap.vectorize.truth`) are therefore cut to the observed
-region shrunk by `EDGE_MARGIN_M`, which drops those outline parts.
+region shrunk by `EDGE_MARGIN_M`, which drops those outline parts. Both may run up to
+`EDGE_TOLERANCE_M` outside that region where they continue an edge inside it
+(`edge_pieces`): a road whose far side was barely observed has its edge right on the
+region's boundary, and the boundary's cell steps would otherwise cut one edge into many
+short pieces, each a false positive or a miss (the outline parts along the map's edge lie
+`EDGE_MARGIN_M` outside, beyond the tolerance).
 
 Scores read the probabilities through a `Sampler`, so the raster they come from may be
 read window by window.
@@ -30,6 +35,7 @@ from shapely.geometry.polygon import orient
 from hdmap.vectorize.elements import Crossing, LaneLine, MapVectors, RoadEdge
 
 EDGE_MARGIN_M = 0.5
+EDGE_TOLERANCE_M = EDGE_MARGIN_M / 2  # half way to the map's edge: see the module's docstring
 MIN_CROSSING_M2 = 2.0
 MIN_EDGE_M = 1.0
 SIMPLIFY_M = 0.2  # tolerance of crossing and drivable outlines
@@ -161,16 +167,25 @@ def crossing_of(poly: shapely.Polygon, score: float = 1.0, min_hole_m2: float = 
     return Crossing(np.asarray(poly.exterior.coords)[:-1], min(max(score, 0.0), 1.0), holes)
 
 
+def edge_pieces(network: shapely.Geometry, region: shapely.Geometry) -> list[LineString]:
+    """The lines of `network` (road edges, merged where they meet) inside `region`, each
+    continued up to `EDGE_TOLERANCE_M` outside it; pieces with less than `MIN_EDGE_M`
+    inside are dropped."""
+    near = region.buffer(EDGE_TOLERANCE_M, join_style="mitre")
+    return [line for line in lines_of(shapely.intersection(network, near))
+            if line.length >= MIN_EDGE_M and shapely.intersection(line, region).length >= MIN_EDGE_M]
+
+
 def road_edges_in(drivable: shapely.Geometry, region: shapely.Geometry, sample: Sampler, transform: Affine,
                   shape: tuple[int, int]) -> list[RoadEdge]:
     """Road edges: the outline of the drivable region inside `region` (the observed region,
-    `observed_region`); score = the mean drivable contrast across the edge (|p inside -
-    p outside| 0.4 m either side), the probabilities of all edges sampled at once."""
+    `observed_region`), pieces continued up to `EDGE_TOLERANCE_M` outside it; score = the
+    mean drivable contrast across the edge (|p inside - p outside| 0.4 m either side), the
+    probabilities of all edges sampled at once."""
     rings = outline(drivable)
     if not rings or region.is_empty:
         return []
-    lines = [line for line in lines_of(shapely.intersection(shapely.union_all(rings), region))
-             if line.length >= MIN_EDGE_M]
+    lines = edge_pieces(shapely.union_all(rings), region)
     if not lines:
         return []
     inner, outer = [], []
@@ -194,8 +209,8 @@ def road_edges_in(drivable: shapely.Geometry, region: shapely.Geometry, sample: 
 
 
 def clipped(vectors: MapVectors, region: shapely.Geometry, edges: bool = False) -> MapVectors:
-    """Elements cut to `region`; road edges only with `edges` (extracted ones already are),
-    for the truth (`hdmap.vectorize.truth.map_elements`): its drivable outline cut as one
+    """Elements cut to `region`; road edges only with `edges` (extracted ones already are,
+    by `edge_pieces`), for the truth (`hdmap.vectorize.truth.map_elements`): its drivable outline cut as one
     network, so their scores (truth has none) are not kept."""
     lanes = [LaneLine(np.asarray(p.coords), ln.color, ln.style, ln.score) for ln in vectors.lane_lines
              if len(ln.points_m) > 1
@@ -205,6 +220,5 @@ def clipped(vectors: MapVectors, region: shapely.Geometry, edges: bool = False) 
     road_edges = vectors.road_edges
     if edges:
         network = shapely.union_all([LineString(e.points_m) for e in vectors.road_edges if len(e.points_m) > 1])
-        road_edges = [RoadEdge(np.asarray(p.coords)) for p in lines_of(shapely.intersection(network, region))
-                      if p.length >= MIN_EDGE_M]
+        road_edges = [RoadEdge(np.asarray(p.coords)) for p in edge_pieces(network, region)]
     return MapVectors(lanes, crossings, road_edges)

@@ -12,6 +12,8 @@ from hdmap.export.raster import MapRaster
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
 from hdmap.mapping.fusion import Fuser, FusionConfig
+from hdmap.vectorize.areas import EDGE_MARGIN_M, EDGE_TOLERANCE_M, clipped, lines_of
+from hdmap.vectorize.elements import MapVectors, RoadEdge
 from hdmap.vectorize.extract import vectorize_raster
 
 R = 0.15625
@@ -147,8 +149,29 @@ def test_road_edges_follow_the_drivable_outline_inside_the_observed_area():
     ys = sorted(float(np.mean(e.points_m[:, 1])) for e in v.road_edges)
     assert ys == pytest.approx([row_y(110), row_y(50)], abs=0.05)
     for e in v.road_edges:                   # the ends of the observed area are not edges
-        assert LineString(e.points_m).length == pytest.approx(400 * R - 1.0, abs=0.2)
+        assert LineString(e.points_m).length == pytest.approx(400 * R - 2 * (EDGE_MARGIN_M - EDGE_TOLERANCE_M),
+                                                              abs=0.2)
     assert not v.lane_lines and not v.crossings
+
+
+def test_an_edge_on_the_ragged_boundary_of_the_observed_area_stays_one_edge_in_map_and_truth():
+    # The road's far side was seen only 2-5 cells (0.3-0.8 m) beyond its edge, in ragged
+    # steps: the observed region (shrunk by 0.5 m) runs on both sides of the edge.
+    drivable = np.zeros((160, 640), np.float32)
+    drivable[50:110, :] = 1.0
+    observed = np.zeros((160, 640), bool)
+    beyond = np.random.default_rng(3).integers(2, 6, size=640 // 8).repeat(8)
+    for col in range(100, 500):
+        observed[:110 + beyond[col], col] = True
+    raster = raster_of({"drivable": drivable}, observed=observed)
+    region = raster.observed_region
+    edge = LineString([(0.0, row_y(110)), (640 * R, row_y(110))])
+    assert len(lines_of(shapely.intersection(edge, region))) > 3    # cut by the region alone
+    south = [e for e in vectorize_raster(raster).road_edges if np.mean(e.points_m[:, 1]) < row_y(80)]
+    truth = clipped(MapVectors(road_edges=[RoadEdge(np.asarray(edge.coords))]), region, edges=True).road_edges
+    for edges in (south, truth):
+        assert len(edges) == 1
+        assert LineString(edges[0].points_m).length == pytest.approx(400 * R, abs=1.0)
 
 
 def test_vectorisation_is_deterministic():
