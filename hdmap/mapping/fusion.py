@@ -37,11 +37,16 @@ def logit(p: np.ndarray | float) -> np.ndarray:
     return np.log(p / (1 - p), dtype=np.float32)
 
 
-# Painted lines and crossings are thin: the network gives their cells moderate probabilities
-# (0.35-0.5) frame after frame, which at prior 0.5 add up to "no line", so whole lines went
-# missing from the fused map (cpu_hdmap on validation seeds 6000..6003: whole-map vector mAP
-# 0.522 at 0.5, 0.560 at 0.35, 0.536 at 0.2; checked on the unseen seeds 7000..7005 after).
-PAINT_PRIORS = {"lane_white": 0.35, "lane_yellow": 0.35, "ped_crossing": 0.35}
+# Painted lines are thin: the network gives their cells moderate probabilities (0.35-0.5)
+# frame after frame, which at prior 0.5 add up to "no line", so whole lines went missing
+# from the fused map (cpu_hdmap on validation seeds 6000..6003: whole-map vector mAP 0.522
+# at 0.5, 0.560 at 0.35, 0.536 at 0.2; checked on the unseen seeds 7000..7005 after).
+# Crossings are areas, and the network over-covers them (1.5x their area per frame, stage 7
+# on the unseen seeds): a view's evidence for one counts only above 0.7, or the fused
+# crossings grew 0.6-1.1 m beyond their paint (stage 7 on the validation and 4 tuning
+# worlds, whole-map crossing AP pooled: 0.574 at 0.35, 0.576 at 0.5, 0.649 at 0.6, 0.664 at
+# 0.7, 0.606 at 0.8).
+PAINT_PRIORS = {"lane_white": 0.35, "lane_yellow": 0.35, "ped_crossing": 0.7}
 
 
 @dataclass(frozen=True)
