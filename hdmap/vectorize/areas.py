@@ -21,13 +21,11 @@ read window by window.
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 
 import numpy as np
 import shapely
 from rasterio import features
-from rasterio.errors import NotGeoreferencedWarning
 from rasterio.transform import Affine
 from shapely.geometry import LineString, shape
 from shapely.geometry.polygon import orient
@@ -51,13 +49,15 @@ def cell_polygons(mask: np.ndarray, row0: int = 0, col0: int = 0) -> list[shapel
     row; (row0, col0) is the mask's first cell): pieces for `region_of`."""
     if not mask.any():
         return []
-    with warnings.catch_warnings():
-        # Cell coordinates on purpose: at (0, 0) the transform is the identity, which rasterio
-        # takes for a forgotten georeference and warns about.
-        warnings.simplefilter("ignore", NotGeoreferencedWarning)
-        shapes = features.shapes(mask.astype(np.uint8), mask=mask, connectivity=4,
-                                 transform=Affine.translation(col0, row0))
-        return [shape(g) for g, v in shapes if v == 1]
+    # Cell coordinates on purpose; at (0, 0) the transform would be the identity, which
+    # rasterio takes for a forgotten georeference and warns about, so that one is traced one
+    # column off and shifted back (exact: the corners are integers). A warnings filter
+    # instead is not thread-safe, and exports vectorise on two threads.
+    dx = 1 if (row0, col0) == (0, 0) else 0
+    shapes = features.shapes(mask.astype(np.uint8), mask=mask, connectivity=4,
+                             transform=Affine.translation(col0 + dx, row0))
+    polygons = [shape(g) for g, v in shapes if v == 1]
+    return [shapely.transform(g, lambda xy: xy - (dx, 0)) for g in polygons] if dx else polygons
 
 
 def region_of(pieces: list[shapely.Polygon], transform: Affine, simplify_m: float = 0.0) -> shapely.Geometry:

@@ -3,6 +3,8 @@ tile border, crossings, road edges; determinism."""
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import shapely
@@ -12,7 +14,7 @@ from hdmap.export.raster import MapRaster
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
 from hdmap.mapping.fusion import Fuser, FusionConfig
-from hdmap.vectorize.areas import EDGE_MARGIN_M, EDGE_TOLERANCE_M, clipped, lines_of
+from hdmap.vectorize.areas import EDGE_MARGIN_M, EDGE_TOLERANCE_M, cell_polygons, clipped, lines_of
 from hdmap.vectorize.elements import MapVectors, RoadEdge
 from hdmap.vectorize.extract import vectorize_raster
 
@@ -183,3 +185,14 @@ def test_vectorisation_is_deterministic():
     assert all(np.array_equal(x.points_m, y.points_m) and x.style == y.style
                for x, y in zip(a.lane_lines, b.lane_lines, strict=True))
     assert shapely.equals_exact(LineString(a.lane_lines[0].points_m), LineString(b.lane_lines[0].points_m), 0)
+
+
+def test_cell_polygons_are_in_cell_coordinates_without_a_georeference_warning():
+    mask = np.zeros((5, 6), bool)
+    mask[1:3, 0:2] = True
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")       # rasterio warns about an identity transform
+        at_origin = cell_polygons(mask)
+        shifted = cell_polygons(mask, row0=2, col0=3)
+    assert [p.bounds for p in at_origin] == [(0.0, 1.0, 2.0, 3.0)]
+    assert [p.bounds for p in shifted] == [(3.0, 3.0, 5.0, 5.0)]
