@@ -371,13 +371,11 @@ def line_styles(traced: list[TracedLine], settings: LineSettings | None = None) 
     return styles
 
 
-def read_lines(traced: list[TracedLine], color: str, settings: LineSettings | None = None,
-               styles: list[str] | None = None) -> list[LaneLine]:
+def read_lines(traced: list[TracedLine], color: str, settings: LineSettings | None = None) -> list[LaneLine]:
     """Steps 3 and 4: traced lines of `color` classified by the style rules of `settings`
-    (or given their `styles`, `line_styles`), side-by-side stripes merged into double
-    lines, simplified."""
+    (`line_styles`), side-by-side stripes merged into double lines, simplified."""
     settings = settings or LineSettings()
-    styles = line_styles(traced, settings) if styles is None else styles
+    styles = line_styles(traced, settings)
     lines = [LaneLine(t.points_m, color, style, t.score) for t, style in zip(traced, styles, strict=True)]
     lines = merge_doubles(lines, settings.double_spacing_m)
     return [LaneLine(simplify(ln.points_m, settings.simplify_m), ln.color, ln.style, ln.score) for ln in lines]
