@@ -1,5 +1,6 @@
 """`hdmap model info`: parameters and FLOPs of a model config; `pack`: shipped-size
-checkpoints; `fit-lines`: how a checkpoint's lane paint is read into styled lines."""
+checkpoints; `calibrate`: where a checkpoint's probabilities are cut into masks;
+`fit-lines`: how a checkpoint's lane paint is read into styled lines."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from hdmap.cli.options import json_option
+from hdmap.cli.options import json_option, threads_option
 
 PAPER = {"params_m": 24.43, "gflops": 48.04, "fps_titan_xp": 25}
 
@@ -64,13 +65,16 @@ def pack_command(checkpoint: Path, out: Path, full: bool) -> None:
     """Strip a training checkpoint to what inference needs (weights, config, metrics,
     how it was trained) and store it in half precision: this is how the shipped weights
     are made."""
+    from hdmap.model.calibration import OFFSETS_KEY
     from hdmap.model.checkpoint import load_model, save_checkpoint
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY
 
     model, payload = load_model(checkpoint)
-    keep = {k: payload[k] for k in ("train_config", "class_frequencies", "train_logs", "val_logs", "line_settings")
-            if k in payload}
+    keep = {k: payload[k] for k in ("train_config", "class_frequencies", "train_logs", "val_logs", LINE_SETTINGS_KEY,
+                                    OFFSETS_KEY) if k in payload}
     if "history" in payload:
-        keep["history"] = [{"epoch": h["epoch"], "loss": h["loss"].get("total"),
+        keep["history"] = [h if "val_iou" in h else   # already packed
+                           {"epoch": h["epoch"], "loss": h["loss"].get("total"),
                             "val_iou": {c: v["iou"] for c, v in h["val"]["classes"].items()}}
                            for h in payload["history"]]
     save_checkpoint(out, model, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=keep,
@@ -125,3 +129,66 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
                                                                                 ("yellow", reading.yellow)))
     click.echo(f"{out}: {widths}; style right for {a['style_accuracy']:.1%} of {a['matched_length_m']:.0f} m of "
                f"matched lane line on these logs (was {b['style_accuracy']:.1%})")
+
+
+@model_group.command("calibrate")
+@click.argument("checkpoint", type=click.Path(path_type=Path))
+@click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--out", "out", required=True, type=click.Path(path_type=Path),
+              help="The checkpoint to write: CHECKPOINT with the fitted offsets (a new file).")
+@click.option("--every", default=1, show_default=True, help="Use every n-th frame of each log.")
+@threads_option
+@json_option
+def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every: int, threads: int | None,
+                      as_json: bool) -> None:
+    """Fit per-class logit offsets for the largest IoU of CHECKPOINT's masks on LOGS
+    (validation or tuning logs with labels: never those you report figures on), and write
+    CHECKPOINT with them as --out. The loss's class weighting makes a network overstate
+    rare classes; builds, eval and exports with the new file cut its probabilities where
+    the offsets say. Painted classes keep offset 0 (hdmap.model.calibration)."""
+    import torch
+    from tqdm import tqdm
+
+    from hdmap.data import expand_logs, open_sequence
+    from hdmap.data.groundtruth import class_set, labelled_frames
+    from hdmap.errors import FormatError, OutputError
+    from hdmap.model.calibration import OFFSETS_KEY, fit_offsets
+    from hdmap.model.checkpoint import load_model, save_checkpoint
+    from hdmap.predict import Predictor
+    from hdmap.shipped import resolve_weights
+
+    weights = resolve_weights(checkpoint)
+    if out.exists():
+        raise OutputError(f"{out}: exists; calibrate writes a new checkpoint (remove it or pick another name)")
+    predictor = Predictor(weights, threads=threads)
+    classes = class_set(predictor.config.classes)
+    paths = expand_logs(list(logs))
+
+    def frames():
+        for path in paths:
+            sequence = open_sequence(path)
+            labelled = labelled_frames(sequence, classes, predictor.grid, every=every)
+            for _, labels, prediction in tqdm(predictor.predict_with(labelled), total=sequence.count(every),
+                                              desc=f"calibrating on {sequence.log_id}", unit="frame",
+                                              leave=False, disable=as_json):
+                yield prediction.probabilities, labels.masks, labels.visible & prediction.visible
+
+    try:
+        offsets, report = fit_offsets(frames(), predictor.classes, predictor.offsets)
+    except ValueError as err:
+        raise FormatError(f"{', '.join(map(str, logs))}: {err}") from err
+    model, payload = load_model(weights)
+    extra = {k: v for k, v in payload.items() if k not in ("format", "model", "config", "epoch", "metrics")}
+    extra[OFFSETS_KEY] = offsets
+    half = any(v.dtype == torch.float16 for v in payload["model"].values())  # packed weights stay packed
+    save_checkpoint(out, model, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=extra, half=half)
+    report.update({"checkpoint": str(weights), "out": str(out), "logs": [str(p) for p in logs]})
+    if as_json:
+        click.echo(json.dumps(report, indent=2))
+        return
+    click.echo(f"{out}: offsets fitted on {report['frames']} frames; pooled IoU per class:")
+    for name, r in report["classes"].items():
+        before = "-" if r["iou_before"] is None else f"{r['iou_before']:.3f}"
+        after = "-" if r["iou_after"] is None else f"{r['iou_after']:.3f}"
+        why = "" if r["fitted"] else "  (painted: its fusion prior sets how it adds up)"
+        click.echo(f"  {name:<14} offset {r['offset']:+.2f}  IoU {before} -> {after}{why}")

@@ -4,7 +4,8 @@ Every frame is resampled into the network's virtual input camera (same pose, the
 config's intrinsics), so a model trained on one camera model serves logs recorded at
 another resolution or focal length. Everything the network needs travels with the
 checkpoint's config: the input camera, the class set (the layer names) and the output
-size; normalisation is fixed inside the network. A checkpoint the map builder cannot
+size; normalisation is fixed inside the network, and the per-class logit offsets fitted
+for the weights (hdmap.model.calibration) are folded into its output head. A checkpoint the map builder cannot
 use is refused with a ConfigError naming the file. The network runs in eager torch or
 ONNX Runtime (hdmap.backends) under the thread policy of hdmap.threads.
 """
@@ -26,6 +27,7 @@ from hdmap.devices import select_device
 from hdmap.errors import ConfigError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
+from hdmap.model.calibration import apply_offsets, offsets_of
 from hdmap.model.checkpoint import load_model
 from hdmap.model.config import InputConfig, ModelConfig
 from hdmap.pipeline import batched, ordered_map
@@ -136,6 +138,9 @@ class Predictor:
         self.config: ModelConfig = self.model.config
         self.classes = self.model.classes
         self.metrics = payload.get("metrics", {})
+        # Where these weights' probabilities are cut into masks (`hdmap model calibrate`).
+        self.offsets = offsets_of(payload, self.classes, str(self.weights))
+        apply_offsets(self.model, self.offsets)
         # How to read these weights' lane paint into lines (`hdmap model fit-lines`).
         self.lane_reading = lane_reading(payload.get(LINE_SETTINGS_KEY), str(self.weights))
         self.batch_size = max(1, int(batch_size))

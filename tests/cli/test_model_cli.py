@@ -112,3 +112,29 @@ def test_fit_lines_writes_the_checkpoint_with_the_widths_that_read_styles_best(t
         assert payload["model"][name].dtype == tensor.dtype and bool((payload["model"][name] == tensor).all())
     again = CliRunner().invoke(cli, ["model", "fit-lines", "cpu_hdmap", str(example), "--out", str(out)])
     assert again.exit_code != 0 and "exists" in again.output
+
+
+def test_calibrate_writes_the_checkpoint_with_offsets_that_pack_keeps(tmp_path):
+    from hdmap.model.calibration import OFFSETS_KEY
+
+    example = PROJECT_ROOT / "examples" / "sim-0042"
+    out = tmp_path / "calibrated.pt"
+    result = CliRunner().invoke(cli, ["model", "calibrate", "cpu_hdmap", str(example), "--every", "8",
+                                      "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output[result.output.index("{"):])
+    payload = load_checkpoint(out)
+    assert payload[OFFSETS_KEY] == {name: r["offset"] for name, r in report["classes"].items()}
+    for name in ("lane_white", "lane_yellow", "ped_crossing"):   # painted: never moved
+        assert payload[OFFSETS_KEY][name] == 0.0 and not report["classes"][name]["fitted"]
+    for name in ("drivable", "vehicle"):
+        r = report["classes"][name]
+        assert r["fitted"] and r["iou_after"] >= r["iou_before"]
+    shipped = load_checkpoint(PROJECT_ROOT / "hdmap" / "weights" / "cpu_hdmap.pt")
+    for name, tensor in shipped["model"].items():          # the weights themselves are untouched
+        assert payload["model"][name].dtype == tensor.dtype and bool((payload["model"][name] == tensor).all())
+    packed = tmp_path / "packed.pt"
+    assert CliRunner().invoke(cli, ["model", "pack", str(out), str(packed)]).exit_code == 0
+    assert load_checkpoint(packed)[OFFSETS_KEY] == payload[OFFSETS_KEY]
+    again = CliRunner().invoke(cli, ["model", "calibrate", "cpu_hdmap", str(example), "--out", str(out)])
+    assert again.exit_code != 0 and "exists" in again.output

@@ -1,0 +1,187 @@
+"""Per-class logit offsets: where a network's probabilities are cut into masks.
+
+The training loss weighs each class's positive cells by `pos_weight = sqrt((1 - f) / f)`
+(`hdmap.model.losses`, f the class's frequency). Weighted BCE is minimised by
+logit(p) = logit(q) + log(pos_weight), q the true frequency of the class in such a cell:
+the network states every rare class too strongly, and its masks at the metric's threshold
+0.5 cover far more than the class. The shipped cpu_hdmap weights (stage 7) marked 1.25
+cells as vehicle for every true vehicle cell on the unseen seeds (857 053 false positives
+against 684 232 true ones), and 1.6 crossing cells per true one.
+
+An offset per class is subtracted from the network's final logits, folded into the bias of
+its output head (`apply_offsets`), so that eager torch, the inference form and the
+exported ONNX model all carry it at no cost. The offsets are a property of the weights,
+fitted on validation logs (never those a figure is reported on) and stored with them
+(`OFFSETS_KEY` in the checkpoint: `hdmap model calibrate`). The fit is a grid search per
+class (`OFFSET_GRID`) for the largest IoU at threshold 0.5 pooled over the logs' frames.
+The IoU-best cut of a calibrated probability lies below 0.5 (about IoU / (1 + IoU)), so
+the fitted offset is smaller than log(pos_weight).
+
+Two rules keep the fit from moving what it should not (`calibrated_classes`, `MIN_GAIN`):
+- The painted classes (lane lines, crossings: `PAINT_PRIORS`) keep offset 0. They reach
+  the user as vectors read from the fused map, and how their evidence adds up there is
+  set by their fusion priors, chosen for the vector AP on the network's own outputs. An
+  offset moves the fused paint in a way no prior undoes, because fusion clips p to
+  [eps, 1 - eps] first: on 8 validation and tuning worlds, offsets for lane lines and
+  crossings with priors shifted to match lowered the per-frame vector mAP from 0.590 to
+  0.558.
+- An offset must raise its class's IoU by at least `MIN_GAIN`; below that the IoU curve
+  is flat (drivable: 0.9018 at 0, 0.9021 at -0.25), and moving the cut would move every
+  road edge for nothing.
+
+Everything downstream reads the offset network: masks, the fused map (its priors are
+relative to the network's output), vectors and pictures. Training (`--init`) starts from
+the raw weights.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from hdmap.errors import ConfigError
+from hdmap.mapping.fusion import PAINT_PRIORS
+
+OFFSETS_KEY = "logit_offsets"  # where a checkpoint keeps {class: offset}
+OFFSET_GRID = tuple(np.round(np.arange(-1.0, 3.001, 0.25), 2).tolist())
+MIN_GAIN = 0.005  # IoU an offset must buy
+
+
+def calibrated_classes(classes: tuple[str, ...]) -> tuple[str, ...]:
+    """The classes among `classes` whose offsets are fitted: all but the painted ones."""
+    return tuple(c for c in classes if c not in PAINT_PRIORS)
+
+
+def offsets_of(payload: dict[str, Any], classes: tuple[str, ...], source: str) -> dict[str, float]:
+    """The checkpoint's offsets ({} where it has none), checked against its `classes`.
+
+    Raises:
+        ConfigError: not a table of finite numbers for classes of the model, naming `source`.
+    """
+    data = payload.get(OFFSETS_KEY)
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: {OFFSETS_KEY} is {type(data).__name__}; expected a table {{class: offset}}")
+    unknown = sorted(set(data) - set(classes))
+    if unknown:
+        raise ConfigError(f"{source}: {OFFSETS_KEY} for {unknown}: not classes of this model ({list(classes)})")
+    bad = {c: v for c, v in data.items()
+           if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)}
+    if bad:
+        raise ConfigError(f"{source}: {OFFSETS_KEY} {bad}: expected finite numbers")
+    return {c: float(v) for c, v in data.items()}
+
+
+def apply_offsets(model: torch.nn.Module, offsets: dict[str, float]) -> None:
+    """Subtract each class's offset from `model`'s final logits (its output head's bias),
+    in place."""
+    if not offsets:
+        return
+    head = model.decoder.head
+    shift = torch.tensor([offsets.get(c, 0.0) for c in model.classes], dtype=head.bias.dtype)
+    with torch.no_grad():
+        head.bias.sub_(shift)
+
+
+@dataclass
+class OffsetSweep:
+    """True and false positives and false negatives per class at every offset of `grid`,
+    summed over frames: probabilities p cut at sigmoid(offset) are the masks the network
+    would give with that offset subtracted."""
+
+    classes: tuple[str, ...]
+    grid: tuple[float, ...] = OFFSET_GRID
+
+    def __post_init__(self) -> None:
+        if list(self.grid) != sorted(set(self.grid)):
+            raise ConfigError(f"offset grid {self.grid}: expected increasing values")
+        self.cuts = (1.0 / (1.0 + np.exp(-np.asarray(self.grid, np.float64)))).astype(np.float32)
+        self.counts = np.zeros((len(self.classes), len(self.grid), 3), np.int64)   # tp, fp, fn
+        self.frames = 0
+
+    def add(self, probabilities: np.ndarray, masks: np.ndarray, valid: np.ndarray) -> None:
+        """One frame: (C, H, W) probabilities, (C, H, W) masks in {0, 1}, (H, W) bool valid."""
+        k = len(self.grid)
+        for c in range(len(self.classes)):
+            p = probabilities[c][valid]
+            truth = masks[c][valid] > 0.5
+            # A cell is positive at the cuts below its probability: count cells by how many.
+            above = np.searchsorted(self.cuts, p, side="right")
+            pos = np.bincount(above[truth], minlength=k + 1)
+            neg = np.bincount(above[~truth], minlength=k + 1)
+            # Positive at offset j: cells with more than j cuts below them.
+            tp = np.cumsum(pos[::-1])[::-1][1:]
+            fp = np.cumsum(neg[::-1])[::-1][1:]
+            self.counts[c, :, 0] += tp
+            self.counts[c, :, 1] += fp
+            self.counts[c, :, 2] += int(truth.sum()) - tp
+        self.frames += 1
+
+    def iou(self) -> np.ndarray:
+        """(C, K) pooled IoU per class and offset (nan where a class never occurs)."""
+        total = self.counts.sum(axis=2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(total > 0, self.counts[..., 0] / np.maximum(total, 1), np.nan)
+
+    def best(self, min_gain: float = 0.0) -> dict[str, float]:
+        """Per class, the offset of the largest IoU where it beats offset 0 (or the grid's
+        smallest |offset|) by at least `min_gain`, else that one; ties (and classes that
+        never occur) go to the smallest |offset|."""
+        iou = np.nan_to_num(self.iou(), nan=-1.0)
+        order = sorted(range(len(self.grid)), key=lambda j: (abs(self.grid[j]), self.grid[j]))
+        out = {}
+        for c, name in enumerate(self.classes):
+            best = order[0]
+            for j in order[1:]:
+                if iou[c, j] > iou[c, best]:
+                    best = j
+            if iou[c, best] < iou[c, order[0]] + min_gain:
+                best = order[0]
+            out[name] = float(self.grid[best])
+        return out
+
+
+def fit_offsets(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], classes: tuple[str, ...],
+                current: dict[str, float] | None = None, grid: tuple[float, ...] = OFFSET_GRID,
+                min_gain: float = MIN_GAIN) -> tuple[dict[str, float], dict[str, Any]]:
+    """The offsets, added to `current` (those the predictions were made with), that give
+    the best pooled IoU of `frames` ((probabilities, masks, valid) of a network's frames)
+    for the `calibrated_classes`; the others keep their current offset.
+
+    Returns:
+        (offsets, report): the report has per class its IoU "before" (at the current
+        offsets) and "after", the offset, whether it was "fitted", and "frames".
+
+    Raises:
+        ValueError: no frame was given.
+    """
+    sweep = OffsetSweep(classes, grid)
+    for probabilities, masks, valid in frames:
+        sweep.add(probabilities, masks, valid)
+    if not sweep.frames:
+        raise ValueError("no frames to fit the offsets on")
+    current = current or {}
+    iou = sweep.iou()
+    zero = grid.index(0.0) if 0.0 in grid else None
+    best = sweep.best(min_gain)
+    fitted = calibrated_classes(classes)
+    offsets, report = {}, {"frames": sweep.frames, "min_gain": min_gain, "classes": {}}
+    for c, name in enumerate(classes):
+        step = best[name] if name in fitted else 0.0
+        offsets[name] = round(current.get(name, 0.0) + step, 4)
+        after = iou[c, grid.index(step)] if step in grid else np.nan
+        report["classes"][name] = {"offset": offsets[name], "fitted": name in fitted,
+                                   "iou_before": None if zero is None else _finite(iou[c, zero]),
+                                   "iou_after": _finite(after),
+                                   "iou_by_offset": {str(g): _finite(v) for g, v in zip(grid, iou[c], strict=True)}}
+    return offsets, report
+
+
+def _finite(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None

@@ -1,0 +1,120 @@
+"""Per-class logit offsets (hdmap.model.calibration): the sweep's counts, the fit's rules,
+and the offsets reaching the network's output in both backends."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from hdmap.errors import ConfigError
+from hdmap.model.calibration import (
+    OFFSETS_KEY,
+    OffsetSweep,
+    apply_offsets,
+    calibrated_classes,
+    fit_offsets,
+    offsets_of,
+)
+from hdmap.model.checkpoint import save_checkpoint
+from hdmap.model.ftvp import FTVP
+from hdmap.predict import Predictor
+
+GRID = (-1.0, 0.0, 1.0, 2.0)
+
+
+@given(st.integers(0, 2**31 - 1))
+def test_the_sweep_counts_what_thresholding_at_each_offset_gives(seed):
+    rng = np.random.default_rng(seed)
+    p = rng.random((2, 6, 7)).astype(np.float32)
+    masks = (rng.random((2, 6, 7)) < 0.3).astype(np.float32)
+    valid = rng.random((6, 7)) < 0.8
+    sweep = OffsetSweep(("a", "b"), GRID)
+    sweep.add(p, masks, valid)
+    for c in range(2):
+        for j, offset in enumerate(GRID):
+            logits = np.log(p[c] / (1 - p[c])) - offset     # the network with the offset subtracted
+            pred, truth = (logits >= 0)[valid], (masks[c] > 0.5)[valid]
+            expected = [np.sum(pred & truth), np.sum(pred & ~truth), np.sum(~pred & truth)]
+            assert sweep.counts[c, j].tolist() == expected
+
+
+def test_the_fit_moves_an_overstated_class_and_not_one_already_right():
+    # Class "vehicle": the truth is where p >= 0.8 (logit 1.39), so the IoU-best offset of
+    # the grid is 1. Class "drivable": the truth is where p >= 0.5, so 0 is best.
+    p = np.linspace(0.01, 0.99, 99, dtype=np.float32).reshape(1, 99).repeat(2, 0).reshape(2, 1, 99)
+    masks = np.stack([p[0] >= 0.5, p[1] >= 0.8]).astype(np.float32)
+    valid = np.ones((1, 99), bool)
+    offsets, report = fit_offsets([(p, masks, valid)], ("drivable", "vehicle"), grid=GRID)
+    assert offsets == {"drivable": 0.0, "vehicle": 1.0}
+    assert report["classes"]["vehicle"]["iou_after"] > report["classes"]["vehicle"]["iou_before"]
+    # Offsets add to those the predictions were made with.
+    again, _ = fit_offsets([(p, masks, valid)], ("drivable", "vehicle"), current={"vehicle": 0.5}, grid=GRID)
+    assert again["vehicle"] == 1.5
+
+
+def test_painted_classes_keep_their_offset_and_a_flat_gain_is_no_reason_to_move():
+    assert calibrated_classes(("drivable", "vehicle", "lane_white", "lane_yellow", "ped_crossing")) == (
+        "drivable", "vehicle")
+    p = np.linspace(0.01, 0.99, 99, dtype=np.float32).reshape(1, 1, 99)
+    over = (p >= 0.8).astype(np.float32)                   # overstated, as the vehicle above
+    valid = np.ones((1, 99), bool)
+    offsets, report = fit_offsets([(p, over, valid)], ("ped_crossing",), current={"ped_crossing": 0.25}, grid=GRID)
+    assert offsets == {"ped_crossing": 0.25} and report["classes"]["ped_crossing"]["fitted"] is False
+    # Offset 1 gains 0.37 of IoU here (20 / 26 against 20 / 50): a larger minimum keeps 0.
+    gain = report["classes"]["ped_crossing"]["iou_by_offset"]
+    assert gain["1.0"] - gain["0.0"] == pytest.approx(20 / 26 - 20 / 50, abs=1e-6)
+    kept, _ = fit_offsets([(p, over, valid)], ("vehicle",), grid=GRID, min_gain=0.5)
+    assert kept == {"vehicle": 0.0}
+    moved, _ = fit_offsets([(p, over, valid)], ("vehicle",), grid=GRID, min_gain=0.1)
+    assert moved == {"vehicle": 1.0}
+
+
+def test_ties_go_to_the_smaller_offset_and_nothing_to_fit_on_is_an_error():
+    p = np.full((1, 1, 4), 0.99, np.float32)               # every offset of the grid gives the same masks
+    masks = np.ones((1, 1, 4), np.float32)
+    offsets, _ = fit_offsets([(p, masks, np.ones((1, 4), bool))], ("vehicle",), grid=GRID)
+    assert offsets == {"vehicle": 0.0}
+    with pytest.raises(ValueError, match="no frames"):
+        fit_offsets([], ("vehicle",))
+    with pytest.raises(ConfigError, match="increasing"):
+        OffsetSweep(("vehicle",), (1.0, 0.0))
+
+
+def test_offsets_shift_the_logits_of_both_backends_exactly(tmp_path, grid_model_config):
+    torch.manual_seed(0)
+    model = FTVP(grid_model_config).eval()
+    plain, shifted = tmp_path / "plain.pt", tmp_path / "shifted.pt"
+    save_checkpoint(plain, model, epoch=0, metrics={})
+    save_checkpoint(shifted, model, epoch=0, metrics={}, extra={OFFSETS_KEY: {"vehicle": 1.5}})
+    images = [np.random.default_rng(1).integers(0, 256, (256, 256, 3), dtype=np.uint8)]
+    raw = Predictor(plain, backend="torch").probabilities(images)
+    for backend in ("torch", "onnx"):
+        predictor = Predictor(shifted, backend=backend)
+        assert predictor.offsets == {"vehicle": 1.5}
+        got = predictor.probabilities(images)
+        logit = np.log(raw / (1 - raw))
+        expected = 1 / (1 + np.exp(-(logit - np.array([0.0, 1.5]).reshape(1, 2, 1, 1))))
+        np.testing.assert_allclose(got, expected, atol=2e-5)
+    # apply_offsets changes the model in place, the head's bias only.
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    apply_offsets(model, {"drivable": -0.5})
+    changed = [k for k, v in model.state_dict().items() if not torch.equal(v, before[k])]
+    assert changed == ["decoder.head.bias"]
+    assert torch.allclose(model.decoder.head.bias, before["decoder.head.bias"] + torch.tensor([0.5, 0.0]))
+
+
+@pytest.mark.parametrize("bad, match", [({"tree": 1.0}, "not classes of this model"),
+                                        ({"vehicle": float("nan")}, "finite numbers"),
+                                        ({"vehicle": "1"}, "finite numbers"),
+                                        ([1.0, 2.0], "expected a table")])
+def test_bad_offsets_in_a_checkpoint_are_refused_naming_the_file(tmp_path, grid_model_config, bad, match):
+    assert offsets_of({}, ("drivable", "vehicle"), "w.pt") == {}
+    with pytest.raises(ConfigError, match=match):
+        offsets_of({OFFSETS_KEY: bad}, ("drivable", "vehicle"), "w.pt")
+    path = tmp_path / "bad.pt"
+    save_checkpoint(path, FTVP(grid_model_config), epoch=0, metrics={}, extra={OFFSETS_KEY: bad})
+    with pytest.raises(ConfigError, match=r"bad\.pt.*logit_offsets"):
+        Predictor(path, backend="torch")
