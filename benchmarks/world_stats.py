@@ -5,7 +5,8 @@
 Measures, the same way for every source (from the map archive's drivable areas and lane
 segments, plus a drive): carriageway width across each lane, lanes per direction, lane
 width, junction arms and the angles between neighbouring arms, and the drivable share of
-the 40 x 40 m BEV every 5 m along a drive. Sources: N "grid" worlds, N "varied" worlds,
+the 40 x 40 m BEV every 5 m along a drive, and the painted share of each lane's two
+boundaries (0, 0.5 or 1; junction lanes left out). Sources: N "grid" worlds, N "varied" worlds,
 N "detailed" worlds (all driven by the simulator's own routes) and the real log's map with
 its own poses. Writes `stats.json`, `stats.md` (a table of medians and ranges) and
 `stats.png` (histograms: grid blue, varied orange, detailed green, Argoverse 2 black) into
@@ -26,7 +27,7 @@ from shapely.ops import unary_union
 
 from hdmap.data import argoverse2
 from hdmap.data.groundtruth import GroundTruthRasterizer, class_set
-from hdmap.data.records import VectorMap
+from hdmap.data.records import LaneMark, VectorMap
 from hdmap.data.simulate.features import generate_detailed_world
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER, START_NS
 from hdmap.data.simulate.motion import drive, ego_trajectory, random_route
@@ -35,7 +36,7 @@ from hdmap.geometry.grid import BevGrid
 
 AV2_LOG = Path(__file__).resolve().parents[1] / "../shared/data/av2/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 METRICS = ("road_width_m", "lanes_per_direction", "lane_width_m", "junction_arms", "arm_angle_deg",
-           "drivable_fraction")
+           "drivable_fraction", "painted_boundaries")
 
 
 def _resampled(line: np.ndarray, n: int = 12) -> np.ndarray:
@@ -52,7 +53,10 @@ def cross_sections(vector_map: VectorMap, step_m: float = 10.0) -> dict[str, lis
     centres = [(a + b) / 2 for a, b in pairs]
     widths = [float(np.median(np.linalg.norm(a - b, axis=1))) for a, b in pairs]
     lines = [LineString(c) for c in centres]
-    out: dict[str, list[float]] = {"road_width_m": [], "lanes_per_direction": [], "lane_width_m": widths}
+    out: dict[str, list[float]] = {"road_width_m": [], "lanes_per_direction": [], "lane_width_m": widths,
+                                   "painted_boundaries": [(LaneMark.parse(la.left_mark_type) is not None) / 2
+                                                          + (LaneMark.parse(la.right_mark_type) is not None) / 2
+                                                          for la in lanes]}
     for c in centres:
         line = LineString(c)
         for s in np.arange(step_m / 2, line.length, step_m):
@@ -160,12 +164,13 @@ def _summary(values: list[float]) -> str:
     if not values:
         return "-"
     v = np.asarray(values)
-    return f"{np.median(v):.2f} [{np.percentile(v, 5):.2f}, {np.percentile(v, 95):.2f}] n={len(v)}"
+    return (f"{np.median(v):.2f} [{np.percentile(v, 5):.2f}, {np.percentile(v, 95):.2f}] "
+            f"mean {v.mean():.2f} n={len(v)}")
 
 
 def table(sources: dict[str, dict[str, list[float]]]) -> str:
     names = list(sources)
-    rows = ["| metric (median [p5, p95] n) | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    rows = ["| metric (median [p5, p95] mean n) | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
     for m in METRICS:
         rows.append(f"| {m} | " + " | ".join(_summary(sources[n][m]) for n in names) + " |")
     return "\n".join(rows)
@@ -205,7 +210,8 @@ def picture(sources: dict[str, dict[str, list[float]]], path: Path) -> None:
     legend = np.full((40, 3 * w, 3), 255, np.uint8)
     for k, (name, colour) in enumerate(COLOURS.items()):
         cv2.putText(legend, name, (pad + k * 160, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.7, colour, 2, cv2.LINE_AA)
-    sheet = np.vstack([legend, np.hstack(panels[:3]), np.hstack(panels[3:6])])
+    panels += [np.full((h, w, 3), 255, np.uint8)] * (-len(panels) % 3)
+    sheet = np.vstack([legend] + [np.hstack(panels[k:k + 3]) for k in range(0, len(panels), 3)])
     cv2.imwrite(str(path), sheet)
 
 

@@ -57,9 +57,11 @@ from hdmap.data.simulate.world import (
     _varied_graph,
     _varied_road,
     _xyz,
+    painted,
     place_buildings,
     random_vehicle,
     simulated_city,
+    with_markings,
 )
 from hdmap.errors import ConfigError
 
@@ -372,9 +374,13 @@ def generate_detailed_world(seed: int, config: VariedConfig | None = None, featu
     nodes, edges = _varied_graph(rng, cfg)
     roads = [_varied_road(rng, cfg, nodes[a], nodes[b], a, b) for a, b in edges]
     roads = _straighten_crowded_arms(nodes, roads, np.radians(cfg.min_arm_angle_deg))
+    roads = with_markings(seed, roads, cfg)
     kerb_draw = rng.uniform(*cfg.kerb_radius_m, len(nodes))
     wants = {(i, side): bool(frng.random() < fcfg.pocket_fraction)
              for i, r in enumerate(roads) for side in (1, -1) if r.lanes_per_direction <= 3 and not r.parking}
+    # A turn pocket is a painted lane: its road is never an unmarked street.
+    roads = [replace(r, markings="no_edge") if r.markings == "none" and (wants.get((i, 1)) or wants.get((i, -1)))
+             else r for i, r in enumerate(roads)]
     # Junctions reach out far enough for their arms' widest end (a pocket adds a lane).
     widened = [replace(r, lanes_per_direction=r.lanes_per_direction + 1) if wants.get((i, 1)) or wants.get((i, -1))
                else r for i, r in enumerate(roads)]
@@ -787,7 +793,8 @@ def detailed_lanes_and_crossings(plans: list[RoadPlan], pockets: list[TurnPocket
 
     Marks: the centre (or median) line on the innermost lane's left; solid white on the
     outermost lane's right; dashed white between lanes, except between a pocket and the
-    through lane beside it: dashed along the taper, solid along the full-width part.
+    through lane beside it: dashed along the taper, solid along the full-width part; each
+    where the road's `markings` paint it (`painted`).
     Returns (lanes, crossings); each pocket's lane ids are filled in `pockets` in place.
     """
     lanes: list[LaneSegment] = []
@@ -813,9 +820,12 @@ def detailed_lanes_and_crossings(plans: list[RoadPlan], pockets: list[TurnPocket
                     if side < 0:  # the lane runs against the path
                         left, right = left[::-1], right[::-1]
                     lane_id = len(lanes) + 1
+                    road = plan.road
                     lanes.append(LaneSegment(lane_id, _xyz(left), _xyz(right),
-                                             centre_mark if k == 0 else between[k - 1],
-                                             "SOLID_WHITE" if k == len(bounds) - 1 else between[k]))
+                                             painted(road, "centre", centre_mark) if k == 0
+                                             else painted(road, "lane", between[k - 1]),
+                                             painted(road, "edge", "SOLID_WHITE") if k == len(bounds) - 1
+                                             else painted(road, "lane", between[k])))
                     if kind == "pocket":
                         pocket_ids.setdefault((ri, side), []).append(lane_id)
         for s0 in (plan.lo_s + 1.5, plan.hi_s - 4.5):

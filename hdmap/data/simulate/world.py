@@ -16,7 +16,7 @@ pockets, lane drops, bus bays, parking lots and driveways.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -54,6 +54,9 @@ class Road:
         median_m: width of the median between the two directions (0: none).
         median: "none", "painted" (drivable, yellow lines each side) or "raised" (a kerbed
             island: not drivable, a gap between the two carriageways).
+        markings: which of its lane boundaries are painted (`MARKINGS`): "full" (centre
+            line, lane lines and the white edge lines), "no_edge" (no edge line beside the
+            kerb or parking strip) or "none" (an unmarked street: every boundary NONE).
     """
 
     start: int
@@ -64,6 +67,7 @@ class Road:
     lane_width_m: float = LANE_WIDTH_M
     median_m: float = 0.0
     median: str = "none"
+    markings: str = "full"
 
     @property
     def lane_edge_m(self) -> float:
@@ -326,6 +330,10 @@ class VariedConfig:
         kerb_radius_m: (min, max) corner radius of a junction (one per junction).
         parking_fraction: share of roads of one or two lanes with parking strips.
         parked_per_100m, buildings_per_hectare: as in `WorldConfig`.
+        unmarked_fraction: share of roads without a median that carry no paint at all
+            (`Road.markings` "none"; a real Argoverse 2 map leaves most lane boundaries
+            unpainted: 61 % of the non-junction ones of the shared Pittsburgh log).
+        edge_line_fraction: share of the other roads with white edge lines (else "no_edge").
     """
 
     extent_m: tuple[float, float] = (520.0, 520.0)
@@ -344,8 +352,13 @@ class VariedConfig:
     parking_fraction: float = 0.5
     parked_per_100m: float = 5.0
     buildings_per_hectare: float = 10.0
+    unmarked_fraction: float = 0.3
+    edge_line_fraction: float = 0.5
 
     def __post_init__(self) -> None:
+        for name in ("unmarked_fraction", "edge_line_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if len(self.lanes_weights) != 4 or min(self.lanes_weights) < 0 or sum(self.lanes_weights) <= 0:
             raise ConfigError(f"lanes_weights must be 4 weights >= 0 for 1..4 lanes, got {self.lanes_weights}")
         for name in ("lane_width_m", "median_m", "kerb_radius_m"):
@@ -371,6 +384,7 @@ def generate_varied_world(seed: int, config: VariedConfig | None = None, city: s
     nodes, edges = _varied_graph(rng, cfg)
     roads = [_varied_road(rng, cfg, nodes[a], nodes[b], a, b) for a, b in edges]
     roads = _straighten_crowded_arms(nodes, roads, np.radians(cfg.min_arm_angle_deg))
+    roads = with_markings(seed, roads, cfg)
     reach, kerb_r = _junction_reach(nodes, roads, rng.uniform(*cfg.kerb_radius_m, len(nodes)))
     drivable, sidewalk, kerbs, medians = [], [], [], []
     for r in roads:
@@ -634,6 +648,34 @@ def _trimmed(road: Road, radii: np.ndarray, extra_m: float = 0.0) -> Path2D | No
     return road.path.sub(s0, s1) if s1 - s0 > 2.0 else None
 
 
+MARKINGS = ("full", "no_edge", "none")
+
+
+def with_markings(seed: int, roads: list[Road], cfg: VariedConfig) -> list[Road]:
+    """`roads` with their `markings` drawn (`VariedConfig.unmarked_fraction`,
+    `edge_line_fraction`), from a stream of their own: the world's geometry for a seed
+    stays what it was without them."""
+    rng = np.random.default_rng([seed, 2])
+    out = []
+    for road in roads:
+        unmarked, edge = rng.random(2)
+        if road.median == "none" and unmarked < cfg.unmarked_fraction:
+            markings = "none"
+        else:
+            markings = "full" if edge < cfg.edge_line_fraction else "no_edge"
+        out.append(replace(road, markings=markings))
+    return out
+
+
+def painted(road: Road, role: str, mark: str) -> str:
+    """The mark type a lane boundary of `road` gets: `mark` where its `markings` paint
+    that `role` ("centre", "lane" between two lanes of one direction, or "edge"), else
+    "NONE"."""
+    if road.markings == "none" or (role == "edge" and road.markings == "no_edge"):
+        return "NONE"
+    return mark
+
+
 def _lanes_and_crossings(roads: list[Road], radii: np.ndarray):
     lanes: list[LaneSegment] = []
     crossings: list[tuple[np.ndarray, np.ndarray]] = []
@@ -648,8 +690,9 @@ def _lanes_and_crossings(roads: list[Road], radii: np.ndarray):
             for k in range(n):
                 inner = road.median_m / 2 + k * width
                 outer = road.median_m / 2 + (k + 1) * width
-                inner_mark = centre_mark if k == 0 else "DASHED_WHITE"
-                outer_mark = "SOLID_WHITE" if k == n - 1 else "DASHED_WHITE"
+                inner_mark = painted(road, "centre", centre_mark) if k == 0 else painted(road, "lane", "DASHED_WHITE")
+                outer_mark = painted(road, "edge", "SOLID_WHITE") if k == n - 1 else painted(road, "lane",
+                                                                                             "DASHED_WHITE")
                 inner_line = centre.offset(-side * inner)
                 outer_line = centre.offset(-side * outer)
                 if side < 0:  # the lane runs backwards: its left is the centreline side

@@ -18,7 +18,7 @@ from hdmap.data.simulate.features import DetailedConfig, generate_detailed_world
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER, SimulationConfig, _actor_cuboids, simulate_log
 from hdmap.data.simulate.paths import Path2D
 from hdmap.data.simulate.render import Palette, Renderer, Scene
-from hdmap.data.simulate.world import SIDEWALK_WIDTH_M, World, generate_varied_world
+from hdmap.data.simulate.world import SIDEWALK_WIDTH_M, VariedConfig, World, generate_varied_world
 from hdmap.errors import ConfigError
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
@@ -340,3 +340,35 @@ def test_bad_detailed_settings_are_refused():
         DetailedConfig(pocket_fraction=1.5)
     with pytest.raises(ConfigError, match="layout"):
         SimulationConfig(layout="detailled")
+
+
+def test_an_unmarked_street_has_no_paint_in_the_map_nor_in_the_render():
+    """The same road of one seed, painted ("full") and unmarked ("none"): its centre line,
+    the line between its lanes and its edge line are paint in the render and in the
+    ground truth in the one, asphalt and no line in the other."""
+    painted = generate_detailed_world(1, VariedConfig(unmarked_fraction=0.0, edge_line_fraction=1.0))
+    bare = generate_detailed_world(1, VariedConfig(unmarked_fraction=1.0, edge_line_fraction=0.0))
+    taken = {q.road for q in bare.features.pockets} | {d.road for d in bare.features.lane_drops} | \
+        {b.road for b in bare.features.bus_stops}
+    i = max((k for k, r in enumerate(bare.roads) if r.markings == "none" and r.lanes_per_direction >= 2
+             and not r.parking and k not in taken), key=lambda k: bare.roads[k].path.length_m)
+    road = bare.roads[i]
+    assert painted.roads[i].markings == "full"
+    s = road.path.length_m / 2
+    # The centre line (a double yellow here), the line between the lanes (dashed) and the
+    # edge line; points across and along each, as a double line has asphalt between its
+    # stripes and a dashed one between its dashes.
+    lines = {"yellow": 0.0, "white": road.lane_width_m, "edge": road.lanes_per_direction * road.lane_width_m}
+    target = _point(bare, i, s + 6.0, 1, lines["edge"] / 2)
+    for world, marked in ((painted, True), (bare, False)):
+        view = _View(world, _looking_at(world, i, s, 1, target, back_m=20.0, out_m=lines["edge"] / 2))
+        for name, out in lines.items():
+            colour = "white" if name == "edge" else name
+            across = [_point(world, i, s + ds, 1, out + d) for ds in range(12) for d in (-0.15, -0.08, 0.0, 0.08, 0.15)]
+            colours = {view.colour(xy) for xy in across}
+            labels = {view.label(xy, f"lane_{colour}") for xy in across}
+            if marked:
+                assert colour in colours and True in labels, (name, colours)
+            else:   # (the edge line's outer points are on the kerb)
+                assert colour not in colours and labels == {False}, (name, colours)
+                assert name == "edge" or colours == {"asphalt"}, (name, colours)

@@ -110,7 +110,7 @@ def test_lane_segments_match_the_roads_and_their_marks_paint(worlds):
     world = worlds[0]
     for lane in world.lanes:
         for mark in (lane.left_mark_type, lane.right_mark_type):
-            assert LaneMark.parse(mark) is not None
+            assert LaneMark.parse(mark) is not None or mark == "NONE"   # unmarked streets
         width = np.linalg.norm(lane.left_boundary_m[:, :2] - lane.right_boundary_m[:, :2], axis=1)
         assert 2.6 < np.median(width) < 4.0
     # A divided road: yellow lines along both edges of the median, `median_m` apart.
@@ -276,3 +276,21 @@ def test_an_unknown_layout_or_bad_varied_setting_is_refused():
         VariedConfig(lane_width_m=(3.9, 2.7))
     with pytest.raises(ConfigError, match="lanes_weights"):
         VariedConfig(lanes_weights=(1.0, 1.0))
+
+
+def test_road_markings_follow_their_fractions_and_leave_the_geometry_alone(worlds):
+    roads = [r for w in worlds.values() for r in w.roads]
+    assert {r.markings for r in roads} == {"full", "no_edge", "none"}
+    assert all(r.markings != "none" for r in roads if r.median != "none")   # medians keep their yellow lines
+    bare = generate_varied_world(0, VariedConfig(unmarked_fraction=1.0, edge_line_fraction=0.0))
+    painted = generate_varied_world(0, VariedConfig(unmarked_fraction=0.0, edge_line_fraction=1.0))
+    for other in (bare, painted):                                   # markings have a stream of their own
+        assert all(a.equals(b) for a, b in zip(other.drivable, worlds[0].drivable, strict=True))
+    assert {r.markings for r in bare.roads} == {"none", "no_edge"} and {r.markings for r in painted.roads} == {"full"}
+    bare_marks = {m for la in bare.lanes for m in (la.left_mark_type, la.right_mark_type)}
+    assert "SOLID_WHITE" not in bare_marks and "DASHED_YELLOW" not in bare_marks   # no edge line, no undivided centre
+    assert "SOLID_YELLOW" in bare_marks                                # divided roads keep their median lines
+    painted_marks = {m for la in painted.lanes for m in (la.left_mark_type, la.right_mark_type)}
+    assert "NONE" not in painted_marks
+    with pytest.raises(ConfigError, match="unmarked_fraction"):
+        VariedConfig(unmarked_fraction=1.5)
