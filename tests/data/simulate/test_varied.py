@@ -294,3 +294,15 @@ def test_road_markings_follow_their_fractions_and_leave_the_geometry_alone(world
     assert "NONE" not in painted_marks
     with pytest.raises(ConfigError, match="unmarked_fraction"):
         VariedConfig(unmarked_fraction=1.5)
+
+
+def test_the_painted_config_makes_the_worlds_of_before_unmarked_streets():
+    """configs/simulation_painted.toml (the README's schedule of stages 1-8) paints every
+    road, so its worlds are the ones the simulator made before `Road.markings`."""
+    from hdmap.config import from_dict, read_toml
+
+    path = Path(__file__).resolve().parents[3] / "configs" / "simulation_painted.toml"
+    config = from_dict(SimulationConfig, read_toml(path), str(path))
+    world = generate_varied_world(0, config.varied)
+    assert {r.markings for r in world.roads} == {"full"}
+    assert all(m != "NONE" for la in world.lanes for m in (la.left_mark_type, la.right_mark_type))
