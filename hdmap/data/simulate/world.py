@@ -332,7 +332,8 @@ class VariedConfig:
         parked_per_100m, buildings_per_hectare: as in `WorldConfig`.
         unmarked_fraction: share of roads without a median that carry no paint at all
             (`Road.markings` "none"; a real Argoverse 2 map leaves most lane boundaries
-            unpainted: 61 % of the non-junction ones of the shared Pittsburgh log).
+            unpainted: 65 % of those of the shared Pittsburgh log's non-junction vehicle
+            lanes, `benchmarks/world_stats.py`).
         edge_line_fraction: share of the other roads with white edge lines (else "no_edge").
     """
 
