@@ -95,12 +95,10 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     apart in the maps CHECKPOINT builds, on LOGS (validation or tuning logs with a map:
     never those you report figures on), and write CHECKPOINT with them as --out. Builds, eval and exports with
     the new file read its lines that way (hdmap.vectorize.fit)."""
-    import torch
-
     from hdmap.config import to_dict
     from hdmap.data import expand_logs
     from hdmap.errors import FormatError, OutputError
-    from hdmap.model.checkpoint import load_model, save_checkpoint
+    from hdmap.model.checkpoint import load_checkpoint, save_with_entry
     from hdmap.shipped import resolve_weights
     from hdmap.vectorize.fit import fit_line_settings, lane_maps
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
@@ -108,17 +106,13 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     weights = resolve_weights(checkpoint)
     if out.exists():
         raise OutputError(f"{out}: exists; fit-lines writes a new checkpoint (remove it or pick another name)")
-    model, payload = load_model(weights)
-    base = lane_reading(payload.get(LINE_SETTINGS_KEY), str(weights))
+    base = lane_reading(load_checkpoint(weights).get(LINE_SETTINGS_KEY), str(weights))
     maps = lane_maps(weights, expand_logs(list(logs)), every, progress=not as_json)
     try:
         reading, report = fit_line_settings(maps, base)
     except ValueError as err:
         raise FormatError(f"{', '.join(map(str, logs))}: {err}") from err
-    extra = {k: v for k, v in payload.items() if k not in ("format", "model", "config", "epoch", "metrics")}
-    extra[LINE_SETTINGS_KEY] = to_dict(reading)
-    half = any(v.dtype == torch.float16 for v in payload["model"].values())  # packed weights stay packed
-    save_checkpoint(out, model, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=extra, half=half)
+    save_with_entry(weights, out, LINE_SETTINGS_KEY, to_dict(reading))
     report.update({"checkpoint": str(weights), "out": str(out), "logs": [str(p) for p in logs]})
     if as_json:
         click.echo(json.dumps(report, indent=2))
@@ -146,14 +140,13 @@ def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     CHECKPOINT with them as --out. The loss's class weighting makes a network overstate
     rare classes; builds, eval and exports with the new file cut its probabilities where
     the offsets say. Painted classes keep offset 0 (hdmap.model.calibration)."""
-    import torch
     from tqdm import tqdm
 
     from hdmap.data import expand_logs, open_sequence
     from hdmap.data.groundtruth import class_set, labelled_frames
     from hdmap.errors import FormatError, OutputError
     from hdmap.model.calibration import OFFSETS_KEY, fit_offsets
-    from hdmap.model.checkpoint import load_model, save_checkpoint
+    from hdmap.model.checkpoint import save_with_entry
     from hdmap.predict import Predictor
     from hdmap.shipped import resolve_weights
 
@@ -177,11 +170,7 @@ def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
         offsets, report = fit_offsets(frames(), predictor.classes, predictor.offsets)
     except ValueError as err:
         raise FormatError(f"{', '.join(map(str, logs))}: {err}") from err
-    model, payload = load_model(weights)
-    extra = {k: v for k, v in payload.items() if k not in ("format", "model", "config", "epoch", "metrics")}
-    extra[OFFSETS_KEY] = offsets
-    half = any(v.dtype == torch.float16 for v in payload["model"].values())  # packed weights stay packed
-    save_checkpoint(out, model, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=extra, half=half)
+    save_with_entry(weights, out, OFFSETS_KEY, offsets)
     report.update({"checkpoint": str(weights), "out": str(out), "logs": [str(p) for p in logs]})
     if as_json:
         click.echo(json.dumps(report, indent=2))

@@ -137,10 +137,7 @@ class OffsetSweep:
         order = sorted(range(len(self.grid)), key=lambda j: (abs(self.grid[j]), self.grid[j]))
         out = {}
         for c, name in enumerate(self.classes):
-            best = order[0]
-            for j in order[1:]:
-                if iou[c, j] > iou[c, best]:
-                    best = j
+            best = max(order, key=lambda j: iou[c, j])   # the first of equals: the smallest |offset|
             if iou[c, best] < iou[c, order[0]] + min_gain:
                 best = order[0]
             out[name] = float(self.grid[best])

@@ -39,6 +39,17 @@ def save_checkpoint(path: Path, model: FTVP, *, epoch: int, metrics: dict[str, A
         raise
 
 
+def save_with_entry(source: Path, out: Path, key: str, value: Any) -> None:
+    """Write checkpoint `source` again as `out`, with its payload's `key` set to `value`
+    (what `hdmap model fit-lines` and `calibrate` add): the weights bit for bit, packed
+    float16 weights staying packed, every other entry kept."""
+    model, payload = load_model(source)
+    extra = {k: v for k, v in payload.items() if k not in ("format", "model", "config", "epoch", "metrics")}
+    extra[key] = value
+    half = any(v.dtype == torch.float16 for v in payload["model"].values())
+    save_checkpoint(out, model, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=extra, half=half)
+
+
 def load_checkpoint(path: Path) -> dict[str, Any]:
     """The checkpoint's payload, checked for its format and for finite weights.
 

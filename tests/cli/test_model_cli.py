@@ -91,6 +91,13 @@ def test_demo(tmp_path):
     assert "hdmap view" in result.output
 
 
+def _assert_shipped_weights(payload: dict) -> None:
+    """`payload` holds the shipped cpu_hdmap's weights, dtype and values."""
+    shipped = load_checkpoint(PROJECT_ROOT / "hdmap" / "weights" / "cpu_hdmap.pt")
+    for name, tensor in shipped["model"].items():
+        assert payload["model"][name].dtype == tensor.dtype and bool((payload["model"][name] == tensor).all())
+
+
 def test_fit_lines_writes_the_checkpoint_with_the_widths_that_read_styles_best(tmp_path):
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
 
@@ -107,9 +114,7 @@ def test_fit_lines_writes_the_checkpoint_with_the_widths_that_read_styles_best(t
     for color in ("white", "yellow"):
         if color in report:
             assert reading.of(color).dashed_width_m == report[color]["settings"]["dashed_width_m"]
-    shipped = load_checkpoint(PROJECT_ROOT / "hdmap" / "weights" / "cpu_hdmap.pt")
-    for name, tensor in shipped["model"].items():          # the weights themselves are untouched
-        assert payload["model"][name].dtype == tensor.dtype and bool((payload["model"][name] == tensor).all())
+    _assert_shipped_weights(payload)      # the weights themselves are untouched
     again = CliRunner().invoke(cli, ["model", "fit-lines", "cpu_hdmap", str(example), "--out", str(out)])
     assert again.exit_code != 0 and "exists" in again.output
 
@@ -130,9 +135,7 @@ def test_calibrate_writes_the_checkpoint_with_offsets_that_pack_keeps(tmp_path):
     for name in ("drivable", "vehicle"):
         r = report["classes"][name]
         assert r["fitted"] and r["iou_after"] >= r["iou_before"]
-    shipped = load_checkpoint(PROJECT_ROOT / "hdmap" / "weights" / "cpu_hdmap.pt")
-    for name, tensor in shipped["model"].items():          # the weights themselves are untouched
-        assert payload["model"][name].dtype == tensor.dtype and bool((payload["model"][name] == tensor).all())
+    _assert_shipped_weights(payload)      # the weights themselves are untouched
     packed = tmp_path / "packed.pt"
     assert CliRunner().invoke(cli, ["model", "pack", str(out), str(packed)]).exit_code == 0
     assert load_checkpoint(packed)[OFFSETS_KEY] == payload[OFFSETS_KEY]
