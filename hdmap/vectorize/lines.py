@@ -50,7 +50,9 @@ class LineSettings:
         solid_coverage: a line whose paint covers less of its length is dashed.
         dashed_width_m: paint narrower than this (mean over the line) is dashed however
             much of the line it covers (0: no such rule).
-        double_width_m: paint wider than this (mean over the line) is a double line.
+        double_width_m: paint wider than this (mean over the line) is a double line. The
+            default sits between the ground-truth labels' single band (two cells: up to
+            0.31 m as measured on an oblique line) and their double one (about 3.5 cells).
         double_spacing_m: two lines of one colour this close, side by side, are the two
             stripes of one double line.
         min_line_m: joined lines shorter than this are dropped.
@@ -61,7 +63,7 @@ class LineSettings:
     max_gap_m: float = 10.0
     solid_coverage: float = 0.75
     dashed_width_m: float = 0.0
-    double_width_m: float = 0.24
+    double_width_m: float = 0.39
     double_spacing_m: float = 0.45
     min_line_m: float = 1.0
     simplify_m: float = 0.08

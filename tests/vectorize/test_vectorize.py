@@ -67,6 +67,31 @@ def test_double_line_as_one_wide_band_is_double():
     assert [(ln.color, ln.style) for ln in v.lane_lines] == [("yellow", "double_solid")]
 
 
+def _labelled(stripes: list[np.ndarray], shape=(160, 640)) -> np.ndarray:
+    """Cells of `stripes` (city x/y centre lines) labelled as the ground truth labels paint:
+    a LANE_LABEL_WIDTH_M band around each, cell centres inside."""
+    from rasterio import features
+
+    from hdmap.data.groundtruth import LANE_LABEL_WIDTH_M
+    shapes = [LineString(xy).buffer(LANE_LABEL_WIDTH_M / 2, cap_style="flat") for xy in stripes]
+    transform = raster_of({}, shape).city_transform()
+    return features.rasterize(shapes, out_shape=shape, transform=transform).astype(np.float32)
+
+
+@pytest.mark.parametrize("heading_deg", [0.0, 20.0, 35.0, 45.0])
+def test_ground_truth_labels_read_single_and_double_at_any_heading(heading_deg):
+    # The labels are two cells wide for one stripe and about 3.5 for a double line; read
+    # obliquely, a single band measures up to about 0.31 m, and was once taken for a double.
+    from hdmap.data.groundtruth import DOUBLE_OFFSET_M, offset_polyline
+    t = np.radians(heading_deg)
+    centre = np.array([10.0, 88.0]) + np.outer(np.linspace(0.0, 80.0, 161), [np.cos(t), np.sin(t)])
+    centre = centre[(centre[:, 0] < 95.0) & (centre[:, 1] < 98.0)]
+    single = vectorize_raster(raster_of({"lane_white": _labelled([centre])}))
+    assert [ln.style for ln in single.lane_lines] == ["solid"]
+    double = _labelled([offset_polyline(centre, DOUBLE_OFFSET_M), offset_polyline(centre, -DOUBLE_OFFSET_M)])
+    assert [ln.style for ln in vectorize_raster(raster_of({"lane_yellow": double})).lane_lines] == ["double_solid"]
+
+
 def test_double_line_as_two_resolved_stripes_is_one_double_line_between_them():
     # Two 1-cell stripes with one empty cell between (0.31 m apart), the upper one dashed.
     m = east_band((160, 640), 80, 1, [(20, 600)])
