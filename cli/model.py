@@ -101,7 +101,7 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     from hdmap.model.checkpoint import load_checkpoint, save_with_entry
     from hdmap.shipped import resolve_weights
     from hdmap.vectorize.fit import fit_line_settings, lane_maps
-    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LineSettings, lane_reading
 
     weights = resolve_weights(checkpoint)
     if out.exists():
@@ -118,9 +118,13 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
         click.echo(json.dumps(report, indent=2))
         return
     b, a = report["before"], report["after"]
-    widths = "; ".join(f"{color}: dashed below {s.solid_coverage:.0%} coverage or {s.dashed_width_m:.2f} m wide, "
-                       f"double above {s.double_width_m:.2f} m" for color, s in (("white", reading.white),
-                                                                                ("yellow", reading.yellow)))
+    def rules(s: LineSettings) -> str:
+        firm = (f", or firm along less than {s.firm_share:.0%} (within {s.firm_margin:g} log-odds of its firmest)"
+                if s.firm_share else "")
+        return (f"dashed below {s.solid_coverage:.0%} coverage or {s.dashed_width_m:.2f} m wide{firm}, "
+                f"double above {s.double_width_m:.2f} m")
+
+    widths = "; ".join(f"{color}: {rules(s)}" for color, s in (("white", reading.white), ("yellow", reading.yellow)))
     click.echo(f"{out}: {widths}; style right for {a['style_accuracy']:.1%} of {a['matched_length_m']:.0f} m of "
                f"matched lane line on these logs (was {b['style_accuracy']:.1%})")
 

@@ -3,18 +3,20 @@
 The default rules suit sharp paint (ground truth, or a network that draws it crisply): a
 dashed line has gaps, a double line is wider than a single one. A trained network blurs:
 the CPU models draw a dashed line as an unbroken but thinner band (about 0.35 m wide at
-p > 0.5 on fused maps, against 0.65 m for a solid one), and every line wider than the
-0.24 m a double line's two stripes cover. So the widths that tell the styles apart are a
-property of the weights, fitted on maps those weights built from validation logs (never
-the logs a figure is then reported on) and stored with them (`LINE_SETTINGS_KEY` in the
-checkpoint: `hdmap model fit-lines`).
+p > 0.5 on fused maps, against 0.65 m for a solid one), and wider than a sharp single
+line. It paints the gaps of dashed lines it saw only from afar, but less surely than their
+dashes. So the widths, coverage and firmness that tell the styles apart are a property of
+the weights, fitted on maps those weights built from validation logs (never the logs a
+figure is then reported on) and stored with them (`LINE_SETTINGS_KEY` in the checkpoint:
+`hdmap model fit-lines`).
 
-The fit is a grid search of `dashed_width_m` and `double_width_m`, for each colour apart
-(double lines are yellow centre lines: on the CPU models' maps a yellow line wider than
-0.5 m is one, a white one is not), for the largest share of matched lane-line length whose
-style is right (`hdmap.vectorize.metric`'s `lane_attributes`), pooled over the maps; ties
-go to the smaller widths (the search order). The skeleton of each map is thinned once;
-only tracing and classification run per candidate.
+The fit is a grid search of `solid_coverage`, `dashed_width_m`, `double_width_m` and the
+firmness rule (`firm_margin`, `firm_share`), for each colour apart (double lines are
+yellow centre lines: on the CPU models' maps a yellow line wider than 0.5 m is one, a
+white one is not), for the largest share of matched lane-line length whose style is right
+(`hdmap.vectorize.metric`'s `lane_attributes`), pooled over the maps; ties go to the rule
+off and the smaller values (the search order). The skeleton of each map is thinned and
+traced once; a candidate only labels the lines, and a labelling is scored once.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from hdmap.data.groundtruth import LANE_CLASSES
 from hdmap.export.raster import MapRaster
 from hdmap.vectorize.areas import clipped
 from hdmap.vectorize.elements import MapVectors
-from hdmap.vectorize.lines import LaneReading, LineSettings, Skeleton, TracedLine, line_styles, read_lines, traced_lines
+from hdmap.vectorize.lines import LaneReading, LineSettings, Skeleton, TracedLine, read_lines, style_flags, traced_lines
 from hdmap.vectorize.metric import AttributeSums, lane_attribute_sums
 
 DASHED_WIDTHS_M = tuple(np.round(np.arange(0.0, 0.81, 0.05), 2).tolist())
@@ -38,6 +40,10 @@ DOUBLE_WIDTHS_M = tuple(np.round(np.arange(0.25, 1.21, 0.05), 2).tolist())
 # A network fills most of a dashed line's gaps: on fused maps of the shipped cpu_hdmap its
 # paint covers 0.55 to 0.95 of the line, a solid line's all of it (10 tuning worlds).
 SOLID_COVERAGES = (0.75, 0.80, 0.85, 0.90, 0.93, 0.95, 0.97, 0.99)
+# (firm_margin, firm_share) of the firmness rule, off first: the gaps a network paints in a
+# dashed line it saw only from afar are less sure than its dashes (fused log-odds 3-15
+# against 30 and more before the clamp, on the validation worlds of the shipped cpu_hdmap).
+FIRM_RULES = ((0.0, 0.0), *itertools.product((1.0, 2.0, 3.0), (0.4, 0.5, 0.6, 0.7, 0.8)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,6 +68,8 @@ class LaneMap:
     # {styles of all traced lines: AttributeSums}: most candidates of a fit label the lines
     # as another one did, and then score the same.
     _sums: dict = field(default_factory=dict, repr=False)
+    # {(colour, tracing settings, firm margin): measures the style rules read}
+    _measures: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def of(cls, raster: MapRaster, truth: MapVectors) -> LaneMap:
@@ -85,12 +93,22 @@ class LaneMap:
     def attribute_sums(self, settings: LineSettings | LaneReading) -> AttributeSums:
         """The lane attributes of the map read with `settings` against its truth, as sums."""
         reading = LaneReading.of_settings(settings)
-        key = tuple((*_tracing(color, s), s.double_spacing_m, s.simplify_m, *line_styles(self.traced(color, s), s))
+        key = tuple((*_tracing(color, s), s.double_spacing_m, s.simplify_m, *self._styles(color, s))
                     for color, s in ((color, reading.of(color)) for color in self.skeletons))
         if key not in self._sums:
             classes = tuple(LANE_CLASSES[c] for c in self.skeletons)
             self._sums[key] = lane_attribute_sums(self.lines(reading), self.truth, classes)
         return self._sums[key]
+
+    def _styles(self, color: str, settings: LineSettings) -> tuple[bytes, bytes]:
+        """`style_flags` of the traced lines of `color`, as bytes (a cache key)."""
+        key = (*_tracing(color, settings), settings.firm_margin if settings.firm_share else None)
+        if key not in self._measures:
+            traced = self.traced(color, settings)
+            firm = np.array([t.firm_share(settings.firm_margin) for t in traced]) if settings.firm_share else None
+            self._measures[key] = (np.array([t.coverage for t in traced]), np.array([t.width_m for t in traced]), firm)
+        dashed, double = style_flags(*self._measures[key], settings)
+        return dashed.tobytes(), double.tobytes()
 
     def traced(self, color: str, settings: LineSettings) -> list[TracedLine]:
         """The traced lines of `color`'s paint (`traced_lines`), kept for the next call."""
@@ -103,7 +121,8 @@ class LaneMap:
         """This map with the lines of `color` alone."""
         truth = MapVectors([ln for ln in self.truth.lane_lines if ln.color == color], [], [])
         skeletons = {c: k for c, k in self.skeletons.items() if c == color}
-        return LaneMap(skeletons, self.region, truth, self.transform, self.resolution_m, self._traced)
+        return LaneMap(skeletons, self.region, truth, self.transform, self.resolution_m, self._traced, {},
+                       self._measures)
 
 
 def _tracing(color: str, settings: LineSettings) -> tuple:
@@ -151,13 +170,16 @@ def style_accuracy(maps: list[LaneMap], settings: LineSettings | LaneReading) ->
 def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
                       dashed_widths_m: tuple[float, ...] = DASHED_WIDTHS_M,
                       double_widths_m: tuple[float, ...] = DOUBLE_WIDTHS_M,
-                      coverages: tuple[float, ...] = SOLID_COVERAGES) -> tuple[LaneReading, dict[str, Any]]:
-    """Per colour, the `dashed_width_m`, `double_width_m` and `solid_coverage` (from the
-    grids; the other settings as in `base`) that read the styles of `maps` best.
+                      coverages: tuple[float, ...] = SOLID_COVERAGES,
+                      firm_rules: tuple[tuple[float, float], ...] = FIRM_RULES) -> tuple[LaneReading, dict[str, Any]]:
+    """Per colour, the `dashed_width_m`, `double_width_m`, `solid_coverage` and
+    (`firm_margin`, `firm_share`) (from the grids; the other settings as in `base`) that
+    read the styles of `maps` best.
 
-    The search tries every combination (coverage, then double width, then dashed width,
-    each from the smallest); a candidate must score strictly better than the best so far,
-    so ties keep the smaller values and the fit is deterministic. Each map scores a
+    The search tries every combination (firmness rule, coverage, double width, then dashed
+    width, each in grid order: the rule off first, the values from the smallest); a
+    candidate must score strictly better than the best so far, so ties keep the rule off
+    and the smaller values, and the fit is deterministic. Each map scores a
     labelling of its lines once (`LaneMap.attribute_sums`), which keeps the full grid cheap.
 
     Returns:
@@ -181,11 +203,12 @@ def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
             fitted[color] = best
             continue
         best_acc = start["style_accuracy"] or 0.0
-        for coverage, double, dashed in itertools.product(coverages, double_widths_m, dashed_widths_m):
+        for (margin, share), coverage, double, dashed in itertools.product(firm_rules, coverages, double_widths_m,
+                                                                           dashed_widths_m):
             if dashed > double:
                 continue
             candidate = replace(best, solid_coverage=float(coverage), dashed_width_m=float(dashed),
-                                double_width_m=float(double))
+                                double_width_m=float(double), firm_margin=float(margin), firm_share=float(share))
             tried += 1
             acc = style_accuracy(alone, candidate)["style_accuracy"] or 0.0
             if acc > best_acc + 1e-9:
@@ -193,7 +216,8 @@ def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
         fitted[color] = best
         report[color] = {"before": start, "after": style_accuracy(alone, best),
                          "settings": {"dashed_width_m": best.dashed_width_m, "double_width_m": best.double_width_m,
-                                      "solid_coverage": best.solid_coverage}}
+                                      "solid_coverage": best.solid_coverage, "firm_margin": best.firm_margin,
+                                      "firm_share": best.firm_share}}
     reading = LaneReading(**fitted)
     report.update({"before": before, "after": style_accuracy(maps, reading), "candidates": tried})
     return reading, report

@@ -10,10 +10,11 @@
    20 degrees of both pieces' directions and little sideways offset; the cheapest joins
    are made first.
 3. Each joined line is classified: dashed when the paint covers less than
-   `solid_coverage` of its length, or is narrower than `dashed_width_m` (a network tends
-   to draw a dashed line as an unbroken but fainter, thinner one; 0, for sharp maps such
-   as ground truth, turns this off: `hdmap.vectorize.fit` sets it for a network's
-   weights); double when its paint is wider than
+   `solid_coverage` of its length, or is narrower than `dashed_width_m`, or is firm along
+   less than `firm_share` of it (a network tends to draw a dashed line as an unbroken but
+   fainter, thinner one, its gaps painted less surely than its dashes; 0, for sharp maps
+   such as ground truth, turns those two rules off: `hdmap.vectorize.fit` sets them for a
+   network's weights); double when its paint is wider than
    `double_width_m` (a double line whose two stripes blur into one band), or when two
    lines of one colour run side by side closer than `double_spacing_m` (two resolved
    stripes, merged into their middle line).
@@ -50,6 +51,12 @@ class LineSettings:
         solid_coverage: a line whose paint covers less of its length is dashed.
         dashed_width_m: paint narrower than this (mean over the line) is dashed however
             much of the line it covers (0: no such rule).
+        firm_margin, firm_share: a line is dashed when less than `firm_share` of its
+            skeleton cells come within `firm_margin` (log-odds) of the line's own firmest
+            paint (its 90th percentile): a network paints the gaps of a dashed line it saw
+            only from afar, but less surely than the dashes it saw near, whereas a solid
+            line is as firm all along (0: no such rule). Relative to the line, so the
+            rule does not depend on the fusion's clamp or prior.
         double_width_m: paint wider than this (mean over the line) is a double line. The
             default sits between the ground-truth labels' single band (two cells: up to
             0.31 m as measured on an oblique line) and their double one (about 3.5 cells).
@@ -63,17 +70,21 @@ class LineSettings:
     max_gap_m: float = 10.0
     solid_coverage: float = 0.75
     dashed_width_m: float = 0.0
+    firm_margin: float = 0.0
+    firm_share: float = 0.0
     double_width_m: float = 0.39
     double_spacing_m: float = 0.45
     min_line_m: float = 1.0
     simplify_m: float = 0.08
 
     def __post_init__(self) -> None:
-        for name in ("min_piece_m", "max_gap_m", "solid_coverage", "dashed_width_m", "double_width_m",
-                     "double_spacing_m", "min_line_m", "simplify_m"):
+        for name in ("min_piece_m", "max_gap_m", "solid_coverage", "dashed_width_m", "firm_margin", "firm_share",
+                     "double_width_m", "double_spacing_m", "min_line_m", "simplify_m"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value) or value < 0:
                 raise ConfigError(f"line settings: {name} = {value!r}; expected a finite number >= 0")
+        if self.firm_share > 1:
+            raise ConfigError(f"line settings: firm_share = {self.firm_share!r}; expected a share in [0, 1]")
         if self.dashed_width_m > self.double_width_m:
             raise ConfigError(f"line settings: dashed_width_m {self.dashed_width_m} is above double_width_m "
                               f"{self.double_width_m}; a line cannot be narrower than the one and wider than "
@@ -215,6 +226,7 @@ class _Piece:
     score_sum: float
     width_sum: float
     cells: int
+    logodds: np.ndarray     # (cells,) the paint's log-odds at its skeleton cells
 
 
 def _pieces(skeleton: Skeleton, transform: Affine, resolution_m: float, settings: LineSettings) -> list[_Piece]:
@@ -228,8 +240,14 @@ def _pieces(skeleton: Skeleton, transform: Affine, resolution_m: float, settings
         # The skeleton stops about half the paint's width short of each end.
         half_width = float(np.median(dist)) * resolution_m
         out.append(_Piece(xy, length + 2 * half_width, float(prob.sum()),
-                          float((2 * dist - 1).clip(1).sum()) * resolution_m, len(path)))
+                          float((2 * dist - 1).clip(1).sum()) * resolution_m, len(path), _logodds(prob)))
     return out
+
+
+def _logodds(p: np.ndarray) -> np.ndarray:
+    # float32 probabilities hold log-odds up to about 16, beyond any fusion clamp in use.
+    q = np.clip(p.astype(np.float64), 1e-7, 1 - 1e-7)
+    return (np.log(q) - np.log1p(-q)).astype(np.float32)
 
 
 def _to_metres(path_rc: np.ndarray, transform: Affine) -> np.ndarray:
@@ -331,12 +349,21 @@ class TracedLine:
         coverage: share of its length the paint covers (1 for an unbroken line).
         width_m: mean paint width.
         score: mean paint probability along its skeleton.
+        logodds: (cells,) float32 the paint's log-odds at its skeleton cells, sorted.
     """
 
     points_m: np.ndarray
     coverage: float
     width_m: float
     score: float
+    logodds: np.ndarray
+
+    def firm_share(self, margin: float) -> float:
+        """Share of the skeleton cells within `margin` of the line's 90th-percentile log-odds."""
+        if not len(self.logodds):
+            return 1.0
+        top = float(np.quantile(self.logodds, 0.9))
+        return 1.0 - np.searchsorted(self.logodds, top - margin, side="left") / len(self.logodds)
 
 
 def traced_lines(skeleton: Skeleton, transform: Affine, resolution_m: float,
@@ -356,21 +383,32 @@ def traced_lines(skeleton: Skeleton, transform: Affine, resolution_m: float,
         cells = sum(m.cells for m in members)
         coverage = min(sum(m.paint_m for m in members) / max(length, 1e-9), 1.0)
         out.append(TracedLine(xy, coverage, sum(m.width_sum for m in members) / cells,
-                              sum(m.score_sum for m in members) / cells))
+                              sum(m.score_sum for m in members) / cells,
+                              np.sort(np.concatenate([m.logodds for m in members]))))
     return out
 
 
 def line_styles(traced: list[TracedLine], settings: LineSettings | None = None) -> list[str]:
     """Step 3: the style of each traced line by the rules of `settings` (before stripes are
-    merged into double lines): dashed when its paint covers less than `solid_coverage` of it
-    or is narrower than `dashed_width_m`, double when wider than `double_width_m`."""
+    merged into double lines), see `style_flags`."""
     settings = settings or LineSettings()
-    styles = []
-    for t in traced:
-        dashed = t.coverage < settings.solid_coverage or t.width_m < settings.dashed_width_m
-        style = "dashed" if dashed else "solid"
-        styles.append(f"double_{style}" if t.width_m > settings.double_width_m else style)
-    return styles
+    coverage = np.array([t.coverage for t in traced])
+    width = np.array([t.width_m for t in traced])
+    firm = np.array([t.firm_share(settings.firm_margin) for t in traced]) if settings.firm_share else None
+    dashed, double = style_flags(coverage, width, firm, settings)
+    return [("double_" if d2 else "") + ("dashed" if d1 else "solid") for d1, d2 in zip(dashed, double, strict=True)]
+
+
+def style_flags(coverage: np.ndarray, width_m: np.ndarray, firm_share: np.ndarray | None,
+                settings: LineSettings) -> tuple[np.ndarray, np.ndarray]:
+    """(dashed, double) bool arrays of lines with these `TracedLine` measures: dashed when
+    the paint covers less than `solid_coverage`, is narrower than `dashed_width_m`, or is
+    firm along less than `firm_share` (`TracedLine.firm_share` at `firm_margin`; None when
+    that rule is off); double when wider than `double_width_m`."""
+    dashed = (coverage < settings.solid_coverage) | (width_m < settings.dashed_width_m)
+    if settings.firm_share:
+        dashed |= firm_share < settings.firm_share
+    return dashed, width_m > settings.double_width_m
 
 
 def read_lines(traced: list[TracedLine], color: str, settings: LineSettings | None = None) -> list[LaneLine]:

@@ -61,7 +61,7 @@ def test_a_gappy_line_stays_dashed_whatever_its_width():
     assert [ln.style for ln in vectorize_raster(raster, LineSettings(double_width_m=0.9)).lane_lines] == ["dashed"]
 
 
-@pytest.mark.parametrize("bad", [{"dashed_width_m": -0.1}, {"double_width_m": float("nan")},
+@pytest.mark.parametrize("bad", [{"dashed_width_m": -0.1}, {"double_width_m": float("nan")}, {"firm_share": 1.5},
                                  {"dashed_width_m": 0.5, "double_width_m": 0.4}, {"solid_coverage": "high"}])
 def test_bad_settings_are_refused(bad):
     with pytest.raises(ConfigError, match="line settings"):
@@ -157,3 +157,45 @@ def test_the_kept_scores_tell_tracing_settings_apart():
     one, other = LineSettings(min_piece_m=0.6), LineSettings(min_piece_m=0.7)
     assert style_accuracy([m], one) == style_accuracy([m], other)     # the same lines either way
     assert len(m._sums) == 2
+
+
+def far_seen_map() -> tuple:
+    """What fusion makes of a dashed white line seen only from afar (row 40): paint all
+    along and as wide as the solid line beside it (row 110), but its gaps (5 m of every 9 m)
+    less sure than its dashes, log-odds 5 against the clamp's 11.4 that the solid line
+    reaches all along; and their truth."""
+    firm, faint = 1 / (1 + np.exp(-11.4)), 1 / (1 + np.exp(-5.0))
+    dashes = east_band(SHAPE, 38, 5, [(20 + k * 58, 46 + k * 58) for k in range(10)])
+    white = np.where(dashes > 0, firm, faint) * east_band(SHAPE, 38, 5, [(20, 600)])
+    white += firm * east_band(SHAPE, 108, 5, [(20, 600)])
+    raster = raster_of({"lane_white": white.astype(np.float32)})
+    x = np.array([20 * R, 600 * R])
+    truth = MapVectors([LaneLine(np.column_stack([x, np.full(2, row_y(r))]), "white", style)
+                        for r, style in ((40, "dashed"), (110, "solid"))], [], [])
+    return raster, truth
+
+
+def test_a_far_seen_dashed_line_is_told_from_a_solid_one_by_its_firmness():
+    raster, truth = far_seen_map()
+    wide = LineSettings(double_width_m=0.9)
+    assert styles(vectorize_raster(raster, wide)) == ["solid", "solid"]     # both fully covered, both as wide
+    # Dashes are 26 of every 58 cells: 45 % of the skeleton within 2 of the line's firmest paint.
+    firm = LineSettings(double_width_m=0.9, firm_margin=2.0, firm_share=0.6)
+    assert styles(vectorize_raster(raster, firm)) == ["dashed", "solid"]
+    assert styles(vectorize_raster(raster, LineSettings(double_width_m=0.9, firm_margin=2.0,
+                                                        firm_share=0.4))) == ["solid", "solid"]
+    # A margin wider than the gap between dashes and gaps takes the gaps as firm too.
+    assert styles(vectorize_raster(raster, LineSettings(double_width_m=0.9, firm_margin=7.0,
+                                                        firm_share=0.6))) == ["solid", "solid"]
+
+
+def test_the_fit_turns_the_firmness_rule_on_only_where_it_reads_better():
+    raster, truth = far_seen_map()
+    reading, report = fit_line_settings([LaneMap.of(raster, truth)])
+    assert report["after"]["style_accuracy"] == pytest.approx(1.0)
+    assert reading.white.firm_share > 0.45 and reading.white.firm_margin < 6.4
+    assert report["white"]["settings"]["firm_share"] == reading.white.firm_share
+    assert styles(vectorize_raster(raster, reading)) == ["dashed", "solid"]
+    # Where width and coverage already read every style, the rule stays off (ties keep it off).
+    reading, _ = fit_line_settings([LaneMap.of(*blurred_map())])
+    assert reading.white.firm_share == reading.yellow.firm_share == 0.0
