@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from hdmap.vectorize.extract import MARGIN_M, WindowedRaster, vectorize_raster, vectorize_windows
+from hdmap.vectorize.lines import LineSettings
 from tests.vectorize.test_vectorize import CLASSES, R, east_band, raster_of
 
 SHAPE = (200, 320)
@@ -52,17 +53,23 @@ def same_elements(a, b) -> None:
         assert x.score == pytest.approx(y.score, abs=1e-6)
 
 
+# A network's fitted reading too: its firmness rule reads the cells' log-odds, which a
+# window holds as the whole raster does.
+FITTED = LineSettings(solid_coverage=0.93, dashed_width_m=0.2, double_width_m=0.8, firm_margin=2.0, firm_share=0.6)
+
+
+@pytest.mark.parametrize("settings", [None, FITTED])
 @pytest.mark.parametrize("window_px", [37, 64, 150])
-def test_the_elements_are_the_whole_rasters_whatever_the_windows(window_px):
+def test_the_elements_are_the_whole_rasters_whatever_the_windows(window_px, settings):
     raster = city_block()
-    whole = vectorize_raster(raster)
+    whole = vectorize_raster(raster, settings)
     assert len(whole.lane_lines) >= 4 and len(whole.crossings) == 1 and len(whole.road_edges) == 2
     # The lines and the crossing straddle window borders: the windows have pieces to join.
     cols_of = lambda xy: set(np.floor(xy[:, 0] / R / window_px).astype(int))  # noqa: E731
     dashed = next(ln for ln in whole.lane_lines if ln.style == "dashed")
     assert len(cols_of(dashed.points_m)) > 1
     assert len(cols_of(whole.crossings[0].polygon_m)) == 2
-    same_elements(vectorize_raster(raster, window_px=window_px), whole)
+    same_elements(vectorize_raster(raster, settings, window_px=window_px), whole)
 
 
 def test_a_line_and_a_crossing_split_by_a_window_border_stay_one():
