@@ -5,8 +5,9 @@
 Measures, the same way for every source (from the map archive's drivable areas and lane
 segments, plus a drive): carriageway width across each lane, lanes per direction, lane
 width, junction arms and the angles between neighbouring arms, and the drivable share of
-the 40 x 40 m BEV every 5 m along a drive, and the painted share of each lane's two
-boundaries (0, 0.5 or 1; junction lanes left out). Sources: N "grid" worlds, N "varied" worlds,
+the 40 x 40 m BEV every 5 m along a drive, the painted share of each lane's two
+boundaries (0, 0.5 or 1; junction lanes left out), and whether each painted white line
+between two vehicle lanes is solid (1) or dashed (0). Sources: N "grid" worlds, N "varied" worlds,
 N "detailed" worlds (all driven by the simulator's own routes) and the real log's map with
 its own poses. Writes `stats.json`, `stats.md` (a table of medians and ranges) and
 `stats.png` (histograms: grid blue, varied orange, detailed green, Argoverse 2 black) into
@@ -36,7 +37,7 @@ from hdmap.geometry.grid import BevGrid
 
 AV2_LOG = Path(__file__).resolve().parents[1] / "../shared/data/av2/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 METRICS = ("road_width_m", "lanes_per_direction", "lane_width_m", "junction_arms", "arm_angle_deg",
-           "drivable_fraction", "painted_boundaries")
+           "drivable_fraction", "painted_boundaries", "solid_lane_lines")
 
 
 def _resampled(line: np.ndarray, n: int = 12) -> np.ndarray:
@@ -57,6 +58,7 @@ def cross_sections(vector_map: VectorMap, step_m: float = 10.0) -> dict[str, lis
                                    "painted_boundaries": [(LaneMark.parse(la.left_mark_type) is not None) / 2
                                                           + (LaneMark.parse(la.right_mark_type) is not None) / 2
                                                           for la in lanes]}
+    out["solid_lane_lines"] = solid_lane_lines(lanes)
     for c in centres:
         line = LineString(c)
         for s in np.arange(step_m / 2, line.length, step_m):
@@ -77,6 +79,18 @@ def cross_sections(vector_map: VectorMap, step_m: float = 10.0) -> dict[str, lis
                     same += float(od @ d) > 0.5 * np.linalg.norm(od)
             out["lanes_per_direction"].append(float(max(same, 1)))
     return out
+
+
+def solid_lane_lines(lanes: list) -> list[float]:
+    """1 for each solid and 0 for each dashed white line that two of `lanes` share (the line
+    between two vehicle lanes: its ends, either way round, are both lanes' boundary ends)."""
+    marks: dict[tuple, list[str]] = {}
+    for la in lanes:
+        for line, mark in ((la.left_boundary_m, la.left_mark_type), (la.right_boundary_m, la.right_mark_type)):
+            ends = np.round(line[[0, -1], :2], 1)
+            marks.setdefault(min(tuple(ends.ravel()), tuple(ends[::-1].ravel())), []).append(mark)
+    return [float(m[0] == "SOLID_WHITE") for m in marks.values()
+            if len(m) == 2 and m[0] in ("SOLID_WHITE", "DASHED_WHITE")]
 
 
 def junction_arms(vector_map: VectorMap, centres: np.ndarray, radii: np.ndarray) -> dict[str, list[float]]:

@@ -792,9 +792,9 @@ def detailed_lanes_and_crossings(plans: list[RoadPlan], pockets: list[TurnPocket
     and drop knots), and a zebra crossing across the kerb-to-kerb width at each end.
 
     Marks: the centre (or median) line on the innermost lane's left; solid white on the
-    outermost lane's right; dashed white between lanes, except between a pocket and the
-    through lane beside it: dashed along the taper, solid along the full-width part; each
-    where the road's `markings` paint it (`painted`).
+    outermost lane's right; dashed white between lanes (solid on roads whose `lane_lines`
+    are), except between a pocket and the through lane beside it: dashed along the taper,
+    solid along the full-width part; each where the road's `markings` paint it (`painted`).
     Returns (lanes, crossings); each pocket's lane ids are filled in `pockets` in place.
     """
     lanes: list[LaneSegment] = []
@@ -812,8 +812,9 @@ def detailed_lanes_and_crossings(plans: list[RoadPlan], pockets: list[TurnPocket
                 s = plan.samples(u, v, side)
                 bounds = plan.lanes_at(side, s)
                 full_pocket = bounds[0][0] == "pocket" and bool((bounds[0][2] - bounds[0][1]).min() > 0.5)
-                between = ["SOLID_WHITE" if bounds[k][0] == "pocket" and full_pocket else "DASHED_WHITE"
-                           for k in range(len(bounds) - 1)]
+                # (role, mark) of the line between lane k and k + 1 (`painted`).
+                between = [("pocket", "SOLID_WHITE" if full_pocket else "DASHED_WHITE") if bounds[k][0] == "pocket"
+                           else ("lane", "DASHED_WHITE") for k in range(len(bounds) - 1)]
                 for k, (kind, inner, outer) in enumerate(bounds):
                     left = plan.line(s, side, inner)
                     right = plan.line(s, side, outer)
@@ -823,9 +824,9 @@ def detailed_lanes_and_crossings(plans: list[RoadPlan], pockets: list[TurnPocket
                     road = plan.road
                     lanes.append(LaneSegment(lane_id, _xyz(left), _xyz(right),
                                              painted(road, "centre", centre_mark) if k == 0
-                                             else painted(road, "lane", between[k - 1]),
+                                             else painted(road, *between[k - 1]),
                                              painted(road, "edge", "SOLID_WHITE") if k == len(bounds) - 1
-                                             else painted(road, "lane", between[k])))
+                                             else painted(road, *between[k])))
                     if kind == "pocket":
                         pocket_ids.setdefault((ri, side), []).append(lane_id)
         for s0 in (plan.lo_s + 1.5, plan.hi_s - 4.5):

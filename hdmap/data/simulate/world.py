@@ -57,6 +57,8 @@ class Road:
         markings: which of its lane boundaries are painted (`MARKINGS`): "full" (centre
             line, lane lines and the white edge lines), "no_edge" (no edge line beside the
             kerb or parking strip) or "none" (an unmarked street: every boundary NONE).
+        lane_lines: how the white lines between two lanes of one direction are painted,
+            "dashed" or "solid" (lane changes discouraged; where `markings` paints them).
     """
 
     start: int
@@ -68,6 +70,7 @@ class Road:
     median_m: float = 0.0
     median: str = "none"
     markings: str = "full"
+    lane_lines: str = "dashed"
 
     @property
     def lane_edge_m(self) -> float:
@@ -335,6 +338,10 @@ class VariedConfig:
             unpainted: 65 % of those of the shared Pittsburgh log's non-junction vehicle
             lanes, `benchmarks/world_stats.py`).
         edge_line_fraction: share of the other roads with white edge lines (else "no_edge").
+        solid_lane_line_fraction: share of roads of two or more lanes per direction whose
+            lines between those lanes are solid white (`Road.lane_lines`), not dashed: of
+            the white boundaries between two vehicle lanes of the shared Argoverse 2 log,
+            68 % of the length is solid (`benchmarks/world_stats.py`, "solid_lane_lines").
     """
 
     extent_m: tuple[float, float] = (520.0, 520.0)
@@ -355,9 +362,10 @@ class VariedConfig:
     buildings_per_hectare: float = 10.0
     unmarked_fraction: float = 0.3
     edge_line_fraction: float = 0.5
+    solid_lane_line_fraction: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in ("unmarked_fraction", "edge_line_fraction"):
+        for name in ("unmarked_fraction", "edge_line_fraction", "solid_lane_line_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if len(self.lanes_weights) != 4 or min(self.lanes_weights) < 0 or sum(self.lanes_weights) <= 0:
@@ -653,27 +661,34 @@ MARKINGS = ("full", "no_edge", "none")
 
 
 def with_markings(seed: int, roads: list[Road], cfg: VariedConfig) -> list[Road]:
-    """`roads` with their `markings` drawn (`VariedConfig.unmarked_fraction`,
-    `edge_line_fraction`), from a stream of their own: the world's geometry for a seed
-    stays what it was without them."""
+    """`roads` with their `markings` and `lane_lines` drawn (`VariedConfig.unmarked_fraction`,
+    `edge_line_fraction`, `solid_lane_line_fraction`), each from a stream of its own: the
+    world's geometry for a seed, and the markings drawn before solid lane lines, stay what
+    they were without them."""
     rng = np.random.default_rng([seed, 2])
+    solid_rng = np.random.default_rng([seed, 3])
     out = []
     for road in roads:
         unmarked, edge = rng.random(2)
+        solid = solid_rng.random()
         if road.median == "none" and unmarked < cfg.unmarked_fraction:
             markings = "none"
         else:
             markings = "full" if edge < cfg.edge_line_fraction else "no_edge"
-        out.append(replace(road, markings=markings))
+        lane_lines = "solid" if road.lanes_per_direction >= 2 and solid < cfg.solid_lane_line_fraction else "dashed"
+        out.append(replace(road, markings=markings, lane_lines=lane_lines))
     return out
 
 
 def painted(road: Road, role: str, mark: str) -> str:
     """The mark type a lane boundary of `road` gets: `mark` where its `markings` paint
-    that `role` ("centre", "lane" between two lanes of one direction, or "edge"), else
-    "NONE"."""
+    that `role` ("centre", "lane" between two lanes of one direction, "pocket" between a
+    turn pocket and the through lane beside it, or "edge"), else "NONE"; a dashed lane line
+    is solid on a road whose `lane_lines` are (a pocket's line stays as drawn)."""
     if road.markings == "none" or (role == "edge" and road.markings == "no_edge"):
         return "NONE"
+    if role == "lane" and mark == "DASHED_WHITE" and road.lane_lines == "solid":
+        return "SOLID_WHITE"
     return mark
 
 

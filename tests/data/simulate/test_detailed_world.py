@@ -372,3 +372,29 @@ def test_an_unmarked_street_has_no_paint_in_the_map_nor_in_the_render():
             else:   # (the edge line's outer points are on the kerb)
                 assert colour not in colours and labels == {False}, (name, colours)
                 assert name == "edge" or colours == {"asphalt"}, (name, colours)
+
+
+def test_a_solid_lane_line_is_unbroken_paint_in_the_map_and_in_the_render():
+    """The same road of one seed with its lane lines dashed and solid (`Road.lane_lines`):
+    along 12 m of the line between its two lanes, the dashed one shows asphalt in its gaps,
+    in the render and in the ground truth, the solid one paint all along."""
+    cfg = dict(unmarked_fraction=0.0, edge_line_fraction=1.0)
+    dashed = generate_detailed_world(1, VariedConfig(**cfg, solid_lane_line_fraction=0.0))
+    solid = generate_detailed_world(1, VariedConfig(**cfg, solid_lane_line_fraction=1.0))
+    taken = {q.road for q in solid.features.pockets} | {d.road for d in solid.features.lane_drops} | \
+        {b.road for b in solid.features.bus_stops}
+    i = max((k for k, r in enumerate(solid.roads) if r.lanes_per_direction >= 2 and r.median == "none"
+             and not r.parking and k not in taken), key=lambda k: solid.roads[k].path.length_m)
+    road = solid.roads[i]
+    assert (solid.roads[i].lane_lines, dashed.roads[i].lane_lines) == ("solid", "dashed")
+    s, line = road.path.length_m / 2, road.lane_width_m
+    target = _point(solid, i, s + 6.0, 1, line)
+    for world, unbroken in ((solid, True), (dashed, False)):
+        view = _View(world, _looking_at(world, i, s, 1, target, back_m=20.0, out_m=line))
+        along = [_point(world, i, s + ds, 1, line) for ds in np.arange(0.0, 12.0, 0.5)]
+        colours = [view.colour(xy) for xy in along]
+        labels = [view.label(xy, "lane_white") for xy in along]
+        if unbroken:
+            assert set(colours) == {"white"} and all(labels), colours
+        else:
+            assert "asphalt" in colours and "white" in colours and not all(labels), colours

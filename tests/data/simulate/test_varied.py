@@ -282,7 +282,8 @@ def test_road_markings_follow_their_fractions_and_leave_the_geometry_alone(world
     roads = [r for w in worlds.values() for r in w.roads]
     assert {r.markings for r in roads} == {"full", "no_edge", "none"}
     assert all(r.markings != "none" for r in roads if r.median != "none")   # medians keep their yellow lines
-    bare = generate_varied_world(0, VariedConfig(unmarked_fraction=1.0, edge_line_fraction=0.0))
+    bare = generate_varied_world(0, VariedConfig(unmarked_fraction=1.0, edge_line_fraction=0.0,
+                                                 solid_lane_line_fraction=0.0))
     painted = generate_varied_world(0, VariedConfig(unmarked_fraction=0.0, edge_line_fraction=1.0))
     for other in (bare, painted):                                   # markings have a stream of their own
         assert all(a.equals(b) for a, b in zip(other.drivable, worlds[0].drivable, strict=True))
@@ -296,6 +297,42 @@ def test_road_markings_follow_their_fractions_and_leave_the_geometry_alone(world
         VariedConfig(unmarked_fraction=1.5)
 
 
+def test_solid_lane_lines_follow_their_fraction_on_multi_lane_roads_alone(worlds):
+    dashed = generate_varied_world(0, VariedConfig(solid_lane_line_fraction=0.0))
+    solid = generate_varied_world(0, VariedConfig(solid_lane_line_fraction=1.0))
+    default = worlds[0]
+    for other in (dashed, solid):      # a stream of its own: geometry and the other markings stay
+        assert all(a.equals(b) for a, b in zip(other.drivable, default.drivable, strict=True))
+        assert [r.markings for r in other.roads] == [r.markings for r in default.roads]
+    multi = [k for k, r in enumerate(default.roads) if r.lanes_per_direction >= 2]
+    assert multi and all(r.lane_lines == "dashed" for r in dashed.roads)
+    assert [k for k, r in enumerate(solid.roads) if r.lane_lines == "solid"] == multi
+    assert {default.roads[k].lane_lines for k in multi} == {"dashed", "solid"}        # 0.5 by default
+    marks = lambda w: {m for la in w.lanes for m in (la.left_mark_type, la.right_mark_type)}  # noqa: E731
+    assert "DASHED_WHITE" in marks(dashed) and "DASHED_WHITE" not in marks(solid)   # varied worlds have no pockets
+    # The map archive carries them: a boundary two lanes of one direction share is solid white.
+    shared = [(a, b) for a in solid.lanes for b in solid.lanes
+              if a.right_boundary_m.shape == b.left_boundary_m.shape
+              and np.allclose(a.right_boundary_m, b.left_boundary_m)]
+    assert shared and all(a.right_mark_type in ("SOLID_WHITE", "NONE") for a, _ in shared)
+    assert any(a.right_mark_type == "SOLID_WHITE" for a, _ in shared)
+    with pytest.raises(ConfigError, match="solid_lane_line_fraction"):
+        VariedConfig(solid_lane_line_fraction=-0.1)
+
+
+def test_the_stage9_config_makes_the_worlds_of_before_solid_lane_lines(worlds):
+    """configs/simulation_stage9.toml (the README's stage 9) keeps every lane line dashed and
+    the rest of today's markings."""
+    from hdmap.config import from_dict, read_toml
+
+    path = Path(__file__).resolve().parents[3] / "configs" / "simulation_stage9.toml"
+    config = from_dict(SimulationConfig, read_toml(path), str(path))
+    world = generate_varied_world(0, config.varied)
+    assert {r.lane_lines for r in world.roads} == {"dashed"}
+    assert [r.markings for r in world.roads] == [r.markings for r in worlds[0].roads]
+    assert config.varied == VariedConfig(solid_lane_line_fraction=0.0)
+
+
 def test_the_painted_config_makes_the_worlds_of_before_unmarked_streets():
     """configs/simulation_painted.toml (the README's schedule of stages 1-8) paints every
     road, so its worlds are the ones the simulator made before `Road.markings`."""
@@ -304,5 +341,5 @@ def test_the_painted_config_makes_the_worlds_of_before_unmarked_streets():
     path = Path(__file__).resolve().parents[3] / "configs" / "simulation_painted.toml"
     config = from_dict(SimulationConfig, read_toml(path), str(path))
     world = generate_varied_world(0, config.varied)
-    assert {r.markings for r in world.roads} == {"full"}
+    assert {r.markings for r in world.roads} == {"full"} and {r.lane_lines for r in world.roads} == {"dashed"}
     assert all(m != "NONE" for la in world.lanes for m in (la.left_mark_type, la.right_mark_type))
