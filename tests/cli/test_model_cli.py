@@ -117,6 +117,14 @@ def test_fit_lines_writes_the_checkpoint_with_the_widths_that_read_styles_best(t
     _assert_shipped_weights(payload)      # the weights themselves are untouched
     again = CliRunner().invoke(cli, ["model", "fit-lines", "cpu_hdmap", str(example), "--out", str(out)])
     assert again.exit_code != 0 and "exists" in again.output
+    # Without --json: one line naming each colour's rules and the share read right.
+    text = CliRunner().invoke(cli, ["model", "fit-lines", "cpu_hdmap", str(example), "--every", "8",
+                                    "--out", str(tmp_path / "text.pt")])
+    assert text.exit_code == 0, text.output
+    line = text.output.strip().splitlines()[-1]
+    assert "white: dashed below" in line and "yellow: dashed below" in line and "style right for" in line
+    for color in ("white", "yellow"):
+        assert ("firm along less than" in line.split(f"{color}:")[1].split(";")[0]) == bool(reading.of(color).firm_share)
 
 
 def test_calibrate_writes_the_checkpoint_with_offsets_that_pack_keeps(tmp_path):
