@@ -124,7 +124,8 @@ def test_fit_lines_writes_the_checkpoint_with_the_widths_that_read_styles_best(t
     line = text.output.strip().splitlines()[-1]
     assert "white: dashed below" in line and "yellow: dashed below" in line and "style right for" in line
     for color in ("white", "yellow"):
-        assert ("firm along less than" in line.split(f"{color}:")[1].split(";")[0]) == bool(reading.of(color).firm_share)
+        rules = line.split(f"{color}:")[1].split(";")[0]
+        assert ("firm along less than" in rules) == bool(reading.of(color).firm_share)
 
 
 def test_calibrate_writes_the_checkpoint_with_offsets_that_pack_keeps(tmp_path):
