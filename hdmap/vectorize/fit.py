@@ -32,7 +32,16 @@ from hdmap.data.groundtruth import LANE_CLASSES
 from hdmap.export.raster import MapRaster
 from hdmap.vectorize.areas import clipped
 from hdmap.vectorize.elements import MapVectors
-from hdmap.vectorize.lines import LaneReading, LineSettings, Skeleton, TracedLine, read_lines, style_flags, traced_lines
+from hdmap.vectorize.lines import (
+    LaneReading,
+    LineSettings,
+    Skeleton,
+    TracedLine,
+    line_measures,
+    read_lines,
+    style_flags,
+    traced_lines,
+)
 from hdmap.vectorize.metric import AttributeSums, lane_attribute_sums
 
 DASHED_WIDTHS_M = tuple(np.round(np.arange(0.0, 0.81, 0.05), 2).tolist())
@@ -104,9 +113,7 @@ class LaneMap:
         """`style_flags` of the traced lines of `color`, as bytes (a cache key)."""
         key = (*_tracing(color, settings), settings.firm_margin if settings.firm_share else None)
         if key not in self._measures:
-            traced = self.traced(color, settings)
-            firm = np.array([t.firm_share(settings.firm_margin) for t in traced]) if settings.firm_share else None
-            self._measures[key] = (np.array([t.coverage for t in traced]), np.array([t.width_m for t in traced]), firm)
+            self._measures[key] = line_measures(self.traced(color, settings), settings)
         dashed, double = style_flags(*self._measures[key], settings)
         return dashed.tobytes(), double.tobytes()
 

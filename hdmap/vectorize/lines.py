@@ -392,11 +392,15 @@ def line_styles(traced: list[TracedLine], settings: LineSettings | None = None) 
     """Step 3: the style of each traced line by the rules of `settings` (before stripes are
     merged into double lines), see `style_flags`."""
     settings = settings or LineSettings()
-    coverage = np.array([t.coverage for t in traced])
-    width = np.array([t.width_m for t in traced])
-    firm = np.array([t.firm_share(settings.firm_margin) for t in traced]) if settings.firm_share else None
-    dashed, double = style_flags(coverage, width, firm, settings)
+    dashed, double = style_flags(*line_measures(traced, settings), settings)
     return [("double_" if d2 else "") + ("dashed" if d1 else "solid") for d1, d2 in zip(dashed, double, strict=True)]
+
+
+def line_measures(traced: list[TracedLine], settings: LineSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(coverage, width_m, firm share) arrays of `traced`, what `style_flags` reads; the
+    firm share at `settings.firm_margin`, None when the firmness rule is off."""
+    firm = np.array([t.firm_share(settings.firm_margin) for t in traced]) if settings.firm_share else None
+    return np.array([t.coverage for t in traced]), np.array([t.width_m for t in traced]), firm
 
 
 def style_flags(coverage: np.ndarray, width_m: np.ndarray, firm_share: np.ndarray | None,

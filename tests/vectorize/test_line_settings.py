@@ -111,11 +111,14 @@ def half_filled_map() -> tuple:
     it) beside a solid one (row 110); and their truth."""
     spans = [(20 + k * 53, 65 + k * 53) for k in range(11)]
     white = east_band(SHAPE, 38, 5, spans) + east_band(SHAPE, 108, 5, [(20, 603)])
-    raster = raster_of({"lane_white": white})
-    x = np.array([20 * R, 603 * R])
-    truth = MapVectors([LaneLine(np.column_stack([x, np.full(2, row_y(r))]), "white", style)
-                        for r, style in ((40.5, "dashed"), (110.5, "solid"))], [], [])
-    return raster, truth
+    return raster_of({"lane_white": white}), white_truth(603, ((40.5, "dashed"), (110.5, "solid")))
+
+
+def white_truth(col1: int, rows: tuple[tuple[float, str], ...]) -> MapVectors:
+    """True white lines running east from column 20 to `col1`, one per (row, style)."""
+    x = np.array([20 * R, col1 * R])
+    return MapVectors([LaneLine(np.column_stack([x, np.full(2, row_y(r))]), "white", style) for r, style in rows],
+                      [], [])
 
 
 def test_a_line_whose_gaps_are_mostly_filled_is_read_dashed_by_a_fitted_coverage():
@@ -168,11 +171,7 @@ def far_seen_map() -> tuple:
     dashes = east_band(SHAPE, 38, 5, [(20 + k * 58, 46 + k * 58) for k in range(10)])
     white = np.where(dashes > 0, firm, faint) * east_band(SHAPE, 38, 5, [(20, 600)])
     white += firm * east_band(SHAPE, 108, 5, [(20, 600)])
-    raster = raster_of({"lane_white": white.astype(np.float32)})
-    x = np.array([20 * R, 600 * R])
-    truth = MapVectors([LaneLine(np.column_stack([x, np.full(2, row_y(r))]), "white", style)
-                        for r, style in ((40, "dashed"), (110, "solid"))], [], [])
-    return raster, truth
+    return raster_of({"lane_white": white.astype(np.float32)}), white_truth(600, ((40, "dashed"), (110, "solid")))
 
 
 def test_a_far_seen_dashed_line_is_told_from_a_solid_one_by_its_firmness():
