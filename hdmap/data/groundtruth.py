@@ -13,6 +13,12 @@ labelled as a band `LANE_LABEL_WIDTH_M` = 0.3125 m (two cells) wide around its c
 which always holds the paint and gives a line of constant width: two cells across a
 single line, about 3.5 across a double one. Pedestrian crossings are the quadrilateral
 between their two edges (`edge1`, then `edge2` reversed, as av2-api builds it).
+
+`lane_dashed` marks the lines whose paint is dashed, of either colour, as an unbroken
+band along the whole line, gaps included: the line's type, which holds all along it, not
+its paint. A network that cannot resolve the gaps of a line it sees from afar can still
+tell its type there (`hdmap.vectorize.lines` reads the style from this layer when a class
+set has it).
 """
 
 from __future__ import annotations
@@ -41,8 +47,9 @@ DRIVABLE = "drivable"
 LANE_WHITE = "lane_white"
 LANE_YELLOW = "lane_yellow"
 PED_CROSSING = "ped_crossing"
+LANE_DASHED = "lane_dashed"
 # Classes drawn from the vector map (the rest come from cuboids).
-MAP_CLASSES = (DRIVABLE, LANE_WHITE, LANE_YELLOW, PED_CROSSING)
+MAP_CLASSES = (DRIVABLE, LANE_WHITE, LANE_YELLOW, PED_CROSSING, LANE_DASHED)
 LANE_CLASSES = {"white": LANE_WHITE, "yellow": LANE_YELLOW}
 
 PAINT_WIDTH_M = 0.15        # US practice (4-6 in); what the simulator paints
@@ -96,6 +103,12 @@ CLASS_SETS: dict[str, tuple[LayerClass, ...]] = {
         LayerClass("vehicle", _VEHICLE | _LARGE_VEHICLE | _BUS | _TRAILER),
         LayerClass(LANE_WHITE), LayerClass(LANE_YELLOW), LayerClass(PED_CROSSING),
     ),
+    # The HD-map set with the lane lines' type: "lane_dashed" covers dashed lines whole.
+    "hdmap_dash": (
+        LayerClass(DRIVABLE),
+        LayerClass("vehicle", _VEHICLE | _LARGE_VEHICLE | _BUS | _TRAILER),
+        LayerClass(LANE_WHITE), LayerClass(LANE_YELLOW), LayerClass(PED_CROSSING), LayerClass(LANE_DASHED),
+    ),
 }
 
 
@@ -105,9 +118,10 @@ def class_set(name: str) -> tuple[LayerClass, ...]:
     return CLASS_SETS[name]
 
 
-def painted_strokes(lane: LaneSegment) -> list[tuple[np.ndarray, str, float]]:
-    """The paint of a lane's two boundaries: (M, 2) city x/y centre lines of each stripe or
-    dash, its colour ("white"/"yellow") and width. The simulator paints exactly these."""
+def painted_stripes(lane: LaneSegment) -> list[tuple[np.ndarray, str, str]]:
+    """The stripes of a lane's two boundaries before dashing: (M, 2) city x/y centre line
+    of each (a double mark has two, `DOUBLE_OFFSET_M` to each side), its colour
+    ("white"/"yellow") and style ("solid"/"dashed")."""
     out = []
     for line, mark_type in ((lane.left_boundary_m, lane.left_mark_type),
                             (lane.right_boundary_m, lane.right_mark_type)):
@@ -117,10 +131,15 @@ def painted_strokes(lane: LaneSegment) -> list[tuple[np.ndarray, str, float]]:
         xy = np.asarray(line, dtype=np.float64)[:, :2]
         offsets = (0.0,) if len(mark.lines) == 1 else (DOUBLE_OFFSET_M, -DOUBLE_OFFSET_M)
         for offset, style in zip(offsets, mark.lines, strict=True):
-            stripe = offset_polyline(xy, offset) if offset else xy
-            for piece in (dashes(stripe, DASH_M, DASH_GAP_M) if style == "dashed" else [stripe]):
-                out.append((piece, mark.color, PAINT_WIDTH_M))
+            out.append((offset_polyline(xy, offset) if offset else xy, mark.color, style))
     return out
+
+
+def painted_strokes(lane: LaneSegment) -> list[tuple[np.ndarray, str, float]]:
+    """The paint of a lane's two boundaries: (M, 2) city x/y centre lines of each stripe or
+    dash, its colour ("white"/"yellow") and width. The simulator paints exactly these."""
+    return [(piece, color, PAINT_WIDTH_M) for stripe, color, style in painted_stripes(lane)
+            for piece in (dashes(stripe, DASH_M, DASH_GAP_M) if style == "dashed" else [stripe])]
 
 
 def offset_polyline(xy: np.ndarray, d: float) -> np.ndarray:
@@ -152,10 +171,14 @@ def crossing_polygon(edge1: np.ndarray, edge2: np.ndarray) -> Polygon:
 
 
 def map_class_shapes(vector_map: VectorMap, name: str) -> list[shapely.Geometry]:
-    """The city-frame areas of map class `name` (lane_white, lane_yellow, ped_crossing)."""
+    """The city-frame areas of map class `name` (lane_white, lane_yellow, ped_crossing,
+    lane_dashed)."""
     if name == PED_CROSSING:
         return [crossing_polygon(e1, e2) for e1, e2 in vector_map.pedestrian_crossings
                 if len(e1) >= 2 and len(e2) >= 2]
+    if name == LANE_DASHED:
+        return [LineString(xy).buffer(LANE_LABEL_WIDTH_M / 2, cap_style="flat")
+                for lane in vector_map.lane_segments for xy, _, style in painted_stripes(lane) if style == "dashed"]
     color = next(c for c, n in LANE_CLASSES.items() if n == name)
     return [LineString(xy).buffer(LANE_LABEL_WIDTH_M / 2, cap_style="flat")
             for lane in vector_map.lane_segments for xy, c, _ in painted_strokes(lane) if c == color]

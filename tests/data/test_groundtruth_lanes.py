@@ -40,8 +40,8 @@ def lane(mark: str, x0: float, x1: float, y: float = 0.0) -> LaneSegment:
     return LaneSegment(1, left, right, mark, "NONE")
 
 
-def labels(simple_camera, vector_map: VectorMap) -> dict[str, np.ndarray]:
-    out = GroundTruthRasterizer(GRID, simple_camera, HDMAP)(SE3.identity(), vector_map, None)
+def labels(simple_camera, vector_map: VectorMap, classes=HDMAP) -> dict[str, np.ndarray]:
+    out = GroundTruthRasterizer(GRID, simple_camera, classes)(SE3.identity(), vector_map, None)
     return dict(zip(out.classes, out.masks, strict=True))
 
 
@@ -86,6 +86,23 @@ def test_double_line_labels_both_stripes_four_columns_wide(simple_camera):
     got = labels(simple_camera, VectorMap([], [lane("DOUBLE_SOLID_YELLOW", 5.0, 20.0)]))
     assert np.array_equal(got["lane_yellow"], cells_inside([(5.0, 20.0)], (-0.12 - CELL, 0.12 + CELL)))
     assert set(np.flatnonzero(got["lane_yellow"].any(0))) == {126, 127, 128, 129}
+
+
+def test_dashed_type_labels_a_dashed_line_whole_and_a_solid_one_not_at_all(simple_camera):
+    # lane_dashed is the line's type: the dashed line's band from end to end, gaps included,
+    # of either colour; the solid line beside it (BEV y = 3 m) has none.
+    got = labels(simple_camera, VectorMap([], [lane("DASHED_YELLOW", 2.0, 38.0), lane("SOLID_WHITE", 2.0, 38.0, 3.0)]),
+                 class_set("hdmap_dash"))
+    assert np.array_equal(got["lane_dashed"], cells_inside([(2.0, 38.0)], (-CELL, CELL)))
+    assert got["lane_yellow"].sum() < got["lane_dashed"].sum() / 2     # the paint has its gaps
+    assert got["lane_white"].any() and not (got["lane_dashed"] & got["lane_white"]).any()
+
+
+def test_dashed_type_of_a_solid_dash_double_line_is_its_dashed_stripe_alone(simple_camera):
+    # SOLID_DASH_WHITE: the solid stripe left (+0.12 m), the dashed one right (-0.12 m).
+    got = labels(simple_camera, VectorMap([], [lane("SOLID_DASH_WHITE", 5.0, 20.0)]), class_set("hdmap_dash"))
+    assert np.array_equal(got["lane_dashed"], cells_inside([(5.0, 20.0)], (-0.12 - CELL, -0.12 + CELL)))
+    assert set(np.flatnonzero(got["lane_dashed"].any(0))) == {128, 129}
 
 
 def test_crossing_labels_the_area_between_its_edges(simple_camera):
