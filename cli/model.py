@@ -1,6 +1,7 @@
 """`hdmap model info`: parameters and FLOPs of a model config; `pack`: shipped-size
 checkpoints; `calibrate`: where a checkpoint's probabilities are cut into masks;
-`fit-lines`: how a checkpoint's lane paint is read into styled lines."""
+`fit-lines`: how a checkpoint's lane paint is read into styled lines; `add-classes`: a
+checkpoint widened to a larger class set."""
 
 from __future__ import annotations
 
@@ -83,6 +84,46 @@ def pack_command(checkpoint: Path, out: Path, full: bool) -> None:
                f"{'float32' if full else 'float16'}")
 
 
+@model_group.command("add-classes")
+@click.argument("checkpoint", type=click.Path(path_type=Path))
+@click.option("--config", "config_name", required=True,
+              help="Model config of the widened network (packaged name or TOML path): CHECKPOINT's, with a larger "
+                   "class set.")
+@click.option("--like", "like", multiple=True, metavar="NEW=OLD",
+              help="Start new class NEW from the channels of CHECKPOINT's class OLD; one per new class.")
+@click.option("--out", "out", required=True, type=click.Path(path_type=Path),
+              help="The checkpoint to write (a new file).")
+def add_classes_command(checkpoint: Path, config_name: str, like: tuple[str, ...], out: Path) -> None:
+    """Widen CHECKPOINT to the class set of --config: every weight kept, the new classes'
+    output channels copied from the classes --like names (hdmap.model.classes). Fine-tune
+    the result with `hdmap train --init OUT --config CONFIG`. Calibration offsets and fitted
+    line settings belong to the old weights and are not carried over."""
+    import torch
+
+    from hdmap.errors import ConfigError, OutputError
+    from hdmap.model.checkpoint import load_model, save_checkpoint
+    from hdmap.model.classes import widened
+    from hdmap.model.config import load_model_config
+    from hdmap.shipped import resolve_weights
+
+    if out.exists():
+        raise OutputError(f"{out}: exists; add-classes writes a new checkpoint (remove it or pick another name)")
+    pairs = {}
+    for item in like:
+        new, sep, old = item.partition("=")
+        if not sep or not new or not old:
+            raise ConfigError(f"--like {item!r}: expected NEW=OLD, e.g. lane_dashed=lane_white")
+        pairs[new] = old
+    weights = resolve_weights(checkpoint)
+    model, payload = load_model(weights)
+    wide = widened(model, load_model_config(config_name), pairs)
+    keep = {k: payload[k] for k in ("train_config", "train_logs", "val_logs", "history") if k in payload}
+    half = any(v.dtype == torch.float16 for v in payload["model"].values())
+    save_checkpoint(out, wide, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=keep, half=half)
+    click.echo(f"{out}: {model.config.classes!r} -> {wide.config.classes!r} ({', '.join(wide.classes)}), "
+               f"{out.stat().st_size / 1e6:.1f} MB")
+
+
 @model_group.command("fit-lines")
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
@@ -121,6 +162,7 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     def rules(s: LineSettings) -> str:
         firm = (f", or firm along less than {s.firm_share:.0%} (within {s.firm_margin:g} log-odds of its firmest)"
                 if s.firm_share else "")
+        firm += f", or where the dashed layer averages {s.dashed_layer:.0%} or more" if s.dashed_layer else ""
         return (f"dashed below {s.solid_coverage:.0%} coverage or {s.dashed_width_m:.2f} m wide{firm}, "
                 f"double above {s.double_width_m:.2f} m")
 

@@ -46,7 +46,8 @@ def logit(p: np.ndarray | float) -> np.ndarray:
 # crossings grew 0.6-1.1 m beyond their paint (stage 7 on the validation and 4 tuning
 # worlds, whole-map crossing AP pooled: 0.574 at 0.35, 0.576 at 0.5, 0.649 at 0.6, 0.664 at
 # 0.7, 0.606 at 0.8).
-PAINT_PRIORS = {"lane_white": 0.35, "lane_yellow": 0.35, "ped_crossing": 0.7}
+# The dashed-line layer is a thin line like the paint, so it shares the lines' prior.
+PAINT_PRIORS = {"lane_white": 0.35, "lane_yellow": 0.35, "ped_crossing": 0.7, "lane_dashed": 0.35}
 
 
 @dataclass(frozen=True)
