@@ -29,7 +29,7 @@ import numpy as np
 import shapely
 from rasterio.transform import Affine
 
-from hdmap.data.groundtruth import DRIVABLE, LANE_CLASSES, PED_CROSSING
+from hdmap.data.groundtruth import DRIVABLE, LANE_CLASSES, LANE_DASHED, PED_CROSSING
 from hdmap.export.raster import MapRaster
 from hdmap.vectorize.areas import SIMPLIFY_M, Sampler, cell_polygons, crossings_in, region_of, road_edges_in, shrunk
 from hdmap.vectorize.elements import MapVectors
@@ -50,8 +50,8 @@ class WindowedRaster:
     Attributes:
         read: the cells of a window inside the raster (`WindowReader`).
         shape: (rows, cols) of the raster.
-        classes: layer names; lane_white / lane_yellow give lane lines, ped_crossing
-            crossings, drivable road edges.
+        classes: layer names; lane_white / lane_yellow give lane lines (lane_dashed their
+            type), ped_crossing crossings, drivable road edges.
         transform: affine from (col, row) pixel corners to city metres.
         resolution_m: cell size.
         threshold: probability above which a cell is the class.
@@ -104,7 +104,7 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReadi
     `region`: the raster's `observed_region` where the caller has it (else made from the
     windows)."""
     lanes = {color: name for color, name in LANE_CLASSES.items() if name in raster.classes}
-    used = [name for name in (*lanes.values(), PED_CROSSING, DRIVABLE) if name in raster.classes]
+    used = [name for name in (*lanes.values(), LANE_DASHED, PED_CROSSING, DRIVABLE) if name in raster.classes]
     margin = math.ceil(MARGIN_M / raster.resolution_m) if lanes else 0
     skeletons: dict[str, list[Skeleton]] = {color: [] for color in lanes}
     crossing_cells: list[shapely.Polygon] = []
@@ -119,7 +119,8 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReadi
         above = {name: observed & (layer > raster.threshold) for name, layer in p.items()}
         core = (slice(row0 - a0, row0 - a0 + rows), slice(col0 - b0, col0 - b0 + cols))
         for color, name in lanes.items():
-            skeletons[color].append(Skeleton.of(above[name], p[name], a0, b0).inside(row0, col0, rows, cols))
+            skeletons[color].append(Skeleton.of(above[name], p[name], a0, b0, p.get(LANE_DASHED))
+                                    .inside(row0, col0, rows, cols))
         if PED_CROSSING in used:
             crossing_cells += cell_polygons(above[PED_CROSSING][core], row0, col0)
         if DRIVABLE in used:

@@ -10,8 +10,9 @@ the weights, fitted on maps those weights built from validation logs (never the 
 figure is then reported on) and stored with them (`LINE_SETTINGS_KEY` in the checkpoint:
 `hdmap model fit-lines`).
 
-The fit is a grid search of `solid_coverage`, `dashed_width_m`, `double_width_m` and the
-firmness rule (`firm_margin`, `firm_share`), for each colour apart (double lines are
+The fit is a grid search of `solid_coverage`, `dashed_width_m`, `double_width_m`, the
+firmness rule (`firm_margin`, `firm_share`) and, for weights whose class set has the lines'
+type, the `dashed_layer` rule, for each colour apart (double lines are
 yellow centre lines: on the CPU models' maps a yellow line wider than 0.5 m is one, a
 white one is not), for the largest share of matched lane-line length whose style is right
 (`hdmap.vectorize.metric`'s `lane_attributes`), pooled over the maps; ties go to the rule
@@ -28,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from hdmap.data.groundtruth import LANE_CLASSES
+from hdmap.data.groundtruth import LANE_CLASSES, LANE_DASHED
 from hdmap.export.raster import MapRaster
 from hdmap.vectorize.areas import clipped
 from hdmap.vectorize.elements import MapVectors
@@ -53,6 +54,8 @@ SOLID_COVERAGES = (0.75, 0.80, 0.85, 0.90, 0.93, 0.95, 0.97, 0.99)
 # dashed line it saw only from afar are less sure than its dashes (fused log-odds 3-15
 # against 30 and more before the clamp, on the validation worlds of the shipped cpu_hdmap).
 FIRM_RULES = ((0.0, 0.0), *itertools.product((1.0, 2.0, 3.0), (0.4, 0.5, 0.6, 0.7, 0.8)))
+# `dashed_layer`, off first: searched only on maps of a class set with the lines' type.
+DASHED_LAYERS = (0.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,10 +88,14 @@ class LaneMap:
         """The lane map of a fused `raster` against the map's elements `truth` (unclipped)."""
         region = raster.observed_region
         skeletons = {}
+        def layer(name: str) -> np.ndarray:
+            return np.nan_to_num(raster.probabilities[raster.classes.index(name)], nan=0.0)
+
+        dashed = layer(LANE_DASHED) if LANE_DASHED in raster.classes else None
         for color, name in LANE_CLASSES.items():
             if name in raster.classes:
-                p = np.nan_to_num(raster.probabilities[raster.classes.index(name)], nan=0.0)
-                skeletons[color] = Skeleton.of(raster.observed & (p > raster.threshold), p)
+                p = layer(name)
+                skeletons[color] = Skeleton.of(raster.observed & (p > raster.threshold), p, dashed=dashed)
         lanes = MapVectors([ln for ln in truth.lane_lines if ln.color in skeletons], [], [])
         return cls(skeletons, region, clipped(lanes, region), raster.city_transform(), raster.resolution_m)
 
@@ -178,13 +185,16 @@ def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
                       dashed_widths_m: tuple[float, ...] = DASHED_WIDTHS_M,
                       double_widths_m: tuple[float, ...] = DOUBLE_WIDTHS_M,
                       coverages: tuple[float, ...] = SOLID_COVERAGES,
-                      firm_rules: tuple[tuple[float, float], ...] = FIRM_RULES) -> tuple[LaneReading, dict[str, Any]]:
-    """Per colour, the `dashed_width_m`, `double_width_m`, `solid_coverage` and
-    (`firm_margin`, `firm_share`) (from the grids; the other settings as in `base`) that
-    read the styles of `maps` best.
+                      firm_rules: tuple[tuple[float, float], ...] = FIRM_RULES,
+                      dashed_layers: tuple[float, ...] = DASHED_LAYERS) -> tuple[LaneReading, dict[str, Any]]:
+    """Per colour, the `dashed_width_m`, `double_width_m`, `solid_coverage`,
+    (`firm_margin`, `firm_share`) and `dashed_layer` (from the grids; the other settings as
+    in `base`) that read the styles of `maps` best; `dashed_layer` only where the maps
+    have the `lane_dashed` layer (else it stays as in `base`).
 
-    The search tries every combination (firmness rule, coverage, double width, then dashed
-    width, each in grid order: the rule off first, the values from the smallest); a
+    The search tries every combination (dashed-layer rule, firmness rule, coverage, double
+    width, then dashed width, each in grid order: the rules off first, the values from the
+    smallest); a
     candidate must score strictly better than the best so far, so ties keep the rule off
     and the smaller values, and the fit is deterministic. Each map scores a
     labelling of its lines once (`LaneMap.attribute_sums`), which keeps the full grid cheap.
@@ -210,12 +220,15 @@ def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
             fitted[color] = best
             continue
         best_acc = start["style_accuracy"] or 0.0
-        for (margin, share), coverage, double, dashed in itertools.product(firm_rules, coverages, double_widths_m,
-                                                                           dashed_widths_m):
+        typed = any(np.isfinite(m.skeletons[color].dashed).any() for m in alone)
+        for layer, (margin, share), coverage, double, dashed in itertools.product(
+                dashed_layers if typed else (best.dashed_layer,), firm_rules, coverages, double_widths_m,
+                dashed_widths_m):
             if dashed > double:
                 continue
             candidate = replace(best, solid_coverage=float(coverage), dashed_width_m=float(dashed),
-                                double_width_m=float(double), firm_margin=float(margin), firm_share=float(share))
+                                double_width_m=float(double), firm_margin=float(margin), firm_share=float(share),
+                                dashed_layer=float(layer))
             tried += 1
             acc = style_accuracy(alone, candidate)["style_accuracy"] or 0.0
             if acc > best_acc + 1e-9:
@@ -224,7 +237,7 @@ def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
         report[color] = {"before": start, "after": style_accuracy(alone, best),
                          "settings": {"dashed_width_m": best.dashed_width_m, "double_width_m": best.double_width_m,
                                       "solid_coverage": best.solid_coverage, "firm_margin": best.firm_margin,
-                                      "firm_share": best.firm_share}}
+                                      "firm_share": best.firm_share, "dashed_layer": best.dashed_layer}}
     reading = LaneReading(**fitted)
     report.update({"before": before, "after": style_accuracy(maps, reading), "candidates": tried})
     return reading, report

@@ -17,7 +17,10 @@
    network's weights); double when its paint is wider than
    `double_width_m` (a double line whose two stripes blur into one band), or when two
    lines of one colour run side by side closer than `double_spacing_m` (two resolved
-   stripes, merged into their middle line).
+   stripes, merged into their middle line). Where the class set has the lines' type
+   (`lane_dashed`, the dashed lines whole, gaps included), a line is also dashed when that
+   layer's mean along it is at least `dashed_layer`: the network's answer for a line whose
+   gaps it cannot resolve.
 4. Lines are simplified with shapely (Douglas-Peucker, half a cell).
 """
 
@@ -57,6 +60,8 @@ class LineSettings:
             only from afar, but less surely than the dashes it saw near, whereas a solid
             line is as firm all along (0: no such rule). Relative to the line, so the
             rule does not depend on the fusion's clamp or prior.
+        dashed_layer: a line along which the `lane_dashed` layer's probability averages at
+            least this is dashed (0: no such rule; a class set without the layer has none).
         double_width_m: paint wider than this (mean over the line) is a double line. The
             default sits between the ground-truth labels' single band (two cells: up to
             0.31 m as measured on an oblique line) and their double one (about 3.5 cells).
@@ -72,6 +77,7 @@ class LineSettings:
     dashed_width_m: float = 0.0
     firm_margin: float = 0.0
     firm_share: float = 0.0
+    dashed_layer: float = 0.0
     double_width_m: float = 0.39
     double_spacing_m: float = 0.45
     min_line_m: float = 1.0
@@ -79,12 +85,13 @@ class LineSettings:
 
     def __post_init__(self) -> None:
         for name in ("min_piece_m", "max_gap_m", "solid_coverage", "dashed_width_m", "firm_margin", "firm_share",
-                     "double_width_m", "double_spacing_m", "min_line_m", "simplify_m"):
+                     "dashed_layer", "double_width_m", "double_spacing_m", "min_line_m", "simplify_m"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value) or value < 0:
                 raise ConfigError(f"line settings: {name} = {value!r}; expected a finite number >= 0")
-        if self.firm_share > 1:
-            raise ConfigError(f"line settings: firm_share = {self.firm_share!r}; expected a share in [0, 1]")
+        for name in ("firm_share", "dashed_layer"):
+            if getattr(self, name) > 1:
+                raise ConfigError(f"line settings: {name} = {getattr(self, name)!r}; expected a share in [0, 1]")
         if self.dashed_width_m > self.double_width_m:
             raise ConfigError(f"line settings: dashed_width_m {self.dashed_width_m} is above double_width_m "
                               f"{self.double_width_m}; a line cannot be narrower than the one and wider than "
@@ -146,34 +153,45 @@ class Skeleton:
         cells: (N, 2) int64 (row, col) of the skeleton's cells.
         prob: (N,) float32 paint probability at each.
         dist: (N,) float32 distance from each to the nearest cell without paint (cells).
+        dashed: (N,) float32 the `lane_dashed` layer's probability at each, its largest
+            within one cell (the type's band need not fall on the paint's skeleton to the
+            cell); NaN where the class set has no such layer.
     """
 
     cells: np.ndarray
     prob: np.ndarray
     dist: np.ndarray
+    dashed: np.ndarray
 
     @classmethod
-    def of(cls, mask: np.ndarray, prob: np.ndarray, row0: int = 0, col0: int = 0) -> Skeleton:
+    def of(cls, mask: np.ndarray, prob: np.ndarray, row0: int = 0, col0: int = 0,
+           dashed: np.ndarray | None = None) -> Skeleton:
         """Thin `mask` ((H, W) bool; `prob` its (H, W) probabilities, no NaN), Zhang's
-        method; cells numbered from (row0, col0) at the mask's first cell."""
+        method; cells numbered from (row0, col0) at the mask's first cell. `dashed`: the
+        (H, W) `lane_dashed` probabilities (no NaN), or None."""
         skel = skeletonize(mask.astype(bool))
         dist = cv2.distanceTransform(np.pad(mask.astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
         rows, cols = np.nonzero(skel)
-        return cls(np.column_stack([rows + row0, cols + col0]).astype(np.int64), prob[rows, cols], dist[rows, cols])
+        if dashed is None:
+            type_at = np.full(len(rows), np.nan, np.float32)
+        else:
+            type_at = cv2.dilate(dashed.astype(np.float32), np.ones((3, 3), np.uint8))[rows, cols]
+        return cls(np.column_stack([rows + row0, cols + col0]).astype(np.int64), prob[rows, cols], dist[rows, cols],
+                   type_at)
 
     def inside(self, row0: int, col0: int, rows: int, cols: int) -> Skeleton:
         """The cells in [row0, row0 + rows) x [col0, col0 + cols)."""
         r, c = self.cells[:, 0], self.cells[:, 1]
         keep = (r >= row0) & (r < row0 + rows) & (c >= col0) & (c < col0 + cols)
-        return Skeleton(self.cells[keep], self.prob[keep], self.dist[keep])
+        return Skeleton(self.cells[keep], self.prob[keep], self.dist[keep], self.dashed[keep])
 
     @classmethod
     def union(cls, parts: list[Skeleton]) -> Skeleton:
         """The cells of disjoint parts (e.g. of windows' cores) together."""
         if not parts:
-            return cls(np.zeros((0, 2), np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32))
+            return cls(np.zeros((0, 2), np.int64), *(np.zeros(0, np.float32) for _ in range(3)))
         return cls(np.concatenate([p.cells for p in parts]), np.concatenate([p.prob for p in parts]),
-                   np.concatenate([p.dist for p in parts]))
+                   np.concatenate([p.dist for p in parts]), np.concatenate([p.dashed for p in parts]))
 
 
 def trace_cells(cells: np.ndarray) -> list[np.ndarray]:
@@ -227,6 +245,7 @@ class _Piece:
     width_sum: float
     cells: int
     logodds: np.ndarray     # (cells,) the paint's log-odds at its skeleton cells
+    dashed_sum: float       # of the lane_dashed layer over its cells (NaN: no layer)
 
 
 def _pieces(skeleton: Skeleton, transform: Affine, resolution_m: float, settings: LineSettings) -> list[_Piece]:
@@ -240,7 +259,8 @@ def _pieces(skeleton: Skeleton, transform: Affine, resolution_m: float, settings
         # The skeleton stops about half the paint's width short of each end.
         half_width = float(np.median(dist)) * resolution_m
         out.append(_Piece(xy, length + 2 * half_width, float(prob.sum()),
-                          float((2 * dist - 1).clip(1).sum()) * resolution_m, len(path), _logodds(prob)))
+                          float((2 * dist - 1).clip(1).sum()) * resolution_m, len(path), _logodds(prob),
+                          float(skeleton.dashed[path].sum())))
     return out
 
 
@@ -350,6 +370,7 @@ class TracedLine:
         width_m: mean paint width.
         score: mean paint probability along its skeleton.
         logodds: (cells,) float32 the paint's log-odds at its skeleton cells, sorted.
+        dashed: mean `lane_dashed` probability along its skeleton (NaN: no such layer).
     """
 
     points_m: np.ndarray
@@ -357,6 +378,7 @@ class TracedLine:
     width_m: float
     score: float
     logodds: np.ndarray
+    dashed: float = float("nan")
 
     def firm_share(self, margin: float) -> float:
         """Share of the skeleton cells within `margin` of the line's 90th-percentile log-odds."""
@@ -384,7 +406,8 @@ def traced_lines(skeleton: Skeleton, transform: Affine, resolution_m: float,
         coverage = min(sum(m.paint_m for m in members) / max(length, 1e-9), 1.0)
         out.append(TracedLine(xy, coverage, sum(m.width_sum for m in members) / cells,
                               sum(m.score_sum for m in members) / cells,
-                              np.sort(np.concatenate([m.logodds for m in members]))))
+                              np.sort(np.concatenate([m.logodds for m in members])),
+                              sum(m.dashed_sum for m in members) / cells))
     return out
 
 
@@ -396,22 +419,30 @@ def line_styles(traced: list[TracedLine], settings: LineSettings | None = None) 
     return [("double_" if d2 else "") + ("dashed" if d1 else "solid") for d1, d2 in zip(dashed, double, strict=True)]
 
 
-def line_measures(traced: list[TracedLine], settings: LineSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(coverage, width_m, firm share) arrays of `traced`, what `style_flags` reads; the
-    firm share at `settings.firm_margin`, None when the firmness rule is off."""
+LineMeasures = tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]
+
+
+def line_measures(traced: list[TracedLine], settings: LineSettings) -> LineMeasures:
+    """(coverage, width_m, firm share, dashed-layer mean) arrays of `traced`, what
+    `style_flags` reads; the firm share at `settings.firm_margin`, None when the firmness
+    rule is off."""
     firm = np.array([t.firm_share(settings.firm_margin) for t in traced]) if settings.firm_share else None
-    return np.array([t.coverage for t in traced]), np.array([t.width_m for t in traced]), firm
+    return (np.array([t.coverage for t in traced]), np.array([t.width_m for t in traced]), firm,
+            np.array([t.dashed for t in traced], dtype=np.float64))
 
 
-def style_flags(coverage: np.ndarray, width_m: np.ndarray, firm_share: np.ndarray | None,
+def style_flags(coverage: np.ndarray, width_m: np.ndarray, firm_share: np.ndarray | None, dashed_layer: np.ndarray,
                 settings: LineSettings) -> tuple[np.ndarray, np.ndarray]:
     """(dashed, double) bool arrays of lines with these `TracedLine` measures: dashed when
-    the paint covers less than `solid_coverage`, is narrower than `dashed_width_m`, or is
+    the paint covers less than `solid_coverage`, is narrower than `dashed_width_m`, is
     firm along less than `firm_share` (`TracedLine.firm_share` at `firm_margin`; None when
-    that rule is off); double when wider than `double_width_m`."""
+    that rule is off), or the `lane_dashed` layer averages at least `dashed_layer` along it
+    (NaN, no such layer, never does); double when wider than `double_width_m`."""
     dashed = (coverage < settings.solid_coverage) | (width_m < settings.dashed_width_m)
     if settings.firm_share:
         dashed |= firm_share < settings.firm_share
+    if settings.dashed_layer:
+        dashed |= np.nan_to_num(dashed_layer, nan=-1.0) >= settings.dashed_layer
     return dashed, width_m > settings.double_width_m
 
 

@@ -4,10 +4,13 @@ the settings' checks, and fitting them to maps whose true styles are known
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from hdmap.errors import ConfigError
+from hdmap.export.raster import MapRaster
 from hdmap.vectorize.elements import LaneLine, MapVectors
 from hdmap.vectorize.extract import vectorize_raster
 from hdmap.vectorize.fit import LaneMap, fit_line_settings, style_accuracy
@@ -62,6 +65,7 @@ def test_a_gappy_line_stays_dashed_whatever_its_width():
 
 
 @pytest.mark.parametrize("bad", [{"dashed_width_m": -0.1}, {"double_width_m": float("nan")}, {"firm_share": 1.5},
+                                 {"dashed_layer": 1.5},
                                  {"dashed_width_m": 0.5, "double_width_m": 0.4}, {"solid_coverage": "high"}])
 def test_bad_settings_are_refused(bad):
     with pytest.raises(ConfigError, match="line settings"):
@@ -198,3 +202,44 @@ def test_the_fit_turns_the_firmness_rule_on_only_where_it_reads_better():
     # Where width and coverage already read every style, the rule stays off (ties keep it off).
     reading, _ = fit_line_settings([LaneMap.of(*blurred_map())])
     assert reading.white.firm_share == reading.yellow.firm_share == 0.0
+
+
+def typed_map() -> tuple:
+    """Two white lines a network paints alike, unbroken, as wide and as firm (rows 38-42 and
+    108-112), told apart only by the `lane_dashed` layer: 0.9 on a 2-cell band one cell off
+    the dashed line's skeleton (rows 41-42), 0.1 on the solid one's; and their truth."""
+    white = east_band(SHAPE, 38, 5, [(20, 600)]) + east_band(SHAPE, 108, 5, [(20, 600)])
+    dashed = 0.9 * east_band(SHAPE, 41, 2, [(20, 600)]) + 0.1 * east_band(SHAPE, 109, 3, [(20, 600)])
+    probs = np.stack([np.zeros(SHAPE), np.zeros(SHAPE), white, np.zeros(SHAPE), np.zeros(SHAPE), dashed])
+    classes = ("drivable", "vehicle", "lane_white", "lane_yellow", "ped_crossing", "lane_dashed")
+    raster = MapRaster(probs.astype(np.float32), np.ones(SHAPE, np.int32), classes, R, 0.0, 100.0)
+    return raster, white_truth(600, ((40, "dashed"), (110, "solid")))
+
+
+def test_the_dashed_layer_reads_the_type_the_paint_does_not_show():
+    raster, _ = typed_map()
+    wide = LineSettings(double_width_m=0.9)
+    assert styles(vectorize_raster(raster, wide)) == ["solid", "solid"]
+    assert styles(vectorize_raster(raster, LineSettings(double_width_m=0.9, dashed_layer=0.5))) == ["dashed", "solid"]
+    assert styles(vectorize_raster(raster, LineSettings(double_width_m=0.9, dashed_layer=0.95))) == ["solid", "solid"]
+    # The same whatever the windows (the layer is read within one cell of the skeleton).
+    typed = LineSettings(double_width_m=0.9, dashed_layer=0.5)
+    assert styles(vectorize_raster(raster, typed, window_px=41)) == ["dashed", "solid"]
+
+
+def test_without_a_dashed_layer_the_rule_reads_nothing():
+    raster, _ = blurred_map()                       # the "hdmap" classes: no lane_dashed layer
+    one = LineSettings(dashed_width_m=0.3, double_width_m=0.9)
+    assert styles(vectorize_raster(raster, replace(one, dashed_layer=0.2))) == styles(vectorize_raster(raster, one))
+
+
+def test_the_fit_turns_the_dashed_layer_rule_on_where_the_maps_have_the_layer():
+    raster, truth = typed_map()
+    reading, report = fit_line_settings([LaneMap.of(raster, truth)], firm_rules=((0.0, 0.0),))
+    assert report["after"]["style_accuracy"] == pytest.approx(1.0)
+    assert 0.1 < reading.white.dashed_layer <= 0.9
+    assert report["white"]["settings"]["dashed_layer"] == reading.white.dashed_layer
+    # Maps without the layer never try the rule: its grid is not searched.
+    _, plain = fit_line_settings([LaneMap.of(*blurred_map())], firm_rules=((0.0, 0.0),))
+    _, typed = fit_line_settings([LaneMap.of(*blurred_map())], firm_rules=((0.0, 0.0),), dashed_layers=(0.0, 0.5))
+    assert plain["candidates"] == typed["candidates"]
