@@ -63,6 +63,14 @@ def test_the_stage_4_config_is_the_same_network_on_rectified_input():
     assert load_train_config("cpu_hdmap_stage4").class_weights == {"vehicle": 2.5}
 
 
+def test_the_stage_12_config_is_stage_4s_network_with_the_lane_lines_weighted_too():
+    assert load_model_config("cpu_hdmap_stage12") == load_model_config("cpu_hdmap_stage4")
+    assert load_train_config("cpu_hdmap_stage12").class_weights == {"vehicle": 2.5, "lane_white": 2.0,
+                                                                   "lane_yellow": 2.0}
+    assert dataclasses.replace(load_train_config("cpu_hdmap_stage12"), class_weights={"vehicle": 2.5}) \
+        == load_train_config("cpu_hdmap_stage4")
+
+
 def test_a_config_file_with_weights_for_foreign_classes_is_refused_naming_it(tmp_path):
     config = tmp_path / "mine.toml"
     config.write_text('[model]\nname = "mine"\nclasses = "default"\n\n[train.class_weights]\nlane_white = 2.0\n')
