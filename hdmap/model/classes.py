@@ -49,6 +49,9 @@ def widened(model: FTVP, config: ModelConfig, like: dict[str, str]) -> FTVP:
         raise ConfigError(f"class set {config.classes!r} lacks {missing} of the network's {model.config.classes!r}; "
                           "widening keeps every class")
     added = [c for c in new if c not in old]
+    if not added:  # a reordered set alone would keep the heads' shapes and scramble them
+        raise ConfigError(f"class set {config.classes!r} adds no class to the network's {model.config.classes!r}; "
+                          "nothing to widen")
     unknown = sorted(set(like) - set(added))
     if unknown:
         raise ConfigError(f"--like for {unknown}: not classes that {config.classes!r} adds ({added})")

@@ -47,6 +47,7 @@ def test_widened_network_keeps_every_class_and_starts_the_new_one_as_its_like(hd
     ({}, {"lane_dashed": "road"}, "needs a class of 'hdmap' to start from"),
     ({}, {"lane_dashed": "lane_white", "vehicle": "lane_white"}, "not classes that 'hdmap_dash' adds"),
     ({"classes": "default", "thin_classes": ()}, {}, "lacks ['lane_white', 'lane_yellow', 'ped_crossing']"),
+    ({"classes": "hdmap", "thin_classes": ("lane_white", "lane_yellow")}, {}, "adds no class"),
 ])
 def test_widening_refuses_what_it_cannot_keep(hdmap_network, change, like, message):
     with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
