@@ -5,7 +5,8 @@
 Measures, the same way for every source (from the map archive's drivable areas and lane
 segments, plus a drive): carriageway width across each lane, lanes per direction, lane
 width, junction arms and the angles between neighbouring arms, and the drivable share of
-the 40 x 40 m BEV every 5 m along a drive, the painted share of each lane's two
+the 40 x 40 m BEV every 5 m along a drive and the share of that drivable area left of the
+ego (the BEV's left half: a network learns where road lies beside it), the painted share of each lane's two
 boundaries (0, 0.5 or 1; junction lanes left out), and whether each painted white line
 between two vehicle lanes is solid (1) or dashed (0). Sources: N "grid" worlds, N "varied" worlds,
 N "detailed" worlds (all driven by the simulator's own routes) and the real log's map with
@@ -37,7 +38,7 @@ from hdmap.geometry.grid import BevGrid
 
 AV2_LOG = Path(__file__).resolve().parents[1] / "../shared/data/av2/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 METRICS = ("road_width_m", "lanes_per_direction", "lane_width_m", "junction_arms", "arm_angle_deg",
-           "drivable_fraction", "painted_boundaries", "solid_lane_lines")
+           "drivable_fraction", "drivable_left_share", "painted_boundaries", "solid_lane_lines")
 
 
 def _resampled(line: np.ndarray, n: int = 12) -> np.ndarray:
@@ -130,9 +131,18 @@ def junction_arms(vector_map: VectorMap, centres: np.ndarray, radii: np.ndarray)
     return out
 
 
-def drivable_fraction(vector_map: VectorMap, poses) -> list[float]:
-    gt = GroundTruthRasterizer(BevGrid(), AV2_RING_FRONT_CENTER, class_set("default"))
-    return [float(gt(p, vector_map, None).masks[0].mean()) for p in poses]
+def drivable_shares(vector_map: VectorMap, poses) -> dict[str, list[float]]:
+    """Per pose, the drivable share of the BEV and the share of its drivable cells left of
+    the ego (BEV columns left of the centre line)."""
+    grid = BevGrid()
+    gt = GroundTruthRasterizer(grid, AV2_RING_FRONT_CENTER, class_set("default"))
+    fraction, left = [], []
+    for p in poses:
+        drivable = gt(p, vector_map, None).masks[0]
+        fraction.append(float(drivable.mean()))
+        if drivable.any():
+            left.append(float(drivable[:, :grid.cols // 2].sum() / drivable.sum()))
+    return {"drivable_fraction": fraction, "drivable_left_share": left}
 
 
 def _poses_every(trajectory, step_m: float = 5.0) -> list:
@@ -149,7 +159,7 @@ def world_stats(world: World, seed: int) -> dict[str, list[float]]:
     stats.update(junction_arms(vm, world.nodes, radii))
     route = drive(random_route(world, np.random.default_rng(seed), 400.0), 10.0)
     traj = ego_trajectory(route, START_NS, route.duration_s, 10.0)
-    stats["drivable_fraction"] = drivable_fraction(vm, _poses_every(traj))
+    stats.update(drivable_shares(vm, _poses_every(traj)))
     return stats
 
 
@@ -166,7 +176,7 @@ def av2_stats(log_dir: Path) -> dict[str, list[float]]:
         radii.append(float(np.linalg.norm(np.asarray(g.exterior.coords) - c, axis=1).max()) - 3.0)
     stats.update(junction_arms(vm, np.asarray(centres), np.asarray(radii)))
     traj = argoverse2.read_trajectory(log_dir)
-    stats["drivable_fraction"] = drivable_fraction(vm, _poses_every(traj))
+    stats.update(drivable_shares(vm, _poses_every(traj)))
     return stats
 
 
