@@ -4,11 +4,11 @@
 
 Measures, the same way for every source (from the map archive's drivable areas and lane
 segments, plus a drive): carriageway width across each lane, lanes per direction, lane
-width, junction arms and the angles between neighbouring arms, and the drivable share of
-the 40 x 40 m BEV every 5 m along a drive and the share of that drivable area left of the
-ego (the BEV's left half: a network learns where road lies beside it), the painted share of each lane's two
-boundaries (0, 0.5 or 1; junction lanes left out), and whether each painted white line
-between two vehicle lanes is solid (1) or dashed (0). Sources: N "grid" worlds, N "varied" worlds,
+width, junction arms and the angles between neighbouring arms, the drivable share of the
+40 x 40 m BEV every 5 m along a drive and the share of that drivable area left of the ego
+(the BEV's left half: a network learns where road lies beside it), the painted share of
+each lane's two boundaries (0, 0.5 or 1; junction lanes left out), and whether each painted
+white line between two vehicle lanes is solid (1) or dashed (0). Sources: N "grid" worlds, N "varied" worlds,
 N "detailed" worlds (all driven by the simulator's own routes) and the real log's map with
 its own poses. Writes `stats.json`, `stats.md` (a table of medians and ranges) and
 `stats.png` (histograms: grid blue, varied orange, detailed green, Argoverse 2 black) into

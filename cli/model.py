@@ -98,10 +98,8 @@ def add_classes_command(checkpoint: Path, config_name: str, like: tuple[str, ...
     output channels copied from the classes --like names (hdmap.model.classes). Fine-tune
     the result with `hdmap train --init OUT --config CONFIG`. Calibration offsets and fitted
     line settings belong to the old weights and are not carried over."""
-    import torch
-
     from hdmap.errors import ConfigError, OutputError
-    from hdmap.model.checkpoint import load_model, save_checkpoint
+    from hdmap.model.checkpoint import is_packed, load_model, save_checkpoint
     from hdmap.model.classes import widened
     from hdmap.model.config import load_model_config
     from hdmap.shipped import resolve_weights
@@ -116,10 +114,13 @@ def add_classes_command(checkpoint: Path, config_name: str, like: tuple[str, ...
         pairs[new] = old
     weights = resolve_weights(checkpoint)
     model, payload = load_model(weights)
-    wide = widened(model, load_model_config(config_name), pairs)
+    try:
+        wide = widened(model, load_model_config(config_name), pairs)
+    except ConfigError as err:
+        raise ConfigError(f"{weights}: {err}") from err
     keep = {k: payload[k] for k in ("train_config", "train_logs", "val_logs", "history") if k in payload}
-    half = any(v.dtype == torch.float16 for v in payload["model"].values())
-    save_checkpoint(out, wide, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=keep, half=half)
+    save_checkpoint(out, wide, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=keep,
+                    half=is_packed(payload))
     click.echo(f"{out}: {model.config.classes!r} -> {wide.config.classes!r} ({', '.join(wide.classes)}), "
                f"{out.stat().st_size / 1e6:.1f} MB")
 

@@ -46,8 +46,13 @@ def save_with_entry(source: Path, out: Path, key: str, value: Any) -> None:
     model, payload = load_model(source)
     extra = {k: v for k, v in payload.items() if k not in ("format", "model", "config", "epoch", "metrics")}
     extra[key] = value
-    half = any(v.dtype == torch.float16 for v in payload["model"].values())
-    save_checkpoint(out, model, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=extra, half=half)
+    save_checkpoint(out, model, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=extra,
+                    half=is_packed(payload))
+
+
+def is_packed(payload: dict[str, Any]) -> bool:
+    """Whether a checkpoint's weights are stored in float16 (`hdmap model pack`)."""
+    return any(v.dtype == torch.float16 for v in payload["model"].values())
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:

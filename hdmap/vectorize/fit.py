@@ -86,11 +86,11 @@ class LaneMap:
     @classmethod
     def of(cls, raster: MapRaster, truth: MapVectors) -> LaneMap:
         """The lane map of a fused `raster` against the map's elements `truth` (unclipped)."""
-        region = raster.observed_region
-        skeletons = {}
         def layer(name: str) -> np.ndarray:
             return np.nan_to_num(raster.probabilities[raster.classes.index(name)], nan=0.0)
 
+        region = raster.observed_region
+        skeletons = {}
         dashed = layer(LANE_DASHED) if LANE_DASHED in raster.classes else None
         for color, name in LANE_CLASSES.items():
             if name in raster.classes:
@@ -194,9 +194,8 @@ def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
 
     The search tries every combination (dashed-layer rule, firmness rule, coverage, double
     width, then dashed width, each in grid order: the rules off first, the values from the
-    smallest); a
-    candidate must score strictly better than the best so far, so ties keep the rule off
-    and the smaller values, and the fit is deterministic. Each map scores a
+    smallest); a candidate must score strictly better than the best so far, so ties keep
+    the rules off and the smaller values, and the fit is deterministic. Each map scores a
     labelling of its lines once (`LaneMap.attribute_sums`), which keeps the full grid cheap.
 
     Returns:
