@@ -2,9 +2,9 @@
 
 Frames are resampled into the network's input camera and labelled once per log into an
 on-disk cache (hdmap.data.cache), which a DataLoader reads with worker processes, so the
-set need not fit in memory. Each epoch draws a seeded permutation and the colour jitter
-from one generator in the main process, so a run — and a resumed run — is deterministic
-for a given seed whatever the worker count (on CPU; CUDA kernels may not be).
+set need not fit in memory. Each epoch draws a seeded permutation, the colour jitter and
+the mirroring from one generator in the main process, so a run — and a resumed run — is
+deterministic for a given seed whatever the worker count (on CPU; CUDA kernels may not be).
 
 Under `torchrun` (WORLD_SIZE > 1) each rank takes its slice of every global batch
 (`batch_size` frames a rank) and DistributedDataParallel averages the gradients; rank 0
@@ -66,6 +66,12 @@ class TrainConfig:
         device: "auto" (CUDA where available), "cpu" or "cuda".
         precision: mixed precision on CUDA: "auto" (bfloat16 where supported, else float16
             with a GradScaler), "bfloat16", "float16" or "float32" (off). CPU runs float32.
+        mirror: share of training frames mirrored left to right, image and BEV together
+            (`mirror_batch`; 0: none, no draws). The simulated cities drive on the right,
+            so a network learns from them where road lies beside the ego; mirrored frames
+            take that side prior away and keep the geometry. Needs a rectified input
+            camera with its principal point on the image's centre column, for which the
+            mirror image is the view of the mirrored world.
         class_weights: {class: weight} multiplying those classes' BCE terms (others 1;
             `hdmap.model.losses.bce_class_weights`). A training matter, not the network's:
             a fine-tuning stage may change it and still start from (`--init`) weights of
@@ -86,9 +92,12 @@ class TrainConfig:
     workers: int = 2
     device: str = "auto"
     precision: str = "auto"
+    mirror: float = 0.0
     class_weights: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.mirror <= 1.0:
+            raise ConfigError(f"train mirror is a share of frames in [0, 1], got {self.mirror}")
         if self.device not in DEVICES:
             raise ConfigError(f"train device {self.device!r}: expected one of {DEVICES}")
         if self.precision not in PRECISIONS:
@@ -301,6 +310,41 @@ def colour_jitter(images: torch.Tensor, generator: torch.Generator, cfg: TrainCo
     return out.clamp_(0, 1)
 
 
+def mirror_batch(images: torch.Tensor, masks: torch.Tensor, valid: torch.Tensor, generator: torch.Generator,
+                 share: float, total: int | None = None, offset: int = 0
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Mirror a drawn `share` of the frames left to right: the image's columns and the
+    BEV's (its lateral axis, `BevGrid`) flip together. `total` and `offset` as for
+    `colour_jitter`; nothing is drawn when `share` is 0."""
+    if share <= 0.0:
+        return images, masks, valid
+    b = images.shape[0]
+    chosen = (torch.rand(b if total is None else total, generator=generator) < share)[offset:offset + b]
+    if not chosen.any():
+        return images, masks, valid
+    images, masks, valid = images.clone(), masks.clone(), valid.clone()
+    images[chosen] = images[chosen].flip(-1)
+    masks[chosen] = masks[chosen].flip(-1)
+    valid[chosen] = valid[chosen].flip(-1)
+    return images, masks, valid
+
+
+MIRROR_CX_TOLERANCE_PX = 0.5
+
+
+def check_mirror(cfg: TrainConfig, model_config: ModelConfig) -> None:
+    """A mirrored frame is the view of the mirrored world from a level camera whose
+    principal point lies on the centre column ((width - 1) / 2, OpenCV's pixel centres).
+    Half a pixel off, as the 256-px inputs' cx 128 is, shifts the mirrored view by 0.5 px:
+    7 cm at 40 m with a 293-px focal length, under half a BEV cell; more is refused."""
+    inp = model_config.input
+    centre = (inp.width_px - 1) / 2
+    if cfg.mirror > 0 and not (inp.rectify and abs(inp.cx_px - centre) <= MIRROR_CX_TOLERANCE_PX):
+        raise ConfigError(f"train mirror {cfg.mirror} needs a rectified input camera with cx_px within "
+                          f"{MIRROR_CX_TOLERANCE_PX} px of the centre column {centre}; model {model_config.name!r} "
+                          f"has rectify={inp.rectify}, cx_px={inp.cx_px}")
+
+
 @torch.inference_mode()
 def validate(model: FTVP, frames: FrameSet | CachedFrames, batch_size: int = 8, workers: int = 0,
              device: torch.device | None = None) -> dict[str, Any]:
@@ -390,6 +434,7 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
            cache: Path | None = None, ranks: Ranks = Ranks(), device: torch.device | None = None
            ) -> dict[str, Any]:
     cfg = train_config
+    check_mirror(cfg, model_config)
     device = device or torch.device("cpu")
     configure_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -480,6 +525,8 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(epoch * steps_per_epoch + step)
             images = colour_jitter(images, generator, cfg, global_batch, mine.start)
+            images, masks, valid = mirror_batch(images, masks, valid, generator, cfg.mirror, global_batch,
+                                                mine.start)
             images, masks, valid = (t.to(device, non_blocking=True) for t in (images, masks, valid))
             with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
                 loss, parts = ftvp_loss(net(images), masks, valid, pos_weight, model_config.cycle_weight, dice,
