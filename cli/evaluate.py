@@ -44,6 +44,12 @@ def eval_command(logs, weights, every, out, pictures, threads, backend, device, 
         pp = v["paper_protocol"]
         click.echo(f"  {name:<12} {v['iou']:6.3f} {v['ap']:6.3f}                   "
                    f"{pp['mean_iou']:6.3f} {pp['mean_precision']:6.3f}")
+    click.echo("cells wrong by side of the ego:")
+    click.echo(f"  {'class':<12} {'false left':>12} {'false right':>12} {'missed left':>12} {'missed right':>12}")
+    for name, v in summary["classes"].items():
+        side = v["by_side"]
+        click.echo(f"  {name:<12} {side['left']['fp']:>12} {side['right']['fp']:>12} "
+                   f"{side['left']['fn']:>12} {side['right']['fn']:>12}")
     if len(summary["per_log"]) > 1:
         names = list(summary["classes"])
         click.echo("IoU per log:")

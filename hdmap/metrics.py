@@ -7,6 +7,10 @@
 - "Paper protocol" (the FTVP/PYVA/MonoLayout tables): the per-image mean of foreground
   IoU and of foreground precision; a frame without foreground in the ground truth scores 1
   on both, and a frame with foreground but no predicted cell scores precision 0.
+- Errors by side: the false and missed cells left and right of the ego (the BEV's two
+  halves of columns, `BevGrid`: column 0 is the far left), which pooled IoU cannot tell
+  apart. A network that learned on which side road lies from right-hand traffic shows it
+  here (README, stage 12 and 13).
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ class _ClassStats:
     negatives: np.ndarray = field(default_factory=lambda: np.zeros(BINS, dtype=np.int64))
     image_iou: list[float] = field(default_factory=list)
     image_precision: list[float] = field(default_factory=list)
+    side_fp: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=np.int64))  # (left, right)
+    side_fn: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=np.int64))
 
 
 def average_precision(positives: np.ndarray, negatives: np.ndarray) -> float:
@@ -59,9 +65,15 @@ class SegmentationMetrics:
             raise ValueError(f"shapes differ: probabilities {probabilities.shape}, masks {masks.shape}, "
                              f"classes {self.classes}")
         self.frames += 1
+        width = visible.shape[1]
+        left, right = slice(0, width // 2), slice(width - width // 2, width)  # odd: the centre column on neither
         for name, p, m in zip(self.classes, probabilities, masks, strict=True):
             s = self._stats[name]
-            p, m = p[visible], m[visible].astype(bool)
+            pred, m = p >= self.threshold, m.astype(bool)
+            false, missed = pred & ~m & visible, ~pred & m & visible
+            s.side_fp += [np.count_nonzero(false[:, left]), np.count_nonzero(false[:, right])]
+            s.side_fn += [np.count_nonzero(missed[:, left]), np.count_nonzero(missed[:, right])]
+            p, m = p[visible], m[visible]
             pred = p >= self.threshold
             tp = int(np.count_nonzero(pred & m))
             fp = int(np.count_nonzero(pred & ~m))
@@ -91,6 +103,8 @@ class SegmentationMetrics:
             s.negatives += o.negatives
             s.image_iou.extend(o.image_iou)
             s.image_precision.extend(o.image_precision)
+            s.side_fp += o.side_fp
+            s.side_fn += o.side_fn
 
     def summary(self) -> dict:
         per_class = {}
@@ -103,6 +117,8 @@ class SegmentationMetrics:
                                    "mean_precision": (float(np.mean(s.image_precision))
                                                       if s.image_precision else float("nan"))},
                 "tp": s.tp, "fp": s.fp, "fn": s.fn,
+                "by_side": {side: {"fp": int(s.side_fp[k]), "fn": int(s.side_fn[k])}
+                            for k, side in enumerate(("left", "right"))},
             }
         def mean(key, sub=None):
             vals = [(v[key] if sub is None else v[key][sub]) for v in per_class.values()]

@@ -30,6 +30,7 @@ def test_pictures_go_to_the_output_folder_and_leave_other_files_alone(tmp_path):
     ours = sorted(p.name for p in out.iterdir() if p != theirs)
     assert ours == [picture_name("sim-0042", 0), picture_name("sim-0042", 50)]
     assert f"2 pictures written to {out.resolve()}/" in result.output
+    assert "cells wrong by side of the ego:" in result.output
 
 
 def test_default_folder_is_reported_and_json_lists_the_pictures(tmp_path, monkeypatch):
@@ -38,6 +39,9 @@ def test_default_folder_is_reported_and_json_lists_the_pictures(tmp_path, monkey
     assert result.exit_code == 0, result.output
     summary = json.loads(result.output[result.output.index("{"):])
     assert summary["pictures_dir"] == str(tmp_path / "hdmap-eval")
+    for v in summary["classes"].values():  # the grid's 256 columns split evenly: the sides add up
+        assert v["by_side"]["left"]["fp"] + v["by_side"]["right"]["fp"] == v["fp"]
+        assert v["by_side"]["left"]["fn"] + v["by_side"]["right"]["fn"] == v["fn"]
     assert [p.name for p in (tmp_path / "hdmap-eval").iterdir()] == [picture_name("sim-0042", 0)]
     assert list(tmp_path.iterdir()) == [tmp_path / "hdmap-eval"]          # nothing else in the cwd
 

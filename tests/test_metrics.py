@@ -65,3 +65,29 @@ def test_merged_metrics_equal_one_accumulation_of_all_frames():
     assert first.summary() == whole.summary()
     with pytest.raises(ValueError, match="cannot merge"):
         first.merge(SegmentationMetrics(("a",)))
+
+
+def test_errors_are_split_by_the_side_of_the_ego_they_lie_on():
+    """Columns 0-1 of a 4-wide grid are left of the ego, 2-3 right; a 5-wide grid's centre
+    column is on neither side. Invisible cells count on no side."""
+    m = SegmentationMetrics(("a",))
+    truth = np.zeros((1, 3, 4), bool)
+    truth[0, :, 0] = True                   # 3 cells far left
+    truth[0, 0, 3] = True                   # 1 cell far right
+    prob = np.zeros((1, 3, 4))
+    prob[0, 0, 0] = 0.9                     # left: 1 TP, 2 FN
+    prob[0, :, 1] = 0.9                     # left: 3 FP
+    prob[0, 1:, 2] = 0.9                    # right: 2 FP; the right cell (0, 3) is missed
+    visible = np.ones((3, 4), bool)
+    visible[2, 1] = False                   # one left FP out of view
+    m.update(prob, truth, visible)
+    s = m.summary()["classes"]["a"]
+    assert s["by_side"] == {"left": {"fp": 2, "fn": 2}, "right": {"fp": 2, "fn": 1}}
+    assert s["fp"] == 4 and s["fn"] == 3    # the sides add up to the totals
+
+    odd = SegmentationMetrics(("a",))
+    odd.update(np.full((1, 1, 5), 0.9), np.zeros((1, 1, 5), bool), np.ones((1, 5), bool))
+    other = SegmentationMetrics(("a",))
+    other.update(np.full((1, 1, 5), 0.9), np.zeros((1, 1, 5), bool), np.ones((1, 5), bool))
+    odd.merge(other)
+    assert odd.summary()["classes"]["a"]["by_side"] == {"left": {"fp": 4, "fn": 0}, "right": {"fp": 4, "fn": 0}}
