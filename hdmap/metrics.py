@@ -71,14 +71,12 @@ class SegmentationMetrics:
             s = self._stats[name]
             pred, m = p >= self.threshold, m.astype(bool)
             false, missed = pred & ~m & visible, ~pred & m & visible
+            tp = int(np.count_nonzero(pred & m & visible))
+            fp, fn = int(np.count_nonzero(false)), int(np.count_nonzero(missed))
+            s.tp, s.fp, s.fn = s.tp + tp, s.fp + fp, s.fn + fn
             s.side_fp += [np.count_nonzero(false[:, left]), np.count_nonzero(false[:, right])]
             s.side_fn += [np.count_nonzero(missed[:, left]), np.count_nonzero(missed[:, right])]
             p, m = p[visible], m[visible]
-            pred = p >= self.threshold
-            tp = int(np.count_nonzero(pred & m))
-            fp = int(np.count_nonzero(pred & ~m))
-            fn = int(np.count_nonzero(~pred & m))
-            s.tp, s.fp, s.fn = s.tp + tp, s.fp + fp, s.fn + fn
             bins = np.clip((p * BINS).astype(np.int64), 0, BINS - 1)
             s.positives += np.bincount(bins[m], minlength=BINS)
             s.negatives += np.bincount(bins[~m], minlength=BINS)
