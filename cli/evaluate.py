@@ -81,3 +81,18 @@ def _echo_vector_ap(vector_ap: dict) -> None:
         click.echo(f"  {name[:24]:<24}" + "".join(f"   {ap(a)} {ap(b)}" for a, b in pairs))
     means = vector_ap["mean_ap"]
     click.echo(f"  {'mean of the logs':<24}   {ap(means['whole_map'])} {ap(means['per_frame'])}")
+    _echo_lane_attributes(pooled["whole_map"].get("lane_attributes"))
+
+
+def _echo_lane_attributes(attrs: dict | None) -> None:
+    """The pooled whole map's lane-line colour and style accuracy, and what the wrong
+    styles were read as (metres of matched truth, largest first)."""
+    if not attrs or not attrs["matched_length_m"]:
+        return
+    click.echo(f"lane lines, whole map (pooled): {attrs['matched_length_m']:.0f} m matched, colour right "
+               f"{attrs['color_accuracy']:.1%}, style right {attrs['style_accuracy']:.1%}, "
+               f"placed {attrs['placement_m']:.2f} m from the truth")
+    wrong = sorted(((m, true, read) for true, reads in attrs["style_confusion_m"].items()
+                    for read, m in reads.items() if read != true), reverse=True)
+    if wrong:
+        click.echo("  styles misread: " + ", ".join(f"{true} as {read} {m:.0f} m" for m, true, read in wrong))

@@ -108,6 +108,22 @@ def test_cli_prints_the_vector_ap_table(tmp_path):
     assert table[-1].startswith("  mean of the logs")
 
 
+def test_cli_prints_the_lane_styles_and_what_they_were_misread_as(capsys):
+    from hdmap.cli.evaluate import _echo_lane_attributes
+
+    _echo_lane_attributes({"matched_length_m": 0.0, "color_accuracy": None, "style_accuracy": None,
+                           "placement_m": None, "style_confusion_m": {}})
+    assert capsys.readouterr().out == ""                                # no lane line matched: no line
+    _echo_lane_attributes({"matched_length_m": 45.0, "color_accuracy": 1.0, "style_accuracy": 25.0 / 45.0,
+                           "placement_m": 0.1234, "style_confusion_m": {
+                               "dashed": {"dashed": 10.0, "solid": 20.0}, "solid": {"dashed": 5.0, "solid": 3.0},
+                               "double_solid": {"double_solid": 15.0}}})
+    first, second = capsys.readouterr().out.splitlines()
+    assert first == ("lane lines, whole map (pooled): 45 m matched, colour right 100.0%, style right 55.6%, "
+                     "placed 0.12 m from the truth")
+    assert second == "  styles misread: dashed as solid 20 m, solid as dashed 5 m"   # largest first
+
+
 def test_a_log_without_a_map_has_no_vector_ap(av1_log):
     summary = evaluate([av1_log], Predictor(None), pictures=0)
     assert summary["vector_ap"] is None and summary["frames"] > 0

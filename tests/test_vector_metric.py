@@ -95,6 +95,27 @@ def test_wrong_style_is_counted_in_the_attributes_not_in_the_ap():
     assert result["lane_attributes"]["style_accuracy"] == 0.0
     assert result["lane_attributes"]["color_accuracy"] == 1.0
     assert result["lane_attributes"]["placement_m"] == pytest.approx(0.1)
+    assert result["lane_attributes"]["style_confusion_m"] == {"dashed": {"solid": 20.0}}
+
+
+def test_style_confusion_splits_the_matched_length_by_true_and_read_style():
+    # Three true lines: a 20 m dashed one read solid, a 10 m dashed one and a 15 m double
+    # yellow read right; a fourth true line has no prediction and is in no cell.
+    def line(y: float, length: float, color: str, style: str) -> LaneLine:
+        return LaneLine(np.array([[0.0, y], [length, y]]), color, style)
+
+    truth = MapVectors([line(0.0, 20.0, "white", "dashed"), line(5.0, 10.0, "white", "dashed"),
+                        line(10.0, 15.0, "yellow", "double_solid"), line(30.0, 12.0, "white", "solid")])
+    pred = MapVectors([line(0.1, 20.0, "white", "solid"), line(5.1, 10.0, "white", "dashed"),
+                       line(10.1, 15.0, "yellow", "double_solid")])
+    attrs = vector_ap(pred, truth)["lane_attributes"]
+    assert attrs["style_confusion_m"] == {"dashed": {"dashed": 10.0, "solid": 20.0},
+                                          "double_solid": {"double_solid": 15.0}}
+    assert attrs["matched_length_m"] == 45.0 and attrs["style_accuracy"] == pytest.approx(25.0 / 45.0)
+    # Pooled over two pairs, the cells add up.
+    pooled = pooled_vector_ap([(pred, truth), (pred, truth)])["lane_attributes"]
+    assert pooled["style_confusion_m"] == {"dashed": {"dashed": 20.0, "solid": 40.0},
+                                           "double_solid": {"double_solid": 30.0}}
 
 
 def test_average_precision_is_the_area_under_the_monotone_curve():

@@ -178,24 +178,35 @@ class AttributeSums:
     style: float = 0.0
     offsets: list[float] = field(default_factory=list)
     weights: list[float] = field(default_factory=list)
+    styles: dict[tuple[str, str], float] = field(default_factory=dict)   # (true, read) style: matched length
 
     def __add__(self, other: AttributeSums) -> AttributeSums:
+        styles = dict(self.styles)
+        for key, length in other.styles.items():
+            styles[key] = styles.get(key, 0.0) + length
         return AttributeSums(self.length + other.length, self.color + other.color, self.style + other.style,
-                             self.offsets + other.offsets, self.weights + other.weights)
+                             self.offsets + other.offsets, self.weights + other.weights, styles)
 
-    def as_dict(self) -> dict[str, float | None]:
+    def as_dict(self) -> dict:
+        """Matched length, colour and style accuracy, placement, and `style_confusion_m`:
+        {true style: {style read: matched metres}}, what a wrong style was read as."""
         if not self.length:
-            return {"matched_length_m": 0.0, "color_accuracy": None, "style_accuracy": None, "placement_m": None}
+            return {"matched_length_m": 0.0, "color_accuracy": None, "style_accuracy": None, "placement_m": None,
+                    "style_confusion_m": {}}
+        confusion: dict[str, dict[str, float]] = {}
+        for (true, read), length in sorted(self.styles.items()):
+            confusion.setdefault(true, {})[read] = round(length, 1)
         return {"matched_length_m": round(self.length, 1), "color_accuracy": self.color / self.length,
                 "style_accuracy": self.style / self.length,
-                "placement_m": float(np.average(self.offsets, weights=self.weights))}
+                "placement_m": float(np.average(self.offsets, weights=self.weights)),
+                "style_confusion_m": confusion}
 
 
 def attribute_sums(preds: list[Instance], truths: list[Instance], threshold_m: float = 1.0) -> AttributeSums:
     """Lane lines of both colours matched one to one within `threshold_m` (closest first):
     the matched truth length, the part of it whose colour and style the prediction got
-    right, and how far each predicted line lies from the true one (mean distance of its
-    points, weighted by its length)."""
+    right, that length by (true, read) style, and how far each predicted line lies from
+    the true one (mean distance of its points, weighted by its length)."""
     pairs = sorted((d, i, j) for i, cand in enumerate(_distances(preds, truths)) for d, j in cand if d <= threshold_m)
     used_p, used_t = set(), set()
     sums = AttributeSums()
@@ -208,6 +219,7 @@ def attribute_sums(preds: list[Instance], truths: list[Instance], threshold_m: f
         sums.length += t.line.length
         sums.color += t.line.length * (p.color == t.color)
         sums.style += t.line.length * (p.style == t.style)
+        sums.styles[t.style, p.style] = sums.styles.get((t.style, p.style), 0.0) + t.line.length
         sums.offsets.append(float(shapely.distance(shapely.points(p.points), t.line).mean()))
         sums.weights.append(p.line.length)
     return sums
