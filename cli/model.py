@@ -207,7 +207,7 @@ def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     def frames():
         for path in paths:
             sequence = open_sequence(path)
-            labelled = labelled_frames(sequence, classes, predictor.grid, every=every)
+            labelled = labelled_frames(sequence, classes, predictor.grid, every=every, view=predictor.warp.camera)
             for _, labels, prediction in tqdm(predictor.predict_with(labelled), total=sequence.count(every),
                                               desc=f"calibrating on {sequence.log_id}", unit="frame",
                                               leave=False, disable=as_json):

@@ -33,6 +33,7 @@ from hdmap.export.raster import MapRaster
 from hdmap.export.rerun import RerunRecorder
 from hdmap.geometry.geo import GeoReference
 from hdmap.geometry.grid import BevGrid
+from hdmap.geometry.se3 import SE3
 from hdmap.mapping.fusion import DYNAMIC_CLASSES, Fuser, FusionConfig
 from hdmap.mapping.tiles import TiledMap
 from hdmap.outputs import OutputFolder
@@ -317,19 +318,20 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
     kept: list[BevFrame] = []
     bar = tqdm(total=total, desc=f"building {sequence.log_id}", unit="frame", disable=not progress)
 
-    def write(item: tuple[CameraFrame, np.ndarray, np.ndarray]) -> None:
+    def write(item: tuple[CameraFrame, np.ndarray, np.ndarray, SE3]) -> None:
         nonlocal rasterizer
-        frame, probabilities, visible = item
+        frame, probabilities, visible, city_SE3_bev_cam = item
         t = time.perf_counter()
-        fuser.add(probabilities, visible, frame.city_SE3_cam, frame.timestamp_ns)
+        fuser.add(probabilities, visible, city_SE3_bev_cam, frame.timestamp_ns)
         timings["fuse"] += time.perf_counter() - t
         if frame.index in sampled:
-            kept.append(BevFrame(frame.index, probabilities.copy(), visible.copy(), frame.city_SE3_cam,
+            kept.append(BevFrame(frame.index, probabilities.copy(), visible.copy(), city_SE3_bev_cam,
                                  frame.timestamp_ns))
         t = time.perf_counter()
         if predictor is not None and vector_map is not None and drivable is not None:
             if rasterizer is None or not same_camera(rasterizer.camera, frame.camera):
-                rasterizer = GroundTruthRasterizer(grid, frame.camera, class_set("default")[:1])
+                rasterizer = GroundTruthRasterizer(grid, frame.camera, class_set("default")[:1],
+                                                   predictor.warp.camera(frame.camera))
             road = rasterizer(frame.city_SE3_ego, vector_map, None).masks[0]
             iou = _frame_iou(probabilities[drivable] > options.fusion.threshold, road, visible)
             if iou is not None:
@@ -341,17 +343,20 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
         timings["record"] += time.perf_counter() - t
         bar.update()
 
+    # Each item: (frame, input image or BEV, visible cells, where the BEV lies: the pose
+    # of the camera it belongs to, the network's input camera or the frame's own).
     if predictor is not None:
-        def inputs() -> Iterator[tuple[CameraFrame, np.ndarray, np.ndarray]]:
+        def inputs() -> Iterator[tuple[CameraFrame, np.ndarray, np.ndarray, SE3]]:
             for frame in sequence.frames(every=options.every):
-                yield frame, predictor.warp(frame.image, frame.camera), predictor.warp.visible(grid, frame.camera)
+                yield (frame, predictor.warp(frame.image, frame.camera), predictor.warp.visible(grid, frame.camera),
+                       predictor.warp.city_SE3_cam(frame))
     else:
-        def inputs() -> Iterator[tuple[CameraFrame, np.ndarray, np.ndarray]]:
+        def inputs() -> Iterator[tuple[CameraFrame, np.ndarray, np.ndarray, SE3]]:
             for frame, labels in labelled_frames(sequence, class_set(options.groundtruth_classes), grid,
                                                  every=options.every):
-                yield frame, labels.masks.astype(np.float32), labels.visible
+                yield frame, labels.masks.astype(np.float32), labels.visible, frame.city_SE3_cam
 
-    writer: Worker[tuple[CameraFrame, np.ndarray, np.ndarray]] = Worker(write, depth=PIPELINE_DEPTH)
+    writer: Worker[tuple[CameraFrame, np.ndarray, np.ndarray, SE3]] = Worker(write, depth=PIPELINE_DEPTH)
     loop_start = time.perf_counter()
     try:
         stream = _timed(prefetch(_timed(inputs(), timings, "read"), depth=PIPELINE_DEPTH), timings, "wait_input")
@@ -395,14 +400,15 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
     return summary, kept
 
 
-def _predict(batch: list[tuple[CameraFrame, np.ndarray, np.ndarray]],
-             predictor) -> list[tuple[CameraFrame, np.ndarray, np.ndarray]]:
-    """The network on a batch of (frame, input image, visible): (frame, probabilities,
-    visible) each. For ground truth (no predictor) the second item already is the BEV."""
+def _predict(batch: list[tuple[CameraFrame, np.ndarray, np.ndarray, SE3]],
+             predictor) -> list[tuple[CameraFrame, np.ndarray, np.ndarray, SE3]]:
+    """The network on a batch of (frame, input image, visible, BEV pose): the same with
+    the probabilities for the image. For ground truth (no predictor) the second item
+    already is the BEV."""
     if predictor is None:
         return batch
-    probabilities = predictor.probabilities([image for _, image, _ in batch])
-    return [(frame, p, visible) for (frame, _, visible), p in zip(batch, probabilities, strict=True)]
+    probabilities = predictor.probabilities([image for _, image, _, _ in batch])
+    return [(frame, p, visible, pose) for (frame, _, visible, pose), p in zip(batch, probabilities, strict=True)]
 
 
 def _map_summary(raster: MapRaster, tiled_map: TiledMap) -> dict[str, Any]:

@@ -111,17 +111,17 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
         sampled = set(sampled_frames(n, every)) if fuser is not None else set()
         kept: list[BevFrame] = []
         log_metrics = SegmentationMetrics(metrics.classes, metrics.threshold)
-        labelled = labelled_frames(sequence, classes, predictor.grid, every=every)
+        labelled = labelled_frames(sequence, classes, predictor.grid, every=every, view=predictor.warp.camera)
         predictions = predictor.predict_with(labelled)
         for k, (frame, labels, prediction) in enumerate(tqdm(predictions, total=n, desc=f"evaluating {sequence.log_id}",
                                                              unit="frame", leave=False)):
             visible = labels.visible & prediction.visible
             log_metrics.update(prediction.probabilities, labels.masks, visible)
             if fuser is not None:
-                fuser.add(prediction.probabilities, prediction.visible, frame.city_SE3_cam, frame.timestamp_ns)
+                fuser.add(prediction.probabilities, prediction.visible, prediction.city_SE3_cam, frame.timestamp_ns)
                 if frame.index in sampled:
                     kept.append(BevFrame(frame.index, prediction.probabilities.copy(), prediction.visible.copy(),
-                                         frame.city_SE3_cam, frame.timestamp_ns))
+                                         prediction.city_SE3_cam, frame.timestamp_ns))
             if k in chosen:
                 picture = side_by_side(frame.image, prediction.probabilities, labels.masks, visible,
                                        metrics.classes)

@@ -27,6 +27,7 @@ from hdmap.devices import select_device
 from hdmap.errors import ConfigError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
+from hdmap.geometry.se3 import SE3
 from hdmap.model.calibration import apply_offsets, offsets_of
 from hdmap.model.checkpoint import load_model
 from hdmap.model.config import InputConfig, ModelConfig
@@ -53,7 +54,15 @@ class InputWarp:
         self._visible: dict[tuple, np.ndarray] = {}
 
     def camera(self, source: PinholeCamera) -> PinholeCamera:
+        """The input camera at `source`'s place: the camera whose BEV the network predicts
+        (and learns from), level along the ego's x axis when the input is rectified."""
         return self.config.camera(source.ego_SE3_cam, name=f"{source.name}@input")
+
+    def city_SE3_cam(self, frame: CameraFrame) -> SE3:  # noqa: N802 - frame names
+        """Where the network's BEV of `frame` lies in the city: the pose of the input camera
+        (`camera`), which differs from the frame's camera in heading when the input is
+        rectified and the camera mounted with some yaw."""
+        return frame.city_SE3_ego.compose(self.camera(frame.camera).ego_SE3_cam)
 
     def __call__(self, image: np.ndarray, camera: PinholeCamera) -> np.ndarray:
         """(H, W, 3) uint8 of `camera` -> (h_in, w_in, 3) uint8 of the input camera."""
@@ -77,11 +86,13 @@ class InputWarp:
                               borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
 
     def visible(self, grid: BevGrid, camera: PinholeCamera) -> np.ndarray:
-        """(H, W) bool: cells seen by the source camera and by the input camera."""
+        """(H, W) bool: cells of the input camera's BEV seen by the source camera and by
+        the input camera."""
         key = (camera.fx_px, camera.fy_px, camera.cx_px, camera.cy_px, camera.size,
                camera.ego_SE3_cam.as_matrix().tobytes())
         if key not in self._visible:
-            self._visible = {key: grid.visibility_mask(camera) & grid.visibility_mask(self.camera(camera))}
+            view = self.camera(camera)
+            self._visible = {key: grid.visibility_mask(camera, view) & grid.visibility_mask(view)}
         return self._visible[key]
 
 
@@ -95,19 +106,21 @@ def images_to_tensor(images: list[np.ndarray]) -> torch.Tensor:
 
 @dataclass(frozen=True, eq=False)
 class BevPrediction:
-    """Class probabilities of one frame on the BevGrid of its camera.
+    """Class probabilities of one frame on the BevGrid of the network's input camera.
 
     Attributes:
         probabilities: (C, H, W) float32 in [0, 1], one independent layer per class.
         visible: (H, W) bool, cells inside the camera's field of view.
         classes: layer names.
         timestamp_ns: the frame's time.
+        city_SE3_cam: where the BEV lies: the input camera's pose (`InputWarp.city_SE3_cam`).
     """
 
     probabilities: np.ndarray
     visible: np.ndarray
     classes: tuple[str, ...]
     timestamp_ns: int
+    city_SE3_cam: SE3
 
 
 class Predictor:
@@ -175,5 +188,5 @@ class Predictor:
     def _run(self, items: list[tuple[CameraFrame, T]]) -> list[tuple[CameraFrame, T, BevPrediction]]:
         probs = self.probabilities([self.warp(f.image, f.camera) for f, _ in items])
         return [(frame, extra, BevPrediction(p, self.warp.visible(self.grid, frame.camera), self.classes,
-                                             frame.timestamp_ns))
+                                             frame.timestamp_ns, self.warp.city_SE3_cam(frame)))
                 for (frame, extra), p in zip(items, probs, strict=True)]

@@ -273,7 +273,7 @@ def build_frameset(logs: list[Path], config: ModelConfig, every: int = 1, desc: 
     n = 0
     bar = tqdm(total=capacity, desc=desc, unit="frame", leave=False)
     for sequence in sequences:
-        for frame, labels in labelled_frames(sequence, classes, grid, every=every):
+        for frame, labels in labelled_frames(sequence, classes, grid, every=every, view=warp.camera):
             images[n] = warp(frame.image, frame.camera)
             masks[n] = labels.masks
             vis = labels.visible & warp.visible(grid, frame.camera)

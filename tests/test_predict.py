@@ -93,6 +93,23 @@ def test_predictor_returns_probabilities_on_the_grid(tmp_path, sim_log, grid_mod
     np.testing.assert_allclose(again[1][1].probabilities, results[1][1].probabilities, atol=1e-5)
 
 
+def test_a_rectified_predictor_places_its_bev_at_the_level_input_camera(tmp_path, sim_log, grid_model_config):
+    rectified = dataclasses.replace(grid_model_config, input=dataclasses.replace(grid_model_config.input,
+                                                                               rectify=True))
+    path = tmp_path / "w.pt"
+    save_checkpoint(path, FTVP(rectified), epoch=0, metrics={})
+    predictor = Predictor(path)
+    frame = next(open_sequence(sim_log).frames(stop=1))
+    yawed = dataclasses.replace(frame, camera=tilted(frame.camera, 1.5, 0.0, 0.0))
+    for f in (frame, yawed):
+        (_, prediction), = predictor.predict([f])
+        pose = prediction.city_SE3_cam
+        np.testing.assert_allclose(pose.translation, f.city_SE3_cam.translation, atol=1e-9)
+        # Its optical axis is the ego's x axis, whatever the mounting.
+        np.testing.assert_allclose(pose.rotation[:, 2], f.city_SE3_ego.rotation[:, 0], atol=1e-9)
+        np.testing.assert_array_equal(prediction.visible, predictor.warp.visible(predictor.grid, f.camera))
+
+
 def test_predictor_refuses_another_config(tmp_path, grid_model_config, tiny_model_config):
     path = tmp_path / "w.pt"
     save_checkpoint(path, FTVP(grid_model_config), epoch=0, metrics={})

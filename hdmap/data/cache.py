@@ -51,7 +51,8 @@ from hdmap.geometry.grid import BevGrid
 log = logging.getLogger(__name__)
 
 # Bump when what is stored changes meaning (the warp, the rasteriser, the layout).
-CACHE_FORMAT = 1
+# 2: labels drawn in the BEV of the network's input camera (level when rectified).
+CACHE_FORMAT = 2
 MANIFEST = "manifest.json"
 ARRAYS = ("images", "masks", "visible", "visible_index")
 _CHUNK = 16 << 20
@@ -303,7 +304,7 @@ def _write(stage: Path, sequence: Any, labelled_frames: Any, warp: Any, model_in
     counts = np.zeros(len(classes), np.int64)
     valid_cells = 0
     n = 0
-    for frame, labels in labelled_frames(sequence, classes, grid, every=every):
+    for frame, labels in labelled_frames(sequence, classes, grid, every=every, view=warp.camera):
         files["images"][n] = warp(frame.image, frame.camera)
         files["masks"][n] = np.packbits(labels.masks, axis=-1)
         vis = labels.visible & warp.visible(grid, frame.camera)

@@ -23,7 +23,7 @@ set has it).
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -223,19 +223,27 @@ _HALF_CELL = np.array([0.5, 0.5])
 
 
 class GroundTruthRasterizer:
-    """Rasterises map and cuboids into the BEV of one camera; reusable across frames."""
+    """Rasterises map and cuboids into the BEV of one camera; reusable across frames.
 
-    def __init__(self, grid: BevGrid, camera: PinholeCamera, classes: tuple[LayerClass, ...]):
+    `view`: the camera whose BEV frame the labels are drawn in (None: `camera`). A network
+    with a rectified input sees every frame as a level camera at the same place would, so
+    its BEV, and the labels it learns from, lie along that camera's heading, not the
+    mounted one's (`hdmap.predict.InputWarp.camera`). `visible` is what `camera` sees, in
+    that frame."""
+
+    def __init__(self, grid: BevGrid, camera: PinholeCamera, classes: tuple[LayerClass, ...],
+                 view: PinholeCamera | None = None):
         self.grid = grid
         self.camera = camera
+        self.view = view if view is not None else camera
         self.classes = classes
-        self.visible = grid.visibility_mask(camera)
-        self._bev_SE3_ego = grid.ego_SE3_bev(camera).inverse()
+        self.visible = grid.visibility_mask(camera, self.view)
+        self._bev_SE3_ego = grid.ego_SE3_bev(self.view).inverse()
         self._cell_from_bev = grid.cell_from_bev_matrix()
         # Anything further than this from the ego origin cannot touch the grid.
         corners = grid.cell_to_bev(np.array([[-0.5, -0.5], [-0.5, grid.cols - 0.5],
                                              [grid.rows - 0.5, -0.5], [grid.rows - 0.5, grid.cols - 0.5]]))
-        ego = grid.ego_SE3_bev(camera).transform_points(np.column_stack([corners, np.zeros(4)]))
+        ego = grid.ego_SE3_bev(self.view).transform_points(np.column_stack([corners, np.zeros(4)]))
         self._reach_m = float(np.linalg.norm(ego[:, :2], axis=1).max())
         # City-frame shapes of the lane and crossing classes, made once per vector map.
         self._shapes: tuple[int, dict[str, tuple[list[shapely.Geometry], np.ndarray]]] | None = None
@@ -319,16 +327,18 @@ class GroundTruthRasterizer:
 
 
 def labelled_frames(sequence: Sequence, classes: tuple[LayerClass, ...], grid: BevGrid | None = None,
-                    every: int = 1) -> Iterator[tuple[CameraFrame, BevLabels]]:
+                    every: int = 1, view: Callable[[PinholeCamera], PinholeCamera] | None = None,
+                    ) -> Iterator[tuple[CameraFrame, BevLabels]]:
     """Frames of `sequence` with their ground truth (bad frames are skipped by the
-    sequence, with a warning)."""
+    sequence, with a warning). `view`: the camera whose BEV the labels are drawn in, from
+    the frame's camera (a network's `InputWarp.camera`); None: the frame's camera."""
     grid = grid or BevGrid()
     vector_map = sequence.vector_map
     rasterizer: GroundTruthRasterizer | None = None
     for frame in sequence.frames(every=every):
         cam = frame.camera
         if rasterizer is None or not same_camera(rasterizer.camera, cam):
-            rasterizer = GroundTruthRasterizer(grid, cam, classes)
+            rasterizer = GroundTruthRasterizer(grid, cam, classes, view(cam) if view is not None else None)
         cuboids = sequence.cuboids_at(frame.timestamp_ns, frame.city_SE3_ego)
         yield frame, rasterizer(frame.city_SE3_ego, vector_map, cuboids)
 

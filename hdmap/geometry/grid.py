@@ -95,9 +95,10 @@ class BevGrid:
         pts = np.column_stack([xy, np.zeros(len(xy))])
         return self.ego_SE3_bev(camera).transform_points(pts).reshape(self.rows, self.cols, 3)
 
-    def visibility_mask(self, camera: PinholeCamera) -> np.ndarray:
+    def visibility_mask(self, camera: PinholeCamera, bev_camera: PinholeCamera | None = None) -> np.ndarray:
         """(H, W) bool: cells whose centre on the ground projects inside the image, in front
         of the camera. This is the camera's field of view (horizontal and vertical) on
-        flat ground."""
-        uv, depth = camera.project_ego(self.cell_centers_ego(camera).reshape(-1, 3))
+        flat ground, in the BEV of `bev_camera` (None: `camera`'s own)."""
+        cells = self.cell_centers_ego(bev_camera if bev_camera is not None else camera)
+        uv, depth = camera.project_ego(cells.reshape(-1, 3))
         return (camera.in_image(uv) & (depth > 0)).reshape(self.rows, self.cols)
