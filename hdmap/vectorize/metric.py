@@ -20,6 +20,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -175,16 +176,19 @@ class AttributeSums:
 
     length: float = 0.0
     color: float = 0.0
-    style: float = 0.0
     offsets: list[float] = field(default_factory=list)
     weights: list[float] = field(default_factory=list)
-    styles: dict[tuple[str, str], float] = field(default_factory=dict)   # (true, read) style: matched length
+    styles: Counter = field(default_factory=Counter)   # (true, read) style: matched length
+
+    @property
+    def style(self) -> float:
+        """The matched length whose style was read right."""
+        return sum(length for (true, read), length in self.styles.items() if true == read)
 
     def __add__(self, other: AttributeSums) -> AttributeSums:
-        styles = dict(self.styles)
-        for key, length in other.styles.items():
-            styles[key] = styles.get(key, 0.0) + length
-        return AttributeSums(self.length + other.length, self.color + other.color, self.style + other.style,
+        styles = Counter(self.styles)
+        styles.update(other.styles)   # adds, and keeps every cell (`+` would drop zeros)
+        return AttributeSums(self.length + other.length, self.color + other.color,
                              self.offsets + other.offsets, self.weights + other.weights, styles)
 
     def as_dict(self) -> dict:
@@ -218,8 +222,7 @@ def attribute_sums(preds: list[Instance], truths: list[Instance], threshold_m: f
         t, p = truths[j], preds[i]
         sums.length += t.line.length
         sums.color += t.line.length * (p.color == t.color)
-        sums.style += t.line.length * (p.style == t.style)
-        sums.styles[t.style, p.style] = sums.styles.get((t.style, p.style), 0.0) + t.line.length
+        sums.styles[t.style, p.style] += t.line.length
         sums.offsets.append(float(shapely.distance(shapely.points(p.points), t.line).mean()))
         sums.weights.append(p.line.length)
     return sums
