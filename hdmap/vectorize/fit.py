@@ -11,13 +11,14 @@ figure is then reported on) and stored with them (`LINE_SETTINGS_KEY` in the che
 `hdmap model fit-lines`).
 
 The fit is a grid search of `solid_coverage`, `dashed_width_m`, `double_width_m`, the
-firmness rule (`firm_margin`, `firm_share`) and, for weights whose class set has the lines'
-type, the `dashed_layer` rule, for each colour apart (double lines are
-yellow centre lines: on the CPU models' maps a yellow line wider than 0.5 m is one, a
-white one is not), for the largest share of matched lane-line length whose style is right
-(`hdmap.vectorize.metric`'s `lane_attributes`), pooled over the maps; ties go to the rule
-off and the smaller values (the search order). The skeleton of each map is thinned and
-traced once; a candidate only labels the lines, and a labelling is scored once.
+firmness rule (`firm_margin`, `firm_share`), the median rule (`median_partner_m`) and,
+for weights whose class set has the lines' type, the `dashed_layer` rule, for each colour
+apart (double lines are yellow centre lines: on the CPU models' maps a yellow line wider
+than 0.5 m is one, a white one is not), for the largest share of matched lane-line length
+whose style is right (`hdmap.vectorize.metric`'s `lane_attributes`), pooled over the
+maps; ties go to the rule off and the smaller values (the search order). The skeleton of
+each map is thinned and traced once; the candidates of one setting of the rules label
+the lines at once (`style_grid`), and each distinct labelling is scored once.
 """
 
 from __future__ import annotations
@@ -35,12 +36,16 @@ from hdmap.vectorize.areas import clipped
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.lines import (
     LaneReading,
+    LineMeasures,
     LineSettings,
     Skeleton,
     TracedLine,
     line_measures,
     read_lines,
     style_flags,
+    style_grid,
+    style_names,
+    styled_lines,
     traced_lines,
 )
 from hdmap.vectorize.metric import AttributeSums, lane_attribute_sums
@@ -56,6 +61,10 @@ SOLID_COVERAGES = (0.75, 0.80, 0.85, 0.90, 0.93, 0.95, 0.97, 0.99)
 FIRM_RULES = ((0.0, 0.0), *itertools.product((1.0, 2.0, 3.0), (0.4, 0.5, 0.6, 0.7, 0.8)))
 # `dashed_layer`, off first: searched only on maps of a class set with the lines' type.
 DASHED_LAYERS = (0.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+# `median_partner_m`, off first: the single yellow lines edging a median, which the CPU
+# models' maps blur as wide as a double line (0.38-0.48 m against 0.51-0.56 m, their
+# partner 2.5-6.4 m away; cpu_hdmap on 26 validation and tuning worlds).
+MEDIAN_PARTNERS_M = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,11 +127,27 @@ class LaneMap:
 
     def _styles(self, color: str, settings: LineSettings) -> tuple[bytes, bytes]:
         """`style_flags` of the traced lines of `color`, as bytes (a cache key)."""
-        key = (*_tracing(color, settings), settings.firm_margin if settings.firm_share else None)
+        dashed, double = style_flags(self.measures(color, settings), settings)
+        return dashed.tobytes(), double.tobytes()
+
+    def measures(self, color: str, settings: LineSettings) -> LineMeasures:
+        """`line_measures` of the traced lines of `color`, kept for the next call."""
+        key = (*_tracing(color, settings), settings.firm_margin if settings.firm_share else None,
+               settings.double_spacing_m if settings.median_partner_m else None)
         if key not in self._measures:
             self._measures[key] = line_measures(self.traced(color, settings), settings)
-        dashed, double = style_flags(*self._measures[key], settings)
-        return dashed.tobytes(), double.tobytes()
+        return self._measures[key]
+
+    def styled_sums(self, color: str, settings: LineSettings, dashed: np.ndarray, double: np.ndarray) -> AttributeSums:
+        """The lane attributes of this map (of `color` alone, `only`) with its traced lines
+        flagged `dashed` and `double` (what `style_flags` gives), against its truth."""
+        key = (*_tracing(color, settings), settings.double_spacing_m, settings.simplify_m, dashed.tobytes(),
+               double.tobytes())
+        if key not in self._sums:
+            lines = styled_lines(self.traced(color, settings), color, style_names(dashed, double), settings)
+            self._sums[key] = lane_attribute_sums(clipped(MapVectors(lines, [], []), self.region), self.truth,
+                                                  (LANE_CLASSES[color],))
+        return self._sums[key]
 
     def traced(self, color: str, settings: LineSettings) -> list[TracedLine]:
         """The traced lines of `color`'s paint (`traced_lines`), kept for the next call."""
@@ -186,9 +211,10 @@ def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
                       double_widths_m: tuple[float, ...] = DOUBLE_WIDTHS_M,
                       coverages: tuple[float, ...] = SOLID_COVERAGES,
                       firm_rules: tuple[tuple[float, float], ...] = FIRM_RULES,
-                      dashed_layers: tuple[float, ...] = DASHED_LAYERS) -> tuple[LaneReading, dict[str, Any]]:
+                      dashed_layers: tuple[float, ...] = DASHED_LAYERS,
+                      median_partners_m: tuple[float, ...] = MEDIAN_PARTNERS_M) -> tuple[LaneReading, dict[str, Any]]:
     """Per colour, the `dashed_width_m`, `double_width_m`, `solid_coverage`,
-    (`firm_margin`, `firm_share`) and `dashed_layer` (from the grids; the other settings as
+    (`firm_margin`, `firm_share`), `median_partner_m` and `dashed_layer` (from the grids; the other settings as
     in `base`) that read the styles of `maps` best; `dashed_layer` only where the maps
     have the `lane_dashed` layer (else it stays as in `base`).
 
@@ -211,6 +237,11 @@ def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
     if not before["matched_length_m"]:
         raise ValueError("no lane line of these maps matches the logs' own; nothing to fit the styles on")
     fitted, report, tried = {}, {}, 0
+    # (coverage, dashed width, double width) of each candidate, as (K, 1) columns, in the
+    # search order (coverage, then double width, then dashed width, from the smallest).
+    grid = [(c, dashed, double) for c, double, dashed in itertools.product(coverages, double_widths_m, dashed_widths_m)
+            if dashed <= double]
+    thresholds = tuple(np.array(column, np.float64)[:, None] for column in zip(*grid, strict=True))
     for color in ("white", "yellow"):
         alone = [m.only(color) for m in maps if color in m.skeletons]
         best = base.of(color)
@@ -220,23 +251,43 @@ def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
             continue
         best_acc = start["style_accuracy"] or 0.0
         typed = any(np.isfinite(m.skeletons[color].dashed).any() for m in alone)
-        for layer, (margin, share), coverage, double, dashed in itertools.product(
-                dashed_layers if typed else (best.dashed_layer,), firm_rules, coverages, double_widths_m,
-                dashed_widths_m):
-            if dashed > double:
-                continue
-            candidate = replace(best, solid_coverage=float(coverage), dashed_width_m=float(dashed),
-                                double_width_m=float(double), firm_margin=float(margin), firm_share=float(share),
-                                dashed_layer=float(layer))
-            tried += 1
-            acc = style_accuracy(alone, candidate)["style_accuracy"] or 0.0
-            if acc > best_acc + 1e-9:
-                best, best_acc = candidate, acc
+        rules = itertools.product(dashed_layers if typed else (best.dashed_layer,), median_partners_m, firm_rules)
+        for layer, partner, (margin, share) in rules:
+            rule = replace(base.of(color), firm_margin=float(margin), firm_share=float(share),
+                           dashed_layer=float(layer), median_partner_m=float(partner))
+            acc = _grid_accuracy(alone, color, rule, *thresholds)
+            tried += len(acc)
+            k = int(np.argmax(acc))   # the first of the best: the grid's order breaks ties
+            if acc[k] > best_acc + 1e-9:
+                best = replace(rule, solid_coverage=float(thresholds[0][k, 0]),
+                               dashed_width_m=float(thresholds[1][k, 0]), double_width_m=float(thresholds[2][k, 0]))
+                best_acc = float(acc[k])
         fitted[color] = best
         report[color] = {"before": start, "after": style_accuracy(alone, best),
                          "settings": {"dashed_width_m": best.dashed_width_m, "double_width_m": best.double_width_m,
                                       "solid_coverage": best.solid_coverage, "firm_margin": best.firm_margin,
-                                      "firm_share": best.firm_share, "dashed_layer": best.dashed_layer}}
+                                      "firm_share": best.firm_share, "dashed_layer": best.dashed_layer,
+                                      "median_partner_m": best.median_partner_m}}
     reading = LaneReading(**fitted)
     report.update({"before": before, "after": style_accuracy(maps, reading), "candidates": tried})
     return reading, report
+
+
+def _grid_accuracy(maps: list[LaneMap], color: str, rule: LineSettings, coverages: np.ndarray,
+                   dashed_widths_m: np.ndarray, double_widths_m: np.ndarray) -> np.ndarray:
+    """(K,) pooled style accuracy of `maps` (of `color` alone) read with `rule` at each of
+    the K (coverage, dashed width, double width) rows: the readings are flagged at once
+    (`style_grid`), and each distinct labelling of the maps is scored once."""
+    flags = [style_grid(m.measures(color, rule), rule, coverages, dashed_widths_m, double_widths_m) for m in maps]
+    # One code per candidate and line (dashed + 2 double), all maps side by side: candidates
+    # that label every line alike score alike.
+    codes = [dashed.astype(np.uint8) + 2 * double.astype(np.uint8) for dashed, double in flags]
+    codes = np.concatenate([np.zeros((len(coverages), 0), np.uint8), *codes], axis=1)
+    unique, first, inverse = np.unique(codes, axis=0, return_index=True, return_inverse=True)
+    acc = np.zeros(len(unique))
+    for u, k in enumerate(first):
+        total = sum((m.styled_sums(color, rule, dashed[k], double[k]) for m, (dashed, double) in zip(maps, flags,
+                                                                                                   strict=True)),
+                    AttributeSums())
+        acc[u] = total.style / total.length if total.length else 0.0
+    return acc[inverse.reshape(-1)]

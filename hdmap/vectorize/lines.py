@@ -20,13 +20,17 @@
    stripes, merged into their middle line). Where the class set has the lines' type
    (`lane_dashed`, the dashed lines whole, gaps included), a line is also dashed when that
    layer's mean along it is at least `dashed_layer`: the network's answer for a line whose
-   gaps it cannot resolve.
+   gaps it cannot resolve. Last, a line is single and solid, however it reads, when
+   another line of its colour runs beside it farther than `double_spacing_m` and within
+   `median_partner_m`: the two single yellow lines that edge a median (a double yellow
+   line parts opposing lanes with no yellow line beside it).
 4. Lines are simplified with shapely (Douglas-Peucker, half a cell).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -41,6 +45,11 @@ from hdmap.vectorize.elements import LaneLine
 # Neighbour offsets, 4-neighbours first: a walk prefers them, which keeps the staircase
 # of a diagonal skeleton from skipping a pixel.
 _NEIGHBOURS = ((-1, 0), (0, -1), (0, 1), (1, 0), (-1, -1), (-1, 1), (1, -1), (1, 1))
+
+# How far a line's partner (`LineSettings.median_partner_m`) is looked for: medians of
+# divided roads are 1-8 m wide in the simulator's varied worlds, and rarely wider between
+# two painted yellow lines on real roads.
+PARTNER_REACH_M = 12.0
 
 
 @dataclass(frozen=True)
@@ -67,6 +76,11 @@ class LineSettings:
             0.31 m as measured on an oblique line) and their double one (about 3.5 cells).
         double_spacing_m: two lines of one colour this close, side by side, are the two
             stripes of one double line.
+        median_partner_m: a line with another of its colour beside it (the median of its
+            points' distances to that one) farther than `double_spacing_m` and at most this
+            far is single and solid, however wide: one of the two yellow lines that edge a
+            median, which a network blurs as wide as a double line (0: no such rule; at most
+            `PARTNER_REACH_M`).
         min_line_m: joined lines shorter than this are dropped.
         simplify_m: Douglas-Peucker tolerance of the output.
     """
@@ -80,18 +94,23 @@ class LineSettings:
     dashed_layer: float = 0.0
     double_width_m: float = 0.39
     double_spacing_m: float = 0.45
+    median_partner_m: float = 0.0
     min_line_m: float = 1.0
     simplify_m: float = 0.08
 
     def __post_init__(self) -> None:
         for name in ("min_piece_m", "max_gap_m", "solid_coverage", "dashed_width_m", "firm_margin", "firm_share",
-                     "dashed_layer", "double_width_m", "double_spacing_m", "min_line_m", "simplify_m"):
+                     "dashed_layer", "double_width_m", "double_spacing_m", "median_partner_m", "min_line_m",
+                     "simplify_m"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value) or value < 0:
                 raise ConfigError(f"line settings: {name} = {value!r}; expected a finite number >= 0")
         for name in ("firm_share", "dashed_layer"):
             if getattr(self, name) > 1:
                 raise ConfigError(f"line settings: {name} = {getattr(self, name)!r}; expected a share in [0, 1]")
+        if self.median_partner_m > PARTNER_REACH_M:
+            raise ConfigError(f"line settings: median_partner_m = {self.median_partner_m!r}; expected at most "
+                              f"{PARTNER_REACH_M} m (the farthest a line's partner is looked for)")
         if self.dashed_width_m > self.double_width_m:
             raise ConfigError(f"line settings: dashed_width_m {self.dashed_width_m} is above double_width_m "
                               f"{self.double_width_m}; a line cannot be narrower than the one and wider than "
@@ -415,42 +434,102 @@ def line_styles(traced: list[TracedLine], settings: LineSettings | None = None) 
     """Step 3: the style of each traced line by the rules of `settings` (before stripes are
     merged into double lines), see `style_flags`."""
     settings = settings or LineSettings()
-    dashed, double = style_flags(*line_measures(traced, settings), settings)
+    return style_names(*style_flags(line_measures(traced, settings), settings))
+
+
+def style_names(dashed: np.ndarray, double: np.ndarray) -> list[str]:
+    """The `LANE_STYLES` names of (dashed, double) flags."""
     return [("double_" if d2 else "") + ("dashed" if d1 else "solid") for d1, d2 in zip(dashed, double, strict=True)]
 
 
-LineMeasures = tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]
+class LineMeasures(NamedTuple):
+    """What `style_flags` reads of each traced line (arrays in the lines' order).
+
+    Attributes:
+        coverage, width_m: `TracedLine.coverage` and `.width_m`.
+        firm_share: `TracedLine.firm_share` at the settings' `firm_margin`; None when the
+            firmness rule is off.
+        dashed_layer: `TracedLine.dashed` (NaN: no such layer).
+        partner_m: `partner_distances`; None when the median rule is off.
+    """
+
+    coverage: np.ndarray
+    width_m: np.ndarray
+    firm_share: np.ndarray | None
+    dashed_layer: np.ndarray
+    partner_m: np.ndarray | None = None
 
 
 def line_measures(traced: list[TracedLine], settings: LineSettings) -> LineMeasures:
-    """(coverage, width_m, firm share, dashed-layer mean) arrays of `traced`, what
-    `style_flags` reads; the firm share at `settings.firm_margin`, None when the firmness
-    rule is off."""
+    """The `LineMeasures` of `traced` (the lines of one colour) under `settings`."""
     firm = np.array([t.firm_share(settings.firm_margin) for t in traced]) if settings.firm_share else None
-    return (np.array([t.coverage for t in traced]), np.array([t.width_m for t in traced]), firm,
-            np.array([t.dashed for t in traced], dtype=np.float64))
+    partner = partner_distances(traced, settings.double_spacing_m) if settings.median_partner_m else None
+    return LineMeasures(np.array([t.coverage for t in traced]), np.array([t.width_m for t in traced]), firm,
+                        np.array([t.dashed for t in traced], dtype=np.float64), partner)
 
 
-def style_flags(coverage: np.ndarray, width_m: np.ndarray, firm_share: np.ndarray | None, dashed_layer: np.ndarray,
-                settings: LineSettings) -> tuple[np.ndarray, np.ndarray]:
-    """(dashed, double) bool arrays of lines with these `TracedLine` measures: dashed when
-    the paint covers less than `solid_coverage`, is narrower than `dashed_width_m`, is
-    firm along less than `firm_share` (`TracedLine.firm_share` at `firm_margin`; None when
-    that rule is off), or the `lane_dashed` layer averages at least `dashed_layer` along it
-    (NaN, no such layer, never does); double when wider than `double_width_m`."""
-    dashed = (coverage < settings.solid_coverage) | (width_m < settings.dashed_width_m)
+def partner_distances(traced: list[TracedLine], beyond_m: float, reach_m: float = PARTNER_REACH_M) -> np.ndarray:
+    """Per line, how far the nearest other line runs beside it: over the other lines
+    within `reach_m`, the smallest median distance of this line's points (every 0.5 m) to
+    one, counting only medians above `beyond_m` (closer ones are the other stripe of a
+    double line); inf where there is none. A median: the other line must run along at
+    least half of this one."""
+    geoms = [LineString(t.points_m) for t in traced]
+    out = np.full(len(traced), np.inf)
+    if len(geoms) < 2:
+        return out
+    tree = shapely.STRtree(geoms)
+    near_i, near_j = tree.query(geoms, predicate="dwithin", distance=reach_m)
+    points = {}
+    for i, j in zip(near_i.tolist(), near_j.tolist(), strict=True):
+        if i == j:
+            continue
+        if i not in points:
+            points[i] = shapely.points(_resample(traced[i].points_m, 0.5))
+        d = float(np.median(shapely.distance(points[i], geoms[j])))
+        if beyond_m < d <= reach_m:
+            out[i] = min(out[i], d)
+    return out
+
+
+def style_flags(measures: LineMeasures, settings: LineSettings) -> tuple[np.ndarray, np.ndarray]:
+    """(dashed, double) bool arrays of lines with these measures: dashed when the paint
+    covers less than `solid_coverage`, is narrower than `dashed_width_m`, is firm along
+    less than `firm_share` (at `firm_margin`), or the `lane_dashed` layer averages at
+    least `dashed_layer` along it (NaN, no such layer, never does); double when wider
+    than `double_width_m`; neither when another line runs beside it within
+    `median_partner_m` (the edge of a median)."""
+    return style_grid(measures, settings, np.float64(settings.solid_coverage), np.float64(settings.dashed_width_m),
+                      np.float64(settings.double_width_m))
+
+
+def style_grid(measures: LineMeasures, settings: LineSettings, solid_coverage: np.ndarray,
+               dashed_width_m: np.ndarray, double_width_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`style_flags` for many values of the three thresholds at once (the other rules as in
+    `settings`): (K, 1) arrays of them give (K, lines) flags, the K readings of a fit."""
+    m = measures
+    dashed = (m.coverage < solid_coverage) | (m.width_m < dashed_width_m)
     if settings.firm_share:
-        dashed |= firm_share < settings.firm_share
+        dashed |= m.firm_share < settings.firm_share
     if settings.dashed_layer:
-        dashed |= np.nan_to_num(dashed_layer, nan=-1.0) >= settings.dashed_layer
-    return dashed, width_m > settings.double_width_m
+        dashed |= np.nan_to_num(m.dashed_layer, nan=-1.0) >= settings.dashed_layer
+    double = m.width_m > double_width_m
+    if settings.median_partner_m:
+        edge = m.partner_m <= settings.median_partner_m
+        dashed, double = dashed & ~edge, double & ~edge
+    return dashed, double
 
 
 def read_lines(traced: list[TracedLine], color: str, settings: LineSettings | None = None) -> list[LaneLine]:
     """Steps 3 and 4: traced lines of `color` classified by the style rules of `settings`
     (`line_styles`), side-by-side stripes merged into double lines, simplified."""
     settings = settings or LineSettings()
-    styles = line_styles(traced, settings)
+    return styled_lines(traced, color, line_styles(traced, settings), settings)
+
+
+def styled_lines(traced: list[TracedLine], color: str, styles: list[str], settings: LineSettings) -> list[LaneLine]:
+    """Step 4: traced lines of `color` with these `styles`, side-by-side stripes merged into
+    double lines (`double_spacing_m`), simplified (`simplify_m`)."""
     lines = [LaneLine(t.points_m, color, style, t.score) for t, style in zip(traced, styles, strict=True)]
     lines = merge_doubles(lines, settings.double_spacing_m)
     return [LaneLine(simplify(ln.points_m, settings.simplify_m), ln.color, ln.style, ln.score) for ln in lines]

@@ -1,4 +1,5 @@
-"""Reading lane paint by width (`LineSettings.dashed_width_m`), per colour (`LaneReading`),
+"""Reading lane paint by width (`LineSettings.dashed_width_m`) and by the lines beside it
+(`median_partner_m`), per colour (`LaneReading`),
 the settings' checks, and fitting them to maps whose true styles are known
 (`hdmap.vectorize.fit`)."""
 
@@ -14,7 +15,7 @@ from hdmap.export.raster import MapRaster
 from hdmap.vectorize.elements import LaneLine, MapVectors
 from hdmap.vectorize.extract import vectorize_raster
 from hdmap.vectorize.fit import LaneMap, fit_line_settings, style_accuracy
-from hdmap.vectorize.lines import LaneReading, LineSettings, lane_reading
+from hdmap.vectorize.lines import LaneReading, LineSettings, TracedLine, lane_reading, partner_distances
 from tests.vectorize.test_vectorize import R, east_band, raster_of, row_y
 
 SHAPE = (160, 640)
@@ -65,7 +66,7 @@ def test_a_gappy_line_stays_dashed_whatever_its_width():
 
 
 @pytest.mark.parametrize("bad", [{"dashed_width_m": -0.1}, {"double_width_m": float("nan")}, {"firm_share": 1.5},
-                                 {"dashed_layer": 1.5},
+                                 {"dashed_layer": 1.5}, {"median_partner_m": 12.5}, {"median_partner_m": -1.0},
                                  {"dashed_width_m": 0.5, "double_width_m": 0.4}, {"solid_coverage": "high"}])
 def test_bad_settings_are_refused(bad):
     with pytest.raises(ConfigError, match="line settings"):
@@ -243,3 +244,57 @@ def test_the_fit_turns_the_dashed_layer_rule_on_where_the_maps_have_the_layer():
     _, plain = fit_line_settings([LaneMap.of(*blurred_map())], firm_rules=((0.0, 0.0),))
     _, typed = fit_line_settings([LaneMap.of(*blurred_map())], firm_rules=((0.0, 0.0),), dashed_layers=(0.0, 0.5))
     assert plain["candidates"] == typed["candidates"]
+
+
+def median_map() -> tuple:
+    """Two yellow lines edging a median 30 cells (4.69 m) apart, rows 40 and 70, and a
+    double yellow line alone at row 130 (9.38 m from the nearer), all blurred into bands
+    5 cells wide (0.78 m); and their truth."""
+    bands = sum(east_band(SHAPE, row, 5, [(20, 600)]) for row in (40, 70, 130))
+    raster = raster_of({"lane_yellow": bands})
+    x = np.array([20 * R, 600 * R])
+
+    def line(row: float, style: str) -> LaneLine:
+        return LaneLine(np.column_stack([x, np.full(2, row_y(row))]), "yellow", style)
+
+    return raster, MapVectors([line(42.5, "solid"), line(72.5, "solid"), line(132.5, "double_solid")], [], [])
+
+
+def test_two_wide_lines_edging_a_median_are_single_and_solid():
+    raster, _ = median_map()
+    wide = LineSettings(double_width_m=0.5)
+    assert styles(vectorize_raster(raster, wide)) == ["double_solid"] * 3
+    median = replace(wide, median_partner_m=6.0)
+    assert styles(vectorize_raster(raster, median)) == ["solid", "solid", "double_solid"]
+    # A median wider than the rule's reach leaves the lines as their width reads them.
+    assert styles(vectorize_raster(raster, replace(wide, median_partner_m=4.0))) == ["double_solid"] * 3
+    # The rule overrides the dashed rules as well: a median's edge lines are solid.
+    thin = LineSettings(dashed_width_m=0.9, double_width_m=0.9, median_partner_m=6.0)
+    assert styles(vectorize_raster(raster, thin)) == ["solid", "solid", "dashed"]
+
+
+def test_partner_distances_skip_the_other_stripe_of_a_double_line():
+    def traced(y: float, x1: float = 90.0) -> TracedLine:
+        return TracedLine(np.array([[0.0, y], [x1, y]]), 1.0, 0.2, 0.9, np.zeros(1, np.float32))
+
+    lines = [traced(0.0), traced(0.3), traced(4.0), traced(20.0), traced(-3.0, x1=30.0)]
+    d = partner_distances(lines, beyond_m=0.45)
+    # Line 0: its stripe partner at 0.3 m does not count, the line 4 m off does; the short
+    # line 3 m off runs along a third of it (its median distance is farther).
+    assert d[0] == pytest.approx(4.0)
+    assert d[1] == pytest.approx(3.7)
+    assert d[3] == np.inf                                   # 16 m from the nearest: beyond the reach
+    assert d[4] == pytest.approx(3.0)                       # the long line runs along all of it
+    assert np.isinf(partner_distances(lines[:1], beyond_m=0.45)).all()
+
+
+def test_the_fit_turns_the_median_rule_on_where_it_reads_better():
+    raster, truth = median_map()
+    reading, report = fit_line_settings([LaneMap.of(raster, truth)], firm_rules=((0.0, 0.0),))
+    assert report["after"]["style_accuracy"] == pytest.approx(1.0)
+    assert reading.yellow.median_partner_m == 6.0           # the smallest of the grid that reaches 4.69 m
+    assert report["yellow"]["settings"]["median_partner_m"] == 6.0
+    assert reading.yellow.double_width_m < 0.78
+    # With the rule off the three bands read alike: two lines of three right at best.
+    _, off = fit_line_settings([LaneMap.of(raster, truth)], firm_rules=((0.0, 0.0),), median_partners_m=(0.0,))
+    assert off["after"]["style_accuracy"] == pytest.approx(2 / 3, abs=0.01)
