@@ -131,8 +131,12 @@ def add_classes_command(checkpoint: Path, config_name: str, like: tuple[str, ...
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path),
               help="The checkpoint to write: CHECKPOINT with the fitted settings (a new file).")
 @click.option("--every", default=1, show_default=True, help="Fuse every n-th frame of each log.")
+@click.option("--only", "only", default=None, metavar="RULES",
+              help="Fit just these rules (comma-separated: solid_coverage, dashed_width_m, double_width_m, firm, "
+                   "dashed_layer, median_partner_m), keeping CHECKPOINT's others [all].")
 @json_option
-def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every: int, as_json: bool) -> None:
+def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every: int, only: str | None,
+                      as_json: bool) -> None:
     """Fit the paint coverage and widths that tell dashed, solid and double lane lines
     apart in the maps CHECKPOINT builds, on LOGS (validation or tuning logs with a map:
     never those you report figures on), and write CHECKPOINT with them as --out. Builds, eval and exports with
@@ -142,16 +146,20 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     from hdmap.errors import FormatError, OutputError
     from hdmap.model.checkpoint import load_checkpoint, save_with_entry
     from hdmap.shipped import resolve_weights
-    from hdmap.vectorize.fit import fit_line_settings, lane_maps
+    from hdmap.vectorize.fit import FIT_RULES, fit_line_settings, lane_maps
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LineSettings, lane_reading
 
     weights = resolve_weights(checkpoint)
+    only_rules = None if only is None else tuple(r.strip() for r in only.split(",") if r.strip())
+    if only_rules is not None and (not only_rules or set(only_rules) - set(FIT_RULES)):
+        raise click.BadParameter(f"{only!r}; expected some of {', '.join(FIT_RULES)}, comma-separated",
+                                 param_hint="--only")
     if out.exists():
         raise OutputError(f"{out}: exists; fit-lines writes a new checkpoint (remove it or pick another name)")
     base = lane_reading(load_checkpoint(weights).get(LINE_SETTINGS_KEY), str(weights))
     maps = lane_maps(weights, expand_logs(list(logs)), every, progress=not as_json)
     try:
-        reading, report = fit_line_settings(maps, base)
+        reading, report = fit_line_settings(maps, base, only=only_rules)
     except ValueError as err:
         raise FormatError(f"{', '.join(map(str, logs))}: {err}") from err
     save_with_entry(weights, out, LINE_SETTINGS_KEY, to_dict(reading))
@@ -164,8 +172,10 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
         firm = (f", or firm along less than {s.firm_share:.0%} (within {s.firm_margin:g} log-odds of its firmest)"
                 if s.firm_share else "")
         firm += f", or where the dashed layer averages {s.dashed_layer:.0%} or more" if s.dashed_layer else ""
+        median = (f", single and solid with another line {s.double_spacing_m:g}-{s.median_partner_m:g} m beside it"
+                  if s.median_partner_m else "")
         return (f"dashed below {s.solid_coverage:.0%} coverage or {s.dashed_width_m:.2f} m wide{firm}, "
-                f"double above {s.double_width_m:.2f} m")
+                f"double above {s.double_width_m:.2f} m{median}")
 
     widths = "; ".join(f"{color}: {rules(s)}" for color, s in (("white", reading.white), ("yellow", reading.yellow)))
     click.echo(f"{out}: {widths}; style right for {a['style_accuracy']:.1%} of {a['matched_length_m']:.0f} m of "

@@ -65,6 +65,9 @@ DASHED_LAYERS = (0.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 # models' maps blur as wide as a double line (0.38-0.48 m against 0.51-0.56 m, their
 # partner 2.5-6.4 m away; cpu_hdmap on 26 validation and tuning worlds).
 MEDIAN_PARTNERS_M = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0)
+# The rules a fit can be limited to (`fit_line_settings(only=...)`): "firm" is the pair
+# (firm_margin, firm_share).
+FIT_RULES = ("solid_coverage", "dashed_width_m", "double_width_m", "firm", "dashed_layer", "median_partner_m")
 
 
 @dataclass(frozen=True, eq=False)
@@ -212,17 +215,20 @@ def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
                       coverages: tuple[float, ...] = SOLID_COVERAGES,
                       firm_rules: tuple[tuple[float, float], ...] = FIRM_RULES,
                       dashed_layers: tuple[float, ...] = DASHED_LAYERS,
-                      median_partners_m: tuple[float, ...] = MEDIAN_PARTNERS_M) -> tuple[LaneReading, dict[str, Any]]:
+                      median_partners_m: tuple[float, ...] = MEDIAN_PARTNERS_M,
+                      only: tuple[str, ...] | None = None) -> tuple[LaneReading, dict[str, Any]]:
     """Per colour, the `dashed_width_m`, `double_width_m`, `solid_coverage`,
-    (`firm_margin`, `firm_share`), `median_partner_m` and `dashed_layer` (from the grids; the other settings as
-    in `base`) that read the styles of `maps` best; `dashed_layer` only where the maps
-    have the `lane_dashed` layer (else it stays as in `base`).
+    (`firm_margin`, `firm_share`), `median_partner_m` and `dashed_layer` (from the grids;
+    the other settings as in `base`) that read the styles of `maps` best; `dashed_layer`
+    only where the maps have the `lane_dashed` layer (else it stays as in `base`).
+    `only`: fit just these of `FIT_RULES`, the others kept as in `base` (a rule added to
+    weights whose other rules were fitted before).
 
-    The search tries every combination (dashed-layer rule, firmness rule, coverage, double
-    width, then dashed width, each in grid order: the rules off first, the values from the
-    smallest); a candidate must score strictly better than the best so far, so ties keep
-    the rules off and the smaller values, and the fit is deterministic. Each map scores a
-    labelling of its lines once (`LaneMap.attribute_sums`), which keeps the full grid cheap.
+    The search tries every combination (dashed-layer rule, median rule, firmness rule,
+    coverage, double width, then dashed width, each in grid order: the rules off first,
+    the values from the smallest); a candidate must score strictly better than the best
+    so far, so ties keep the rules off and the smaller values, and the fit is
+    deterministic.
 
     Returns:
         (reading, report): the report has "before" and "after" (`style_accuracy` of `base`
@@ -230,28 +236,42 @@ def fit_line_settings(maps: list[LaneMap], base: LaneReading | None = None,
         "candidates" (how many were tried).
 
     Raises:
-        ValueError: no map holds a matched lane line (nothing to fit on).
+        ValueError: no map holds a matched lane line (nothing to fit on), or `only` names
+            no rule of `FIT_RULES`.
     """
     base = base or LaneReading()
+    fitting = set(FIT_RULES if only is None else only)
+    if not fitting or fitting - set(FIT_RULES):
+        raise ValueError(f"rules to fit: {', '.join(sorted(fitting - set(FIT_RULES))) or 'none'}; expected some of "
+                         f"{', '.join(FIT_RULES)}")
     before = style_accuracy(maps, base)
     if not before["matched_length_m"]:
         raise ValueError("no lane line of these maps matches the logs' own; nothing to fit the styles on")
     fitted, report, tried = {}, {}, 0
-    # (coverage, dashed width, double width) of each candidate, as (K, 1) columns, in the
-    # search order (coverage, then double width, then dashed width, from the smallest).
-    grid = [(c, dashed, double) for c, double, dashed in itertools.product(coverages, double_widths_m, dashed_widths_m)
-            if dashed <= double]
-    thresholds = tuple(np.array(column, np.float64)[:, None] for column in zip(*grid, strict=True))
+
+    def grid_of(rule: str, values: tuple, kept: Any) -> tuple:
+        return values if rule in fitting else (kept,)
+
     for color in ("white", "yellow"):
         alone = [m.only(color) for m in maps if color in m.skeletons]
         best = base.of(color)
+        # (coverage, dashed width, double width) of each candidate, as (K, 1) columns, in the
+        # search order (coverage, then double width, then dashed width, from the smallest).
+        grid = [(c, dashed, double) for c, double, dashed in itertools.product(
+                    grid_of("solid_coverage", coverages, best.solid_coverage),
+                    grid_of("double_width_m", double_widths_m, best.double_width_m),
+                    grid_of("dashed_width_m", dashed_widths_m, best.dashed_width_m)) if dashed <= double]
+        thresholds = tuple(np.array(column, np.float64)[:, None] for column in zip(*grid, strict=True))
         start = style_accuracy(alone, best) if alone else {"matched_length_m": 0.0}
         if not start["matched_length_m"]:   # nothing of this colour to fit on: keep what it was
             fitted[color] = best
             continue
         best_acc = start["style_accuracy"] or 0.0
         typed = any(np.isfinite(m.skeletons[color].dashed).any() for m in alone)
-        rules = itertools.product(dashed_layers if typed else (best.dashed_layer,), median_partners_m, firm_rules)
+        rules = itertools.product(
+            grid_of("dashed_layer", dashed_layers if typed else (best.dashed_layer,), best.dashed_layer),
+            grid_of("median_partner_m", median_partners_m, best.median_partner_m),
+            grid_of("firm", firm_rules, (best.firm_margin, best.firm_share)))
         for layer, partner, (margin, share) in rules:
             rule = replace(base.of(color), firm_margin=float(margin), firm_share=float(share),
                            dashed_layer=float(layer), median_partner_m=float(partner))

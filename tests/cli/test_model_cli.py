@@ -128,6 +128,27 @@ def test_fit_lines_writes_the_checkpoint_with_the_widths_that_read_styles_best(t
         assert ("firm along less than" in rules) == bool(reading.of(color).firm_share)
 
 
+def test_fit_lines_only_fits_the_named_rules_and_keeps_the_others(tmp_path):
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
+
+    example = PROJECT_ROOT / "examples" / "sim-0042"
+    shipped = lane_reading(load_checkpoint(PROJECT_ROOT / "hdmap" / "weights" / "cpu_hdmap.pt")[LINE_SETTINGS_KEY],
+                           "cpu_hdmap")
+    out = tmp_path / "median.pt"
+    result = CliRunner().invoke(cli, ["model", "fit-lines", "cpu_hdmap", str(example), "--every", "8",
+                                      "--only", "median_partner_m", "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    reading = lane_reading(load_checkpoint(out)[LINE_SETTINGS_KEY], str(out))
+    for color in ("white", "yellow"):
+        kept, got = shipped.of(color), reading.of(color)
+        assert (got.solid_coverage, got.dashed_width_m, got.double_width_m, got.firm_margin, got.firm_share) == \
+            (kept.solid_coverage, kept.dashed_width_m, kept.double_width_m, kept.firm_margin, kept.firm_share)
+    bad = CliRunner().invoke(cli, ["model", "fit-lines", "cpu_hdmap", str(example), "--only", "median,width",
+                                   "--out", str(tmp_path / "bad.pt")])
+    assert bad.exit_code != 0 and "--only" in bad.output and "median_partner_m" in bad.output
+    assert not (tmp_path / "bad.pt").exists()
+
+
 def test_calibrate_writes_the_checkpoint_with_offsets_that_pack_keeps(tmp_path):
     from hdmap.model.calibration import OFFSETS_KEY
 

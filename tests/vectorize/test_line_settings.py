@@ -14,7 +14,7 @@ from hdmap.errors import ConfigError
 from hdmap.export.raster import MapRaster
 from hdmap.vectorize.elements import LaneLine, MapVectors
 from hdmap.vectorize.extract import vectorize_raster
-from hdmap.vectorize.fit import LaneMap, fit_line_settings, style_accuracy
+from hdmap.vectorize.fit import MEDIAN_PARTNERS_M, LaneMap, fit_line_settings, style_accuracy
 from hdmap.vectorize.lines import LaneReading, LineSettings, TracedLine, lane_reading, partner_distances
 from tests.vectorize.test_vectorize import R, east_band, raster_of, row_y
 
@@ -298,3 +298,15 @@ def test_the_fit_turns_the_median_rule_on_where_it_reads_better():
     # With the rule off the three bands read alike: two lines of three right at best.
     _, off = fit_line_settings([LaneMap.of(raster, truth)], firm_rules=((0.0, 0.0),), median_partners_m=(0.0,))
     assert off["after"]["style_accuracy"] == pytest.approx(2 / 3, abs=0.01)
+
+
+def test_a_fit_limited_to_one_rule_keeps_the_others_as_they_were():
+    raster, truth = median_map()
+    base = LaneReading(yellow=LineSettings(dashed_width_m=0.1, double_width_m=0.5, solid_coverage=0.8))
+    reading, report = fit_line_settings([LaneMap.of(raster, truth)], base, only=("median_partner_m",))
+    y = reading.yellow
+    assert (y.dashed_width_m, y.double_width_m, y.solid_coverage, y.median_partner_m) == (0.1, 0.5, 0.8, 6.0)
+    assert report["after"]["style_accuracy"] == pytest.approx(1.0)
+    assert report["candidates"] == len(MEDIAN_PARTNERS_M)    # one candidate per value (yellow lines alone)
+    with pytest.raises(ValueError, match="rules to fit: widths"):
+        fit_line_settings([LaneMap.of(raster, truth)], only=("widths",))
