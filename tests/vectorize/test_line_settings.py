@@ -310,3 +310,33 @@ def test_a_fit_limited_to_one_rule_keeps_the_others_as_they_were():
     assert report["candidates"] == len(MEDIAN_PARTNERS_M)    # one candidate per value (yellow lines alone)
     with pytest.raises(ValueError, match="rules to fit: widths"):
         fit_line_settings([LaneMap.of(raster, truth)], only=("widths",))
+
+
+def test_the_grid_fit_picks_what_scoring_each_candidate_alone_picks():
+    """The fit labels a rule setting's candidates at once and scores each distinct
+    labelling once; scoring every candidate with `style_accuracy`, in the same order and
+    with the same strict-improvement rule, must pick the same settings."""
+    maps = [LaneMap.of(*blurred_map()), LaneMap.of(*median_map()), LaneMap.of(*half_filled_map())]
+    grids = {"dashed_widths_m": (0.0, 0.2, 0.3, 0.5), "double_widths_m": (0.3, 0.5, 0.7, 0.9),
+             "coverages": (0.75, 0.9), "firm_rules": ((0.0, 0.0),), "median_partners_m": (0.0, 4.0, 6.0)}
+    reading, report = fit_line_settings(maps, **grids)
+    for color in ("white", "yellow"):
+        alone = [m.only(color) for m in maps if color in m.skeletons]
+        best = LineSettings()
+        best_acc = style_accuracy(alone, best)["style_accuracy"]
+        for partner in grids["median_partners_m"]:
+            for coverage in grids["coverages"]:
+                for double in grids["double_widths_m"]:
+                    for dashed in grid_values(grids["dashed_widths_m"], double):
+                        candidate = LineSettings(solid_coverage=coverage, dashed_width_m=dashed, double_width_m=double,
+                                                 median_partner_m=partner)
+                        acc = style_accuracy(alone, candidate)["style_accuracy"]
+                        if acc > best_acc + 1e-9:
+                            best, best_acc = candidate, acc
+        assert reading.of(color) == best
+        assert report[color]["after"]["style_accuracy"] == pytest.approx(best_acc)
+    assert reading.yellow.median_partner_m == 6.0 and reading.white.dashed_width_m == 0.2   # not the defaults
+
+
+def grid_values(dashed_widths_m: tuple[float, ...], double_width_m: float) -> list[float]:
+    return [d for d in dashed_widths_m if d <= double_width_m]
