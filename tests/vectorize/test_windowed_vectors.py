@@ -4,6 +4,7 @@ raster, whatever the window size, with reads bounded by a window and its margin.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -70,6 +71,18 @@ def test_the_elements_are_the_whole_rasters_whatever_the_windows(window_px, sett
     assert len(cols_of(dashed.points_m)) > 1
     assert len(cols_of(whole.crossings[0].polygon_m)) == 2
     same_elements(vectorize_raster(raster, settings, window_px=window_px), whole)
+
+
+@pytest.mark.parametrize("window_px", [37, 150])
+def test_the_median_rule_reads_the_whole_maps_lines_whatever_the_windows(window_px):
+    # The white lines of rows 99 and 150 run 8 m apart: with the rule reaching 10 m each is
+    # the other's partner, read solid, though the windows hold them in separate pieces.
+    raster = city_block()
+    median = replace(FITTED, median_partner_m=10.0)
+    whole = vectorize_raster(raster, median)
+    styles = lambda v: [ln.style for ln in v.lane_lines if ln.color == "white"]  # noqa: E731
+    assert "dashed" in styles(vectorize_raster(raster, FITTED)) and "dashed" not in styles(whole)
+    same_elements(vectorize_raster(raster, median, window_px=window_px), whole)
 
 
 def test_a_line_and_a_crossing_split_by_a_window_border_stay_one():
