@@ -41,7 +41,6 @@ from hdmap.vectorize.lines import (
     Skeleton,
     TracedLine,
     line_measures,
-    read_lines,
     style_flags,
     style_grid,
     style_names,
@@ -112,10 +111,14 @@ class LaneMap:
         return cls(skeletons, region, clipped(lanes, region), raster.city_transform(), raster.resolution_m)
 
     def lines(self, settings: LineSettings | LaneReading) -> MapVectors:
-        """The map's lane lines read with `settings`, clipped to its region."""
+        """The map's lane lines read with `settings` (as `read_lines` reads them, from the
+        kept measures), clipped to its region."""
         reading = LaneReading.of_settings(settings)
-        found = [line for color in self.skeletons for line in read_lines(self.traced(color, reading.of(color)), color,
-                                                                        reading.of(color))]
+        found = []
+        for color in self.skeletons:
+            s = reading.of(color)
+            styles = style_names(*style_flags(self.measures(color, s), s))
+            found += styled_lines(self.traced(color, s), color, styles, s)
         return clipped(MapVectors(found, [], []), self.region)
 
     def attribute_sums(self, settings: LineSettings | LaneReading) -> AttributeSums:
