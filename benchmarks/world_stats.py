@@ -7,8 +7,9 @@ segments, plus a drive): carriageway width across each lane, lanes per direction
 width, junction arms and the angles between neighbouring arms, the drivable share of the
 40 x 40 m BEV every 5 m along a drive and the share of that drivable area left of the ego
 (the BEV's left half: a network learns where road lies beside it), the painted share of
-each lane's two boundaries (0, 0.5 or 1; junction lanes left out), and whether each painted
-white line between two vehicle lanes is solid (1) or dashed (0). Sources: N "grid" worlds, N "varied" worlds,
+each lane's two boundaries (0, 0.5 or 1; junction lanes left out), whether each painted
+white line between two vehicle lanes is solid (1) or dashed (0), and whether each yellow
+line between two opposing lanes is one solid line (1) or dashed or double (0). Sources: N "grid" worlds, N "varied" worlds,
 N "detailed" worlds (all driven by the simulator's own routes) and the real log's map with
 its own poses. Writes `stats.json`, `stats.md` (a table of medians and ranges) and
 `stats.png` (histograms: grid blue, varied orange, detailed green, Argoverse 2 black) into
@@ -38,7 +39,7 @@ from hdmap.geometry.grid import BevGrid
 
 AV2_LOG = Path(__file__).resolve().parents[1] / "../shared/data/av2/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 METRICS = ("road_width_m", "lanes_per_direction", "lane_width_m", "junction_arms", "arm_angle_deg",
-           "drivable_fraction", "drivable_left_share", "painted_boundaries", "solid_lane_lines")
+           "drivable_fraction", "drivable_left_share", "painted_boundaries", "solid_lane_lines", "solid_centre_lines")
 
 
 def _resampled(line: np.ndarray, n: int = 12) -> np.ndarray:
@@ -60,6 +61,7 @@ def cross_sections(vector_map: VectorMap, step_m: float = 10.0) -> dict[str, lis
                                                           + (LaneMark.parse(la.right_mark_type) is not None) / 2
                                                           for la in lanes]}
     out["solid_lane_lines"] = solid_lane_lines(lanes)
+    out["solid_centre_lines"] = solid_centre_lines(lanes)
     for c in centres:
         line = LineString(c)
         for s in np.arange(step_m / 2, line.length, step_m):
@@ -82,16 +84,26 @@ def cross_sections(vector_map: VectorMap, step_m: float = 10.0) -> dict[str, lis
     return out
 
 
-def solid_lane_lines(lanes: list) -> list[float]:
-    """1 for each solid and 0 for each dashed white line that two of `lanes` share (the line
-    between two vehicle lanes: its ends, either way round, are both lanes' boundary ends)."""
+def shared_marks(lanes: list) -> list[str]:
+    """The mark type of each boundary two of `lanes` share (its ends, either way round, are
+    both lanes' boundary ends): the lines between two lanes, of one direction or opposing."""
     marks: dict[tuple, list[str]] = {}
     for la in lanes:
         for line, mark in ((la.left_boundary_m, la.left_mark_type), (la.right_boundary_m, la.right_mark_type)):
             ends = np.round(line[[0, -1], :2], 1)
             marks.setdefault(min(tuple(ends.ravel()), tuple(ends[::-1].ravel())), []).append(mark)
-    return [float(m[0] == "SOLID_WHITE") for m in marks.values()
-            if len(m) == 2 and m[0] in ("SOLID_WHITE", "DASHED_WHITE")]
+    return [m[0] for m in marks.values() if len(m) == 2]
+
+
+def solid_lane_lines(lanes: list) -> list[float]:
+    """1 for each solid and 0 for each dashed white line between two of `lanes`."""
+    return [float(m == "SOLID_WHITE") for m in shared_marks(lanes) if m in ("SOLID_WHITE", "DASHED_WHITE")]
+
+
+def solid_centre_lines(lanes: list) -> list[float]:
+    """1 for each single solid and 0 for each dashed or double yellow line between two of
+    `lanes` (two opposing lanes: a yellow line parts the directions)."""
+    return [float(m == "SOLID_YELLOW") for m in shared_marks(lanes) if "YELLOW" in m]
 
 
 def junction_arms(vector_map: VectorMap, centres: np.ndarray, radii: np.ndarray) -> dict[str, list[float]]:

@@ -59,6 +59,9 @@ class Road:
             kerb or parking strip) or "none" (an unmarked street: every boundary NONE).
         lane_lines: how the white lines between two lanes of one direction are painted,
             "dashed" or "solid" (lane changes discouraged; where `markings` paints them).
+        centre_line: how the yellow centre line of an undivided road of one lane per
+            direction is painted: "dashed" (passing allowed) or "solid" (one solid yellow
+            line, no passing); wider roads part their directions by a double line or a median.
     """
 
     start: int
@@ -71,6 +74,7 @@ class Road:
     median: str = "none"
     markings: str = "full"
     lane_lines: str = "dashed"
+    centre_line: str = "dashed"
 
     @property
     def lane_edge_m(self) -> float:
@@ -342,6 +346,11 @@ class VariedConfig:
             lines between those lanes are solid white (`Road.lane_lines`), not dashed: of
             the white boundaries between two vehicle lanes of the shared Argoverse 2 log,
             68 % of the length is solid (`benchmarks/world_stats.py`, "solid_lane_lines").
+        solid_centre_line_fraction: share of undivided roads of one lane per direction whose
+            yellow centre line is one solid line (`Road.centre_line`), not dashed. The shared
+            Argoverse 2 log's yellow lines between two opposing lanes are all single solid
+            (`benchmarks/world_stats.py`, "solid_centre_lines"); dashed ones are common on
+            other streets, so both are drawn.
     """
 
     extent_m: tuple[float, float] = (520.0, 520.0)
@@ -363,9 +372,11 @@ class VariedConfig:
     unmarked_fraction: float = 0.3
     edge_line_fraction: float = 0.5
     solid_lane_line_fraction: float = 0.5
+    solid_centre_line_fraction: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in ("unmarked_fraction", "edge_line_fraction", "solid_lane_line_fraction"):
+        for name in ("unmarked_fraction", "edge_line_fraction", "solid_lane_line_fraction",
+                     "solid_centre_line_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if len(self.lanes_weights) != 4 or min(self.lanes_weights) < 0 or sum(self.lanes_weights) <= 0:
@@ -661,22 +672,26 @@ MARKINGS = ("full", "no_edge", "none")
 
 
 def with_markings(seed: int, roads: list[Road], cfg: VariedConfig) -> list[Road]:
-    """`roads` with their `markings` and `lane_lines` drawn (`VariedConfig.unmarked_fraction`,
-    `edge_line_fraction`, `solid_lane_line_fraction`), each from a stream of its own: the
-    world's geometry for a seed, and the markings drawn before solid lane lines, stay what
+    """`roads` with their `markings`, `lane_lines` and `centre_line` drawn
+    (`VariedConfig.unmarked_fraction`, `edge_line_fraction`, `solid_lane_line_fraction`,
+    `solid_centre_line_fraction`), each from a stream of its own: the world's geometry for a
+    seed, and the markings drawn before solid lane lines and solid centre lines, stay what
     they were without them."""
     rng = np.random.default_rng([seed, 2])
     solid_rng = np.random.default_rng([seed, 3])
+    centre_rng = np.random.default_rng([seed, 4])
     out = []
     for road in roads:
         unmarked, edge = rng.random(2)
-        solid = solid_rng.random()
+        solid, solid_centre = solid_rng.random(), centre_rng.random()
         if road.median == "none" and unmarked < cfg.unmarked_fraction:
             markings = "none"
         else:
             markings = "full" if edge < cfg.edge_line_fraction else "no_edge"
         lane_lines = "solid" if road.lanes_per_direction >= 2 and solid < cfg.solid_lane_line_fraction else "dashed"
-        out.append(replace(road, markings=markings, lane_lines=lane_lines))
+        one_lane = road.lanes_per_direction == 1 and road.median == "none"
+        centre_line = "solid" if one_lane and solid_centre < cfg.solid_centre_line_fraction else "dashed"
+        out.append(replace(road, markings=markings, lane_lines=lane_lines, centre_line=centre_line))
     return out
 
 
@@ -728,10 +743,13 @@ def _lanes_and_crossings(roads: list[Road], radii: np.ndarray):
 
 def _centre_mark(road: Road) -> str:
     """Mark type of each direction's innermost lane boundary: a single yellow line along
-    either edge of a median (the two are `median_m` apart), otherwise the centreline's."""
+    either edge of a median (the two are `median_m` apart), otherwise the centreline's: double
+    solid on wider roads, one line as `Road.centre_line` says on roads of one lane each way."""
     if road.median != "none":
         return "SOLID_YELLOW"
-    return "DOUBLE_SOLID_YELLOW" if road.lanes_per_direction >= 2 else "DASHED_YELLOW"
+    if road.lanes_per_direction >= 2:
+        return "DOUBLE_SOLID_YELLOW"
+    return "SOLID_YELLOW" if road.centre_line == "solid" else "DASHED_YELLOW"
 
 
 def place_buildings(rng: np.random.Generator, keep_out, sample_pose, count: int) -> list[Building]:

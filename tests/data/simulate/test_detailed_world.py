@@ -398,3 +398,33 @@ def test_a_solid_lane_line_is_unbroken_paint_in_the_map_and_in_the_render():
             assert set(colours) == {"white"} and all(labels), colours
         else:
             assert "asphalt" in colours and "white" in colours and not all(labels), colours
+
+
+def test_a_solid_centre_line_is_one_unbroken_yellow_line_in_the_map_and_in_the_render():
+    """The same one-lane road of one seed with its yellow centre line dashed and solid
+    (`Road.centre_line`): along 12 m of the centreline the dashed one shows asphalt in its
+    gaps, in the render and in the ground truth, the solid one yellow paint all along; and
+    the map archive holds it as one SOLID_YELLOW line, not a double one."""
+    cfg = dict(unmarked_fraction=0.0, edge_line_fraction=1.0)
+    dashed = generate_detailed_world(1, VariedConfig(**cfg, solid_centre_line_fraction=0.0))
+    solid = generate_detailed_world(1, VariedConfig(**cfg, solid_centre_line_fraction=1.0))
+    taken = {b.road for b in solid.features.bus_stops} | {d.road for d in solid.features.lane_drops}
+    i = max((k for k, r in enumerate(solid.roads) if r.lanes_per_direction == 1 and r.median == "none"
+             and not r.parking and k not in taken), key=lambda k: solid.roads[k].path.length_m)
+    road = solid.roads[i]
+    assert (solid.roads[i].centre_line, dashed.roads[i].centre_line) == ("solid", "dashed")
+    marks = lambda w: {m for la in w.lanes for m in (la.left_mark_type, la.right_mark_type)}  # noqa: E731
+    assert "DASHED_YELLOW" in marks(dashed) and "DASHED_YELLOW" not in marks(solid)
+    s = road.path.length_m / 2
+    target = _point(solid, i, s + 6.0, 1, 0.0)
+    for world, unbroken in ((solid, True), (dashed, False)):
+        view = _View(world, _looking_at(world, i, s, 1, target, back_m=20.0, out_m=road.lane_width_m / 2))
+        along = [_point(world, i, s + ds, 1, 0.0) for ds in np.arange(0.0, 12.0, 0.5)]
+        colours = [view.colour(xy) for xy in along]
+        labels = [view.label(xy, "lane_yellow") for xy in along]
+        if unbroken:
+            assert set(colours) == {"yellow"} and all(labels), colours
+            beside = [_point(world, i, s + ds, 1, 0.3) for ds in np.arange(0.0, 12.0, 0.5)]
+            assert "yellow" not in {view.colour(xy) for xy in beside}          # one stripe, not two
+        else:
+            assert "asphalt" in colours and "yellow" in colours and not all(labels), colours

@@ -330,7 +330,45 @@ def test_the_stage9_config_makes_the_worlds_of_before_solid_lane_lines(worlds):
     world = generate_varied_world(0, config.varied)
     assert {r.lane_lines for r in world.roads} == {"dashed"}
     assert [r.markings for r in world.roads] == [r.markings for r in worlds[0].roads]
-    assert config.varied == VariedConfig(solid_lane_line_fraction=0.0)
+    assert config.varied == VariedConfig(solid_lane_line_fraction=0.0, solid_centre_line_fraction=0.0)
+
+
+def test_solid_centre_lines_follow_their_fraction_on_undivided_one_lane_roads_alone(worlds):
+    dashed = generate_varied_world(0, VariedConfig(solid_centre_line_fraction=0.0))
+    solid = generate_varied_world(0, VariedConfig(solid_centre_line_fraction=1.0))
+    default = worlds[0]
+    for other in (dashed, solid):      # a stream of its own: geometry and the other markings stay
+        assert all(a.equals(b) for a, b in zip(other.drivable, default.drivable, strict=True))
+        assert [(r.markings, r.lane_lines) for r in other.roads] == [(r.markings, r.lane_lines) for r in default.roads]
+    one_lane = [k for k, r in enumerate(default.roads) if r.lanes_per_direction == 1 and r.median == "none"]
+    assert one_lane and all(r.centre_line == "dashed" for r in dashed.roads)
+    assert [k for k, r in enumerate(solid.roads) if r.centre_line == "solid"] == one_lane
+    assert {default.roads[k].centre_line for k in one_lane} == {"dashed", "solid"}        # 0.5 by default
+    # The map archive carries them: the boundary two opposing lanes of a one-lane road share
+    # is one solid yellow line (or none on an unmarked street), never a double one.
+    shared = [a.left_mark_type for a in solid.lanes for b in solid.lanes if a is not b
+              and a.left_boundary_m.shape == b.left_boundary_m.shape
+              and np.allclose(a.left_boundary_m, b.left_boundary_m[::-1])]
+    assert "SOLID_YELLOW" in shared and "DASHED_YELLOW" not in shared
+    dashed_shared = [a.left_mark_type for a in dashed.lanes for b in dashed.lanes if a is not b
+                     and a.left_boundary_m.shape == b.left_boundary_m.shape
+                     and np.allclose(a.left_boundary_m, b.left_boundary_m[::-1])]
+    assert "DASHED_YELLOW" in dashed_shared and set(shared) - set(dashed_shared) == {"SOLID_YELLOW"}
+    with pytest.raises(ConfigError, match="solid_centre_line_fraction"):
+        VariedConfig(solid_centre_line_fraction=1.5)
+
+
+def test_the_stage12_config_makes_the_worlds_of_before_solid_centre_lines(worlds):
+    """configs/simulation_stage12.toml (the README's stage 12 worlds) keeps every single
+    yellow centre line dashed and the rest of today's markings."""
+    from hdmap.config import from_dict, read_toml
+
+    path = Path(__file__).resolve().parents[3] / "configs" / "simulation_stage12.toml"
+    config = from_dict(SimulationConfig, read_toml(path), str(path))
+    world = generate_varied_world(0, config.varied)
+    assert {r.centre_line for r in world.roads} == {"dashed"}
+    assert [(r.markings, r.lane_lines) for r in world.roads] == [(r.markings, r.lane_lines) for r in worlds[0].roads]
+    assert config.varied == VariedConfig(solid_centre_line_fraction=0.0)
 
 
 def test_the_painted_config_makes_the_worlds_of_before_unmarked_streets():
