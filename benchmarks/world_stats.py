@@ -11,9 +11,9 @@ each lane's two boundaries (0, 0.5 or 1; junction lanes left out), whether each 
 white line between two vehicle lanes is solid (1) or dashed (0), and whether each yellow
 line between two opposing lanes is one solid line (1) or dashed or double (0). Sources: N
 "grid" worlds, N "varied" worlds, N "detailed" worlds (all driven by the simulator's own
-routes) and the real log's map with its own poses. Writes `stats.json`, `stats.md` (a table of medians and ranges) and
-`stats.png` (histograms: grid blue, varied orange, detailed green, Argoverse 2 black) into
-`--out`, and prints the table.
+routes) and the real log's map with its own poses. Writes `stats.json`, `stats.md` (a
+table of medians and ranges) and `stats.png` (histograms: grid blue, varied orange,
+detailed green, Argoverse 2 black) into `--out`, and prints the table.
 """
 
 from __future__ import annotations

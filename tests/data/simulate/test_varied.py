@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 from shapely.geometry import LineString, Point, Polygon
 from shapely.ops import unary_union
 
+from hdmap.config import from_dict, read_toml
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import GroundTruthRasterizer, class_set
 from hdmap.data.records import LaneMark
@@ -320,13 +321,24 @@ def test_solid_lane_lines_follow_their_fraction_on_multi_lane_roads_alone(worlds
         VariedConfig(solid_lane_line_fraction=-0.1)
 
 
+def _simulation_config(name: str) -> SimulationConfig:
+    """The `SimulationConfig` of configs/NAME.toml."""
+    path = Path(__file__).resolve().parents[3] / "configs" / f"{name}.toml"
+    return from_dict(SimulationConfig, read_toml(path), str(path))
+
+
+def _opposing_marks(world: World) -> list[str]:
+    """The mark type of each boundary two opposing lanes share (one lane's left boundary is
+    the other's, reversed)."""
+    return [a.left_mark_type for a in world.lanes for b in world.lanes if a is not b
+            and a.left_boundary_m.shape == b.left_boundary_m.shape
+            and np.allclose(a.left_boundary_m, b.left_boundary_m[::-1])]
+
+
 def test_the_stage9_config_makes_the_worlds_of_before_solid_lane_lines(worlds):
     """configs/simulation_stage9.toml (the README's stage 9) keeps every lane line dashed and
     the rest of today's markings."""
-    from hdmap.config import from_dict, read_toml
-
-    path = Path(__file__).resolve().parents[3] / "configs" / "simulation_stage9.toml"
-    config = from_dict(SimulationConfig, read_toml(path), str(path))
+    config = _simulation_config("simulation_stage9")
     world = generate_varied_world(0, config.varied)
     assert {r.lane_lines for r in world.roads} == {"dashed"}
     assert [r.markings for r in world.roads] == [r.markings for r in worlds[0].roads]
@@ -346,13 +358,8 @@ def test_solid_centre_lines_follow_their_fraction_on_undivided_one_lane_roads_al
     assert {default.roads[k].centre_line for k in one_lane} == {"dashed", "solid"}        # 0.5 by default
     # The map archive carries them: the boundary two opposing lanes of a one-lane road share
     # is one solid yellow line (or none on an unmarked street), never a double one.
-    shared = [a.left_mark_type for a in solid.lanes for b in solid.lanes if a is not b
-              and a.left_boundary_m.shape == b.left_boundary_m.shape
-              and np.allclose(a.left_boundary_m, b.left_boundary_m[::-1])]
+    shared, dashed_shared = _opposing_marks(solid), _opposing_marks(dashed)
     assert "SOLID_YELLOW" in shared and "DASHED_YELLOW" not in shared
-    dashed_shared = [a.left_mark_type for a in dashed.lanes for b in dashed.lanes if a is not b
-                     and a.left_boundary_m.shape == b.left_boundary_m.shape
-                     and np.allclose(a.left_boundary_m, b.left_boundary_m[::-1])]
     assert "DASHED_YELLOW" in dashed_shared and set(shared) - set(dashed_shared) == {"SOLID_YELLOW"}
     with pytest.raises(ConfigError, match="solid_centre_line_fraction"):
         VariedConfig(solid_centre_line_fraction=1.5)
@@ -361,10 +368,7 @@ def test_solid_centre_lines_follow_their_fraction_on_undivided_one_lane_roads_al
 def test_the_stage12_config_makes_the_worlds_of_before_solid_centre_lines(worlds):
     """configs/simulation_stage12.toml (the README's stage 12 worlds) keeps every single
     yellow centre line dashed and the rest of today's markings."""
-    from hdmap.config import from_dict, read_toml
-
-    path = Path(__file__).resolve().parents[3] / "configs" / "simulation_stage12.toml"
-    config = from_dict(SimulationConfig, read_toml(path), str(path))
+    config = _simulation_config("simulation_stage12")
     world = generate_varied_world(0, config.varied)
     assert {r.centre_line for r in world.roads} == {"dashed"}
     assert [(r.markings, r.lane_lines) for r in world.roads] == [(r.markings, r.lane_lines) for r in worlds[0].roads]
@@ -374,10 +378,7 @@ def test_the_stage12_config_makes_the_worlds_of_before_solid_centre_lines(worlds
 def test_the_painted_config_makes_the_worlds_of_before_unmarked_streets():
     """configs/simulation_painted.toml (the README's schedule of stages 1-8) paints every
     road, so its worlds are the ones the simulator made before `Road.markings`."""
-    from hdmap.config import from_dict, read_toml
-
-    path = Path(__file__).resolve().parents[3] / "configs" / "simulation_painted.toml"
-    config = from_dict(SimulationConfig, read_toml(path), str(path))
+    config = _simulation_config("simulation_painted")
     world = generate_varied_world(0, config.varied)
     assert {r.markings for r in world.roads} == {"full"} and {r.lane_lines for r in world.roads} == {"dashed"}
     assert all(m != "NONE" for la in world.lanes for m in (la.left_mark_type, la.right_mark_type))
