@@ -1,7 +1,8 @@
 """`hdmap model info`: parameters and FLOPs of a model config; `pack`: shipped-size
 checkpoints; `calibrate`: where a checkpoint's probabilities are cut into masks;
 `fit-lines`: how a checkpoint's lane paint is read into styled lines; `add-classes`: a
-checkpoint widened to a larger class set."""
+checkpoint widened to a larger class set; `add-branch`: a checkpoint whose thin classes get
+a decoder branch of their own."""
 
 from __future__ import annotations
 
@@ -123,6 +124,42 @@ def add_classes_command(checkpoint: Path, config_name: str, like: tuple[str, ...
                     half=is_packed(payload))
     click.echo(f"{out}: {model.config.classes!r} -> {wide.config.classes!r} ({', '.join(wide.classes)}), "
                f"{out.stat().st_size / 1e6:.1f} MB")
+
+
+@model_group.command("add-branch")
+@click.argument("checkpoint", type=click.Path(path_type=Path))
+@click.option("--config", "config_name", required=True,
+              help="Model config of the new network (packaged name or TOML path): CHECKPOINT's, with "
+                   "thin_branch_blocks set.")
+@click.option("--out", "out", required=True, type=click.Path(path_type=Path),
+              help="The checkpoint to write (a new file).")
+def add_branch_command(checkpoint: Path, config_name: str, out: Path) -> None:
+    """Give CHECKPOINT's thin classes (lane lines) a decoder branch of their own, copies of
+    its last blocks (hdmap.model.branch): the new network computes the same logits, so its
+    calibration offsets and line settings are kept. Fine-tune the branch alone with
+    `hdmap train --init OUT --config CONFIG` and `train_only = ["decoder.branch"]`."""
+    from hdmap.errors import ConfigError, OutputError
+    from hdmap.model.branch import branched
+    from hdmap.model.calibration import OFFSETS_KEY
+    from hdmap.model.checkpoint import is_packed, load_model, save_checkpoint
+    from hdmap.model.config import load_model_config
+    from hdmap.shipped import resolve_weights
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY
+
+    if out.exists():
+        raise OutputError(f"{out}: exists; add-branch writes a new checkpoint (remove it or pick another name)")
+    weights = resolve_weights(checkpoint)
+    model, payload = load_model(weights)   # the offsets stay apart from the weights, applied on use
+    try:
+        new = branched(model, load_model_config(config_name))
+    except ConfigError as err:
+        raise ConfigError(f"{weights}: {err}") from err
+    keep = {k: payload[k] for k in ("train_config", "train_logs", "val_logs", "history", OFFSETS_KEY,
+                                    LINE_SETTINGS_KEY) if k in payload}
+    save_checkpoint(out, new, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=keep,
+                    half=is_packed(payload))
+    click.echo(f"{out}: the {', '.join(new.classes[k] for k in new.decoder.thin)} decoded by a branch of "
+               f"{new.config.thin_branch_blocks} blocks, {out.stat().st_size / 1e6:.1f} MB")
 
 
 @model_group.command("fit-lines")

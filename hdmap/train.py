@@ -76,6 +76,10 @@ class TrainConfig:
             `hdmap.model.losses.bce_class_weights`). A training matter, not the network's:
             a fine-tuning stage may change it and still start from (`--init`) weights of
             the same model config.
+        train_only: names of the parts that train (parameter-name prefixes, e.g.
+            "decoder.branch" for the thin classes' branch and its head); every other weight
+            is frozen and its batch norm keeps its statistics (`frozen_except`). Empty, the
+            default: the whole network trains.
     """
 
     epochs: int = 12
@@ -94,6 +98,7 @@ class TrainConfig:
     precision: str = "auto"
     mirror: float = 0.0
     class_weights: dict[str, float] = field(default_factory=dict)
+    train_only: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.mirror <= 1.0:
@@ -363,6 +368,35 @@ def validate(model: FTVP, frames: FrameSet | CachedFrames, batch_size: int = 8, 
     return metrics.summary()
 
 
+def frozen_except(model: FTVP, prefixes: tuple[str, ...]) -> list[torch.nn.Parameter]:
+    """Freeze every parameter of `model` whose name starts with none of `prefixes` (all
+    train when empty) and return those that train.
+
+    Raises:
+        ConfigError: a prefix names no parameter of the model.
+    """
+    named = list(model.named_parameters())
+    if not prefixes:
+        return [p for _, p in named]
+    for prefix in prefixes:
+        if not any(name.startswith(prefix) for name, _ in named):
+            raise ConfigError(f"train_only {prefix!r} names no parameter of the {model.config.name!r} network "
+                              f"(its parts: {sorted({name.split('.')[0] for name, _ in named})})")
+    for name, p in named:
+        p.requires_grad_(name.startswith(prefixes))
+    return [p for _, p in named if p.requires_grad]
+
+
+def hold_frozen_statistics(model: torch.nn.Module, prefixes: tuple[str, ...]) -> None:
+    """Put the modules of `model` outside `prefixes` (module-name prefixes, as
+    `frozen_except` reads them) back in eval mode after `.train()`, each on its own: a frozen
+    part's batch norm keeps its statistics, so what it computes does not drift."""
+    if prefixes:
+        for name, module in model.named_modules():
+            if not name.startswith(prefixes):
+                module.training = False
+
+
 def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     """The autocast dtype of `TrainConfig.precision` on `device`; None: float32 (always on CPU)."""
     if device.type != "cuda" or precision == "float32":
@@ -465,7 +499,7 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
         best = max((h["val"]["mean"]["iou"] for h in history), default=-math.inf)
         log.info("resuming %s at epoch %d, step %d", last, first_epoch + 1, first_step)
     model.to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    optimizer = torch.optim.Adam(frozen_except(model, cfg.train_only), lr=cfg.lr)
     amp = autocast_dtype(cfg.precision, device)
     scaler = torch.amp.GradScaler(device.type, enabled=amp is torch.float16)
     if resume:
@@ -504,6 +538,7 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
              "world_size": ranks.world}
     for epoch in range(first_epoch, cfg.epochs):
         net.train()
+        hold_frozen_statistics(model, cfg.train_only)
         generator = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
         order = torch.randperm(len(train_set), generator=generator).numpy()
         sums: dict[str, float] = {}
@@ -599,4 +634,5 @@ def _write_history(out: Path, history: list[dict[str, Any]]) -> None:
 
 
 __all__ = ["BatchDataset", "FrameSet", "Ranks", "TrainConfig", "autocast_dtype", "batch_loader", "build_frameset",
-           "cache_frames", "load_model_config", "load_train_config", "select_device", "to_tensors", "train"]
+           "cache_frames", "frozen_except", "hold_frozen_statistics", "load_model_config", "load_train_config",
+           "select_device", "to_tensors", "train"]

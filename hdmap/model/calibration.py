@@ -79,14 +79,13 @@ def offsets_of(payload: dict[str, Any], classes: tuple[str, ...], source: str) -
 
 
 def apply_offsets(model: torch.nn.Module, offsets: dict[str, float]) -> None:
-    """Subtract each class's offset from `model`'s final logits (its output head's bias),
+    """Subtract each class's offset from `model`'s final logits (its output heads' biases),
     in place."""
     if not offsets:
         return
-    head = model.decoder.head
-    shift = torch.tensor([offsets.get(c, 0.0) for c in model.classes], dtype=head.bias.dtype)
     with torch.no_grad():
-        head.bias.sub_(shift)
+        for head, classes in model.decoder.heads():
+            head.bias.sub_(torch.tensor([offsets.get(model.classes[k], 0.0) for k in classes], dtype=head.bias.dtype))
 
 
 @dataclass

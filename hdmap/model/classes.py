@@ -37,6 +37,9 @@ def widened(model: FTVP, config: ModelConfig, like: dict[str, str]) -> FTVP:
         ConfigError: the configs differ beyond the classes, a class of the old set is
             missing from the new one, or a new class has no (valid) `like`.
     """
+    if model.config.thin_branch_blocks or config.thin_branch_blocks:
+        raise ConfigError("a network with a thin-class branch cannot be widened: widen it first, then add the "
+                          "branch (hdmap model add-branch)")
     old = tuple(c.name for c in class_set(model.config.classes))
     new = tuple(c.name for c in class_set(config.classes))
     rest_old = to_dict(replace(model.config, **{k: getattr(config, k) for k in _CLASS_SETTINGS}))

@@ -64,6 +64,10 @@ class ModelConfig:
         thin_classes: classes that add a soft Dice term to their loss (thin structures:
             lane lines); empty, the default, trains with the weighted BCE alone.
         dice_weight: weight of that Dice term.
+        thin_branch_blocks: the thin classes are decoded by a branch of their own, copies
+            of the decoder's last this many blocks and its head (`TopViewDecoder`); 0, the
+            default, decodes all classes together. At most 3 with multi_scale (the blocks
+            after the last skip).
     """
 
     name: str = "cpu_default"
@@ -81,6 +85,7 @@ class ModelConfig:
     cycle_weight: float = 0.001
     thin_classes: tuple[str, ...] = ()
     dice_weight: float = 1.0
+    thin_branch_blocks: int = 0
 
     def __post_init__(self) -> None:
         if len(self.decoder_channels) != 5:
@@ -93,6 +98,12 @@ class ModelConfig:
             raise ConfigError(f"{self.name}: cycle needs mlp (it projects X' back)")
         if self.dice_weight < 0:
             raise ConfigError(f"{self.name}: dice_weight = {self.dice_weight}; expected >= 0")
+        blocks = 3 if self.multi_scale else 5
+        if not 0 <= self.thin_branch_blocks <= blocks:
+            raise ConfigError(f"{self.name}: thin_branch_blocks = {self.thin_branch_blocks}; expected 0..{blocks} "
+                              "(the decoder blocks after its last skip input)")
+        if self.thin_branch_blocks and not self.thin_classes:
+            raise ConfigError(f"{self.name}: thin_branch_blocks needs thin_classes (the classes the branch decodes)")
         strides = (8, 16, 32)
         for stride, scale in zip(strides, (4, 2, 1), strict=True):
             front = (self.input.height_px // stride, self.input.width_px // stride)

@@ -71,7 +71,10 @@ class FTVP(nn.Module):
             FrontToTopProjection(self.encoder.channels[i], sizes[i], config) for i in stages)
         skip_channels = tuple(self.encoder.channels[i] for i in reversed(stages[:-1]))
         self.decoder = TopViewDecoder(self.encoder.channels[3], skip_channels, config.decoder_channels,
-                                      len(self.classes), side_heads=config.deep_supervision)
+                                      len(self.classes), side_heads=config.deep_supervision,
+                                      thin=tuple(self.classes.index(c) for c in config.thin_classes
+                                                 if c in self.classes),
+                                      branch_blocks=config.thin_branch_blocks)
         self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
 

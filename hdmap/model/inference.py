@@ -379,15 +379,26 @@ class _Decoder(nn.Module):
         super().__init__()
         self.blocks = nn.ModuleList(_UpBlock(b, fused_ops) for b in decoder.blocks)
         self.head = FusedConv(decoder.head, fused_ops=fused_ops)
-        self.n_skips = decoder.n_skips
+        self.n_skips, self.fork = decoder.n_skips, decoder.fork
+        self.branch = self.branch_head = None
+        if decoder.branch is not None:
+            self.branch = nn.ModuleList(_UpBlock(b, fused_ops) for b in decoder.branch)
+            self.branch_head = FusedConv(decoder.branch_head, fused_ops=fused_ops)
+            self.register_buffer("order", decoder.order.clone(), persistent=False)
 
     def forward(self, bottleneck: torch.Tensor, skips: list[torch.Tensor]) -> torch.Tensor:
-        x = bottleneck
+        x = fork = bottleneck
         for i, block in enumerate(self.blocks):
+            if i == self.fork:
+                fork = x
             x = block(x)
             if i < self.n_skips:
                 x = torch.cat([x, skips[i]], dim=1)
-        return self.head(x)
+        if self.branch is None:
+            return self.head(x)
+        for block in self.branch:
+            fork = block(fork)
+        return torch.cat([self.head(x), self.branch_head(fork)], dim=1).index_select(1, self.order)
 
 
 class InferenceFTVP(nn.Module):
