@@ -3,6 +3,7 @@ each backend (eager torch, ONNX Runtime) at each thread count, idle and under lo
 
     python benchmarks/predict_speed.py [--weights W] [--frames 20] [--rounds 3] [--threads 1,2]
         [--backends torch,onnx] [--streams 2] [--load] [--omp-default] [--paper-frames 0]
+        [--against W2]
 
 The configurations are timed interleaved (round after round, each round every
 configuration in turn), so that a change in the machine's load touches all of them;
@@ -12,8 +13,10 @@ torch before hdmap, so that libgomp keeps its default (spinning) wait policy ins
 the PASSIVE one that `import hdmap` sets: compare two runs to see what the policy does.
 `--streams N` adds ONNX Runtime with N frames in flight at once, each run on one thread
 (`hdmap.pipeline.ordered_map`, as the build runs it; "onnx/Nx1t"): its figure is wall time
-over frames (throughput), not one frame's latency. Prints JSON with ratios (onnx / torch,
-streams / the same threads in one run, load / idle).
+over frames (throughput), not one frame's latency. `--against W2` times a second network
+the same way, interleaved with the first ("against/..." keys), e.g. a variant of the
+architecture against the shipped weights. Prints JSON with ratios (onnx / torch, streams /
+the same threads in one run, load / idle, against / weights).
 """
 
 from __future__ import annotations
@@ -114,10 +117,14 @@ def main() -> None:
     parser.add_argument("--load", action="store_true", help="also time with one competing busy process")
     parser.add_argument("--omp-default", action="store_true", help="libgomp's default wait policy (see above)")
     parser.add_argument("--paper-frames", type=int, default=0, help="also time the paper config (eager)")
+    parser.add_argument("--against", default=None, help="also time these weights, interleaved")
     args = parser.parse_args()
     counts = [int(t) for t in args.threads.split(",")]
     backends = args.backends.split(",")
     predictors = {(b, f"{n}t"): Predictor(args.weights, backend=b, threads=n) for b in backends for n in counts}
+    if args.against:
+        predictors |= {(f"against/{b}", f"{n}t"): Predictor(args.against, backend=b, threads=n)
+                       for b in backends for n in counts}
     if args.streams > 1:
         predictors[("onnx", f"{args.streams}x1t")] = Predictor(args.weights, backend="onnx", threads=args.streams,
                                                                 streams=args.streams)
@@ -149,6 +156,12 @@ def main() -> None:
         if args.streams > 1 and f"{m}/onnx/{args.streams}t" in med:
             ratios[f"{m}/onnx {args.streams}x1t/{args.streams}t"] = round(
                 med[f"{m}/onnx/{args.streams}x1t"] / med[f"{m}/onnx/{args.streams}t"], 3)
+    if args.against:
+        for m in modes:
+            for b in backends:
+                for n in counts:
+                    ratios[f"{m}/{b}/{n}t against/weights"] = round(med[f"{m}/against/{b}/{n}t"]
+                                                                    / med[f"{m}/{b}/{n}t"], 3)
     if args.load:
         for b, n in predictors:
             ratios[f"{b}/{n} load/idle"] = round(med[f"load/{b}/{n}"] / med[f"idle/{b}/{n}"], 2)
@@ -158,6 +171,8 @@ def main() -> None:
               "omp_wait_policy": first.thread_policy.omp_wait_policy,
               "machine": platform.processor() or platform.machine(), "torch": torch.__version__,
               "weights": str(first.weights), "ms_per_frame": results, "ratios": ratios}
+    if args.against:
+        result["against"] = args.against
     if args.paper_frames:
         result["ftvp_paper_eager"] = time_paper(args.paper_frames, max(counts))
     print(json.dumps(result, indent=2))

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
 
+from hdmap.backends import OnnxBackend, TorchBackend, cached_onnx
 from hdmap.cli.main import cli
 from hdmap.errors import ConfigError
 from hdmap.model.branch import branched
@@ -52,6 +54,15 @@ def test_a_branch_of_copies_computes_the_same_logits(hdmap_network, image, block
     # The inference form, with oneDNN's ops and with the plain ones ONNX traces, agrees.
     for fused_ops in (None, False):
         assert torch.allclose(fuse_for_inference(new, fused_ops)(image), logits(new, image), atol=1e-4)
+
+
+def test_the_onnx_export_of_a_branched_network_agrees(hdmap_network, image, tmp_path):
+    new = branched(hdmap_network, branch_config(hdmap_network))
+    path = tmp_path / "branch.pt"
+    save_checkpoint(path, new, epoch=0, metrics={})
+    model, _ = load_model(path)
+    data, _ = cached_onnx(path, model, tmp_path / "onnx")
+    np.testing.assert_allclose(OnnxBackend(data, 1)(image), TorchBackend(model)(image), atol=1e-4)
 
 
 def test_a_branch_decodes_the_thin_classes_alone(hdmap_network, image):
