@@ -7,11 +7,16 @@ a decoder branch of their own."""
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from hdmap.cli.options import json_option, threads_option
+
+if TYPE_CHECKING:  # the commands import torch lazily
+    from hdmap.model.ftvp import FTVP
 
 PAPER = {"params_m": 24.43, "gflops": 48.04, "fps_titan_xp": 25}
 
@@ -99,31 +104,47 @@ def add_classes_command(checkpoint: Path, config_name: str, like: tuple[str, ...
     output channels copied from the classes --like names (hdmap.model.classes). Fine-tune
     the result with `hdmap train --init OUT --config CONFIG`. Calibration offsets and fitted
     line settings belong to the old weights and are not carried over."""
-    from hdmap.errors import ConfigError, OutputError
-    from hdmap.model.checkpoint import is_packed, load_model, save_checkpoint
+    from hdmap.errors import ConfigError
     from hdmap.model.classes import widened
     from hdmap.model.config import load_model_config
-    from hdmap.shipped import resolve_weights
 
-    if out.exists():
-        raise OutputError(f"{out}: exists; add-classes writes a new checkpoint (remove it or pick another name)")
     pairs = {}
     for item in like:
         new, sep, old = item.partition("=")
         if not sep or not new or not old:
             raise ConfigError(f"--like {item!r}: expected NEW=OLD, e.g. lane_dashed=lane_white")
         pairs[new] = old
-    weights = resolve_weights(checkpoint)
-    model, payload = load_model(weights)
-    try:
-        wide = widened(model, load_model_config(config_name), pairs)
-    except ConfigError as err:
-        raise ConfigError(f"{weights}: {err}") from err
-    keep = {k: payload[k] for k in ("train_config", "train_logs", "val_logs", "history") if k in payload}
-    save_checkpoint(out, wide, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=keep,
-                    half=is_packed(payload))
+    model, wide = _write_reshaped(checkpoint, out, "add-classes", keep_fitted=False,
+                                  reshape=lambda model: widened(model, load_model_config(config_name), pairs))
     click.echo(f"{out}: {model.config.classes!r} -> {wide.config.classes!r} ({', '.join(wide.classes)}), "
                f"{out.stat().st_size / 1e6:.1f} MB")
+
+
+def _write_reshaped(checkpoint: Path, out: Path, command: str, keep_fitted: bool,
+                    reshape: Callable[[FTVP], FTVP]) -> tuple[FTVP, FTVP]:
+    """Write `reshape(network of CHECKPOINT)` to `out` (a new file), as packed as CHECKPOINT,
+    with its epoch, metrics and training record; its calibration offsets and line settings
+    too when `keep_fitted` (the new network computes the same logits). A ConfigError of
+    `reshape` names CHECKPOINT. Returns (old network, new network)."""
+    from hdmap.errors import ConfigError, OutputError
+    from hdmap.model.calibration import OFFSETS_KEY
+    from hdmap.model.checkpoint import is_packed, load_model, save_checkpoint
+    from hdmap.shipped import resolve_weights
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY
+
+    if out.exists():
+        raise OutputError(f"{out}: exists; {command} writes a new checkpoint (remove it or pick another name)")
+    weights = resolve_weights(checkpoint)
+    model, payload = load_model(weights)   # the offsets stay apart from the weights, applied on use
+    try:
+        new = reshape(model)
+    except ConfigError as err:
+        raise ConfigError(f"{weights}: {err}") from err
+    kept = ("train_config", "train_logs", "val_logs", "history") + ((OFFSETS_KEY, LINE_SETTINGS_KEY) if keep_fitted
+                                                                     else ())
+    save_checkpoint(out, new, epoch=payload["epoch"], metrics=payload.get("metrics", {}),
+                    extra={k: payload[k] for k in kept if k in payload}, half=is_packed(payload))
+    return model, new
 
 
 @model_group.command("add-branch")
@@ -138,26 +159,11 @@ def add_branch_command(checkpoint: Path, config_name: str, out: Path) -> None:
     its last blocks (hdmap.model.branch): the new network computes the same logits, so its
     calibration offsets and line settings are kept. Fine-tune the branch alone with
     `hdmap train --init OUT --config CONFIG` and `train_only = ["decoder.branch"]`."""
-    from hdmap.errors import ConfigError, OutputError
     from hdmap.model.branch import branched
-    from hdmap.model.calibration import OFFSETS_KEY
-    from hdmap.model.checkpoint import is_packed, load_model, save_checkpoint
     from hdmap.model.config import load_model_config
-    from hdmap.shipped import resolve_weights
-    from hdmap.vectorize.lines import LINE_SETTINGS_KEY
 
-    if out.exists():
-        raise OutputError(f"{out}: exists; add-branch writes a new checkpoint (remove it or pick another name)")
-    weights = resolve_weights(checkpoint)
-    model, payload = load_model(weights)   # the offsets stay apart from the weights, applied on use
-    try:
-        new = branched(model, load_model_config(config_name))
-    except ConfigError as err:
-        raise ConfigError(f"{weights}: {err}") from err
-    keep = {k: payload[k] for k in ("train_config", "train_logs", "val_logs", "history", OFFSETS_KEY,
-                                    LINE_SETTINGS_KEY) if k in payload}
-    save_checkpoint(out, new, epoch=payload["epoch"], metrics=payload.get("metrics", {}), extra=keep,
-                    half=is_packed(payload))
+    _, new = _write_reshaped(checkpoint, out, "add-branch", keep_fitted=True,
+                             reshape=lambda model: branched(model, load_model_config(config_name)))
     click.echo(f"{out}: the {', '.join(new.classes[k] for k in new.decoder.thin)} decoded by a branch of "
                f"{new.config.thin_branch_blocks} blocks, {out.stat().st_size / 1e6:.1f} MB")
 

@@ -39,10 +39,9 @@ def branched(model: FTVP, config: ModelConfig) -> FTVP:
     decoder = out.decoder
     state = model.state_dict()
     target = {k: v.clone() for k, v in state.items() if not k.startswith("decoder.head.")}
-    rest = [k for k in range(len(model.classes)) if k not in decoder.thin]
-    for name in ("weight", "bias"):
-        target[f"decoder.head.{name}"] = state[f"decoder.head.{name}"][rest].clone()
-        target[f"decoder.branch_head.{name}"] = state[f"decoder.head.{name}"][list(decoder.thin)].clone()
+    for head, _, classes in decoder.heads():     # each new head takes its classes' rows of the old one
+        for name in ("weight", "bias"):
+            target[f"decoder.{head}.{name}"] = state[f"decoder.head.{name}"][classes].clone()
     for j in range(len(decoder.branch)):
         prefix = f"decoder.blocks.{decoder.fork + j}."
         for key, value in state.items():

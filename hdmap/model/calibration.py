@@ -84,7 +84,7 @@ def apply_offsets(model: torch.nn.Module, offsets: dict[str, float]) -> None:
     if not offsets:
         return
     with torch.no_grad():
-        for head, classes in model.decoder.heads():
+        for _, head, classes in model.decoder.heads():
             head.bias.sub_(torch.tensor([offsets.get(model.classes[k], 0.0) for k in classes], dtype=head.bias.dtype))
 
 

@@ -68,24 +68,25 @@ class TopViewDecoder(nn.Module):
             raise ValueError(f"branch_blocks {branch_blocks}: expected 0..{len(channels) - self.n_skips}")
         if branch_blocks and not thin:
             raise ValueError("a branch needs thin classes to decode")
-        thin = tuple(thin) if branch_blocks else ()
-        self.thin = thin
-        self.head = nn.Conv2d(c, num_classes - len(thin), 3, padding=1)
+        self.thin = tuple(thin) if branch_blocks else ()
+        # The class indices of each head's output channels, in order.
+        self.head_classes = [k for k in range(num_classes) if k not in self.thin]
+        self.head = nn.Conv2d(c, len(self.head_classes), 3, padding=1)
         self.branch = self.branch_head = None
         if branch_blocks:
             self.branch = nn.ModuleList(UpBlock(widths[i], channels[i]) for i in range(self.fork, len(channels)))
-            self.branch_head = nn.Conv2d(c, len(thin), 3, padding=1)
+            self.branch_head = nn.Conv2d(c, len(self.thin), 3, padding=1)
             # Class k's channel in cat([head's classes, branch's classes]).
-            rest = [k for k in range(num_classes) if k not in thin]
-            order = [rest.index(k) if k in rest else len(rest) + thin.index(k) for k in range(num_classes)]
-            self.register_buffer("order", torch.tensor(order), persistent=False)
+            order = [*self.head_classes, *self.thin]
+            self.register_buffer("order", torch.tensor([order.index(k) for k in range(num_classes)]),
+                                 persistent=False)
 
-    def heads(self) -> list[tuple[nn.Conv2d, list[int]]]:
-        """(head, the class indices of its output channels, in order) of each output head."""
-        if self.branch_head is None:
-            return [(self.head, list(range(self.head.out_channels)))]
-        rest = [k for k in range(self.head.out_channels + len(self.thin)) if k not in self.thin]
-        return [(self.head, rest), (self.branch_head, list(self.thin))]
+    def heads(self) -> list[tuple[str, nn.Conv2d, list[int]]]:
+        """(name, head, the class indices of its output channels, in order) of each output head."""
+        named = [("head", self.head, self.head_classes)]
+        if self.branch_head is not None:
+            named.append(("branch_head", self.branch_head, list(self.thin)))
+        return named
 
     def forward(self, bottleneck: torch.Tensor, skips: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
         """-> (logits at full size, side logits at their own sizes)."""
