@@ -17,10 +17,10 @@ from hdmap.model.branch import branched
 from hdmap.model.calibration import OFFSETS_KEY, apply_offsets
 from hdmap.model.checkpoint import load_model, save_checkpoint
 from hdmap.model.classes import widened
-from hdmap.model.config import ModelConfig
+from hdmap.model.config import ModelConfig, load_model_config
 from hdmap.model.ftvp import FTVP
 from hdmap.model.inference import fuse_for_inference
-from hdmap.train import TrainConfig, frozen_except, hold_frozen_statistics, train
+from hdmap.train import TrainConfig, frozen_except, hold_frozen_statistics, load_train_config, train
 
 THIN = ("lane_white", "lane_yellow")
 
@@ -105,6 +105,24 @@ def test_adding_a_branch_refuses_other_changes(hdmap_network):
         widened(branched(hdmap_network, branch_config(hdmap_network)), replace(dash, thin_branch_blocks=3),
                 {"lane_dashed": "lane_white"})
 
+
+
+def test_a_widened_network_takes_a_branch_of_its_three_line_classes(hdmap_network, image):
+    """Widen, then branch (configs/cpu_hdmap_dash_branch.toml's recipe): the line type's
+    channel starts as lane_white's, in the branch, and every other class keeps its logits."""
+    dash = replace(hdmap_network.config, classes="hdmap_dash", thin_classes=(*THIN, "lane_dashed"))
+    wide = widened(hdmap_network, dash, {"lane_dashed": "lane_white"})
+    new = branched(wide, replace(dash, thin_branch_blocks=3))
+    assert new.decoder.thin == (2, 3, 5) and new.decoder.branch_head.out_channels == 3
+    out, old = logits(new, image), logits(hdmap_network, image)
+    assert torch.equal(out[:, :5], old) and torch.equal(out[:, 5], old[:, 2])
+
+
+def test_the_packaged_branch_configs_differ_in_the_class_set_alone():
+    plain, dash = load_model_config("cpu_hdmap_branch"), load_model_config("cpu_hdmap_dash_branch")
+    assert dash.classes == "hdmap_dash" and dash.thin_classes == (*THIN, "lane_dashed")
+    assert replace(dash, classes=plain.classes, thin_classes=plain.thin_classes) == plain
+    assert load_train_config("cpu_hdmap_dash_branch") == load_train_config("cpu_hdmap_branch")
 
 def test_training_only_the_branch_leaves_every_other_output_bit_for_bit(hdmap_network, image):
     net = branched(hdmap_network, branch_config(hdmap_network))
