@@ -151,7 +151,7 @@ def _write_reshaped(checkpoint: Path, out: Path, command: str, keep_fitted: bool
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.option("--config", "config_name", required=True,
               help="Model config of the new network (packaged name or TOML path): CHECKPOINT's, with "
-                   "thin_branch_blocks set.")
+                   "thin_branch_blocks set (and thin_classes, to branch only some of the thin classes).")
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path),
               help="The checkpoint to write (a new file).")
 def add_branch_command(checkpoint: Path, config_name: str, out: Path) -> None:
