@@ -40,9 +40,8 @@ def station_profiles(raster: MapRaster, layer: np.ndarray, line: LineString) -> 
         a, b = np.array(line.interpolate(s - 0.3).coords[0]), np.array(line.interpolate(s + 0.3).coords[0])
         tangent = (b - a) / (np.linalg.norm(b - a) + 1e-9)
         xy = np.array(line.interpolate(s).coords[0]) + OFFSETS_M[:, None] * np.array([-tangent[1], tangent[0]])
-        col = (xy[:, 0] - raster.left_m) / raster.resolution_m - 0.5
-        row = (raster.top_m - xy[:, 1]) / raster.resolution_m - 0.5
-        p = map_coordinates(layer, [row, col], order=1, cval=-1.0)
+        col, row = ~raster.city_transform() * (xy[:, 0], xy[:, 1])   # pixel corners; samples sit at centres
+        p = map_coordinates(layer, [row - 0.5, col - 0.5], order=1, cval=-1.0)
         if (p < 0).any() or p.max() < 0.5:
             continue
         rows.append([STEP_M * float((p > level).sum()) for level in LEVELS] + [float(p.max())])

@@ -106,7 +106,6 @@ def test_adding_a_branch_refuses_other_changes(hdmap_network):
                 {"lane_dashed": "lane_white"})
 
 
-
 def test_a_widened_network_takes_a_branch_of_its_three_line_classes(hdmap_network, image):
     """Widen, then branch (configs/cpu_hdmap_dash_branch.toml's recipe): the line type's
     channel starts as lane_white's, in the branch, and every other class keeps its logits."""
@@ -116,7 +115,6 @@ def test_a_widened_network_takes_a_branch_of_its_three_line_classes(hdmap_networ
     assert new.decoder.thin == (2, 3, 5) and new.decoder.branch_head.out_channels == 3
     out, old = logits(new, image), logits(hdmap_network, image)
     assert torch.equal(out[:, :5], old) and torch.equal(out[:, 5], old[:, 2])
-
 
 
 def test_a_branch_may_take_some_of_the_thin_classes(hdmap_network, image):
@@ -130,12 +128,14 @@ def test_a_branch_may_take_some_of_the_thin_classes(hdmap_network, image):
         branched(hdmap_network, replace(branch_config(hdmap_network), classes="hdmap_dash",
                                         thin_classes=(*THIN, "lane_dashed")))
 
-def test_the_packaged_branch_configs_differ_in_the_class_set_alone():
+
+def test_the_packaged_branch_configs_differ_in_their_classes_alone():
     plain, dash = load_model_config("cpu_hdmap_branch"), load_model_config("cpu_hdmap_dash_branch")
     assert dash.classes == "hdmap_dash" and dash.thin_classes == (*THIN, "lane_dashed")
     assert replace(dash, classes=plain.classes, thin_classes=plain.thin_classes) == plain
     assert load_train_config("cpu_hdmap_dash_branch") == load_train_config("cpu_hdmap_branch")
     assert replace(load_model_config("cpu_hdmap_dash_type"), thin_classes=dash.thin_classes) == dash
+
 
 def test_training_only_the_branch_leaves_every_other_output_bit_for_bit(hdmap_network, image):
     net = branched(hdmap_network, branch_config(hdmap_network))
