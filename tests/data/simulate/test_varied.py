@@ -9,6 +9,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow.feather as feather
 import pytest
 import shapely
 from scipy.spatial.transform import Rotation
@@ -249,25 +250,54 @@ def test_a_varied_log_reads_back_with_its_camera_and_road_under_the_ego(tmp_path
     assert json.loads((out / "simulation.json").read_text())["simulator"]["layout"] == "varied"
 
 
-def _digest(root: Path) -> str:
+def _content(root: Path) -> tuple[str, dict[str, np.ndarray]]:
+    """What a log holds, apart from how the installed libraries encode it: a digest of the
+    file names, every table's values (feather), every JSON document and any other file's
+    bytes; and the camera images, decoded. OpenCV's JPEG codec and drawing change pixels by
+    a few levels between its versions (4.14 -> 5.1 on these logs: mean 0.27, at most 9), and
+    pyarrow may lay out a table's bytes anew, so the bytes are no fingerprint across them."""
     h = hashlib.sha256()
+    images = {}
     for p in sorted(root.rglob("*")):
-        if p.is_file():
-            h.update(str(p.relative_to(root)).encode())
+        if not p.is_file():
+            continue
+        name = str(p.relative_to(root))
+        h.update(name.encode())
+        if p.suffix == ".feather":
+            table = feather.read_table(p)
+            for column in table.column_names:
+                h.update(column.encode() + repr(table[column].to_pylist()).encode())
+        elif p.suffix == ".json":
+            h.update(json.dumps(json.loads(p.read_text()), sort_keys=True).encode())
+        elif p.suffix == ".jpg":
+            images[name] = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        else:
             h.update(p.read_bytes())
-    return h.hexdigest()
+    return h.hexdigest(), images
 
 
-# Every file of these small grid logs, as the simulator wrote them before the varied layout.
-GRID_DIGESTS = {0: "b62841dbf4e90af7ffe51346735f6ed3ab16fce8daa553d583ca51872b281f21",
-                1: "57712015a4ca4b39b7519bb15328f1427ed09d8a8a0dbe19e7d99f415bc73cfb"}
+# These small grid logs as the simulator wrote them before the varied layout (the tables,
+# map and settings; and their images, `GRID_IMAGES`, decoded, as OpenCV 5.1 wrote them).
+GRID_CONTENT = {0: "f2040011e4b4569572f42bd4de2f052ef4ef471c599e25969525a58afb2b25ad",
+                1: "e3cd1fc77bfa45c37b73d1c866036238ece5a53e1d8a7971b1475575cfb0f2f9"}
+GRID_IMAGES = Path(__file__).parent / "grid_log3_images.npz"
 
 
 @pytest.mark.parametrize("drive", [0, 1])
 def test_the_default_grid_layout_writes_what_it_always_wrote(tmp_path, drive):
     out = tmp_path / f"log3_{drive}"
     simulate_log(out, SimulationConfig(seed=3, drive=drive, **SMALL), preview=False)
-    assert _digest(out) == GRID_DIGESTS[drive]
+    digest, images = _content(out)
+    assert digest == GRID_CONTENT[drive]
+    with np.load(GRID_IMAGES) as reference:
+        names = sorted(images)
+        expected = reference[f"drive{drive}"]
+        assert len(names) == len(expected) == 3
+        for name, want in zip(names, expected, strict=True):
+            off = np.abs(images[name].astype(np.int16) - want.astype(np.int16))
+            # A codec's rounding moves a few levels here and there; a moved car, kerb or
+            # line moves tens of levels over a patch of the image.
+            assert off.mean() < 1.0 and (off > 16).mean() < 1e-3, name
 
 
 def test_an_unknown_layout_or_bad_varied_setting_is_refused():
