@@ -59,6 +59,7 @@ def eval_command(logs, weights, every, out, pictures, threads, backend, device, 
                        + "".join(f" {log['classes'][name]['iou']:12.3f}" for name in names))
     if summary["vector_ap"]:
         _echo_vector_ap(summary["vector_ap"])
+    _echo_intervals(summary["intervals"])
     if summary["pictures"]:
         click.echo(f"{len(summary['pictures'])} pictures written to {summary['pictures_dir']}/")
 
@@ -96,3 +97,21 @@ def _echo_lane_attributes(attrs: dict | None) -> None:
                     for read, m in reads.items() if read != true), reverse=True)
     if wrong:
         click.echo("  styles misread: " + ", ".join(f"{true} as {read} {m:.0f} m" for m, true, read in wrong))
+
+
+def _echo_intervals(intervals: dict | None) -> None:
+    """The bootstrap intervals over logs of the pooled figures (`hdmap.intervals`)."""
+    if not intervals:
+        return
+    def span(value: list[float] | None, percent: bool = False) -> str:
+        if value is None:
+            return "-"
+        return f"{value[0]:.1%}-{value[1]:.1%}" if percent else f"{value[0]:.3f}-{value[1]:.3f}"
+
+    click.echo(f"{intervals['level']:.0%} intervals over the {intervals['logs']} logs (bootstrap, "
+               f"{intervals['draws']} draws; with few logs, the least the pooled figures could move):")
+    click.echo("  IoU " + ", ".join(f"{name} {span(v)}" for name, v in intervals["iou"].items()))
+    if intervals["vector_logs"]:
+        click.echo(f"  vector mAP whole map {span(intervals['whole_map_mean_ap'])}, per frame "
+                   f"{span(intervals['per_frame_mean_ap'])}; lane styles right "
+                   f"{span(intervals['style_accuracy'], percent=True)}")

@@ -16,6 +16,7 @@ from hdmap.config import to_dict
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.errors import ConfigError, FormatError
+from hdmap.intervals import DRAWS, LEVEL, iou_interval, mean_ap_interval, ratio_interval
 from hdmap.mapping.fusion import Fuser, FusionConfig
 from hdmap.metrics import SegmentationMetrics
 from hdmap.predict import Predictor
@@ -31,6 +32,7 @@ from hdmap.vectorize.evaluate import (
     sampled_frames,
     score_pairs,
 )
+from hdmap.vectorize.metric import lane_attribute_sums, vector_matches
 from hdmap.visualize import bev_to_rgb
 
 
@@ -151,7 +153,44 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
     summary["pictures_dir"] = str(Path(out).resolve()) if written else None
     summary["vector_ap"] = (_vector_summary(vector_logs, metric_classes(metrics.classes), fusion) if vector_logs
                             else None)
+    summary["intervals"] = _intervals(per_log, metrics.classes, vector_logs, metric_classes(metrics.classes))
     return summary
+
+
+def _intervals(per_log: dict[str, dict[str, Any]], classes: tuple[str, ...], vector_logs: dict[str, _LogVectors],
+               vector_classes: tuple[str, ...]) -> dict[str, Any] | None:
+    """Bootstrap intervals over the logs (`hdmap.intervals`) of the pooled IoU per class
+    and, over the logs with a map, of the pooled whole-map and per-frame vector mAP and the
+    lane style accuracy; None for a single log.
+
+    Returns:
+        {"level", "draws", "logs", "iou": {class: [low, high]}, "vector_logs",
+        "whole_map_mean_ap", "per_frame_mean_ap", "style_accuracy"} (each [low, high], or
+        None where fewer than 2 logs have a map or none has lane lines matched).
+    """
+    if len(per_log) < 2:
+        return None
+    logs = list(per_log.values())
+    result: dict[str, Any] = {
+        "level": LEVEL, "draws": DRAWS, "logs": len(logs),
+        "iou": {name: iou_interval([[log["classes"][name][k] for k in ("tp", "fp", "fn")] for log in logs])
+                for name in classes},
+        "vector_logs": len(vector_logs), "whole_map_mean_ap": None, "per_frame_mean_ap": None,
+        "style_accuracy": None}
+    if not vector_logs:
+        return result
+    maps = [log.whole_map for log in vector_logs.values()]
+    result["whole_map_mean_ap"] = mean_ap_interval(
+        [vector_matches([(m.predicted, m.truth)], classes=vector_classes) for m in maps])
+    result["per_frame_mean_ap"] = mean_ap_interval(
+        [vector_matches([(f.predicted, f.truth) for f in log.frames], classes=vector_classes)
+         for log in vector_logs.values()])
+    lanes = tuple(c for c in vector_classes if c.startswith("lane_"))
+    if lanes:
+        sums = [lane_attribute_sums(m.predicted, m.truth, lanes) for m in maps]
+        if any(s.length for s in sums):
+            result["style_accuracy"] = ratio_interval([[s.style, s.length] for s in sums])
+    return result
 
 
 def _vector_summary(logs: dict[str, _LogVectors], classes: tuple[str, ...], fusion: FusionConfig) -> dict[str, Any]:

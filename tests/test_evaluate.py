@@ -60,6 +60,7 @@ def test_no_pictures_no_folder(tmp_path):
     summary = evaluate([EXAMPLE], Predictor(None), every=50, pictures=0, out=tmp_path / "e")
     assert summary["pictures"] == [] and summary["pictures_dir"] is None
     assert not (tmp_path / "e").exists()
+    assert summary["intervals"] is None                                 # one log: nothing to draw
 
 
 @pytest.mark.usefixtures("each_backend")
@@ -96,6 +97,18 @@ def test_vector_ap_of_the_fused_map_and_of_single_frames_per_log_and_pooled(sim_
         assert pooled["truth"] == sum(v[kind]["classes"]["road_edge"]["truth"] for v in logs.values())
     assert vector_ap["pooled"]["per_frame"]["pairs"] == 10 + 4
     assert summary["classes"] and summary["frames"] == 14              # the segmentation metrics stay
+    # Bootstrap intervals over the two logs: a pooled IoU lies between the logs' own, and so
+    # does every draw of them.
+    intervals = summary["intervals"]
+    assert (intervals["logs"], intervals["vector_logs"], intervals["draws"]) == (2, 2, 1000)
+    for name, pooled_iou in summary["classes"].items():
+        low, high = intervals["iou"][name]
+        per_log = [log["classes"][name]["iou"] for log in summary["per_log"].values()]
+        assert min(per_log) - 1e-9 <= low <= pooled_iou["iou"] <= high <= max(per_log) + 1e-9
+    for kind in ("whole_map_mean_ap", "per_frame_mean_ap"):
+        low, high = intervals[kind]
+        assert 0.0 <= low <= high <= 1.0
+    assert intervals["style_accuracy"] is None                          # no lane layers
 
 
 def test_cli_prints_the_vector_ap_table(tmp_path):
@@ -127,3 +140,17 @@ def test_cli_prints_the_lane_styles_and_what_they_were_misread_as(capsys):
 def test_a_log_without_a_map_has_no_vector_ap(av1_log):
     summary = evaluate([av1_log], Predictor(None), pictures=0)
     assert summary["vector_ap"] is None and summary["frames"] > 0
+
+
+def test_cli_prints_the_intervals_over_logs(capsys):
+    from hdmap.cli.evaluate import _echo_intervals
+
+    _echo_intervals(None)
+    assert capsys.readouterr().out == ""                                # one log: no interval
+    _echo_intervals({"level": 0.95, "draws": 1000, "logs": 6, "iou": {"drivable": [0.89, 0.921]},
+                     "vector_logs": 6, "whole_map_mean_ap": [0.52, 0.66], "per_frame_mean_ap": None,
+                     "style_accuracy": [0.84, 0.93]})
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("95% intervals over the 6 logs (bootstrap, 1000 draws")
+    assert out[1] == "  IoU drivable 0.890-0.921"
+    assert out[2] == "  vector mAP whole map 0.520-0.660, per frame -; lane styles right 84.0%-93.0%"

@@ -145,28 +145,79 @@ def average_precision(tp: np.ndarray, n_truth: int) -> float:
     return float(np.sum((r[steps + 1] - r[steps]) * p[steps + 1]))
 
 
-def class_ap(preds: list[Instance], truths: list[Instance], thresholds: tuple[float, ...] = THRESHOLDS_M
-             ) -> dict[str, float | None]:
-    """AP of one class at each threshold (key "0.5" ...), or None without truth."""
+@dataclass(frozen=True, eq=False)
+class PairMatches:
+    """One pair's predictions of one class matched against its own truth, at each
+    threshold: what pooled APs are made of. A match never crosses pairs, so the pooled
+    ranking matches each pair's predictions as the pair alone would, and any selection of
+    pairs (a bootstrap draw of logs, `hdmap.intervals`) is scored from these without
+    measuring a distance again.
+
+    Attributes:
+        scores: (N,) the predictions' scores, in the pair's ranking order.
+        hits: (N, T) bool, whether each is a true positive at each threshold.
+        truths: the pair's truth instances of the class.
+    """
+
+    scores: np.ndarray
+    hits: np.ndarray
+    truths: int
+
+
+def pair_matches(preds: list[Instance], truths: list[Instance], thresholds: tuple[float, ...] = THRESHOLDS_M
+                 ) -> PairMatches:
+    """Predictions of one class and pair in decreasing score (ties keep their order), each a
+    true positive at a threshold when its nearest truth (smallest Chamfer distance) is
+    within it and not taken yet."""
     order = sorted(range(len(preds)), key=lambda i: -preds[i].score)  # stable: ties keep their order
     preds = [preds[i] for i in order]
     dists = _distances(preds, truths)
-    out: dict[str, float | None] = {}
-    for thr in thresholds:
-        if not truths:
-            out[f"{thr:g}"] = None
-            continue
+    hits = np.zeros((len(preds), len(thresholds)), bool)
+    for t, thr in enumerate(thresholds):
         taken = np.zeros(len(truths), bool)
-        tp = np.zeros(len(preds))
         for k, cand in enumerate(dists):
             if not cand:
                 continue
             d, j = min(cand)
             if d <= thr and not taken[j]:
                 taken[j] = True
-                tp[k] = 1.0
-        out[f"{thr:g}"] = average_precision(tp, len(truths))
-    return out
+                hits[k, t] = True
+    return PairMatches(np.array([p.score for p in preds], np.float64), hits, len(truths))
+
+
+def pooled_ap(matches: Sequence[PairMatches], thresholds: tuple[float, ...] = THRESHOLDS_M
+              ) -> dict[str, float | None]:
+    """AP at each threshold (key "0.5" ...) of pairs' matches ranked together (ties in
+    the order of the pairs, then of their own ranking), or None without truth."""
+    truths = sum(m.truths for m in matches)
+    if not truths:
+        return {f"{thr:g}": None for thr in thresholds}
+    scores = np.concatenate([m.scores for m in matches]) if matches else np.zeros(0)
+    hits = np.concatenate([m.hits for m in matches]) if matches else np.zeros((0, len(thresholds)), bool)
+    order = np.argsort(-scores, kind="stable")
+    return {f"{thr:g}": average_precision(hits[order, t].astype(np.float64), truths)
+            for t, thr in enumerate(thresholds)}
+
+
+def vector_matches(pairs: Sequence[tuple[MapVectors, MapVectors]], thresholds: tuple[float, ...] = THRESHOLDS_M,
+                   classes: tuple[str, ...] = CLASSES) -> dict[str, list[PairMatches]]:
+    """Per class, the `pair_matches` of each (predicted, truth) pair, in the order of `pairs`."""
+    return _matches([(instances(p, k), instances(t, k)) for k, (p, t) in enumerate(pairs)], thresholds, classes)
+
+
+def _matches(per_pair: list[tuple[list[Instance], list[Instance]]], thresholds: tuple[float, ...],
+             classes: tuple[str, ...]) -> dict[str, list[PairMatches]]:
+    return {cls: [pair_matches([x for x in p if x.cls == cls], [x for x in t if x.cls == cls], thresholds)
+                  for p, t in per_pair] for cls in classes}
+
+
+def mean_ap(matches: dict[str, Sequence[PairMatches]], thresholds: tuple[float, ...] = THRESHOLDS_M
+            ) -> float | None:
+    """The mean over classes with truth of their pooled AP averaged over the thresholds
+    (None if no class has truth)."""
+    means = [float(np.mean(list(ap.values()))) for ap in (pooled_ap(m, thresholds) for m in matches.values())
+             if None not in ap.values()]
+    return float(np.mean(means)) if means else None
 
 
 @dataclass
@@ -257,20 +308,18 @@ def pooled_vector_ap(pairs: Sequence[tuple[MapVectors, MapVectors]], thresholds:
     unknown = [c for c in classes if c not in CLASSES]
     if unknown:
         raise ConfigError(f"vector AP of classes {unknown}: expected a subset of {CLASSES}")
-    pred_inst = [x for k, (p, _) in enumerate(pairs) for x in instances(p, k)]
-    truth_inst = [x for k, (_, t) in enumerate(pairs) for x in instances(t, k)]
+    per_pair = [(instances(p, k), instances(t, k)) for k, (p, t) in enumerate(pairs)]
+    matches = _matches(per_pair, thresholds, classes)
     result: dict = {"thresholds_m": list(thresholds), "window_m": WINDOW_M, "spacing_m": SPACING_M,
                     "pairs": len(pairs), "classes": {}}
-    means = []
     for cls in classes:
-        p = [x for x in pred_inst if x.cls == cls]
-        t = [x for x in truth_inst if x.cls == cls]
-        ap = class_ap(p, t, thresholds)
-        mean = None if not t else float(np.mean([v for v in ap.values() if v is not None]))
-        if mean is not None:
-            means.append(mean)
-        result["classes"][cls] = {"ap": ap, "mean_ap": mean, "truth": len(t), "predicted": len(p)}
-    result["mean_ap"] = float(np.mean(means)) if means else None
+        ap = pooled_ap(matches[cls], thresholds)
+        mean = None if None in ap.values() else float(np.mean(list(ap.values())))
+        result["classes"][cls] = {"ap": ap, "mean_ap": mean, "truth": sum(m.truths for m in matches[cls]),
+                                  "predicted": sum(len(m.scores) for m in matches[cls])}
+    result["mean_ap"] = mean_ap(matches, thresholds)
+    pred_inst = [x for p, _ in per_pair for x in p]
+    truth_inst = [x for _, t in per_pair for x in t]
     result["lane_attributes"] = _lane_sums(pred_inst, truth_inst, classes).as_dict()
     return result
 
