@@ -73,9 +73,11 @@ def mean_ap_interval(matches: Sequence[dict[str, Sequence[PairMatches]]],
     `PairMatches`, one for its whole map or one per scored frame}); a draw pools the
     matches of the logs drawn."""
     classes = list(matches[0]) if matches else []
+    # Each log's frames as one: a draw then joins a match per log and class, not per frame.
+    logs = [{cls: PairMatches.joined(log[cls], len(thresholds)) for cls in classes} for log in matches]
 
     def pooled(rows: np.ndarray) -> float | None:
-        return mean_ap({cls: [m for k in rows for m in matches[k][cls]] for cls in classes}, thresholds)
+        return mean_ap({cls: [logs[k][cls] for k in rows] for cls in classes}, thresholds)
 
     return bootstrap(len(matches), pooled, **options)
 

@@ -14,7 +14,7 @@ from hdmap.intervals import (
     ratio_interval,
 )
 from hdmap.vectorize.elements import LaneLine, MapVectors, RoadEdge
-from hdmap.vectorize.metric import pooled_ap, pooled_vector_ap, vector_matches
+from hdmap.vectorize.metric import PairMatches, pooled_ap, pooled_vector_ap, vector_matches
 from tests.test_vector_metric import hand_made_map
 
 
@@ -70,4 +70,5 @@ def test_matches_per_pair_pool_to_the_pooled_vector_ap():
     pooled = pooled_vector_ap(pairs)
     for cls, matches in vector_matches(pairs).items():
         assert pooled_ap(matches) == pooled["classes"][cls]["ap"]
+        assert pooled_ap([PairMatches.joined(matches)]) == pooled["classes"][cls]["ap"]   # pairs as one
         assert sum(m.truths for m in matches) == pooled["classes"][cls]["truth"]

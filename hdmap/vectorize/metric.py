@@ -163,6 +163,15 @@ class PairMatches:
     hits: np.ndarray
     truths: int
 
+    @classmethod
+    def joined(cls, matches: Sequence[PairMatches], thresholds: int = len(THRESHOLDS_M)) -> PairMatches:
+        """Several pairs' matches as one, in the order given: `pooled_ap` of it is that of
+        the pairs (it ranks the predictions of all together, ties in that order)."""
+        if not matches:
+            return cls(np.zeros(0), np.zeros((0, thresholds), bool), 0)
+        return cls(np.concatenate([m.scores for m in matches]), np.concatenate([m.hits for m in matches]),
+                   sum(m.truths for m in matches))
+
 
 def pair_matches(preds: list[Instance], truths: list[Instance], thresholds: tuple[float, ...] = THRESHOLDS_M
                  ) -> PairMatches:
@@ -189,13 +198,11 @@ def pooled_ap(matches: Sequence[PairMatches], thresholds: tuple[float, ...] = TH
               ) -> dict[str, float | None]:
     """AP at each threshold (key "0.5" ...) of pairs' matches ranked together (ties in
     the order of the pairs, then of their own ranking), or None without truth."""
-    truths = sum(m.truths for m in matches)
-    if not truths:
+    pooled = PairMatches.joined(matches, len(thresholds))
+    if not pooled.truths:
         return {f"{thr:g}": None for thr in thresholds}
-    scores = np.concatenate([m.scores for m in matches]) if matches else np.zeros(0)
-    hits = np.concatenate([m.hits for m in matches]) if matches else np.zeros((0, len(thresholds)), bool)
-    order = np.argsort(-scores, kind="stable")
-    return {f"{thr:g}": average_precision(hits[order, t].astype(np.float64), truths)
+    order = np.argsort(-pooled.scores, kind="stable")
+    return {f"{thr:g}": average_precision(pooled.hits[order, t].astype(np.float64), pooled.truths)
             for t, thr in enumerate(thresholds)}
 
 
