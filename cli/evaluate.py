@@ -27,7 +27,8 @@ def eval_command(logs, weights, every, out, pictures, threads, backend, device, 
     """Evaluate on LOGS (log folders or folders of logs): dataset-level IoU and average
     precision per class on visible cells, and the paper's per-image protocol; for logs
     with a map, the Chamfer AP of the vector elements of the fused map and of single
-    frames."""
+    frames; for two logs or more, 95 % bootstrap intervals over the logs of the pooled
+    figures."""
     from hdmap.data import expand_logs
     from hdmap.evaluate import evaluate
     from hdmap.predict import Predictor
