@@ -19,22 +19,31 @@ from hdmap.cli.options import backend_option, device_option, json_option, thread
               help="Folder for the image / prediction / ground-truth pictures (named hdmap-eval_*.png; "
                    "no other file there is touched).")
 @click.option("--pictures", type=int, default=4, show_default=True, help="Pictures per log.")
+@click.option("--baseline", type=click.Path(path_type=Path), default=None,
+              help="Also evaluate these weights on the same logs, and report how much --weights beats them "
+                   "on each pooled figure, with a paired bootstrap interval over the logs.")
 @threads_option
 @backend_option
 @device_option
 @json_option
-def eval_command(logs, weights, every, out, pictures, threads, backend, device, as_json) -> None:
+def eval_command(logs, weights, every, out, pictures, baseline, threads, backend, device, as_json) -> None:
     """Evaluate on LOGS (log folders or folders of logs): dataset-level IoU and average
     precision per class on visible cells, and the paper's per-image protocol; for logs
     with a map, the Chamfer AP of the vector elements of the fused map and of single
     frames; for two logs or more, 95 % bootstrap intervals over the logs of the pooled
     figures."""
     from hdmap.data import expand_logs
-    from hdmap.evaluate import evaluate
+    from hdmap.evaluate import compare, evaluate_with_parts
     from hdmap.predict import Predictor
 
-    predictor = Predictor(weights, batch_size=4, threads=threads, backend=backend, device=device, streams=None)
-    summary = evaluate(expand_logs(list(logs)), predictor, every=every, pictures=pictures, out=out)
+    def predictor(w: Path | None) -> Predictor:
+        return Predictor(w, batch_size=4, threads=threads, backend=backend, device=device, streams=None)
+
+    paths = expand_logs(list(logs))
+    summary, parts = evaluate_with_parts(paths, predictor(weights), every=every, pictures=pictures, out=out)
+    if baseline is not None:
+        other, other_parts = evaluate_with_parts(paths, predictor(baseline), every=every, pictures=0)
+        summary = compare(summary, parts, other, other_parts)
     if as_json:
         click.echo(json.dumps(summary, indent=2))
         return
@@ -61,6 +70,8 @@ def eval_command(logs, weights, every, out, pictures, threads, backend, device, 
     if summary["vector_ap"]:
         _echo_vector_ap(summary["vector_ap"])
     _echo_intervals(summary["intervals"])
+    if "difference" in summary:
+        _echo_difference(summary["difference"], summary["baseline"]["weights"])
     if summary["pictures"]:
         click.echo(f"{len(summary['pictures'])} pictures written to {summary['pictures_dir']}/")
 
@@ -116,3 +127,15 @@ def _echo_intervals(intervals: dict | None) -> None:
         click.echo(f"  vector mAP whole map {span(intervals['whole_map_mean_ap'])}, per frame "
                    f"{span(intervals['per_frame_mean_ap'])}; lane styles right "
                    f"{span(intervals['style_accuracy'], percent=True)}")
+
+
+def _echo_difference(difference: dict, baseline: str) -> None:
+    """Each pooled figure of --weights minus --baseline's, with its paired interval; a star
+    where the interval leaves out 0 (the logs would not have it the other way round)."""
+    click.echo(f"--weights minus --baseline {baseline} on the same logs ({difference['level']:.0%} paired "
+               f"bootstrap intervals, {difference['draws']} draws; * where the interval leaves out 0):")
+    for name, v in difference["figures"].items():
+        interval = v["interval"]
+        span = f"{interval[0]:+.3f} to {interval[1]:+.3f}" if interval else "-"
+        star = " *" if interval and (interval[0] > 0 or interval[1] < 0) else ""
+        click.echo(f"  {name:<22} {v['value']:+.3f}   ({span}){star}")

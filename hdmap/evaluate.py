@@ -16,7 +16,7 @@ from hdmap.config import to_dict
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.errors import ConfigError, FormatError
-from hdmap.intervals import DRAWS, LEVEL, iou_interval, mean_ap_interval, ratio_interval
+from hdmap.intervals import DRAWS, LEVEL, LogParts, differences, log_intervals
 from hdmap.mapping.fusion import Fuser, FusionConfig
 from hdmap.metrics import SegmentationMetrics
 from hdmap.predict import Predictor
@@ -32,7 +32,7 @@ from hdmap.vectorize.evaluate import (
     sampled_frames,
     score_pairs,
 )
-from hdmap.vectorize.metric import lane_attribute_sums, vector_matches
+from hdmap.vectorize.metric import PairMatches, lane_attribute_sums, vector_matches
 from hdmap.visualize import bev_to_rgb
 
 
@@ -65,6 +65,25 @@ def picture_name(log_id: str, frame_index: int) -> str:
 
 def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: int = 4,
              out: Path | None = None) -> dict[str, Any]:
+    """The summary of `evaluate_with_parts`."""
+    return evaluate_with_parts(logs, predictor, every, pictures, out)[0]
+
+
+def compare(summary: dict[str, Any], parts: list[LogParts], baseline: dict[str, Any],
+            baseline_parts: list[LogParts]) -> dict[str, Any]:
+    """`summary` with `baseline`'s (another checkpoint on the same logs) under "baseline",
+    and under "difference" each pooled figure's difference (`hdmap.intervals.differences`:
+    the value on all logs and its paired bootstrap interval over them).
+
+    Raises:
+        ConfigError: the two were not measured on the same logs.
+    """
+    return {**summary, "baseline": baseline,
+            "difference": {"level": LEVEL, "draws": DRAWS, "figures": differences(parts, baseline_parts)}}
+
+
+def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, pictures: int = 4,
+                        out: Path | None = None) -> tuple[dict[str, Any], list[LogParts]]:
     """Metrics of `predictor` on the frames of `logs`; with `out`, writes `pictures`
     evenly spaced side-by-side PNGs per log there.
 
@@ -82,9 +101,11 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
         The metrics (`SegmentationMetrics.summary`, pooled over all frames) plus `weights`,
         `config`, `logs`, `per_log` (per log folder: `log_id`, `frames` and per class its
         `iou`, `tp`, `fp`, `fn`: the worst log is what pooling hides),
-        `pictures` (the paths written), `pictures_dir` (absolute; None without pictures)
-        and `vector_ap` (`_vector_summary`; None where no log has a map, or the classes
-        give no vector elements).
+        `pictures` (the paths written), `pictures_dir` (absolute; None without pictures),
+        `vector_ap` (`_vector_summary`; None where no log has a map, or the classes
+        give no vector elements) and `intervals` (`_interval_summary`); and each log's
+        `LogParts`, what a comparison with another checkpoint on the same logs needs
+        (`compare`).
 
     Raises:
         ConfigError: `out` exists and is not a folder, or `pictures` is negative.
@@ -153,44 +174,52 @@ def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: i
     summary["pictures_dir"] = str(Path(out).resolve()) if written else None
     summary["vector_ap"] = (_vector_summary(vector_logs, metric_classes(metrics.classes), fusion) if vector_logs
                             else None)
-    summary["intervals"] = _intervals(per_log, metrics.classes, vector_logs, metric_classes(metrics.classes))
-    return summary
+    parts = _log_parts(per_log, vector_logs, metric_classes(metrics.classes))
+    summary["intervals"] = _interval_summary(parts)
+    return summary, parts
 
 
-def _intervals(per_log: dict[str, dict[str, Any]], classes: tuple[str, ...], vector_logs: dict[str, _LogVectors],
-               vector_classes: tuple[str, ...]) -> dict[str, Any] | None:
-    """Bootstrap intervals over the logs (`hdmap.intervals`) of the pooled IoU per class
-    and, over the logs with a map, of the pooled whole-map and per-frame vector mAP and the
-    lane style accuracy; None for a single log.
+def _log_parts(per_log: dict[str, dict[str, Any]], vector_logs: dict[str, _LogVectors],
+               vector_classes: tuple[str, ...]) -> list[LogParts]:
+    """Each log's `LogParts`, in the order of `per_log`."""
+    lanes = tuple(c for c in vector_classes if c.startswith("lane_"))
+    out = []
+    for path, log in per_log.items():
+        cells = {name: (c["tp"], c["fp"], c["fn"]) for name, c in log["classes"].items()}
+        vectors = vector_logs.get(path)
+        if vectors is None:
+            out.append(LogParts(log["log_id"], cells))
+            continue
+        whole = vectors.whole_map
+        frames = vector_matches([(f.predicted, f.truth) for f in vectors.frames], classes=vector_classes)
+        styles = None
+        if lanes:
+            sums = lane_attribute_sums(whole.predicted, whole.truth, lanes)
+            styles = (sums.style, sums.length)
+        out.append(LogParts(log["log_id"], cells,
+                            {c: m[0] for c, m in vector_matches([(whole.predicted, whole.truth)],
+                                                                 classes=vector_classes).items()},
+                            {c: PairMatches.joined(m) for c, m in frames.items()}, styles))
+    return out
+
+
+def _interval_summary(parts: list[LogParts]) -> dict[str, Any] | None:
+    """Bootstrap intervals over the logs (`hdmap.intervals.log_intervals`) of the pooled
+    IoU per class and, over the logs with a map, of the pooled whole-map and per-frame
+    vector mAP and the lane style accuracy; None for a single log.
 
     Returns:
         {"level", "draws", "logs", "iou": {class: [low, high]}, "vector_logs",
         "whole_map_mean_ap", "per_frame_mean_ap", "style_accuracy"} (each [low, high], or
-        None where fewer than 2 logs have a map or none has lane lines matched).
+        None where the logs give no such figure: no map, no lane line matched).
     """
-    if len(per_log) < 2:
+    intervals = log_intervals(parts)
+    if intervals is None:
         return None
-    logs = list(per_log.values())
-    result: dict[str, Any] = {
-        "level": LEVEL, "draws": DRAWS, "logs": len(logs),
-        "iou": {name: iou_interval([[log["classes"][name][k] for k in ("tp", "fp", "fn")] for log in logs])
-                for name in classes},
-        "vector_logs": len(vector_logs), "whole_map_mean_ap": None, "per_frame_mean_ap": None,
-        "style_accuracy": None}
-    if not vector_logs:
-        return result
-    maps = [log.whole_map for log in vector_logs.values()]
-    result["whole_map_mean_ap"] = mean_ap_interval(
-        [vector_matches([(m.predicted, m.truth)], classes=vector_classes) for m in maps])
-    result["per_frame_mean_ap"] = mean_ap_interval(
-        [vector_matches([(f.predicted, f.truth) for f in log.frames], classes=vector_classes)
-         for log in vector_logs.values()])
-    lanes = tuple(c for c in vector_classes if c.startswith("lane_"))
-    if lanes:
-        sums = [lane_attribute_sums(m.predicted, m.truth, lanes) for m in maps]
-        if any(s.length for s in sums):
-            result["style_accuracy"] = ratio_interval([[s.style, s.length] for s in sums])
-    return result
+    return {"level": LEVEL, "draws": DRAWS, "logs": len(parts),
+            "iou": {name[len("iou/"):]: v for name, v in intervals.items() if name.startswith("iou/")},
+            "vector_logs": sum(p.whole_map is not None for p in parts),
+            **{k: intervals[k] for k in ("whole_map_mean_ap", "per_frame_mean_ap", "style_accuracy")}}
 
 
 def _vector_summary(logs: dict[str, _LogVectors], classes: tuple[str, ...], fusion: FusionConfig) -> dict[str, Any]:

@@ -154,3 +154,29 @@ def test_cli_prints_the_intervals_over_logs(capsys):
     assert out[0].startswith("95% intervals over the 6 logs (bootstrap, 1000 draws")
     assert out[1] == "  IoU drivable 0.890-0.921"
     assert out[2] == "  vector mAP whole map 0.520-0.660, per frame -; lane styles right 84.0%-93.0%"
+
+
+def test_a_baseline_of_the_same_weights_differs_by_nothing(sim_log):
+    result = CliRunner().invoke(cli, ["eval", str(EXAMPLE), str(sim_log), "--every", "50", "--pictures", "0",
+                                      "--weights", "cpu_default", "--baseline", "cpu_default", "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["baseline"]["weights"] == summary["weights"]
+    diff = summary["difference"]["figures"]
+    assert {"iou/drivable", "iou/vehicle", "whole_map_mean_ap", "whole_map_ap/road_edge"} <= set(diff)
+    for figure in diff.values():
+        assert figure["value"] == 0.0 and figure["interval"] == [0.0, 0.0]
+
+
+def test_cli_prints_the_difference_and_stars_what_the_logs_agree_on(capsys):
+    from hdmap.cli.evaluate import _echo_difference
+
+    _echo_difference({"level": 0.95, "draws": 1000, "figures": {
+        "iou/vehicle": {"value": 0.05, "interval": [0.01, 0.09]},
+        "style_accuracy": {"value": -0.02, "interval": [-0.06, 0.03]},
+        "whole_map_mean_ap": {"value": 0.01, "interval": None}}}, "b.pt")
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("--weights minus --baseline b.pt on the same logs (95% paired bootstrap intervals")
+    assert out[1].split() == ["iou/vehicle", "+0.050", "(+0.010", "to", "+0.090)", "*"]
+    assert out[2].split() == ["style_accuracy", "-0.020", "(-0.060", "to", "+0.030)"]
+    assert out[3].split() == ["whole_map_mean_ap", "+0.010", "(-)"]
