@@ -11,7 +11,8 @@ from click.testing import CliRunner
 
 from hdmap.cli.main import cli
 from hdmap.errors import ConfigError
-from hdmap.evaluate import evaluate, picture_name
+from hdmap.evaluate import evaluate, evaluate_with_parts, picture_name
+from hdmap.intervals import figures
 from hdmap.predict import Predictor
 from tests.conftest import PROJECT_ROOT
 
@@ -79,7 +80,7 @@ def test_per_log_iou_adds_up_to_the_pooled_counts(sim_log):
 
 @pytest.mark.usefixtures("each_backend")
 def test_vector_ap_of_the_fused_map_and_of_single_frames_per_log_and_pooled(sim_log):
-    summary = evaluate([EXAMPLE, sim_log], Predictor(None), every=10, pictures=0)
+    summary, parts = evaluate_with_parts([EXAMPLE, sim_log], Predictor(None), every=10, pictures=0)
     vector_ap = summary["vector_ap"]
     logs = vector_ap["logs"]
     assert set(logs) == {str(EXAMPLE), str(sim_log)}
@@ -109,6 +110,13 @@ def test_vector_ap_of_the_fused_map_and_of_single_frames_per_log_and_pooled(sim_
         low, high = intervals[kind]
         assert 0.0 <= low <= high <= 1.0
     assert intervals["style_accuracy"] is None                          # no lane layers
+    # The parts the intervals are drawn from pool to the figures reported.
+    pooled = figures(parts)
+    assert [p.log_id for p in parts] == ["sim-0042", sim_log.name]
+    for kind in ("whole_map", "per_frame"):
+        assert pooled[f"{kind}_mean_ap"] == pytest.approx(vector_ap["pooled"][kind]["mean_ap"])
+    for name, c in summary["classes"].items():
+        assert pooled[f"iou/{name}"] == pytest.approx(c["iou"])
 
 
 def test_cli_prints_the_vector_ap_table(tmp_path):
