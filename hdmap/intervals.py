@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hdmap.errors import ConfigError
-from hdmap.vectorize.metric import PairMatches, mean_ap
+from hdmap.vectorize.metric import PairMatches, class_mean_aps, mean_over_classes
 
 DRAWS = 1000
 LEVEL = 0.95
@@ -82,9 +82,8 @@ def figures(parts: Sequence[LogParts], rows: Sequence[int] | None = None) -> dic
         out[f"iou/{name}"] = float(tp / (tp + fp + fn)) if tp + fp + fn else None
     for kind in ("whole_map", "per_frame"):
         mapped = [getattr(p, kind) for p in chosen if getattr(p, kind) is not None]
-        per_class = {cls: mean_ap({cls: [m[cls] for m in mapped]}) for cls in (mapped[0] if mapped else ())}
-        with_truth = [v for v in per_class.values() if v is not None]
-        out[f"{kind}_mean_ap"] = float(np.mean(with_truth)) if with_truth else None   # as `mean_ap`
+        per_class = class_mean_aps({cls: [m[cls] for m in mapped] for cls in (mapped[0] if mapped else ())})
+        out[f"{kind}_mean_ap"] = mean_over_classes(per_class)
         out.update({f"{kind}_ap/{cls}": v for cls, v in per_class.items()})
     styles = [p.styles for p in chosen if p.styles is not None]
     right, matched = np.sum(styles, axis=0) if styles else (0.0, 0.0)

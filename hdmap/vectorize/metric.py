@@ -218,13 +218,20 @@ def _matches(per_pair: list[tuple[list[Instance], list[Instance]]], thresholds: 
                   for p, t in per_pair] for cls in classes}
 
 
-def mean_ap(matches: dict[str, Sequence[PairMatches]], thresholds: tuple[float, ...] = THRESHOLDS_M
-            ) -> float | None:
-    """The mean over classes with truth of their pooled AP averaged over the thresholds
-    (None if no class has truth)."""
-    means = [float(np.mean(list(ap.values()))) for ap in (pooled_ap(m, thresholds) for m in matches.values())
-             if None not in ap.values()]
+def class_mean_aps(matches: dict[str, Sequence[PairMatches]], thresholds: tuple[float, ...] = THRESHOLDS_M
+                   ) -> dict[str, float | None]:
+    """Per class, its pooled AP averaged over the thresholds (None without truth)."""
+    return {cls: _threshold_mean(pooled_ap(m, thresholds)) for cls, m in matches.items()}
+
+
+def mean_over_classes(class_means: dict[str, float | None]) -> float | None:
+    """The mean of the classes' mean APs over those with truth (None if none has)."""
+    means = [v for v in class_means.values() if v is not None]
     return float(np.mean(means)) if means else None
+
+
+def _threshold_mean(ap: dict[str, float | None]) -> float | None:
+    return None if None in ap.values() else float(np.mean(list(ap.values())))
 
 
 @dataclass
@@ -321,10 +328,10 @@ def pooled_vector_ap(pairs: Sequence[tuple[MapVectors, MapVectors]], thresholds:
                     "pairs": len(pairs), "classes": {}}
     for cls in classes:
         ap = pooled_ap(matches[cls], thresholds)
-        mean = None if None in ap.values() else float(np.mean(list(ap.values())))
-        result["classes"][cls] = {"ap": ap, "mean_ap": mean, "truth": sum(m.truths for m in matches[cls]),
+        result["classes"][cls] = {"ap": ap, "mean_ap": _threshold_mean(ap),
+                                  "truth": sum(m.truths for m in matches[cls]),
                                   "predicted": sum(len(m.scores) for m in matches[cls])}
-    result["mean_ap"] = mean_ap(matches, thresholds)
+    result["mean_ap"] = mean_over_classes({cls: v["mean_ap"] for cls, v in result["classes"].items()})
     pred_inst = [x for p, _ in per_pair for x in p]
     truth_inst = [x for _, t in per_pair for x in t]
     result["lane_attributes"] = _lane_sums(pred_inst, truth_inst, classes).as_dict()
