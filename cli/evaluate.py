@@ -40,9 +40,11 @@ def eval_command(logs, weights, every, out, pictures, baseline, threads, backend
         return Predictor(w, batch_size=4, threads=threads, backend=backend, device=device, streams=None)
 
     paths = expand_logs(list(logs))
-    summary, parts = evaluate_with_parts(paths, predictor(weights), every=every, pictures=pictures, out=out)
-    if baseline is not None:
-        other, other_parts = evaluate_with_parts(paths, predictor(baseline), every=every, pictures=0)
+    # Both checkpoints are loaded first: a bad --baseline fails before the first evaluation, not after it.
+    main_predictor, baseline_predictor = predictor(weights), predictor(baseline) if baseline is not None else None
+    summary, parts = evaluate_with_parts(paths, main_predictor, every=every, pictures=pictures, out=out)
+    if baseline_predictor is not None:
+        other, other_parts = evaluate_with_parts(paths, baseline_predictor, every=every, pictures=0)
         summary = compare(summary, parts, other, other_parts)
     if as_json:
         click.echo(json.dumps(summary, indent=2))
