@@ -14,6 +14,7 @@ CLASS_COLORS: dict[str, tuple[int, int, int]] = {
     "bus": (255, 220, 0),
     "trailer": (0, 200, 170),
     "motorcycle": (255, 80, 200),
+    "image_paint": (225, 225, 210),   # paint seen in the camera images (hdmap.mapping.paint)
 }
 BACKGROUND = (22, 26, 30)
 
