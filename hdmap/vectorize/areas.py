@@ -39,9 +39,20 @@ MIN_EDGE_M = 1.0
 SIMPLIFY_M = 0.2  # tolerance of crossing and drivable outlines
 
 
-# (rows, cols) int arrays of cells inside the raster -> (N,) the layer's probability there,
-# 0 where unobserved.
+# (rows, cols) int arrays of cells -> (N,) the layer's probability there; 0 where
+# unobserved (or the fill its maker was given, which also stands for cells outside).
 Sampler = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def array_sampler(layer: np.ndarray, fill: float) -> Sampler:
+    """The `Sampler` of an (H, W) layer in memory (no NaN), `fill` outside it."""
+    def sample(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        inside = (rows >= 0) & (rows < layer.shape[0]) & (cols >= 0) & (cols < layer.shape[1])
+        out = np.full(len(rows), fill, np.float32)
+        out[inside] = layer[rows[inside], cols[inside]]
+        return out
+
+    return sample
 
 
 def cell_polygons(mask: np.ndarray, row0: int = 0, col0: int = 0) -> list[shapely.Polygon]:

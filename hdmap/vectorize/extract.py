@@ -31,6 +31,7 @@ from rasterio.transform import Affine
 
 from hdmap.data.groundtruth import DRIVABLE, LANE_CLASSES, LANE_DASHED, PED_CROSSING
 from hdmap.export.raster import MapRaster
+from hdmap.mapping.paint import IMAGE_PAINT, NO_EVIDENCE
 from hdmap.vectorize.areas import SIMPLIFY_M, Sampler, cell_polygons, crossings_in, region_of, road_edges_in, shrunk
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.lines import LaneReading, LineSettings, Skeleton, lane_lines
@@ -77,20 +78,25 @@ class WindowedRaster:
             for col0 in range(0, w, n):
                 yield row0, col0, min(n, h - row0), min(n, w - col0)
 
-    def sampler(self, layer: str) -> Sampler:
-        """Probabilities of `layer` at given cells, each grid window that holds some read once."""
+    def sampler(self, layer: str, fill: float = 0.0) -> Sampler:
+        """Probabilities of `layer` at given cells, each grid window that holds some read
+        once; `fill` where a cell is unobserved (NaN) or outside the raster."""
         index, n = self.classes.index(layer), self.window_px
         per_row = -(-self.shape[1] // n)
 
         def sample(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-            out = np.zeros(len(rows), np.float32)
+            out = np.full(len(rows), fill, np.float32)
+            inside = np.flatnonzero((rows >= 0) & (rows < self.shape[0]) & (cols >= 0) & (cols < self.shape[1]))
+            rows, cols = rows[inside], cols[inside]
             windows = (rows // n) * per_row + cols // n
             order = np.argsort(windows, kind="stable")
             ids, starts = np.unique(windows[order], return_index=True)
             for wid, cells in zip(ids, np.split(order, starts[1:]), strict=True):
+                if not len(cells):
+                    continue
                 row0, col0 = int(wid // per_row) * n, int(wid % per_row) * n
                 probs, _ = self.read(row0, col0, min(n, self.shape[0] - row0), min(n, self.shape[1] - col0))
-                out[cells] = np.nan_to_num(probs[index, rows[cells] - row0, cols[cells] - col0], nan=0.0)
+                out[inside[cells]] = np.nan_to_num(probs[index, rows[cells] - row0, cols[cells] - col0], nan=fill)
             return out
 
         return sample
@@ -129,9 +135,12 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReadi
                 observed_cells += cell_polygons(observed[core], row0, col0)
     t, r = raster.transform, raster.resolution_m
     reading = LaneReading.of_settings(settings)
+    # The paint the camera saw (`hdmap.mapping.paint`), where the map has it: read along
+    # each line for its dashes.
+    image = raster.sampler(IMAGE_PAINT, fill=NO_EVIDENCE) if IMAGE_PAINT in raster.classes else None
     lines = []
     for color in lanes:
-        lines += lane_lines(Skeleton.union(skeletons[color]), color, t, r, reading.of(color))
+        lines += lane_lines(Skeleton.union(skeletons[color]), color, t, r, reading.of(color), image)
     crossings = (crossings_in(region_of(crossing_cells, t, SIMPLIFY_M), raster.sampler(PED_CROSSING), t, raster.shape)
                  if PED_CROSSING in used else [])
     if DRIVABLE in used and region is None:

@@ -32,7 +32,8 @@ import numpy as np
 
 from hdmap.data.groundtruth import LANE_CLASSES, LANE_DASHED
 from hdmap.export.raster import MapRaster
-from hdmap.vectorize.areas import clipped
+from hdmap.mapping.paint import IMAGE_PAINT, NO_EVIDENCE
+from hdmap.vectorize.areas import Sampler, array_sampler, clipped
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.lines import (
     LaneReading,
@@ -78,6 +79,8 @@ class LaneMap:
         region: the observed region (city metres) the lines are compared inside.
         truth: the log map's lane lines (`map_elements`), clipped to `region`.
         transform, resolution_m: the raster's geometry.
+        image_paint: the raster's `image_paint` layer, `NO_EVIDENCE` where unobserved;
+            None where it has none.
     """
 
     skeletons: dict[str, Skeleton]
@@ -85,6 +88,7 @@ class LaneMap:
     truth: MapVectors
     transform: Any
     resolution_m: float
+    image_paint: np.ndarray | None = None
     # {(colour, tracing settings): traced lines}: the fit varies only the style rules, so
     # each skeleton is traced and joined once.
     _traced: dict = field(default_factory=dict, repr=False)
@@ -108,7 +112,9 @@ class LaneMap:
                 p = layer(name)
                 skeletons[color] = Skeleton.of(raster.observed & (p > raster.threshold), p, dashed=dashed)
         lanes = MapVectors([ln for ln in truth.lane_lines if ln.color in skeletons], [], [])
-        return cls(skeletons, region, clipped(lanes, region), raster.city_transform(), raster.resolution_m)
+        image = (np.nan_to_num(raster.probabilities[raster.classes.index(IMAGE_PAINT)], nan=NO_EVIDENCE)
+                 if IMAGE_PAINT in raster.classes else None)
+        return cls(skeletons, region, clipped(lanes, region), raster.city_transform(), raster.resolution_m, image)
 
     def lines(self, settings: LineSettings | LaneReading) -> MapVectors:
         """The map's lane lines read with `settings` (as `read_lines` reads them, from the
@@ -159,15 +165,20 @@ class LaneMap:
         """The traced lines of `color`'s paint (`traced_lines`), kept for the next call."""
         key = _tracing(color, settings)
         if key not in self._traced:
-            self._traced[key] = traced_lines(self.skeletons[color], self.transform, self.resolution_m, settings)
+            self._traced[key] = traced_lines(self.skeletons[color], self.transform, self.resolution_m, settings,
+                                             self._image_sampler())
         return self._traced[key]
+
+    def _image_sampler(self) -> Sampler | None:
+        """A sampler of `image_paint` at cells (`NO_EVIDENCE` outside), or None."""
+        return array_sampler(self.image_paint, NO_EVIDENCE) if self.image_paint is not None else None
 
     def only(self, color: str) -> LaneMap:
         """This map with the lines of `color` alone."""
         truth = MapVectors([ln for ln in self.truth.lane_lines if ln.color == color], [], [])
         skeletons = {c: k for c, k in self.skeletons.items() if c == color}
-        return LaneMap(skeletons, self.region, truth, self.transform, self.resolution_m, self._traced, {},
-                       self._measures)
+        return LaneMap(skeletons, self.region, truth, self.transform, self.resolution_m, self.image_paint,
+                       self._traced, {}, self._measures)
 
 
 def _tracing(color: str, settings: LineSettings) -> tuple:

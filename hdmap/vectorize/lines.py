@@ -20,15 +20,20 @@
    stripes, merged into their middle line). Where the class set has the lines' type
    (`lane_dashed`, the dashed lines whole, gaps included), a line is also dashed when that
    layer's mean along it is at least `dashed_layer`: the network's answer for a line whose
-   gaps it cannot resolve. Last, a line is single and solid, however it reads, when
-   another line of its colour runs beside it farther than `double_spacing_m` and within
-   `median_partner_m`: the two single yellow lines that edge a median (a double yellow
-   line parts opposing lanes with no yellow line beside it).
+   gaps it cannot resolve. Where the map has the paint seen in the camera images
+   (`image_paint`, `hdmap.mapping.paint`) along most of a line (`image_seen_share`), that
+   paint decides: dashed when it covers less than `image_dashed_below` of the line, solid
+   when it covers more than `image_solid_above`, the rules above in between. Last, a line
+   is single and solid, however it reads, when another line of its colour runs beside it
+   farther than `double_spacing_m` and within `median_partner_m`: the two single yellow
+   lines that edge a median (a double yellow line parts opposing lanes with no yellow
+   line beside it).
 4. Lines are simplified with shapely (Douglas-Peucker, half a cell).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -81,6 +86,15 @@ class LineSettings:
             far is single and solid, however wide: one of the two yellow lines that edge a
             median, which a network blurs as wide as a double line (0: no such rule; at most
             `PARTNER_REACH_M`).
+        image_dashed_below, image_solid_above, image_seen_share: where the camera saw at least
+            `image_seen_share` of a line (`TracedLine.image_seen`), the line is dashed when the
+            `image_paint` layer covers less than `image_dashed_below` of it and solid when it
+            covers more than `image_solid_above` (`TracedLine.image_coverage`), whatever the
+            rules above read. A dashed line's paint covers a third of it (3 m dashes every
+            9 m), a solid one's all of it; blur and the search across the line widen both.
+            Fixed on the tuning worlds 6300..6307 (the shipped reading's styles 91.2 % ->
+            94.9 %; 94.9 % for 0.5-0.6, 0.8-0.95 and 0.5-0.8 alike). 0 and 1 turn either
+            side off; a map without the layer reads as before.
         min_line_m: joined lines shorter than this are dropped.
         simplify_m: Douglas-Peucker tolerance of the output.
     """
@@ -95,22 +109,28 @@ class LineSettings:
     double_width_m: float = 0.39
     double_spacing_m: float = 0.45
     median_partner_m: float = 0.0
+    image_dashed_below: float = 0.6
+    image_solid_above: float = 0.9
+    image_seen_share: float = 0.7
     min_line_m: float = 1.0
     simplify_m: float = 0.08
 
     def __post_init__(self) -> None:
         for name in ("min_piece_m", "max_gap_m", "solid_coverage", "dashed_width_m", "firm_margin", "firm_share",
-                     "dashed_layer", "double_width_m", "double_spacing_m", "median_partner_m", "min_line_m",
-                     "simplify_m"):
+                     "dashed_layer", "double_width_m", "double_spacing_m", "median_partner_m", "image_dashed_below",
+                     "image_solid_above", "image_seen_share", "min_line_m", "simplify_m"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value) or value < 0:
                 raise ConfigError(f"line settings: {name} = {value!r}; expected a finite number >= 0")
-        for name in ("firm_share", "dashed_layer"):
+        for name in ("firm_share", "dashed_layer", "image_dashed_below", "image_solid_above", "image_seen_share"):
             if getattr(self, name) > 1:
                 raise ConfigError(f"line settings: {name} = {getattr(self, name)!r}; expected a share in [0, 1]")
         if self.median_partner_m > PARTNER_REACH_M:
             raise ConfigError(f"line settings: median_partner_m = {self.median_partner_m!r}; expected at most "
                               f"{PARTNER_REACH_M} m (the farthest a line's partner is looked for)")
+        if self.image_dashed_below > self.image_solid_above:
+            raise ConfigError(f"line settings: image_dashed_below {self.image_dashed_below} is above "
+                              f"image_solid_above {self.image_solid_above}; a line cannot be both")
         if self.dashed_width_m > self.double_width_m:
             raise ConfigError(f"line settings: dashed_width_m {self.dashed_width_m} is above double_width_m "
                               f"{self.double_width_m}; a line cannot be narrower than the one and wider than "
@@ -390,6 +410,9 @@ class TracedLine:
         score: mean paint probability along its skeleton.
         logodds: (cells,) float32 the paint's log-odds at its skeleton cells, sorted.
         dashed: mean `lane_dashed` probability along its skeleton (NaN: no such layer).
+        image_coverage: share of the stations the camera saw where the `image_paint` layer
+            shows paint (NaN: no such layer, or too little seen), see `image_paint_along`.
+        image_seen: share of the line's stations the camera saw.
     """
 
     points_m: np.ndarray
@@ -398,6 +421,8 @@ class TracedLine:
     score: float
     logodds: np.ndarray
     dashed: float = float("nan")
+    image_coverage: float = float("nan")
+    image_seen: float = 0.0
 
     def firm_share(self, margin: float) -> float:
         """Share of the skeleton cells within `margin` of the line's 90th-percentile log-odds."""
@@ -407,11 +432,48 @@ class TracedLine:
         return 1.0 - np.searchsorted(self.logodds, top - margin, side="left") / len(self.logodds)
 
 
+# How the image paint is read along a line: stations every STATION_M, each looking for
+# paint within ACROSS_M either side (the network's line lies up to a few cells off the
+# paint, and a double line is 0.39 m wide), at ACROSS_STEP_M.
+STATION_M, ACROSS_M, ACROSS_STEP_M = 0.15, 0.45, 0.05
+MIN_SEEN_STATIONS = 5
+
+
+def image_paint_along(xy: np.ndarray, sample: Callable[[np.ndarray, np.ndarray], np.ndarray], transform: Affine,
+                      no_evidence: float = 0.5) -> tuple[float, float]:
+    """(coverage, seen) of the `image_paint` layer along the line `xy` ((N, 2) city metres):
+    at stations every `STATION_M`, the cells within `ACROSS_M` across the line. A station
+    is seen when none of them is `no_evidence` (the camera saw them all near enough), and
+    painted when one of them is above 0.5. Coverage is the painted share of the seen
+    stations (NaN when fewer than `MIN_SEEN_STATIONS` are), seen the seen share of all.
+    `sample(rows, cols)` gives the layer at cells, `no_evidence` where unobserved. The
+    whole joined line counts, bridged gaps too: a dashed line's gaps are in them."""
+    stations = _resample(xy, STATION_M)
+    if len(stations) < 2:
+        return float("nan"), 0.0
+    tangent = np.gradient(stations, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+    normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+    across = np.arange(-ACROSS_M, ACROSS_M + 1e-9, ACROSS_STEP_M)
+    points = stations[:, None, :] + across[None, :, None] * normal[:, None, :]
+    inv = ~transform
+    x, y = points[..., 0].ravel(), points[..., 1].ravel()
+    cols, rows = inv.a * x + inv.b * y + inv.c, inv.d * x + inv.e * y + inv.f
+    values = sample(np.floor(rows).astype(np.int64), np.floor(cols).astype(np.int64)).reshape(points.shape[:2])
+    seen = (values != no_evidence).all(axis=1)
+    if seen.sum() < MIN_SEEN_STATIONS:
+        return float("nan"), float(seen.mean())
+    return float((values[seen] > 0.5).any(axis=1).mean()), float(seen.mean())
+
+
 def traced_lines(skeleton: Skeleton, transform: Affine, resolution_m: float,
-                 settings: LineSettings | None = None) -> list[TracedLine]:
+                 settings: LineSettings | None = None,
+                 image_paint: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> list[TracedLine]:
     """Steps 1 and 2: the skeleton's paths, joined into lines (at least `min_line_m` long),
     in their traced order. Only `min_piece_m`, `max_gap_m` and `min_line_m` of `settings`
-    matter here, so a fit of the style rules traces once (`hdmap.vectorize.fit`)."""
+    matter here, so a fit of the style rules traces once (`hdmap.vectorize.fit`).
+    `image_paint`: a sampler of the map's `image_paint` layer (`image_paint_along`), or
+    None where the map has none."""
     settings = settings or LineSettings()
     pieces = _pieces(skeleton, transform, resolution_m, settings)
     out = []
@@ -423,10 +485,11 @@ def traced_lines(skeleton: Skeleton, transform: Affine, resolution_m: float,
         members = [pieces[i] for i, _ in chain]
         cells = sum(m.cells for m in members)
         coverage = min(sum(m.paint_m for m in members) / max(length, 1e-9), 1.0)
+        image = image_paint_along(xy, image_paint, transform) if image_paint is not None else (float("nan"), 0.0)
         out.append(TracedLine(xy, coverage, sum(m.width_sum for m in members) / cells,
                               sum(m.score_sum for m in members) / cells,
                               np.sort(np.concatenate([m.logodds for m in members])),
-                              sum(m.dashed_sum for m in members) / cells))
+                              sum(m.dashed_sum for m in members) / cells, *image))
     return out
 
 
@@ -451,6 +514,8 @@ class LineMeasures(NamedTuple):
             firmness rule is off.
         dashed_layer: `TracedLine.dashed` (NaN: no such layer).
         partner_m: `partner_distances`; None when the median rule is off.
+        image_coverage, image_seen: `TracedLine.image_coverage` and `.image_seen`; None:
+            no line has them.
     """
 
     coverage: np.ndarray
@@ -458,6 +523,8 @@ class LineMeasures(NamedTuple):
     firm_share: np.ndarray | None
     dashed_layer: np.ndarray
     partner_m: np.ndarray | None = None
+    image_coverage: np.ndarray | None = None
+    image_seen: np.ndarray | None = None
 
 
 def line_measures(traced: list[TracedLine], settings: LineSettings) -> LineMeasures:
@@ -465,7 +532,9 @@ def line_measures(traced: list[TracedLine], settings: LineSettings) -> LineMeasu
     firm = np.array([t.firm_share(settings.firm_margin) for t in traced]) if settings.firm_share else None
     partner = partner_distances(traced, settings.double_spacing_m) if settings.median_partner_m else None
     return LineMeasures(np.array([t.coverage for t in traced]), np.array([t.width_m for t in traced]), firm,
-                        np.array([t.dashed for t in traced], dtype=np.float64), partner)
+                        np.array([t.dashed for t in traced], dtype=np.float64), partner,
+                        np.array([t.image_coverage for t in traced], dtype=np.float64),
+                        np.array([t.image_seen for t in traced], dtype=np.float64))
 
 
 def partner_distances(traced: list[TracedLine], beyond_m: float, reach_m: float = PARTNER_REACH_M) -> np.ndarray:
@@ -496,7 +565,9 @@ def style_flags(measures: LineMeasures, settings: LineSettings) -> tuple[np.ndar
     """(dashed, double) bool arrays of lines with these measures: dashed when the paint
     covers less than `solid_coverage`, is narrower than `dashed_width_m`, is firm along
     less than `firm_share` (at `firm_margin`), or the `lane_dashed` layer averages at
-    least `dashed_layer` along it (NaN, no such layer, never does); double when wider
+    least `dashed_layer` along it (NaN, no such layer, never does); where the camera saw
+    `image_seen_share` of it, dashed below `image_dashed_below` and solid above
+    `image_solid_above` of image paint, whatever the rules before say; double when wider
     than `double_width_m`; neither when another line runs beside it within
     `median_partner_m` (the edge of a median)."""
     return style_grid(measures, settings, np.float64(settings.solid_coverage), np.float64(settings.dashed_width_m),
@@ -513,6 +584,11 @@ def style_grid(measures: LineMeasures, settings: LineSettings, solid_coverage: n
         dashed |= m.firm_share < settings.firm_share
     if settings.dashed_layer:
         dashed |= np.nan_to_num(m.dashed_layer, nan=-1.0) >= settings.dashed_layer
+    if m.image_coverage is not None:
+        seen = np.isfinite(m.image_coverage) & (m.image_seen >= settings.image_seen_share)
+        cover = np.nan_to_num(m.image_coverage, nan=0.5)
+        dashed = dashed | (seen & (cover < settings.image_dashed_below))
+        dashed = dashed & ~(seen & (cover > settings.image_solid_above))
     double = m.width_m > double_width_m
     if settings.median_partner_m:
         edge = m.partner_m <= settings.median_partner_m
@@ -536,7 +612,8 @@ def styled_lines(traced: list[TracedLine], color: str, styles: list[str], settin
 
 
 def lane_lines(skeleton: Skeleton, color: str, transform: Affine, resolution_m: float,
-               settings: LineSettings | None = None) -> list[LaneLine]:
+               settings: LineSettings | None = None,
+               image_paint: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> list[LaneLine]:
     """The lane lines of one colour's paint skeleton.
 
     Args:
@@ -545,11 +622,12 @@ def lane_lines(skeleton: Skeleton, color: str, transform: Affine, resolution_m: 
         transform: affine from (col, row) pixel corners to city metres.
         resolution_m: cell size.
         settings: tuning (`LineSettings` defaults).
+        image_paint: sampler of the map's `image_paint` layer (see `traced_lines`), or None.
 
     Returns:
         Lines in a deterministic order (their traced order), simplified.
     """
-    return read_lines(traced_lines(skeleton, transform, resolution_m, settings), color, settings)
+    return read_lines(traced_lines(skeleton, transform, resolution_m, settings, image_paint), color, settings)
 
 
 def simplify(xy: np.ndarray, tolerance_m: float) -> np.ndarray:

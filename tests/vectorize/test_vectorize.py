@@ -221,3 +221,87 @@ def test_cell_polygons_are_in_cell_coordinates_without_a_georeference_warning():
         shifted = cell_polygons(mask, row0=2, col0=3)
     assert [p.bounds for p in at_origin] == [(0.0, 1.0, 2.0, 3.0)]
     assert [p.bounds for p in shifted] == [(3.0, 3.0, 5.0, 5.0)]
+
+
+IMAGE_CLASSES = (*CLASSES, "image_paint")
+
+
+def _with_image_paint(network: np.ndarray, image: np.ndarray, color: str = "white") -> MapRaster:
+    """A raster whose network layer of `color` is `network` and whose `image_paint` layer is
+    `image` (0.5 where the camera saw nothing)."""
+    probs = np.zeros((len(IMAGE_CLASSES), *network.shape), np.float32)
+    probs[IMAGE_CLASSES.index(f"lane_{color}")] = network
+    probs[IMAGE_CLASSES.index("image_paint")] = image
+    return MapRaster(probs, np.ones(network.shape, np.int32), IMAGE_CLASSES, R, 0.0, 100.0)
+
+
+SHAPE = (160, 640)
+UNBROKEN = east_band(SHAPE, 79, 2, [(20, 600)])                         # how the network paints both
+DASHES = east_band(SHAPE, 79, 2, [(20 + k * 58, 39 + k * 58) for k in range(10)])   # 3 m every 9 m
+
+
+def _image(paint: np.ndarray, background: float = 0.05) -> np.ndarray:
+    return np.where(paint > 0, 0.95, background).astype(np.float32)
+
+
+def test_an_unbroken_network_line_is_dashed_where_the_camera_saw_dashes():
+    v = vectorize_raster(_with_image_paint(UNBROKEN, _image(DASHES)))
+    assert [(ln.color, ln.style) for ln in v.lane_lines] == [("white", "dashed")]
+    # The same layers, the camera seeing the paint unbroken: solid.
+    v = vectorize_raster(_with_image_paint(UNBROKEN, _image(UNBROKEN)))
+    assert [(ln.color, ln.style) for ln in v.lane_lines] == [("white", "solid")]
+
+
+def test_image_paint_a_cell_off_the_network_line_still_counts():
+    # The camera's dashes two cells (0.31 m) south of the network's band: within the search.
+    v = vectorize_raster(_with_image_paint(UNBROKEN, _image(np.roll(DASHES, 2, axis=0))))
+    assert [ln.style for ln in v.lane_lines] == ["dashed"]
+
+
+def test_a_gappy_network_line_seen_solid_by_the_camera_is_solid():
+    v = vectorize_raster(_with_image_paint(DASHES, _image(UNBROKEN), color="yellow"))
+    assert [(ln.color, ln.style) for ln in v.lane_lines] == [("yellow", "solid")]
+
+
+def test_where_the_camera_saw_too_little_the_network_rules_decide():
+    # Only the first fifth of the line seen (dashes there): the network's unbroken band reads solid.
+    image = np.full(SHAPE, 0.5, np.float32)
+    image[:, :140] = _image(DASHES)[:, :140]
+    v = vectorize_raster(_with_image_paint(UNBROKEN, image))
+    assert [ln.style for ln in v.lane_lines] == ["solid"]
+    # And with the rule off, dashes seen all along change nothing either.
+    from hdmap.vectorize.lines import LineSettings
+
+    off = LineSettings(image_dashed_below=0.0, image_solid_above=1.0)
+    v = vectorize_raster(_with_image_paint(UNBROKEN, _image(DASHES)), off)
+    assert [ln.style for ln in v.lane_lines] == ["solid"]
+
+
+def test_image_paint_along_measures_coverage_and_what_was_seen():
+    from rasterio.transform import Affine
+
+    from hdmap.vectorize.areas import array_sampler
+    from hdmap.vectorize.lines import image_paint_along
+
+    t = Affine(R, 0.0, 0.0, 0.0, -R, 100.0)
+    line = np.array([[20 * R, row_y(80)], [600 * R, row_y(80)]])
+    cover, seen = image_paint_along(line, array_sampler(_image(DASHES), 0.5), t)
+    assert seen == 1.0
+    assert 0.3 < cover < 0.45            # 3 m of every 9 m, each dash lengthened by the cell
+    cover, seen = image_paint_along(line, array_sampler(_image(UNBROKEN), 0.5), t)
+    assert cover > 0.99 and seen == 1.0
+    cover, seen = image_paint_along(line, array_sampler(np.full(SHAPE, 0.5, np.float32), 0.5), t)
+    assert np.isnan(cover) and seen == 0.0
+    # Off the raster counts as unseen.
+    cover, seen = image_paint_along(line + [0.0, 200.0], array_sampler(_image(UNBROKEN), 0.5), t)
+    assert np.isnan(cover) and seen == 0.0
+
+
+def test_bad_image_rule_settings_are_refused():
+    from hdmap.errors import ConfigError
+    from hdmap.vectorize.lines import LineSettings
+
+    with pytest.raises(ConfigError, match="image_dashed_below"):
+        LineSettings(image_dashed_below=0.95, image_solid_above=0.9)
+    with pytest.raises(ConfigError, match="image_seen_share"):
+        LineSettings(image_seen_share=1.5)
