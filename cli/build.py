@@ -81,12 +81,15 @@ build_group.add_command(city_command)
 @origin_option
 @fusion_option
 @click.option("--batch-size", type=int, default=None, help="Frames per network call [1 on the CPU, 8 on CUDA].")
+@click.option("--image-paint/--no-image-paint", default=True, show_default=True,
+              help="Beside a network with lane lines, also map the paint seen in the images (the image_paint "
+                   "layer), which decides whether a lane line is dashed where the camera saw it near.")
 @threads_option
 @backend_option
 @device_option
 @json_option
 def sequence_command(log, weights, out, camera, every, bev_source, classes, formats, origin, fusion_path,
-                     batch_size, threads, backend, device, as_json) -> None:
+                     batch_size, image_paint, threads, backend, device, as_json) -> None:
     """Build the map of LOG (Argoverse 2, Argoverse 1 or simulated)."""
     if not Path(log).is_dir():
         raise MissingFileError(f"{log}: no such log folder")
@@ -96,7 +99,7 @@ def sequence_command(log, weights, out, camera, every, bev_source, classes, form
     out = out or Path("hdmap-out") / Path(log).name
     options = BuildOptions(weights=weights, camera=camera, every=every, bev_source=bev_source, classes=classes,
                            formats=formats, origin=origin, fusion=load_fusion_config(fusion_path),
-                           batch_size=batch_size,
+                           batch_size=batch_size, image_paint=image_paint,
                            threads=threads, backend=backend, device=device)
     summary = build_sequence(Path(log), out, options, progress=not as_json)
     if as_json:

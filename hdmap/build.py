@@ -35,6 +35,7 @@ from hdmap.geometry.geo import GeoReference
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
 from hdmap.mapping.fusion import DYNAMIC_CLASSES, Fuser, FusionConfig
+from hdmap.mapping.paint import IMAGE_PAINT, PaintObserver, reads_image_paint
 from hdmap.mapping.tiles import TiledMap
 from hdmap.outputs import OutputFolder
 from hdmap.pipeline import Worker, batched, ordered_map, prefetch
@@ -64,6 +65,8 @@ class BuildOptions:
             gains from it, ONNX Runtime on the CPU; `hdmap.predict.Predictor`).
         classes: class set of ground-truth BEVs (`hdmap.data.groundtruth.CLASS_SETS`; None:
             "default"). Only for bev_source "groundtruth": a network's classes are its own.
+        image_paint: beside a network with lane lines, also fuse the paint seen in the
+            images (`hdmap.mapping.paint`), which the lane-line reading uses.
     """
 
     weights: Path | None = None
@@ -79,6 +82,7 @@ class BuildOptions:
     device: str = "cpu"
     streams: int | None = None
     classes: str | None = None
+    image_paint: bool = True
 
     @property
     def groundtruth_classes(self) -> str:
@@ -204,6 +208,11 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
         predictor = Predictor(options.weights, batch_size=batch_size, threads=options.threads,
                               backend=options.backend, device=options.device, streams=options.streams)
         classes = predictor.classes
+    # The paint the camera sees, beside the network's layers, where lane lines are read.
+    paint = (PaintObserver(grid) if predictor is not None and options.image_paint and reads_image_paint(classes)
+             else None)
+    if paint is not None:
+        classes = (*classes, IMAGE_PAINT)
     fuser = Fuser.new_map(classes, options.fusion, city=sequence.city)
     fuser.map.logs.append(sequence.log_id)
     from hdmap.vectorize.evaluate import frame_vector_ap, map_vector_ap, metric_classes
@@ -224,7 +233,7 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
             if "rrd" in options.formats:
                 recorder = RerunRecorder(tmp / "map.rrd", classes, georef, sequence.log_id)
             summary, kept = _run(sequence, predictor, fuser, recorder, grid, vector_map, truth, options, progress,
-                                 classes)
+                                 classes, paint)
             if fuser.frames == 0:
                 raise FormatError(f"{log_dir}: no frame could be used ({len(sequence.skipped)} skipped: "
                                   f"{sequence.skipped[0].reason if sequence.skipped else 'none read'})")
@@ -294,18 +303,19 @@ def _timed(items: Iterator, timings: dict[str, float], key: str) -> Iterator:
 
 
 def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map, truth, options: BuildOptions,
-         progress: bool, classes: tuple[str, ...]) -> tuple[dict[str, Any], list]:
+         progress: bool, classes: tuple[str, ...], paint: PaintObserver | None = None) -> tuple[dict[str, Any], list]:
     """The frame loop, pipelined (hdmap.pipeline): a reader thread loads, decodes and
     resamples the next frames (or rasterises their ground truth), the caller's thread runs
     the network, and a writer thread fuses, scores and records the frames behind it.
     Timings are per stage, each measured in its own thread: `read` (reader), `wait_input` +
     `predict` + `wait_output` (the caller's, adding up to `loop`), `fuse`,
-    `per_frame_accuracy`, `record` (writer); stages in different threads overlap.
+    `per_frame_accuracy`, `record` (writer); stages in different threads overlap. With
+    `paint`, the writer adds each frame's `image_paint` layer to the network's (`image_paint`).
 
     Returns the summary of the loop and the frames kept for the per-frame vector AP
     (`truth`: the map's elements; None keeps none)."""
-    timings = dict.fromkeys(("read", "wait_input", "predict", "wait_output", "fuse", "per_frame_accuracy",
-                             "record"), 0.0)
+    timings = dict.fromkeys(("read", "wait_input", "predict", "wait_output", "image_paint", "fuse",
+                             "per_frame_accuracy", "record"), 0.0)
     drivable = classes.index(DRIVABLE) if DRIVABLE in classes else None
     per_frame_iou: list[float] = []
     rasterizer: GroundTruthRasterizer | None = None
@@ -321,6 +331,11 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
     def write(item: tuple[CameraFrame, np.ndarray, np.ndarray, SE3]) -> None:
         nonlocal rasterizer
         frame, probabilities, visible, city_SE3_bev_cam = item
+        if paint is not None:
+            t = time.perf_counter()
+            seen = paint(frame.image, frame.camera, predictor.warp.camera(frame.camera))
+            probabilities = np.concatenate([probabilities, seen[None]])
+            timings["image_paint"] += time.perf_counter() - t
         t = time.perf_counter()
         fuser.add(probabilities, visible, city_SE3_bev_cam, frame.timestamp_ns)
         timings["fuse"] += time.perf_counter() - t

@@ -18,6 +18,7 @@ from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.errors import ConfigError, FormatError
 from hdmap.intervals import DRAWS, LEVEL, LogParts, differences, log_intervals
 from hdmap.mapping.fusion import Fuser, FusionConfig
+from hdmap.mapping.paint import IMAGE_PAINT, PaintObserver, reads_image_paint
 from hdmap.metrics import SegmentationMetrics
 from hdmap.predict import Predictor
 from hdmap.vectorize.evaluate import (
@@ -119,6 +120,10 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
     metrics = SegmentationMetrics(tuple(c.name for c in classes))
     written: list[str] = []
     fusion = FusionConfig()
+    # The maps are fused as a build fuses them: with the paint the camera sees, where lane
+    # lines are read (`hdmap.mapping.paint`).
+    paint = PaintObserver(predictor.grid) if reads_image_paint(metrics.classes) else None
+    map_classes = (*metrics.classes, IMAGE_PAINT) if paint is not None else metrics.classes
     vector_logs: dict[str, _LogVectors] = {}
     per_log: dict[str, dict[str, Any]] = {}
     for path in logs:
@@ -129,7 +134,7 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
         chosen = set(np.linspace(0, n - 1, min(pictures, n)).round().astype(int).tolist()) if out else set()
         # The log's predictions fused as a build fuses them, and a few frames kept to be
         # scored alone, for the vector AP of the map and of the frames.
-        fuser = (Fuser.new_map(metrics.classes, fusion, city=sequence.city)
+        fuser = (Fuser.new_map(map_classes, fusion, city=sequence.city)
                  if sequence.vector_map is not None and metric_classes(metrics.classes) else None)
         sampled = set(sampled_frames(n, every)) if fuser is not None else set()
         kept: list[BevFrame] = []
@@ -141,9 +146,13 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
             visible = labels.visible & prediction.visible
             log_metrics.update(prediction.probabilities, labels.masks, visible)
             if fuser is not None:
-                fuser.add(prediction.probabilities, prediction.visible, prediction.city_SE3_cam, frame.timestamp_ns)
+                layers = prediction.probabilities
+                if paint is not None:
+                    seen = paint(frame.image, frame.camera, predictor.warp.camera(frame.camera))
+                    layers = np.concatenate([layers, seen[None]])
+                fuser.add(layers, prediction.visible, prediction.city_SE3_cam, frame.timestamp_ns)
                 if frame.index in sampled:
-                    kept.append(BevFrame(frame.index, prediction.probabilities.copy(), prediction.visible.copy(),
+                    kept.append(BevFrame(frame.index, layers.copy(), prediction.visible.copy(),
                                          prediction.city_SE3_cam, frame.timestamp_ns))
             if k in chosen:
                 picture = side_by_side(frame.image, prediction.probabilities, labels.masks, visible,
@@ -163,7 +172,7 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
             truth = map_elements(sequence.vector_map)
             reading = predictor.lane_reading
             vector_logs[str(path)] = _LogVectors(sequence.log_id, map_pair(raster, truth, settings=reading),
-                                                 frame_pairs(kept, metrics.classes, truth, fusion, reading),
+                                                 frame_pairs(kept, map_classes, truth, fusion, reading),
                                                  frames_scored(kept))
     summary = metrics.summary()
     summary["weights"] = str(predictor.weights)

@@ -20,6 +20,7 @@ from hdmap.cli.main import cli
 from hdmap.data import open_sequence
 from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.errors import ConfigError, CorruptFileError, FormatError, MissingFileError
+from hdmap.export.raster import MapRaster
 from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.fusion import Fuser, FusionConfig
 from hdmap.model import FTVP
@@ -151,6 +152,38 @@ def test_model_build_with_a_checkpoint(sim_log, tmp_path, grid_model_config):
     assert "per_frame" in summary and 0.0 <= summary["accuracy"]["drivable_iou"] <= 1.0
     assert summary["outputs"]["geotiff"]["crs"] is None          # a "SIM-5" city has no georeference
     assert sorted(p.name for p in out.iterdir()) == ["map.png", "map.tif", "map_state", "summary.json"]
+
+
+def test_a_network_with_lane_lines_maps_the_paint_the_camera_sees(sim_log, tmp_path, grid_model_config):
+    """Beside the network's layers the map holds `image_paint`: the camera's own view of the
+    paint, high on the log's painted lines, low on the asphalt, whatever the (untrained)
+    network says."""
+    from dataclasses import replace
+
+    from hdmap.data.groundtruth import map_class_shapes
+
+    torch.manual_seed(0)
+    weights = tmp_path / "w.pt"
+    save_checkpoint(weights, FTVP(replace(grid_model_config, classes="hdmap")), epoch=0, metrics={})
+    out = tmp_path / "map"
+    summary = build_sequence(sim_log, out, BuildOptions(weights=weights, every=2, formats=("png",)), progress=False)
+    assert summary["timings_s"]["image_paint"] > 0
+    tiled_map, meta = load_state(out)
+    assert tiled_map.classes == ("drivable", "vehicle", "lane_white", "lane_yellow", "ped_crossing", "image_paint")
+    raster = MapRaster.from_map(tiled_map, FusionConfig())
+    paint = raster.probabilities[raster.classes.index("image_paint")]
+    vector_map = open_sequence(sim_log).vector_map
+    painted = [g for name in ("lane_white", "lane_yellow") for g in map_class_shapes(vector_map, name)]
+    lines = shapely.unary_union(painted)
+    road = shapely.unary_union([shapely.Polygon(a[:, :2]) for a in vector_map.drivable_areas])
+    rows, cols = np.nonzero(np.isfinite(paint) & (paint != 0.5))
+    xs, ys = rasterio.transform.xy(raster.city_transform(), rows, cols)
+    on_line = shapely.contains_xy(lines, np.asarray(xs), np.asarray(ys))
+    off_paint = shapely.contains_xy(road.difference(lines.buffer(1.0)), np.asarray(xs), np.asarray(ys))
+    assert on_line.sum() > 200 and off_paint.sum() > 10_000
+    values = paint[rows, cols]
+    assert np.median(values[on_line]) > 0.9
+    assert np.median(values[off_paint]) < 0.1
 
 
 def test_bad_weights_fail_cleanly(sim_log, tmp_path):
