@@ -22,8 +22,9 @@
    layer's mean along it is at least `dashed_layer`: the network's answer for a line whose
    gaps it cannot resolve. Where the map has the paint seen in the camera images
    (`image_paint`, `hdmap.mapping.paint`) along most of a line (`image_seen_share`), that
-   paint decides: dashed when it covers less than `image_dashed_below` of the line, solid
-   when it covers more than `image_solid_above`, the rules above in between. Last, a line
+   paint decides: dashed when it covers less than `image_dashed_below` of the line in runs
+   of dash length, solid when it covers more than `image_solid_above`, the rules above in
+   between. Last, a line
    is single and solid, however it reads, when another line of its colour runs beside it
    farther than `double_spacing_m` and within `median_partner_m`: the two single yellow
    lines that edge a median (a double yellow line parts opposing lanes with no yellow
@@ -95,6 +96,10 @@ class LineSettings:
             Fixed on the tuning worlds 6300..6307 (the shipped reading's styles 91.2 % ->
             94.9 %; 94.9 % for 0.5-0.6, 0.8-0.95 and 0.5-0.8 alike). 0 and 1 turn either
             side off; a map without the layer reads as before.
+        image_min_dash_m: the image paint reads a line dashed only where its painted runs
+            are at least this long (median): dashes, 3 m in the simulator and on US roads,
+            not the specks of a faint or hidden solid line (on the tuning worlds the dashed
+            lines' runs are 1.3-6.9 m, the specks of solid ones 0.4 m).
         min_line_m: joined lines shorter than this are dropped.
         simplify_m: Douglas-Peucker tolerance of the output.
     """
@@ -112,13 +117,14 @@ class LineSettings:
     image_dashed_below: float = 0.6
     image_solid_above: float = 0.9
     image_seen_share: float = 0.7
+    image_min_dash_m: float = 1.0
     min_line_m: float = 1.0
     simplify_m: float = 0.08
 
     def __post_init__(self) -> None:
         for name in ("min_piece_m", "max_gap_m", "solid_coverage", "dashed_width_m", "firm_margin", "firm_share",
                      "dashed_layer", "double_width_m", "double_spacing_m", "median_partner_m", "image_dashed_below",
-                     "image_solid_above", "image_seen_share", "min_line_m", "simplify_m"):
+                     "image_solid_above", "image_seen_share", "image_min_dash_m", "min_line_m", "simplify_m"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value) or value < 0:
                 raise ConfigError(f"line settings: {name} = {value!r}; expected a finite number >= 0")
@@ -413,6 +419,7 @@ class TracedLine:
         image_coverage: share of the stations the camera saw where the `image_paint` layer
             shows paint (NaN: no such layer, or too little seen), see `image_paint_along`.
         image_seen: share of the line's stations the camera saw.
+        image_dash_m: median length of the runs of image paint along it.
     """
 
     points_m: np.ndarray
@@ -423,6 +430,7 @@ class TracedLine:
     dashed: float = float("nan")
     image_coverage: float = float("nan")
     image_seen: float = 0.0
+    image_dash_m: float = 0.0
 
     def firm_share(self, margin: float) -> float:
         """Share of the skeleton cells within `margin` of the line's 90th-percentile log-odds."""
@@ -440,17 +448,18 @@ MIN_SEEN_STATIONS = 5
 
 
 def image_paint_along(xy: np.ndarray, sample: Callable[[np.ndarray, np.ndarray], np.ndarray], transform: Affine,
-                      no_evidence: float = 0.5) -> tuple[float, float]:
-    """(coverage, seen) of the `image_paint` layer along the line `xy` ((N, 2) city metres):
-    at stations every `STATION_M`, the cells within `ACROSS_M` across the line. A station
-    is seen when none of them is `no_evidence` (the camera saw them all near enough), and
-    painted when one of them is above 0.5. Coverage is the painted share of the seen
-    stations (NaN when fewer than `MIN_SEEN_STATIONS` are), seen the seen share of all.
+                      no_evidence: float = 0.5) -> tuple[float, float, float]:
+    """(coverage, seen, dash length) of the `image_paint` layer along the line `xy` ((N, 2)
+    city metres): at stations every `STATION_M`, the cells within `ACROSS_M` across the
+    line. A station is seen when none of them is `no_evidence` (the camera saw them all
+    near enough), and painted when one of them is above 0.5. Coverage is the painted share
+    of the seen stations (NaN when fewer than `MIN_SEEN_STATIONS` are), seen the seen share
+    of all, dash length the median length of the runs of painted stations (0 without any).
     `sample(rows, cols)` gives the layer at cells, `no_evidence` where unobserved. The
     whole joined line counts, bridged gaps too: a dashed line's gaps are in them."""
     stations = _resample(xy, STATION_M)
     if len(stations) < 2:
-        return float("nan"), 0.0
+        return float("nan"), 0.0, 0.0
     tangent = np.gradient(stations, axis=0)
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
     normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
@@ -462,8 +471,12 @@ def image_paint_along(xy: np.ndarray, sample: Callable[[np.ndarray, np.ndarray],
     values = sample(np.floor(rows).astype(np.int64), np.floor(cols).astype(np.int64)).reshape(points.shape[:2])
     seen = (values != no_evidence).all(axis=1)
     if seen.sum() < MIN_SEEN_STATIONS:
-        return float("nan"), float(seen.mean())
-    return float((values[seen] > 0.5).any(axis=1).mean()), float(seen.mean())
+        return float("nan"), float(seen.mean()), 0.0
+    painted = seen & (values > 0.5).any(axis=1)
+    edges = np.diff(np.concatenate([[0], painted.astype(np.int8), [0]]))
+    runs = (np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)) * STATION_M
+    return (float(painted.sum() / seen.sum()), float(seen.mean()),
+            float(np.median(runs)) if len(runs) else 0.0)
 
 
 def traced_lines(skeleton: Skeleton, transform: Affine, resolution_m: float,
@@ -485,7 +498,8 @@ def traced_lines(skeleton: Skeleton, transform: Affine, resolution_m: float,
         members = [pieces[i] for i, _ in chain]
         cells = sum(m.cells for m in members)
         coverage = min(sum(m.paint_m for m in members) / max(length, 1e-9), 1.0)
-        image = image_paint_along(xy, image_paint, transform) if image_paint is not None else (float("nan"), 0.0)
+        image = (image_paint_along(xy, image_paint, transform) if image_paint is not None
+                 else (float("nan"), 0.0, 0.0))
         out.append(TracedLine(xy, coverage, sum(m.width_sum for m in members) / cells,
                               sum(m.score_sum for m in members) / cells,
                               np.sort(np.concatenate([m.logodds for m in members])),
@@ -514,8 +528,8 @@ class LineMeasures(NamedTuple):
             firmness rule is off.
         dashed_layer: `TracedLine.dashed` (NaN: no such layer).
         partner_m: `partner_distances`; None when the median rule is off.
-        image_coverage, image_seen: `TracedLine.image_coverage` and `.image_seen`; None:
-            no line has them.
+        image_coverage, image_seen, image_dash_m: `TracedLine.image_coverage`,
+            `.image_seen` and `.image_dash_m`; None: no line has them.
     """
 
     coverage: np.ndarray
@@ -525,6 +539,7 @@ class LineMeasures(NamedTuple):
     partner_m: np.ndarray | None = None
     image_coverage: np.ndarray | None = None
     image_seen: np.ndarray | None = None
+    image_dash_m: np.ndarray | None = None
 
 
 def line_measures(traced: list[TracedLine], settings: LineSettings) -> LineMeasures:
@@ -534,7 +549,8 @@ def line_measures(traced: list[TracedLine], settings: LineSettings) -> LineMeasu
     return LineMeasures(np.array([t.coverage for t in traced]), np.array([t.width_m for t in traced]), firm,
                         np.array([t.dashed for t in traced], dtype=np.float64), partner,
                         np.array([t.image_coverage for t in traced], dtype=np.float64),
-                        np.array([t.image_seen for t in traced], dtype=np.float64))
+                        np.array([t.image_seen for t in traced], dtype=np.float64),
+                        np.array([t.image_dash_m for t in traced], dtype=np.float64))
 
 
 def partner_distances(traced: list[TracedLine], beyond_m: float, reach_m: float = PARTNER_REACH_M) -> np.ndarray:
@@ -587,7 +603,8 @@ def style_grid(measures: LineMeasures, settings: LineSettings, solid_coverage: n
     if m.image_coverage is not None:
         seen = np.isfinite(m.image_coverage) & (m.image_seen >= settings.image_seen_share)
         cover = np.nan_to_num(m.image_coverage, nan=0.5)
-        dashed = dashed | (seen & (cover < settings.image_dashed_below))
+        dashes = seen & (cover < settings.image_dashed_below) & (m.image_dash_m >= settings.image_min_dash_m)
+        dashed = dashed | dashes
         dashed = dashed & ~(seen & (cover > settings.image_solid_above))
     double = m.width_m > double_width_m
     if settings.median_partner_m:

@@ -285,16 +285,24 @@ def test_image_paint_along_measures_coverage_and_what_was_seen():
 
     t = Affine(R, 0.0, 0.0, 0.0, -R, 100.0)
     line = np.array([[20 * R, row_y(80)], [600 * R, row_y(80)]])
-    cover, seen = image_paint_along(line, array_sampler(_image(DASHES), 0.5), t)
+    cover, seen, dash = image_paint_along(line, array_sampler(_image(DASHES), 0.5), t)
     assert seen == 1.0
     assert 0.3 < cover < 0.45            # 3 m of every 9 m, each dash lengthened by the cell
-    cover, seen = image_paint_along(line, array_sampler(_image(UNBROKEN), 0.5), t)
-    assert cover > 0.99 and seen == 1.0
-    cover, seen = image_paint_along(line, array_sampler(np.full(SHAPE, 0.5, np.float32), 0.5), t)
+    assert 2.9 < dash < 3.4
+    cover, seen, dash = image_paint_along(line, array_sampler(_image(UNBROKEN), 0.5), t)
+    assert cover > 0.99 and seen == 1.0 and dash > 90
+    cover, seen, dash = image_paint_along(line, array_sampler(np.full(SHAPE, 0.5, np.float32), 0.5), t)
     assert np.isnan(cover) and seen == 0.0
     # Off the raster counts as unseen.
-    cover, seen = image_paint_along(line + [0.0, 200.0], array_sampler(_image(UNBROKEN), 0.5), t)
+    cover, seen, _ = image_paint_along(line + [0.0, 200.0], array_sampler(_image(UNBROKEN), 0.5), t)
     assert np.isnan(cover) and seen == 0.0
+
+
+def test_specks_of_a_faint_line_are_no_dashes():
+    # The camera saw the line but only specks of paint on it (2 cells every 2 m): not dashed.
+    specks = east_band(SHAPE, 79, 2, [(20 + k * 13, 22 + k * 13) for k in range(44)])
+    v = vectorize_raster(_with_image_paint(UNBROKEN, _image(specks)))
+    assert [ln.style for ln in v.lane_lines] == ["solid"]
 
 
 def test_bad_image_rule_settings_are_refused():
@@ -305,3 +313,55 @@ def test_bad_image_rule_settings_are_refused():
         LineSettings(image_dashed_below=0.95, image_solid_above=0.9)
     with pytest.raises(ConfigError, match="image_seen_share"):
         LineSettings(image_seen_share=1.5)
+
+
+def _zebra() -> tuple[np.ndarray, np.ndarray, shapely.Polygon]:
+    """(network crossing, image paint, true crossing): zebra stripes 3 cells wide every 6
+    across rows 40-117, cols 256-274; the network's crossing 6 cells (0.94 m) east of it
+    and 4 cells larger each side across the road."""
+    image = np.full(SHAPE, 0.05, np.float32)
+    for r in range(40, 118, 6):
+        image[r:r + 3, 256:275] = 0.95
+    network = np.zeros(SHAPE, np.float32)
+    network[36:124, 262:281] = 0.9
+    true = shapely.box(256 * R, row_y(118 - 1 + 0.5) - 0.5 * R, 275 * R, row_y(40))
+    return network, image, true
+
+
+def _crossing_raster(network: np.ndarray, image: np.ndarray | None) -> MapRaster:
+    classes = IMAGE_CLASSES if image is not None else CLASSES
+    probs = np.zeros((len(classes), *SHAPE), np.float32)
+    probs[classes.index("ped_crossing")] = network
+    if image is not None:
+        probs[classes.index("image_paint")] = image
+    return MapRaster(probs, np.ones(SHAPE, np.int32), classes, R, 0.0, 100.0)
+
+
+def test_a_crossing_the_camera_saw_lies_on_its_stripes():
+    network, image, true = _zebra()
+    (seen,) = vectorize_raster(_crossing_raster(network, image)).crossings
+    assert shapely.centroid(seen.polygon()).distance(shapely.centroid(true)) < 0.2
+    assert abs(seen.polygon().area / true.area - 1.0) < 0.15
+    # Without the camera's paint the network's crossing stays, a metre off.
+    (alone,) = vectorize_raster(_crossing_raster(network, None)).crossings
+    assert shapely.centroid(alone.polygon()).distance(shapely.centroid(true)) > 0.8
+    # Nor where the camera did not look.
+    (unseen,) = vectorize_raster(_crossing_raster(network, np.full(SHAPE, 0.5, np.float32))).crossings
+    assert unseen.polygon().equals_exact(alone.polygon(), 1e-9)
+
+
+def test_stripes_far_from_any_network_crossing_are_no_crossing():
+    network, image, _ = _zebra()
+    network[:] = 0.0
+    network[36:124, 500:520] = 0.9       # the network's only crossing, 35 m east of the stripes
+    crossings = vectorize_raster(_crossing_raster(network, image)).crossings
+    assert crossings == []               # seen, and no stripes there: none
+
+
+def test_snapped_crossings_are_the_same_whatever_the_windows():
+    network, image, _ = _zebra()
+    raster = _crossing_raster(network, image)
+    whole = vectorize_raster(raster).crossings
+    windowed = vectorize_raster(raster, window_px=48).crossings
+    assert len(whole) == len(windowed) == 1
+    assert whole[0].polygon().equals_exact(windowed[0].polygon(), 1e-9)
