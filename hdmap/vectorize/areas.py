@@ -15,6 +15,12 @@ region's boundary, and the boundary's cell steps would otherwise cut one edge in
 short pieces, each a false positive or a miss (the outline parts along the map's edge lie
 `EDGE_MARGIN_M` outside, beyond the tolerance).
 
+Crossings are where the network's layer says, except where the camera saw the ground near
+(the `image_paint` layer, `hdmap.mapping.paint`): there they are the zebra stripes the
+image shows, closed into one area, within reach of the network's crossing
+(`crossings_seen`). The network's crossings are larger than their paint and off by most
+of a metre; the stripes seen from within 20 m lie where they are.
+
 Scores read the probabilities through a `Sampler`, so the raster they come from may be
 read window by window.
 """
@@ -23,6 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import cv2
 import numpy as np
 import shapely
 from rasterio import features
@@ -37,6 +44,16 @@ EDGE_TOLERANCE_M = EDGE_MARGIN_M / 2  # half way to the map's edge: see the modu
 MIN_CROSSING_M2 = 2.0
 MIN_EDGE_M = 1.0
 SIMPLIFY_M = 0.2  # tolerance of crossing and drivable outlines
+
+# `crossings_seen`, in cells of 0.156 m; fixed on the tuning worlds 6300..6307 (whole-map
+# crossing AP 0.691 -> 0.782; 0.74-0.78 for every closing of 3-6 and reach of 4-12 cells
+# but one): stripes 0.5 m apart close into one area at 4 cells (0.63 m); the network's
+# crossing is searched 8 cells (1.25 m) around; an opening of 2 cells drops lane lines
+# that run into it; cells within 2 of what the camera did not see keep the network's.
+STRIPE_CLOSING_PX, CROSSING_REACH_PX, LINE_OPENING_PX, SEEN_MARGIN_PX = 4, 8, 2, 2
+# How far a cell's result reaches for its inputs: what a window needs around its core.
+CROSSING_SNAP_MARGIN_PX = max(2 * STRIPE_CLOSING_PX + 2 * LINE_OPENING_PX, CROSSING_REACH_PX + 2 * LINE_OPENING_PX,
+                              SEEN_MARGIN_PX)
 
 
 # (rows, cols) int arrays of cells -> (N,) the layer's probability there; 0 where
@@ -169,6 +186,23 @@ def crossings_in(region: shapely.Geometry, sample: Sampler, transform: Affine,
         values = sample(*cells_inside(poly, transform, shape))
         out.append(crossing_of(poly, float(values.mean()) if len(values) else 0.0))
     return out
+
+
+def _disk(radius_px: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
+
+
+def crossings_seen(crossing: np.ndarray, image_paint: np.ndarray, no_evidence: float = 0.5) -> np.ndarray:
+    """(H, W) bool crossing cells: the network's `crossing` mask ((H, W) bool) where the
+    camera did not see the ground, and where it did, the paint of `image_paint` ((H, W)
+    probabilities, `no_evidence` where unseen) closed into areas, within reach of the
+    network's crossings and with thin lines opened away (see the module docstring)."""
+    network = crossing.astype(np.uint8)
+    stripes = cv2.morphologyEx((image_paint > 0.5).astype(np.uint8), cv2.MORPH_CLOSE, _disk(STRIPE_CLOSING_PX))
+    seen = stripes & cv2.dilate(network, _disk(CROSSING_REACH_PX))
+    seen = cv2.morphologyEx(seen, cv2.MORPH_OPEN, _disk(LINE_OPENING_PX))
+    looked = cv2.erode((image_paint != no_evidence).astype(np.uint8), _disk(SEEN_MARGIN_PX))
+    return np.where(looked > 0, seen, network).astype(bool)
 
 
 def crossing_of(poly: shapely.Polygon, score: float = 1.0, min_hole_m2: float = 1.0) -> Crossing:

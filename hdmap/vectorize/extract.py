@@ -32,7 +32,17 @@ from rasterio.transform import Affine
 from hdmap.data.groundtruth import DRIVABLE, LANE_CLASSES, LANE_DASHED, PED_CROSSING
 from hdmap.export.raster import MapRaster
 from hdmap.mapping.paint import IMAGE_PAINT, NO_EVIDENCE
-from hdmap.vectorize.areas import SIMPLIFY_M, Sampler, cell_polygons, crossings_in, region_of, road_edges_in, shrunk
+from hdmap.vectorize.areas import (
+    CROSSING_SNAP_MARGIN_PX,
+    SIMPLIFY_M,
+    Sampler,
+    cell_polygons,
+    crossings_in,
+    crossings_seen,
+    region_of,
+    road_edges_in,
+    shrunk,
+)
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.lines import LaneReading, LineSettings, Skeleton, lane_lines
 
@@ -111,7 +121,10 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReadi
     windows)."""
     lanes = {color: name for color, name in LANE_CLASSES.items() if name in raster.classes}
     used = [name for name in (*lanes.values(), LANE_DASHED, PED_CROSSING, DRIVABLE) if name in raster.classes]
+    image = IMAGE_PAINT in raster.classes
     margin = math.ceil(MARGIN_M / raster.resolution_m) if lanes else 0
+    if image and PED_CROSSING in used:
+        margin = max(margin, CROSSING_SNAP_MARGIN_PX)
     skeletons: dict[str, list[Skeleton]] = {color: [] for color in lanes}
     crossing_cells: list[shapely.Polygon] = []
     drivable_cells: list[shapely.Polygon] = []
@@ -123,6 +136,9 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReadi
         probs, observed = raster.read(a0, b0, a1 - a0, b1 - b0)
         p = {name: np.nan_to_num(probs[raster.classes.index(name)], nan=0.0) for name in used}
         above = {name: observed & (layer > raster.threshold) for name, layer in p.items()}
+        if image and PED_CROSSING in used:
+            seen = np.nan_to_num(probs[raster.classes.index(IMAGE_PAINT)], nan=NO_EVIDENCE)
+            above[PED_CROSSING] = observed & crossings_seen(above[PED_CROSSING], seen, NO_EVIDENCE)
         core = (slice(row0 - a0, row0 - a0 + rows), slice(col0 - b0, col0 - b0 + cols))
         for color, name in lanes.items():
             skeletons[color].append(Skeleton.of(above[name], p[name], a0, b0, p.get(LANE_DASHED))
@@ -137,10 +153,10 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReadi
     reading = LaneReading.of_settings(settings)
     # The paint the camera saw (`hdmap.mapping.paint`), where the map has it: read along
     # each line for its dashes.
-    image = raster.sampler(IMAGE_PAINT, fill=NO_EVIDENCE) if IMAGE_PAINT in raster.classes else None
+    image_sampler = raster.sampler(IMAGE_PAINT, fill=NO_EVIDENCE) if image else None
     lines = []
     for color in lanes:
-        lines += lane_lines(Skeleton.union(skeletons[color]), color, t, r, reading.of(color), image)
+        lines += lane_lines(Skeleton.union(skeletons[color]), color, t, r, reading.of(color), image_sampler)
     crossings = (crossings_in(region_of(crossing_cells, t, SIMPLIFY_M), raster.sampler(PED_CROSSING), t, raster.shape)
                  if PED_CROSSING in used else [])
     if DRIVABLE in used and region is None:
