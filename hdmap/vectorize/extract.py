@@ -12,6 +12,11 @@ Pass 1 reads each core with a margin of `MARGIN_M` around it (when there are lan
   (`hdmap.vectorize.lines`), as one raster's are.
 - crossings and road edges: each core's cells as polygons in cell coordinates, united over
   the cores into the whole raster's regions (`hdmap.vectorize.areas.region_of`).
+- with the paint seen in the images (`image_paint`, `hdmap.mapping.paint`): crossings the
+  camera saw are its stripes (`crossings_seen`), and its paint away from the network's
+  lines and crossings is thinned like the lane paint into lines of its own
+  (`camera_paint`, `hdmap.vectorize.lines.camera_lines`); both look less far than the
+  margin, so they too are the whole raster's.
 Pass 2 samples the probabilities that the scores need, reading only the windows that hold
 them.
 
@@ -25,6 +30,7 @@ import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import shapely
 from rasterio.transform import Affine
@@ -44,7 +50,7 @@ from hdmap.vectorize.areas import (
     shrunk,
 )
 from hdmap.vectorize.elements import MapVectors
-from hdmap.vectorize.lines import LaneReading, LineSettings, Skeleton, lane_lines
+from hdmap.vectorize.lines import LaneReading, LineSettings, Skeleton, camera_lines, lane_lines
 
 MARGIN_M = 5.0  # paint narrower than this thins in a window as in the whole raster
 
@@ -112,6 +118,24 @@ class WindowedRaster:
         return sample
 
 
+# How far from the network's lane paint and crossings (cells) the image paint may give a
+# line of its own (`camera_paint`): 6 cells, 0.94 m (tuning worlds: 4-9 read alike).
+CAMERA_LINE_CLEARANCE_PX = 6
+
+
+def camera_paint(image: np.ndarray, observed: np.ndarray, above: dict[str, np.ndarray], lanes) -> np.ndarray:
+    """(H, W) bool: image paint (`image` > 0.5) on observed drivable cells, farther than
+    `CAMERA_LINE_CLEARANCE_PX` from the network's lane paint (`above[name]` for `lanes`) and
+    crossings (`above`: each class's cells above the threshold): lines the camera saw where
+    the network drew none (`hdmap.vectorize.lines.camera_lines`)."""
+    near = np.zeros(image.shape, np.uint8)
+    for name in (*lanes, PED_CROSSING):
+        if name in above:
+            near |= above[name].astype(np.uint8)
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * CAMERA_LINE_CLEARANCE_PX + 1,) * 2)
+    return (image > 0.5) & observed & above[DRIVABLE] & (cv2.dilate(near, disk) == 0)
+
+
 def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReading | None = None,
                       region: shapely.Geometry | None = None) -> MapVectors:
     """Lane lines, crossings and road edges of the classes present among `raster.classes`
@@ -126,6 +150,7 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReadi
     if image and PED_CROSSING in used:
         margin = max(margin, CROSSING_SNAP_MARGIN_PX)
     skeletons: dict[str, list[Skeleton]] = {color: [] for color in lanes}
+    camera_cells: list[Skeleton] = []     # image paint the network has no line or crossing for
     crossing_cells: list[shapely.Polygon] = []
     drivable_cells: list[shapely.Polygon] = []
     observed_cells: list[shapely.Polygon] = []
@@ -136,9 +161,13 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReadi
         probs, observed = raster.read(a0, b0, a1 - a0, b1 - b0)
         p = {name: np.nan_to_num(probs[raster.classes.index(name)], nan=0.0) for name in used}
         above = {name: observed & (layer > raster.threshold) for name, layer in p.items()}
-        if image and PED_CROSSING in used:
+        if image:
             seen = np.nan_to_num(probs[raster.classes.index(IMAGE_PAINT)], nan=NO_EVIDENCE)
-            above[PED_CROSSING] = observed & crossings_seen(above[PED_CROSSING], seen, NO_EVIDENCE)
+            if PED_CROSSING in used:
+                above[PED_CROSSING] = observed & crossings_seen(above[PED_CROSSING], seen, NO_EVIDENCE)
+            if lanes and DRIVABLE in used:
+                camera_cells.append(Skeleton.of(camera_paint(seen, observed, above, lanes.values()), seen, a0, b0)
+                                    .inside(row0, col0, rows, cols))
         core = (slice(row0 - a0, row0 - a0 + rows), slice(col0 - b0, col0 - b0 + cols))
         for color, name in lanes.items():
             skeletons[color].append(Skeleton.of(above[name], p[name], a0, b0, p.get(LANE_DASHED))
@@ -157,6 +186,8 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReadi
     lines = []
     for color in lanes:
         lines += lane_lines(Skeleton.union(skeletons[color]), color, t, r, reading.of(color), image_sampler)
+    if camera_cells:
+        lines += camera_lines(Skeleton.union(camera_cells), t, r, reading.of("white"), image_sampler)
     crossings = (crossings_in(region_of(crossing_cells, t, SIMPLIFY_M), raster.sampler(PED_CROSSING), t, raster.shape)
                  if PED_CROSSING in used else [])
     if DRIVABLE in used and region is None:

@@ -30,6 +30,10 @@
    lines that edge a median (a double yellow line parts opposing lanes with no yellow
    line beside it).
 4. Lines are simplified with shapely (Douglas-Peucker, half a cell).
+
+Where the map has the image paint, the paint the camera saw far from every line and
+crossing of the network becomes white lines of its own (`camera_lines`), scored below the
+network's.
 """
 
 from __future__ import annotations
@@ -645,6 +649,32 @@ def lane_lines(skeleton: Skeleton, color: str, transform: Affine, resolution_m: 
         Lines in a deterministic order (their traced order), simplified.
     """
     return read_lines(traced_lines(skeleton, transform, resolution_m, settings, image_paint), color, settings)
+
+
+# Lines the camera saw where the network painted none (`camera_lines`); fixed on the tuning
+# worlds 6300..6307 (whole-map lane_white AP 0.463 -> 0.513; 0.509-0.520 for lengths of
+# 2-3 m, clearances of 4-9 cells and scores of 0.1-0.6): the shortest kept, the widest (a
+# line, not a blob: a car's roof, a painted arrow), and their score, below the network's.
+CAMERA_LINE_MIN_M, CAMERA_LINE_MAX_WIDTH_M, CAMERA_LINE_SCORE = 3.0, 0.5, 0.3
+
+
+def camera_lines(skeleton: Skeleton, transform: Affine, resolution_m: float, settings: LineSettings,
+                 image_paint: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> list[LaneLine]:
+    """White lane lines from the skeleton of the image paint found away from the network's
+    lines and crossings (`hdmap.vectorize.extract`): traced and joined as the network's
+    lines are (`settings`: white's), kept when at least `CAMERA_LINE_MIN_M` long and at
+    most `CAMERA_LINE_MAX_WIDTH_M` wide, dashed where the image paint covers less than
+    `image_dashed_below` of them, scored `CAMERA_LINE_SCORE`. White: the layer does not keep
+    the colour, and the lines a network misses are mostly white (446 of 532 m on the tuning
+    worlds)."""
+    out = []
+    for t in traced_lines(skeleton, transform, resolution_m, settings, image_paint):
+        if _length(t.points_m) < CAMERA_LINE_MIN_M or t.width_m > CAMERA_LINE_MAX_WIDTH_M:
+            continue
+        dashed = bool(np.isfinite(t.image_coverage) and t.image_coverage < settings.image_dashed_below)
+        out.append(LaneLine(simplify(t.points_m, settings.simplify_m), "white", "dashed" if dashed else "solid",
+                            CAMERA_LINE_SCORE))
+    return out
 
 
 def simplify(xy: np.ndarray, tolerance_m: float) -> np.ndarray:

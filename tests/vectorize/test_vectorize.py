@@ -365,3 +365,48 @@ def test_snapped_crossings_are_the_same_whatever_the_windows():
     windowed = vectorize_raster(raster, window_px=48).crossings
     assert len(whole) == len(windowed) == 1
     assert whole[0].polygon().equals_exact(windowed[0].polygon(), 1e-9)
+
+
+def _camera_raster(image: np.ndarray, network_white: np.ndarray | None = None) -> MapRaster:
+    """All drivable; the network's white paint `network_white` (none if None); `image` the
+    image paint."""
+    probs = np.zeros((len(IMAGE_CLASSES), *SHAPE), np.float32)
+    probs[IMAGE_CLASSES.index("drivable")] = 0.9
+    if network_white is not None:
+        probs[IMAGE_CLASSES.index("lane_white")] = network_white
+    probs[IMAGE_CLASSES.index("image_paint")] = image
+    return MapRaster(probs, np.ones(SHAPE, np.int32), IMAGE_CLASSES, R, 0.0, 100.0)
+
+
+def test_a_line_only_the_camera_saw_is_a_white_line_of_its_own():
+    from hdmap.vectorize.lines import CAMERA_LINE_SCORE
+
+    v = vectorize_raster(_camera_raster(_image(UNBROKEN)))
+    assert [(ln.color, ln.style, ln.score) for ln in v.lane_lines] == [("white", "solid", CAMERA_LINE_SCORE)]
+    ln = v.lane_lines[0]
+    assert np.abs(ln.points_m[:, 1] - row_y(80)).max() < 0.1              # on the paint's centre
+    assert ln.points_m[:, 0].min() < 21 * R + 0.5 and ln.points_m[:, 0].max() > 599 * R - 0.5
+    (dashed,) = vectorize_raster(_camera_raster(_image(DASHES))).lane_lines
+    assert (dashed.color, dashed.style) == ("white", "dashed")
+
+
+def test_the_camera_adds_no_line_beside_the_networks_nor_for_blobs():
+    # The network's own line, with the camera's paint on it: one line, the network's.
+    v = vectorize_raster(_camera_raster(_image(UNBROKEN), network_white=UNBROKEN))
+    assert len(v.lane_lines) == 1 and v.lane_lines[0].score > 0.5
+    # A car roof (1.6 m wide) and a 2 m stub: no line.
+    blobs = np.zeros(SHAPE, np.float32)
+    blobs[60:70, 100:130] = 1.0
+    blobs[100:102, 300:313] = 1.0
+    assert vectorize_raster(_camera_raster(_image(blobs))).lane_lines == []
+    # Paint off the road is no lane line.
+    off_road = _camera_raster(_image(UNBROKEN))
+    off_road.probabilities[IMAGE_CLASSES.index("drivable")] = 0.1
+    assert vectorize_raster(off_road).lane_lines == []
+
+
+def test_camera_lines_are_the_same_whatever_the_windows():
+    raster = _camera_raster(_image(DASHES))
+    whole, windowed = vectorize_raster(raster).lane_lines, vectorize_raster(raster, window_px=48).lane_lines
+    assert len(whole) == len(windowed) == 1
+    np.testing.assert_allclose(whole[0].points_m, windowed[0].points_m)
