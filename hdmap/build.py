@@ -333,8 +333,8 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
         frame, probabilities, visible, city_SE3_bev_cam = item
         if paint is not None:
             t = time.perf_counter()
-            seen = paint(frame.image, frame.camera, predictor.warp.camera(frame.camera))
-            probabilities = np.concatenate([probabilities, seen[None]])
+            view = predictor.warp.camera(frame.camera)
+            probabilities = paint.appended(probabilities, frame.image, frame.camera, view)
             timings["image_paint"] += time.perf_counter() - t
         t = time.perf_counter()
         fuser.add(probabilities, visible, city_SE3_bev_cam, frame.timestamp_ns)

@@ -146,10 +146,9 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
             visible = labels.visible & prediction.visible
             log_metrics.update(prediction.probabilities, labels.masks, visible)
             if fuser is not None:
-                layers = prediction.probabilities
-                if paint is not None:
-                    seen = paint(frame.image, frame.camera, predictor.warp.camera(frame.camera))
-                    layers = np.concatenate([layers, seen[None]])
+                layers = (paint.appended(prediction.probabilities, frame.image, frame.camera,
+                                         predictor.warp.camera(frame.camera))
+                          if paint is not None else prediction.probabilities)
                 fuser.add(layers, prediction.visible, prediction.city_SE3_cam, frame.timestamp_ns)
                 if frame.index in sampled:
                     kept.append(BevFrame(frame.index, layers.copy(), prediction.visible.copy(),

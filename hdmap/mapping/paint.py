@@ -113,6 +113,12 @@ class PaintObserver:
         out[self._row0:][seen] = 1.0 / (1.0 + np.exp(-np.clip(z, -30.0, 30.0)))
         return out
 
+    def appended(self, layers: np.ndarray, image: np.ndarray, camera: PinholeCamera,
+                 bev_camera: PinholeCamera) -> np.ndarray:
+        """(C + 1, H, W): a frame's (C, H, W) network `layers` on `bev_camera`'s BEV with
+        its `image_paint` layer after them (the map's classes then end in `IMAGE_PAINT`)."""
+        return np.concatenate([layers, self(image, camera, bev_camera)[None]])
+
     def _background(self, layer: np.ndarray) -> np.ndarray:
         """The median of `layer` (values in [0, 255]) over the background window."""
         return cv2.medianBlur(np.clip(layer, 0, 255).astype(np.uint8), self._window).astype(np.float32)

@@ -188,7 +188,8 @@ def crossings_in(region: shapely.Geometry, sample: Sampler, transform: Affine,
     return out
 
 
-def _disk(radius_px: int) -> np.ndarray:
+def disk(radius_px: int) -> np.ndarray:
+    """A round structuring element of this radius (cells), for OpenCV's morphology."""
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
 
 
@@ -198,10 +199,10 @@ def crossings_seen(crossing: np.ndarray, image_paint: np.ndarray, no_evidence: f
     probabilities, `no_evidence` where unseen) closed into areas, within reach of the
     network's crossings and with thin lines opened away (see the module docstring)."""
     network = crossing.astype(np.uint8)
-    stripes = cv2.morphologyEx((image_paint > 0.5).astype(np.uint8), cv2.MORPH_CLOSE, _disk(STRIPE_CLOSING_PX))
-    seen = stripes & cv2.dilate(network, _disk(CROSSING_REACH_PX))
-    seen = cv2.morphologyEx(seen, cv2.MORPH_OPEN, _disk(LINE_OPENING_PX))
-    looked = cv2.erode((image_paint != no_evidence).astype(np.uint8), _disk(SEEN_MARGIN_PX))
+    stripes = cv2.morphologyEx((image_paint > 0.5).astype(np.uint8), cv2.MORPH_CLOSE, disk(STRIPE_CLOSING_PX))
+    seen = stripes & cv2.dilate(network, disk(CROSSING_REACH_PX))
+    seen = cv2.morphologyEx(seen, cv2.MORPH_OPEN, disk(LINE_OPENING_PX))
+    looked = cv2.erode((image_paint != no_evidence).astype(np.uint8), disk(SEEN_MARGIN_PX))
     return np.where(looked > 0, seen, network).astype(bool)
 
 

@@ -45,6 +45,7 @@ from hdmap.vectorize.areas import (
     cell_polygons,
     crossings_in,
     crossings_seen,
+    disk,
     region_of,
     road_edges_in,
     shrunk,
@@ -132,8 +133,7 @@ def camera_paint(image: np.ndarray, observed: np.ndarray, above: dict[str, np.nd
     for name in (*lanes, PED_CROSSING):
         if name in above:
             near |= above[name].astype(np.uint8)
-    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * CAMERA_LINE_CLEARANCE_PX + 1,) * 2)
-    return (image > 0.5) & observed & above[DRIVABLE] & (cv2.dilate(near, disk) == 0)
+    return (image > 0.5) & observed & above[DRIVABLE] & (cv2.dilate(near, disk(CAMERA_LINE_CLEARANCE_PX)) == 0)
 
 
 def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReading | None = None,
@@ -162,11 +162,11 @@ def vectorize_windows(raster: WindowedRaster, settings: LineSettings | LaneReadi
         p = {name: np.nan_to_num(probs[raster.classes.index(name)], nan=0.0) for name in used}
         above = {name: observed & (layer > raster.threshold) for name, layer in p.items()}
         if image:
-            seen = np.nan_to_num(probs[raster.classes.index(IMAGE_PAINT)], nan=NO_EVIDENCE)
+            painted = np.nan_to_num(probs[raster.classes.index(IMAGE_PAINT)], nan=NO_EVIDENCE)
             if PED_CROSSING in used:
-                above[PED_CROSSING] = observed & crossings_seen(above[PED_CROSSING], seen, NO_EVIDENCE)
+                above[PED_CROSSING] = observed & crossings_seen(above[PED_CROSSING], painted, NO_EVIDENCE)
             if lanes and DRIVABLE in used:
-                camera_cells.append(Skeleton.of(camera_paint(seen, observed, above, lanes.values()), seen, a0, b0)
+                camera_cells.append(Skeleton.of(camera_paint(painted, observed, above, lanes.values()), painted, a0, b0)
                                     .inside(row0, col0, rows, cols))
         core = (slice(row0 - a0, row0 - a0 + rows), slice(col0 - b0, col0 - b0 + cols))
         for color, name in lanes.items():

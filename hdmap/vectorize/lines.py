@@ -24,11 +24,10 @@
    (`image_paint`, `hdmap.mapping.paint`) along most of a line (`image_seen_share`), that
    paint decides: dashed when it covers less than `image_dashed_below` of the line in runs
    of dash length, solid when it covers more than `image_solid_above`, the rules above in
-   between. Last, a line
-   is single and solid, however it reads, when another line of its colour runs beside it
-   farther than `double_spacing_m` and within `median_partner_m`: the two single yellow
-   lines that edge a median (a double yellow line parts opposing lanes with no yellow
-   line beside it).
+   between. Last, a line is single and solid, however it reads, when another line of its
+   colour runs beside it farther than `double_spacing_m` and within `median_partner_m`:
+   the two single yellow lines that edge a median (a double yellow line parts opposing
+   lanes with no yellow line beside it).
 4. Lines are simplified with shapely (Douglas-Peucker, half a cell).
 
 Where the map has the image paint, the paint the camera saw far from every line and
@@ -38,7 +37,6 @@ network's.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -50,6 +48,7 @@ from shapely.geometry import LineString
 from skimage.morphology import skeletonize
 
 from hdmap.errors import ConfigError
+from hdmap.vectorize.areas import Sampler
 from hdmap.vectorize.elements import LaneLine
 
 # Neighbour offsets, 4-neighbours first: a walk prefers them, which keeps the staircase
@@ -451,7 +450,7 @@ STATION_M, ACROSS_M, ACROSS_STEP_M = 0.15, 0.45, 0.05
 MIN_SEEN_STATIONS = 5
 
 
-def image_paint_along(xy: np.ndarray, sample: Callable[[np.ndarray, np.ndarray], np.ndarray], transform: Affine,
+def image_paint_along(xy: np.ndarray, sample: Sampler, transform: Affine,
                       no_evidence: float = 0.5) -> tuple[float, float, float]:
     """(coverage, seen, dash length) of the `image_paint` layer along the line `xy` ((N, 2)
     city metres): at stations every `STATION_M`, the cells within `ACROSS_M` across the
@@ -485,7 +484,7 @@ def image_paint_along(xy: np.ndarray, sample: Callable[[np.ndarray, np.ndarray],
 
 def traced_lines(skeleton: Skeleton, transform: Affine, resolution_m: float,
                  settings: LineSettings | None = None,
-                 image_paint: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> list[TracedLine]:
+                 image_paint: Sampler | None = None) -> list[TracedLine]:
     """Steps 1 and 2: the skeleton's paths, joined into lines (at least `min_line_m` long),
     in their traced order. Only `min_piece_m`, `max_gap_m` and `min_line_m` of `settings`
     matter here, so a fit of the style rules traces once (`hdmap.vectorize.fit`).
@@ -634,7 +633,7 @@ def styled_lines(traced: list[TracedLine], color: str, styles: list[str], settin
 
 def lane_lines(skeleton: Skeleton, color: str, transform: Affine, resolution_m: float,
                settings: LineSettings | None = None,
-               image_paint: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> list[LaneLine]:
+               image_paint: Sampler | None = None) -> list[LaneLine]:
     """The lane lines of one colour's paint skeleton.
 
     Args:
@@ -659,7 +658,7 @@ CAMERA_LINE_MIN_M, CAMERA_LINE_MAX_WIDTH_M, CAMERA_LINE_SCORE = 3.0, 0.5, 0.3
 
 
 def camera_lines(skeleton: Skeleton, transform: Affine, resolution_m: float, settings: LineSettings,
-                 image_paint: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> list[LaneLine]:
+                 image_paint: Sampler) -> list[LaneLine]:
     """White lane lines from the skeleton of the image paint found away from the network's
     lines and crossings (`hdmap.vectorize.extract`): traced and joined as the network's
     lines are (`settings`: white's), kept when at least `CAMERA_LINE_MIN_M` long and at
