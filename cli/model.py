@@ -231,10 +231,13 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path),
               help="The checkpoint to write: CHECKPOINT with the fitted offsets (a new file).")
 @click.option("--every", default=1, show_default=True, help="Use every n-th frame of each log.")
+@click.option("--only", "only", multiple=True, metavar="CLASS",
+              help="Fit only this class's offset (repeatable); the others keep CHECKPOINT's. For a "
+                   "network of which only part was retrained (train_only).")
 @threads_option
 @json_option
-def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every: int, threads: int | None,
-                      as_json: bool) -> None:
+def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every: int, only: tuple[str, ...],
+                      threads: int | None, as_json: bool) -> None:
     """Fit per-class logit offsets for the largest IoU of CHECKPOINT's masks on LOGS
     (validation or tuning logs with labels: never those you report figures on), and write
     CHECKPOINT with them as --out. The loss's class weighting makes a network overstate
@@ -244,7 +247,7 @@ def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
 
     from hdmap.data import expand_logs, open_sequence
     from hdmap.data.groundtruth import class_set, labelled_frames
-    from hdmap.errors import FormatError, OutputError
+    from hdmap.errors import ConfigError, FormatError, OutputError
     from hdmap.model.calibration import OFFSETS_KEY, fit_offsets
     from hdmap.model.checkpoint import save_with_entry
     from hdmap.predict import Predictor
@@ -267,7 +270,9 @@ def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
                 yield prediction.probabilities, labels.masks, labels.visible & prediction.visible
 
     try:
-        offsets, report = fit_offsets(frames(), predictor.classes, predictor.offsets)
+        offsets, report = fit_offsets(frames(), predictor.classes, predictor.offsets, only=only or None)
+    except ConfigError:
+        raise
     except ValueError as err:
         raise FormatError(f"{', '.join(map(str, logs))}: {err}") from err
     save_with_entry(weights, out, OFFSETS_KEY, offsets)
@@ -279,5 +284,6 @@ def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     for name, r in report["classes"].items():
         before = "-" if r["iou_before"] is None else f"{r['iou_before']:.3f}"
         after = "-" if r["iou_after"] is None else f"{r['iou_after']:.3f}"
-        why = "" if r["fitted"] else "  (painted: its fusion prior sets how it adds up)"
+        why = ("" if r["fitted"] else "  (kept: not among --only)" if only and name not in only
+               else "  (painted: its fusion prior sets how it adds up)")
         click.echo(f"  {name:<14} offset {r['offset']:+.2f}  IoU {before} -> {after}{why}")

@@ -145,10 +145,14 @@ class OffsetSweep:
 
 def fit_offsets(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], classes: tuple[str, ...],
                 current: dict[str, float] | None = None, grid: tuple[float, ...] = OFFSET_GRID,
-                min_gain: float = MIN_GAIN) -> tuple[dict[str, float], dict[str, Any]]:
+                min_gain: float = MIN_GAIN, only: tuple[str, ...] | None = None
+                ) -> tuple[dict[str, float], dict[str, Any]]:
     """The offsets, added to `current` (those the predictions were made with), that give
     the best pooled IoU of `frames` ((probabilities, masks, valid) of a network's frames)
-    for the `calibrated_classes`; the others keep their current offset.
+    for the `calibrated_classes` (with `only`, those of them it names); the others keep
+    their current offset. `only` is for a network of which one part was retrained (a
+    decoder branch, `TrainConfig.train_only`): the classes it did not touch keep the
+    offsets they were shipped with.
 
     Returns:
         (offsets, report): the report has per class its IoU "before" (at the current
@@ -156,7 +160,18 @@ def fit_offsets(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], cla
 
     Raises:
         ValueError: no frame was given.
+        ConfigError: `only` names a class not in `classes`, or a painted one.
     """
+    fitted = calibrated_classes(classes)
+    if only is not None:
+        unknown = [c for c in only if c not in classes]
+        if unknown:
+            raise ConfigError(f"classes to calibrate {unknown}: not classes of the network {list(classes)}")
+        painted = [c for c in only if c not in fitted]
+        if painted:
+            raise ConfigError(f"classes to calibrate {painted}: painted classes keep offset 0 "
+                              "(their fusion priors set how they add up)")
+        fitted = tuple(c for c in fitted if c in only)
     sweep = OffsetSweep(classes, grid)
     for probabilities, masks, valid in frames:
         sweep.add(probabilities, masks, valid)
@@ -166,7 +181,6 @@ def fit_offsets(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], cla
     iou = sweep.iou()
     zero = grid.index(0.0) if 0.0 in grid else None
     best = sweep.best(min_gain)
-    fitted = calibrated_classes(classes)
     offsets, report = {}, {"frames": sweep.frames, "min_gain": min_gain, "classes": {}}
     for c, name in enumerate(classes):
         step = best[name] if name in fitted else 0.0

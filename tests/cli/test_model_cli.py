@@ -171,3 +171,21 @@ def test_calibrate_writes_the_checkpoint_with_offsets_that_pack_keeps(tmp_path):
     assert load_checkpoint(packed)[OFFSETS_KEY] == payload[OFFSETS_KEY]
     again = CliRunner().invoke(cli, ["model", "calibrate", "cpu_hdmap", str(example), "--out", str(out)])
     assert again.exit_code != 0 and "exists" in again.output
+
+
+def test_calibrate_only_refits_the_classes_named_and_refuses_an_unknown_one(tmp_path):
+    from hdmap.model.calibration import OFFSETS_KEY
+
+    example = PROJECT_ROOT / "examples" / "sim-0042"
+    shipped = load_checkpoint(PROJECT_ROOT / "hdmap" / "weights" / "cpu_hdmap.pt")[OFFSETS_KEY]
+    out = tmp_path / "vehicle-only.pt"
+    result = CliRunner().invoke(cli, ["model", "calibrate", "cpu_hdmap", str(example), "--every", "8",
+                                      "--only", "vehicle", "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output[result.output.index("{"):])
+    assert report["classes"]["vehicle"]["fitted"] and not report["classes"]["drivable"]["fitted"]
+    assert load_checkpoint(out)[OFFSETS_KEY]["drivable"] == shipped["drivable"]
+    bad = CliRunner().invoke(cli, ["model", "calibrate", "cpu_hdmap", str(example), "--every", "8",
+                                   "--only", "bicycle", "--out", str(tmp_path / "bad.pt")])
+    assert bad.exit_code != 0 and "bicycle" in bad.output and "not classes of the network" in bad.output
+    assert not (tmp_path / "bad.pt").exists()

@@ -72,6 +72,25 @@ def test_painted_classes_keep_their_offset_and_a_flat_gain_is_no_reason_to_move(
     assert moved == {"vehicle": 1.0}
 
 
+def test_only_fits_the_classes_it_names_and_the_others_keep_their_offsets():
+    # Both classes are overstated as "vehicle" above (offset 1 is best for each); with
+    # only=("vehicle",) the drivable offset stays what the predictions were made with.
+    p = np.linspace(0.01, 0.99, 99, dtype=np.float32).reshape(1, 1, 99).repeat(2, 0)
+    masks = (p >= 0.8).astype(np.float32)
+    valid = np.ones((1, 99), bool)
+    frames = [(p, masks, valid)]
+    both, _ = fit_offsets(frames, ("drivable", "vehicle"), current={"drivable": 0.25}, grid=GRID)
+    assert both == {"drivable": 1.25, "vehicle": 1.0}
+    one, report = fit_offsets(frames, ("drivable", "vehicle"), current={"drivable": 0.25}, grid=GRID,
+                              only=("vehicle",))
+    assert one == {"drivable": 0.25, "vehicle": 1.0}
+    assert report["classes"]["vehicle"]["fitted"] and not report["classes"]["drivable"]["fitted"]
+    with pytest.raises(ConfigError, match="not classes of the network"):
+        fit_offsets(frames, ("drivable", "vehicle"), grid=GRID, only=("bicycle",))
+    with pytest.raises(ConfigError, match="painted classes keep offset 0"):
+        fit_offsets(frames, ("vehicle", "ped_crossing"), grid=GRID, only=("ped_crossing",))
+
+
 def test_ties_go_to_the_smaller_offset_and_nothing_to_fit_on_is_an_error():
     p = np.full((1, 1, 4), 0.99, np.float32)               # every offset of the grid gives the same masks
     masks = np.ones((1, 1, 4), np.float32)
