@@ -68,17 +68,32 @@ def info_command(config_name: str, as_json: bool) -> None:
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--full", is_flag=True, help="Keep float32 weights (default: float16, half the size).")
-def pack_command(checkpoint: Path, out: Path, full: bool) -> None:
+@click.option("--fitted-from", "fitted_from", default=None, type=click.Path(path_type=Path), metavar="CKPT",
+              help="Take the calibration offsets and line settings of CKPT (same class set): for weights of "
+                   "which only part was trained (train_only), whose other outputs are CKPT's.")
+def pack_command(checkpoint: Path, out: Path, full: bool, fitted_from: Path | None) -> None:
     """Strip a training checkpoint to what inference needs (weights, config, metrics,
     how it was trained) and store it in half precision: this is how the shipped weights
-    are made."""
+    are made. Training keeps no fitted offsets or line settings (they belong to the
+    weights it started from); --fitted-from takes them from a checkpoint whose outputs
+    the trained part left unchanged, to refit only what it changed (`calibrate --only`)."""
+    from hdmap.errors import ConfigError
     from hdmap.model.calibration import OFFSETS_KEY
-    from hdmap.model.checkpoint import load_model, save_checkpoint
+    from hdmap.model.checkpoint import checkpoint_config, load_checkpoint, load_model, save_checkpoint
+    from hdmap.shipped import resolve_weights
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY
 
     model, payload = load_model(checkpoint)
-    keep = {k: payload[k] for k in ("train_config", "class_frequencies", "train_logs", "val_logs", LINE_SETTINGS_KEY,
-                                    OFFSETS_KEY) if k in payload}
+    fitted = (LINE_SETTINGS_KEY, OFFSETS_KEY)
+    keep = {k: payload[k] for k in ("train_config", "class_frequencies", "train_logs", "val_logs", *fitted)
+            if k in payload}
+    if fitted_from is not None:
+        source = resolve_weights(fitted_from)
+        other = load_checkpoint(source)
+        if checkpoint_config(other, source).classes != model.config.classes:
+            raise ConfigError(f"{source}: class set {checkpoint_config(other, source).classes!r}, expected "
+                              f"{checkpoint}'s {model.config.classes!r} (--fitted-from takes its per-class settings)")
+        keep = {k: v for k, v in keep.items() if k not in fitted} | {k: other[k] for k in fitted if k in other}
     if "history" in payload:
         keep["history"] = [h if "val_iou" in h else   # already packed
                            {"epoch": h["epoch"], "loss": h["loss"].get("total"),

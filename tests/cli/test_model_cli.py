@@ -173,6 +173,29 @@ def test_calibrate_writes_the_checkpoint_with_offsets_that_pack_keeps(tmp_path):
     assert again.exit_code != 0 and "exists" in again.output
 
 
+def test_pack_takes_the_fitted_settings_of_another_checkpoint_of_the_same_class_set(tmp_path):
+    import torch
+
+    from hdmap.model.calibration import OFFSETS_KEY
+    from hdmap.vectorize.lines import LINE_SETTINGS_KEY
+
+    shipped = load_checkpoint(PROJECT_ROOT / "hdmap" / "weights" / "cpu_hdmap.pt")
+    trained = tmp_path / "trained.pt"          # as training writes it: no offsets, no line settings
+    torch.save({k: v for k, v in shipped.items() if k not in (OFFSETS_KEY, LINE_SETTINGS_KEY)}, trained)
+    runner = CliRunner()
+    plain, taken = tmp_path / "plain.pt", tmp_path / "taken.pt"
+    assert runner.invoke(cli, ["model", "pack", str(trained), str(plain)]).exit_code == 0
+    assert OFFSETS_KEY not in load_checkpoint(plain) and LINE_SETTINGS_KEY not in load_checkpoint(plain)
+    result = runner.invoke(cli, ["model", "pack", str(trained), str(taken), "--fitted-from", "cpu_hdmap"])
+    assert result.exit_code == 0, result.output
+    payload = load_checkpoint(taken)
+    assert payload[OFFSETS_KEY] == shipped[OFFSETS_KEY] and payload[LINE_SETTINGS_KEY] == shipped[LINE_SETTINGS_KEY]
+    _assert_shipped_weights(payload)
+    other = runner.invoke(cli, ["model", "pack", str(trained), str(tmp_path / "x.pt"), "--fitted-from", "cpu_default"])
+    assert other.exit_code != 0 and "class set 'default'" in other.output and "cpu_default.pt" in other.output
+    assert not (tmp_path / "x.pt").exists()
+
+
 def test_calibrate_only_refits_the_classes_named_and_refuses_an_unknown_one(tmp_path):
     from hdmap.model.calibration import OFFSETS_KEY
 
