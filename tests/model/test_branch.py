@@ -137,6 +137,31 @@ def test_the_packaged_branch_configs_differ_in_their_classes_alone():
     assert replace(load_model_config("cpu_hdmap_dash_type"), thin_classes=dash.thin_classes) == dash
 
 
+def test_the_vehicles_may_take_the_branch_and_train_alone_in_it(hdmap_network, image):
+    """configs/cpu_hdmap_vehicle_branch.toml: the branch decodes the vehicle layer (not a
+    lane line); the logits stay, and training the branch moves the vehicles alone."""
+    net = branched(hdmap_network, replace(branch_config(hdmap_network), thin_classes=("vehicle",)))
+    assert net.decoder.thin == (1,) and net.decoder.head_classes == [0, 2, 3, 4]
+    before = logits(net, image)
+    assert torch.equal(before, logits(hdmap_network, image))
+    optimizer = torch.optim.Adam(frozen_except(net, ("decoder.branch",)), lr=1e-2)
+    for _ in range(2):
+        net.train()
+        hold_frozen_statistics(net, ("decoder.branch",))
+        loss = net(image).logits.sigmoid().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    after = logits(net.eval(), image)
+    assert torch.equal(after[:, [0, 2, 3, 4]], before[:, [0, 2, 3, 4]])
+    assert not torch.allclose(after[:, 1], before[:, 1])
+    packaged, lanes = load_model_config("cpu_hdmap_vehicle_branch"), load_model_config("cpu_hdmap_branch")
+    assert packaged.thin_classes == ("vehicle",) and replace(packaged, thin_classes=lanes.thin_classes) == lanes
+    train, lane_train = load_train_config("cpu_hdmap_vehicle_branch"), load_train_config("cpu_hdmap_branch")
+    assert train.train_only == ("decoder.branch",) and train.class_weights == {"vehicle": 2.5}
+    assert replace(train, class_weights=lane_train.class_weights, epochs=lane_train.epochs) == lane_train
+
+
 def test_training_only_the_branch_leaves_every_other_output_bit_for_bit(hdmap_network, image):
     net = branched(hdmap_network, branch_config(hdmap_network))
     before = logits(net, image)
