@@ -90,8 +90,9 @@ def pack_command(checkpoint: Path, out: Path, full: bool, fitted_from: Path | No
     if fitted_from is not None:
         source = resolve_weights(fitted_from)
         other = load_checkpoint(source)
-        if checkpoint_config(other, source).classes != model.config.classes:
-            raise ConfigError(f"{source}: class set {checkpoint_config(other, source).classes!r}, expected "
+        classes = checkpoint_config(other, source).classes
+        if classes != model.config.classes:
+            raise ConfigError(f"{source}: class set {classes!r}, expected "
                               f"{checkpoint}'s {model.config.classes!r} (--fitted-from takes its per-class settings)")
         keep = {k: v for k, v in keep.items() if k not in fitted} | {k: other[k] for k in fitted if k in other}
     if "history" in payload:
@@ -263,7 +264,7 @@ def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     from hdmap.data import expand_logs, open_sequence
     from hdmap.data.groundtruth import class_set, labelled_frames
     from hdmap.errors import ConfigError, FormatError, OutputError
-    from hdmap.model.calibration import OFFSETS_KEY, fit_offsets
+    from hdmap.model.calibration import OFFSETS_KEY, calibrated_classes, fit_offsets
     from hdmap.model.checkpoint import save_with_entry
     from hdmap.predict import Predictor
     from hdmap.shipped import resolve_weights
@@ -287,7 +288,7 @@ def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     try:
         offsets, report = fit_offsets(frames(), predictor.classes, predictor.offsets, only=only or None)
     except ConfigError:
-        raise
+        raise                   # a bad --only: the user's, not the logs'
     except ValueError as err:
         raise FormatError(f"{', '.join(map(str, logs))}: {err}") from err
     save_with_entry(weights, out, OFFSETS_KEY, offsets)
@@ -299,6 +300,6 @@ def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     for name, r in report["classes"].items():
         before = "-" if r["iou_before"] is None else f"{r['iou_before']:.3f}"
         after = "-" if r["iou_after"] is None else f"{r['iou_after']:.3f}"
-        why = ("" if r["fitted"] else "  (kept: not among --only)" if only and name not in only
-               else "  (painted: its fusion prior sets how it adds up)")
+        why = ("" if r["fitted"] else "  (painted: its fusion prior sets how it adds up)"
+               if name not in calibrated_classes(predictor.classes) else "  (kept: not among --only)")
         click.echo(f"  {name:<14} offset {r['offset']:+.2f}  IoU {before} -> {after}{why}")

@@ -208,6 +208,11 @@ def test_calibrate_only_refits_the_classes_named_and_refuses_an_unknown_one(tmp_
     report = json.loads(result.output[result.output.index("{"):])
     assert report["classes"]["vehicle"]["fitted"] and not report["classes"]["drivable"]["fitted"]
     assert load_checkpoint(out)[OFFSETS_KEY]["drivable"] == shipped["drivable"]
+    text = CliRunner().invoke(cli, ["model", "calibrate", "cpu_hdmap", str(example), "--every", "8",
+                                    "--only", "vehicle", "--out", str(tmp_path / "text.pt")])
+    assert text.exit_code == 0, text.output
+    lines = {line.split()[0]: line for line in text.output.splitlines() if line.startswith("  ")}
+    assert "kept: not among --only" in lines["drivable"] and "painted" in lines["lane_white"]
     bad = CliRunner().invoke(cli, ["model", "calibrate", "cpu_hdmap", str(example), "--every", "8",
                                    "--only", "bicycle", "--out", str(tmp_path / "bad.pt")])
     assert bad.exit_code != 0 and "bicycle" in bad.output and "not classes of the network" in bad.output
