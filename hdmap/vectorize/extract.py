@@ -27,7 +27,7 @@ region outlines).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 import cv2
@@ -124,7 +124,8 @@ class WindowedRaster:
 CAMERA_LINE_CLEARANCE_PX = 6
 
 
-def camera_paint(image: np.ndarray, observed: np.ndarray, above: dict[str, np.ndarray], lanes) -> np.ndarray:
+def camera_paint(image: np.ndarray, observed: np.ndarray, above: dict[str, np.ndarray],
+                 lanes: Iterable[str]) -> np.ndarray:
     """(H, W) bool: image paint (`image` > 0.5) on observed drivable cells, farther than
     `CAMERA_LINE_CLEARANCE_PX` from the network's lane paint (`above[name]` for `lanes`) and
     crossings (`above`: each class's cells above the threshold): lines the camera saw where
