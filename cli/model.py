@@ -77,12 +77,14 @@ def pack_command(checkpoint: Path, out: Path, full: bool, fitted_from: Path | No
     are made. Training keeps no fitted offsets or line settings (they belong to the
     weights it started from); --fitted-from takes them from a checkpoint whose outputs
     the trained part left unchanged, to refit only what it changed (`calibrate --only`)."""
-    from hdmap.errors import ConfigError
+    from hdmap.errors import ConfigError, OutputError
     from hdmap.model.calibration import OFFSETS_KEY
     from hdmap.model.checkpoint import checkpoint_config, load_checkpoint, load_model, save_checkpoint
     from hdmap.shipped import resolve_weights
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY
 
+    if out.exists():
+        raise OutputError(f"{out}: exists; pack writes a new checkpoint (remove it or pick another name)")
     model, payload = load_model(checkpoint)
     fitted = (LINE_SETTINGS_KEY, OFFSETS_KEY)
     keep = {k: payload[k] for k in ("train_config", "class_frequencies", "train_logs", "val_logs", *fitted)

@@ -36,7 +36,7 @@ from hdmap.data import open_sequence
 from hdmap.data.cache import CachedFrames, cached_log, default_cache_dir, open_cache
 from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.devices import DEVICES, select_device
-from hdmap.errors import ConfigError, FormatError
+from hdmap.errors import ConfigError, FormatError, OutputError
 from hdmap.geometry.grid import BevGrid
 from hdmap.metrics import SegmentationMetrics
 from hdmap.model.checkpoint import load_checkpoint, load_model, save_checkpoint
@@ -428,6 +428,22 @@ class Ranks:
             dist.barrier(device_ids=[device.index] if device.type == "cuda" else None)
 
 
+RUN_FILES = ("last.pt", "best.pt", "history.json", "curves.png")
+
+
+def refuse_to_replace_a_run(out: Path) -> None:
+    """A fresh run adds its files to `out` and replaces none: the files of an earlier run
+    (hours of training) or a user's own files of those names stay, and the run stops first.
+
+    Raises:
+        OutputError: `out` holds one of `RUN_FILES`.
+    """
+    present = [name for name in RUN_FILES if (out / name).exists()]
+    if present:
+        raise OutputError(f"{out}: holds {', '.join(present)} already; continue that run with --resume, "
+                          "or train into a new folder (a fresh run replaces no file)")
+
+
 def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config: ModelConfig,
           train_config: TrainConfig, resume: bool = False, max_steps: int | None = None,
           init: Path | None = None, cache: Path | None = None) -> dict[str, Any]:
@@ -436,8 +452,11 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
     `init` starts from the weights of a checkpoint of the same config (fine-tuning);
     `cache` is the frame cache root (default `hdmap.data.cache.default_cache_dir()`).
     Under torchrun (WORLD_SIZE > 1) it joins the process group (NCCL on CUDA, gloo on CPU);
-    ranks other than 0 return {}."""
+    ranks other than 0 return {}. Without `resume`, an `out` that holds a run's files is
+    refused (`refuse_to_replace_a_run`)."""
     out = Path(out)
+    if not resume:  # on every rank, before the process group: all stop together, none waits on rank 0
+        refuse_to_replace_a_run(out)
     ranks = Ranks.from_env()
     device = select_device(train_config.device, ranks.local)
     own_group = ranks.world > 1 and not dist.is_initialized()

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from hdmap.errors import ConfigError
+from hdmap.errors import ConfigError, OutputError
 from hdmap.model import FTVP
 from hdmap.model.checkpoint import load_checkpoint
 from hdmap.model.losses import ftvp_loss, positive_weights, segmentation_loss
@@ -84,6 +84,22 @@ def test_train_writes_checkpoints_curves_and_resumes(tmp_path, sim_log, tiny_mod
     history = json.loads((out / "history.json").read_text())
     assert [h["epoch"] for h in history] == [1, 2]
     assert set(history[-1]["val"]["classes"]) == {"drivable", "vehicle"}
+
+
+def test_a_fresh_run_replaces_no_file_of_an_earlier_run_or_a_user(tmp_path, sim_log, tiny_model_config):
+    cfg = TrainConfig(epochs=1, batch_size=4, lr=1e-3, every=8, threads=1)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("kept")
+    (mine / "history.json").write_text("my own history")      # a user's file of a name a run writes
+    with pytest.raises(OutputError, match=r"mine: holds history.json already; continue that run with --resume"):
+        train([sim_log], [sim_log], mine, tiny_model_config, cfg, max_steps=0)
+    assert sorted(p.name for p in mine.iterdir()) == ["history.json", "notes.txt"]
+    assert (mine / "history.json").read_text() == "my own history"
+    # A folder with other files only gets the run's files beside them.
+    (mine / "history.json").unlink()
+    train([sim_log], [sim_log], mine, tiny_model_config, cfg, max_steps=0)
+    assert (mine / "notes.txt").read_text() == "kept" and (mine / "last.pt").is_file()
 
 
 def test_train_can_start_from_a_checkpoint(tmp_path, sim_log, tiny_model_config):

@@ -65,6 +65,15 @@ def test_train_eval_and_pack(tmp_path, sim_log):
         assert 0.0 <= summary["classes"]["drivable"][name] <= 1.0
     assert "paper_protocol" in summary["mean"]
     assert len(list(pictures.glob("*.png"))) == 2
+    # Neither a second pack onto the packed file nor a fresh run into the run's folder
+    # replaces what is there: hours of training, or a user's file of that name.
+    before = packed.read_bytes(), (out / "last.pt").read_bytes()
+    again = runner.invoke(cli, ["model", "pack", str(out / "last.pt"), str(packed)])
+    assert again.exit_code == 1 and f"{packed}: exists" in again.output
+    rerun = runner.invoke(cli, ["train", str(sim_log), "--val", str(sim_log), "--out", str(out),
+                                "--config", str(config)])
+    assert rerun.exit_code == 1 and "--resume" in rerun.output and "last.pt" in rerun.output
+    assert (packed.read_bytes(), (out / "last.pt").read_bytes()) == before
 
 
 def test_eval_of_a_missing_checkpoint_is_one_clear_line(sim_log, tmp_path):
