@@ -31,8 +31,15 @@ from typing import Any
 import numpy as np
 
 from hdmap.errors import CorruptFileError, FormatError, MissingFileError
+from hdmap.mapping.paint import IMAGE_PAINT, NO_EVIDENCE
 
 STATE_VERSION = 2
+# Layers a map may lack and still merge with one that has them: a layer whose prior reads
+# as "nothing seen", so the missing layer is exactly its empty one (zero evidence). The
+# camera's paint (prior 0.5 = its NO_EVIDENCE) is one; a network class is not, since its
+# prior would read as "seen, and absent" wherever the other map looked.
+OPTIONAL_LAYERS = (IMAGE_PAINT,)
+OPTIONAL_PRIOR = NO_EVIDENCE
 NEVER = np.iinfo(np.int64).min
 TILE_ARRAYS = ("sums", "count", "latest_t", "latest")
 # What reading a damaged npz raises: zip structure, CRC, deflate stream, truncation, header.
@@ -79,6 +86,14 @@ class Tile:
 
     def copy(self) -> Tile:
         return Tile(*(a.copy() for a in self.arrays().values()))
+
+    def widened(self, index: list[int], classes: int) -> Tile:
+        """This tile with `classes` class layers, its own at `index` and the others empty."""
+        n, c = self.sums.shape[0], self.classes
+        sums = np.zeros((n, n, classes + self.sums.shape[2] - c), np.float32)
+        sums[:, :, index] = self.sums[:, :, :c]
+        sums[:, :, classes:] = self.sums[:, :, c:]
+        return Tile(sums, self.count.copy(), self.latest_t.copy(), self.latest.copy())
 
     def merge(self, other: Tile) -> None:
         """Add `other` into this tile. `latest` keeps the later observation; on equal
@@ -153,8 +168,34 @@ class TiledMap:
                 return f"{name} differs ({getattr(self, name)!r} vs {getattr(other, name)!r})"
         return None
 
+    def widened(self, classes: tuple[str, ...], priors: tuple[float, ...]) -> TiledMap:
+        """This map with the class layers `classes` (a superset of its own, in their order),
+        those it lacks empty: only `OPTIONAL_LAYERS` may be missing, so that the empty layer
+        reads as what it is, nothing seen.
+
+        Raises:
+            FormatError: `classes` drops or reorders one of this map's, adds another
+                layer, or gives one of its classes another prior.
+        """
+        added = [c for c in classes if c not in self.classes]
+        if [c for c in classes if c in self.classes] != list(self.classes) or len(set(classes)) != len(classes):
+            raise FormatError(f"classes {classes!r} do not hold {self.classes!r} in its order")
+        if set(added) - set(OPTIONAL_LAYERS):
+            raise FormatError(f"classes {tuple(added)!r} are missing; only {OPTIONAL_LAYERS!r} may be")
+        wide_prior = dict(zip(classes, priors, strict=True))
+        if any(wide_prior[c] != p for c, p in zip(self.classes, self.priors, strict=True)):
+            raise FormatError(f"priors differ ({self.priors!r} vs {priors!r})")
+        if any(wide_prior[c] != OPTIONAL_PRIOR for c in added):
+            raise FormatError(f"priors {tuple(wide_prior[c] for c in added)!r} of {tuple(added)!r}; "
+                              f"an empty layer reads as nothing seen only at {OPTIONAL_PRIOR}")
+        index = [classes.index(c) for c in self.classes]
+        return TiledMap(tuple(classes), self.dynamic, tuple(priors), self.resolution_m, self.tile_px, self.city,
+                        list(self.logs), {key: t.widened(index, len(classes)) for key, t in self.tiles.items()})
+
     def merge(self, other: TiledMap) -> None:
-        """Add `other` into this map (tile-wise sums, latest-wins by time).
+        """Add `other` into this map (tile-wise sums, latest-wins by time). A map without
+        one of the `OPTIONAL_LAYERS` the other has (built with `--no-image-paint`, or before
+        the layer existed) takes it empty: exact, since no evidence is what it holds.
 
         Raises:
             FormatError: the maps differ in layout or city, or share a log (its
@@ -162,13 +203,25 @@ class TiledMap:
         """
         if other is self:
             raise FormatError("cannot merge a map into itself: its evidence would count twice")
-        reason = self.compatible(other)
+        reason, widened = self.compatible(other), None
+        if reason and self.classes != other.classes:
+            narrow, wide = (self, other) if len(self.classes) < len(other.classes) else (other, self)
+            try:
+                widened = narrow.widened(wide.classes, wide.priors)
+            except FormatError:
+                pass
+            if widened is not None and widened.compatible(wide) is None:
+                reason = None
         if reason:
             raise FormatError(f"cannot merge maps: {reason}")
         shared = sorted(set(self.logs) & set(other.logs))
         if shared:
             raise FormatError(f"cannot merge maps: both contain log(s) {', '.join(shared)}; "
                               "their evidence would count twice")
+        if widened is not None and narrow is self:
+            self.classes, self.priors, self.tiles = widened.classes, widened.priors, widened.tiles
+        elif widened is not None:
+            other = widened
         for key, tile in other.tiles.items():
             if key in self.tiles:
                 self.tiles[key].merge(tile)

@@ -13,9 +13,11 @@ from hypothesis.extra import numpy as hnp
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER, START_NS
 from hdmap.data.simulate.world import simulated_city
 from hdmap.errors import FormatError
+from hdmap.export.raster import MapRaster
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
 from hdmap.mapping.fusion import Fuser, FusionConfig
+from hdmap.mapping.paint import IMAGE_PAINT, NO_EVIDENCE
 from hdmap.mapping.tiles import NEVER, Tile, TiledMap
 
 N, C, D = 4, 2, 1
@@ -79,15 +81,18 @@ def test_latest_keeps_the_later_time_and_on_ties_the_larger_probability(x, y):
     np.testing.assert_array_equal(m.count, x.count + y.count)
 
 
-def fused_log(seed: int, log_id: str) -> TiledMap:
+def fused_log(seed: int, log_id: str, classes: tuple[str, ...] = CLASSES, shift_m: float = 0.0) -> TiledMap:
     """A log fused from random BEVs, starting at START_NS like every simulated log."""
     grid, camera = BevGrid(), AV2_RING_FRONT_CENTER
-    rng = np.random.default_rng(seed)
-    fuser = Fuser.new_map(CLASSES, FusionConfig(tile_px=64), city="SIM-1")
+    rng, extra = np.random.default_rng(seed), np.random.default_rng(seed + 1000)
+    fuser = Fuser.new_map(classes, FusionConfig(tile_px=64), city="SIM-1")
     vis = grid.visibility_mask(camera)
     for i in range(3):
-        pose = SE3.from_yaw(0.1 * i, [3.0 * i, 0.3 * seed, 0.0])  # two drives side by side.compose(camera.ego_SE3_cam)
-        fuser.add(rng.random((2, *grid.shape), dtype=np.float32), vis, pose, START_NS + i * 10**8)
+        pose = SE3.from_yaw(0.1 * i, [3.0 * i + shift_m, 0.3 * seed, 0.0])  # two drives side by side
+        # The first two layers are the same whatever the others (those drawn apart).
+        layers = np.concatenate([rng.random((2, *grid.shape), dtype=np.float32),
+                                 extra.random((len(classes) - 2, *grid.shape), dtype=np.float32)])
+        fuser.add(layers, vis, pose, START_NS + i * 10**8)
     fuser.map.logs.append(log_id)
     return fuser.map
 
@@ -138,3 +143,60 @@ def test_maps_of_different_simulated_worlds_do_not_merge():
         a.merge(b)
     same = Fuser.new_map(CLASSES, FusionConfig(), city=simulated_city(42)).map
     assert a.compatible(same) is None
+
+
+PAINTED = (*CLASSES, IMAGE_PAINT)
+
+
+def test_a_map_without_the_camera_paint_merges_with_one_that_has_it_exactly():
+    # A build with --no-image-paint (or from before the layer) beside one with it: the map
+    # without it takes the layer empty, which is what it holds (no evidence), in either order.
+    painted, plain = fused_log(1, "a", PAINTED), fused_log(2, "b", shift_m=200.0)   # apart: no cell in both
+    stripped = replace(painted, classes=CLASSES, priors=painted.priors[:2], logs=["a"],
+                       tiles={k: Tile(np.delete(t.sums, 2, axis=2), t.count.copy(), t.latest_t.copy(), t.latest.copy())
+                              for k, t in painted.tiles.items()})
+    alone = merged(stripped, plain)                         # the same maps without the layer
+    for ab in (merged(painted, plain), merged(plain, painted)):
+        assert ab.classes == PAINTED and ab.priors == painted.priors
+        paint = PAINTED.index(IMAGE_PAINT)
+        for key, tile in ab.tiles.items():
+            own = painted.tiles.get(key)
+            expected = own.logodds[:, :, paint] if own is not None else np.zeros((64, 64), np.float32)
+            assert tile.logodds[:, :, paint].tobytes() == expected.tobytes()      # the paint is a's alone
+        merged_b = merged(painted, plain)
+    assert_bitwise_equal(merged(painted, plain), merged(plain, painted))
+    # Every other layer is that of the merge without the layer, bit for bit.
+    assert set(merged_b.tiles) == set(alone.tiles)
+    for key, tile in merged_b.tiles.items():
+        assert np.delete(tile.sums, 2, axis=2).tobytes() == alone.tiles[key].sums.tobytes()
+        for name in ("count", "latest_t", "latest"):
+            assert tile.arrays()[name].tobytes() == alone.tiles[key].arrays()[name].tobytes()
+    # Exported, the cells of the plain map read the paint as nothing seen, and only they.
+    config = FusionConfig(tile_px=64)
+    raster = MapRaster.from_map(merged_b, config)
+    paint_layer = raster.probabilities[PAINTED.index(IMAGE_PAINT)]
+    nothing_seen = raster.observed & (paint_layer == NO_EVIDENCE)
+    plain_cells = MapRaster.from_map(plain, config).observed.sum()
+    assert plain_cells > 10_000 and nothing_seen.sum() == plain_cells
+    assert raster.observed.sum() == plain_cells + MapRaster.from_map(painted, config).observed.sum()
+
+
+def test_maps_whose_layers_differ_otherwise_are_still_refused():
+    plain = fused_log(2, "b")
+    lanes = fused_log(1, "a", (*CLASSES, "lane_white"))    # a network class: its prior would read as absent
+    with pytest.raises(FormatError, match="classes differ"):
+        plain.merge(lanes)
+    with pytest.raises(FormatError, match="classes differ"):
+        lanes.merge(plain)
+    assert plain.classes == CLASSES and lanes.classes == (*CLASSES, "lane_white")   # neither was changed
+    reordered = fused_log(1, "a", (IMAGE_PAINT, "vehicle", "drivable"))
+    with pytest.raises(FormatError, match="classes differ"):
+        plain.merge(reordered)
+    painted = fused_log(1, "a", PAINTED)
+    odd_prior = replace(painted, priors=(0.5, 0.5, 0.3))
+    with pytest.raises(FormatError, match="classes differ"):
+        plain.merge(odd_prior)
+    with pytest.raises(FormatError, match="nothing seen only at 0.5"):
+        plain.widened(PAINTED, (0.5, 0.5, 0.3))
+    with pytest.raises(FormatError, match="both contain log"):     # refused before the map is widened
+        fused_log(3, "a").merge(painted)
