@@ -23,6 +23,7 @@ from hdmap.errors import ConfigError, CorruptFileError, FormatError, MissingFile
 from hdmap.export.raster import MapRaster
 from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.fusion import Fuser, FusionConfig
+from hdmap.mapping.paint import IMAGE_PAINT
 from hdmap.model import FTVP
 from hdmap.model.checkpoint import save_checkpoint
 from tests.conftest import AV2_LOG
@@ -266,6 +267,30 @@ def test_cli_build_export_merge(sim_log, tmp_path):
     assert result.exit_code == 1 and "unknown formats" in result.output
     result = runner.invoke(cli, ["view", str(out)])
     assert result.exit_code == 1 and "no recording" in result.output
+
+
+def test_a_build_without_the_camera_paint_merges_with_one_that_has_it(sim_log, tmp_path):
+    runner = CliRunner()
+    twin = tmp_path / "sim-5-again"                  # the same drive under another log id
+    shutil.copytree(sim_log, twin)
+    archive = next((twin / "map").glob("log_map_archive_*.json"))
+    archive.rename(archive.with_name(archive.name.replace("sim-5____", "sim-5-again____")))
+    common = ["--weights", "cpu_hdmap", "--every", "4", "--formats", "png"]
+    assert runner.invoke(cli, ["build", "sequence", str(sim_log), "--out", str(tmp_path / "p"), *common]).exit_code == 0
+    result = runner.invoke(cli, ["build", "sequence", str(twin), "--out", str(tmp_path / "n"), "--no-image-paint",
+                                 *common])
+    assert result.exit_code == 0, result.output
+    painted, _ = load_state(tmp_path / "p")
+    plain, _ = load_state(tmp_path / "n")
+    assert IMAGE_PAINT in painted.classes and plain.classes == tuple(c for c in painted.classes if c != IMAGE_PAINT)
+    result = runner.invoke(cli, ["merge", str(tmp_path / "n"), str(tmp_path / "p"), "--out", str(tmp_path / "m"),
+                                 "--formats", "png,vectors"])
+    assert result.exit_code == 0, result.output
+    merged, _ = load_state(tmp_path / "m")
+    assert merged.classes == painted.classes and sorted(merged.logs) == ["sim-5", "sim-5-again"]
+    paint = painted.classes.index(IMAGE_PAINT)
+    for key, tile in painted.tiles.items():       # the paint is the painted build's alone
+        assert merged.tiles[key].logodds[:, :, paint].tobytes() == tile.logodds[:, :, paint].tobytes()
 
 
 @pytest.mark.skipif(not AV2_LOG.exists(), reason="shared AV2 log not available")
