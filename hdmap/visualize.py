@@ -14,6 +14,12 @@ CLASS_COLORS: dict[str, tuple[int, int, int]] = {
     "bus": (255, 220, 0),
     "trailer": (0, 200, 170),
     "motorcycle": (255, 80, 200),
+    # The HD-map layers, muted, so that the vector elements drawn over them in full colour
+    # (`hdmap.export.png.VECTOR_COLORS`) stand out; each its own, so the legend tells them apart.
+    "lane_white": (200, 200, 205),
+    "lane_yellow": (200, 160, 40),
+    "lane_dashed": (120, 170, 210),
+    "ped_crossing": (150, 105, 160),
     "image_paint": (225, 225, 210),   # paint seen in the camera images (hdmap.mapping.paint)
 }
 BACKGROUND = (22, 26, 30)

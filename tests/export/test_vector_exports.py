@@ -82,3 +82,17 @@ def test_vector_formats_without_a_georeference_are_skipped(tmp_path, fmt):
     written = export_raster(raster(), tmp_path, (fmt,), None)
     assert "skipped" in written[fmt]
     assert not any(tmp_path.iterdir())
+
+
+def test_each_layer_of_an_hdmap_map_has_its_own_colour_under_the_vectors():
+    from hdmap.data.groundtruth import class_set
+    from hdmap.mapping.paint import IMAGE_PAINT
+    from hdmap.visualize import CLASS_COLORS
+
+    layers = [c.name for name in ("hdmap", "hdmap_dash") for c in class_set(name)] + [IMAGE_PAINT]
+    colours = {name: CLASS_COLORS[name] for name in dict.fromkeys(layers)}    # none falls back to grey
+    assert len(set(colours.values())) == len(colours)                         # the legend tells them apart
+    assert not set(colours.values()) & set(VECTOR_COLORS.values())            # the vectors stand out on them
+    rgba = colorize(raster())
+    assert tuple(rgba[80, 100, :3]) == CLASS_COLORS["lane_white"]             # a known cell of the white paint
+    assert tuple(rgba[50, 110, :3]) == CLASS_COLORS["ped_crossing"]
