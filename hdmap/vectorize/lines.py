@@ -606,14 +606,21 @@ def style_grid(measures: LineMeasures, settings: LineSettings, solid_coverage: n
     if m.image_coverage is not None:
         seen = np.isfinite(m.image_coverage) & (m.image_seen >= settings.image_seen_share)
         cover = np.nan_to_num(m.image_coverage, nan=0.5)
-        dashes = seen & (cover < settings.image_dashed_below) & (m.image_dash_m >= settings.image_min_dash_m)
-        dashed = dashed | dashes
+        dashed = dashed | (seen & image_dashes(cover, m.image_dash_m, settings))
         dashed = dashed & ~(seen & (cover > settings.image_solid_above))
     double = m.width_m > double_width_m
     if settings.median_partner_m:
         edge = m.partner_m <= settings.median_partner_m
         dashed, double = dashed & ~edge, double & ~edge
     return dashed, double
+
+
+def image_dashes(coverage: np.ndarray, dash_m: np.ndarray, settings: LineSettings) -> np.ndarray:
+    """Where the image paint reads a line dashed: it covers less than `image_dashed_below`
+    of the line, in runs of at least `image_min_dash_m` (dashes, not the specks of a faint
+    solid line). One rule for the network's lines (`style_grid`) and the camera's own
+    (`camera_lines`)."""
+    return (coverage < settings.image_dashed_below) & (dash_m >= settings.image_min_dash_m)
 
 
 def read_lines(traced: list[TracedLine], color: str, settings: LineSettings | None = None) -> list[LaneLine]:
@@ -662,15 +669,15 @@ def camera_lines(skeleton: Skeleton, transform: Affine, resolution_m: float, set
     """White lane lines from the skeleton of the image paint found away from the network's
     lines and crossings (`hdmap.vectorize.extract`): traced and joined as the network's
     lines are (`settings`: white's), kept when at least `CAMERA_LINE_MIN_M` long and at
-    most `CAMERA_LINE_MAX_WIDTH_M` wide, dashed where the image paint covers less than
-    `image_dashed_below` of them, scored `CAMERA_LINE_SCORE`. White: the layer does not keep
+    most `CAMERA_LINE_MAX_WIDTH_M` wide, dashed where the image paint reads them so
+    (`image_dashes`), scored `CAMERA_LINE_SCORE`. White: the layer does not keep
     the colour, and the lines a network misses are mostly white (446 of 532 m on the tuning
     worlds)."""
     out = []
     for t in traced_lines(skeleton, transform, resolution_m, settings, image_paint):
         if _length(t.points_m) < CAMERA_LINE_MIN_M or t.width_m > CAMERA_LINE_MAX_WIDTH_M:
             continue
-        dashed = bool(np.isfinite(t.image_coverage) and t.image_coverage < settings.image_dashed_below)
+        dashed = bool(np.isfinite(t.image_coverage) and image_dashes(t.image_coverage, t.image_dash_m, settings))
         out.append(LaneLine(simplify(t.points_m, settings.simplify_m), "white", "dashed" if dashed else "solid",
                             CAMERA_LINE_SCORE))
     return out

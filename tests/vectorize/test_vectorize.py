@@ -303,6 +303,11 @@ def test_specks_of_a_faint_line_are_no_dashes():
     specks = east_band(SHAPE, 79, 2, [(20 + k * 13, 22 + k * 13) for k in range(44)])
     v = vectorize_raster(_with_image_paint(UNBROKEN, _image(specks)))
     assert [ln.style for ln in v.lane_lines] == ["solid"]
+    # The same rule for a line only the camera saw: pieces of 0.8 m every 2.5 m are a faint
+    # solid line, not dashes (3 m every 9 m).
+    pieces = east_band(SHAPE, 79, 2, [(20 + k * 16, 25 + k * 16) for k in range(35)])
+    assert [(ln.color, ln.style) for ln in vectorize_raster(_camera_raster(_image(pieces))).lane_lines] == [
+        ("white", "solid")]
 
 
 def test_bad_image_rule_settings_are_refused():
