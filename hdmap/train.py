@@ -36,7 +36,7 @@ from hdmap.data import open_sequence
 from hdmap.data.cache import CachedFrames, cached_log, default_cache_dir, open_cache
 from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.devices import DEVICES, select_device
-from hdmap.errors import ConfigError, FormatError, OutputError
+from hdmap.errors import ConfigError, FormatError, MissingFileError, OutputError
 from hdmap.geometry.grid import BevGrid
 from hdmap.metrics import SegmentationMetrics
 from hdmap.model.checkpoint import load_checkpoint, load_model, save_checkpoint
@@ -455,8 +455,12 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
     ranks other than 0 return {}. Without `resume`, an `out` that holds a run's files is
     refused (`refuse_to_replace_a_run`)."""
     out = Path(out)
-    if not resume:  # on every rank, before the process group: all stop together, none waits on rank 0
+    # On every rank, before the process group: all stop together, none waits on rank 0.
+    if not resume:
         refuse_to_replace_a_run(out)
+    elif not (out / "last.pt").is_file():
+        raise MissingFileError(f"{out / 'last.pt'}: not found; --resume continues the run in --out, "
+                               "and there is none (start it without --resume)")
     ranks = Ranks.from_env()
     device = select_device(train_config.device, ranks.local)
     own_group = ranks.world > 1 and not dist.is_initialized()

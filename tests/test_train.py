@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from hdmap.errors import ConfigError, OutputError
+from hdmap.errors import ConfigError, MissingFileError, OutputError
 from hdmap.model import FTVP
 from hdmap.model.checkpoint import load_checkpoint
 from hdmap.model.losses import ftvp_loss, positive_weights, segmentation_loss
@@ -100,6 +100,9 @@ def test_a_fresh_run_replaces_no_file_of_an_earlier_run_or_a_user(tmp_path, sim_
     (mine / "history.json").unlink()
     train([sim_log], [sim_log], mine, tiny_model_config, cfg, max_steps=0)
     assert (mine / "notes.txt").read_text() == "kept" and (mine / "last.pt").is_file()
+    with pytest.raises(MissingFileError, match=r"empty/last.pt: not found; --resume continues the run in --out"):
+        train([sim_log], [sim_log], tmp_path / "empty", tiny_model_config, cfg, resume=True)
+    assert not (tmp_path / "empty").exists()
 
 
 def test_train_can_start_from_a_checkpoint(tmp_path, sim_log, tiny_model_config):
