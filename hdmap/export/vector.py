@@ -11,13 +11,13 @@ from typing import Any
 
 import numpy as np
 import shapely
-from rasterio import features
-from shapely.geometry import LineString, mapping, shape
+from shapely.geometry import LineString, mapping
 from shapely.geometry.polygon import orient
 
 from hdmap.export.raster import MapRaster
 from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.fusion import DYNAMIC_CLASSES
+from hdmap.vectorize.areas import mask_polygons
 from hdmap.vectorize.elements import ROAD_EDGE, MapVectors
 
 PRECISION_DEG = 8  # ~1 mm of latitude
@@ -28,15 +28,6 @@ def polygons_city(mask: np.ndarray, raster: MapRaster, simplify_m: float, min_ar
     if not mask.any():
         return []
     return clean_regions(mask_polygons(mask, raster.city_transform()), simplify_m, min_area_m2)
-
-
-def mask_polygons(mask: np.ndarray, city_transform) -> list[shapely.Geometry]:
-    """The pixel outlines of `mask`'s regions (4-connected) in city metres, unsimplified:
-    pieces of one window, to be united with their neighbours' by `clean_regions`."""
-    if not mask.any():
-        return []
-    shapes = features.shapes(mask.astype(np.uint8), mask=mask, connectivity=4, transform=city_transform)
-    return [shape(geom) for geom, value in shapes if value == 1]
 
 
 def clean_regions(polys: list[shapely.Geometry], simplify_m: float, min_area_m2: float) -> list[shapely.Geometry]:

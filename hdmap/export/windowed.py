@@ -46,10 +46,11 @@ from hdmap.errors import FormatError
 from hdmap.export.geotiff import COUNT_BAND
 from hdmap.export.png import TILE_PX, WEB_MERCATOR_HALF, _halve, colorize, web_zoom_for, write_picture_png
 from hdmap.export.raster import MapRaster
-from hdmap.export.vector import clean_regions, mask_polygons, region_features, region_settings
+from hdmap.export.vector import clean_regions, region_features, region_settings
 from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.fusion import FusionConfig, enough_evidence
 from hdmap.mapping.store import Key, TileStore
+from hdmap.vectorize.areas import mask_polygons
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import WindowedRaster, vectorize_windows
 from hdmap.vectorize.lines import LaneReading, LineSettings

@@ -27,12 +27,15 @@ read window by window.
 
 from __future__ import annotations
 
+import re
+import warnings
 from collections.abc import Callable
 
 import cv2
 import numpy as np
 import shapely
 from rasterio import features
+from rasterio.errors import NotGeoreferencedWarning
 from rasterio.transform import Affine
 from shapely.geometry import LineString, shape
 from shapely.geometry.polygon import orient
@@ -72,20 +75,36 @@ def array_sampler(layer: np.ndarray, fill: float) -> Sampler:
     return sample
 
 
+# rasterio traces right from several threads at once (a build traces the per-frame vector AP
+# on an export thread beside the map's elements), but then warns now and then of a missing
+# georeference that belongs to no call: 1 warning in 120 calls on 3 threads, every result
+# the same as one thread's, and in 2 of 3 builds of a 40-frame log. The coordinates are
+# right, so that warning is filtered out of rasterio's tracing for good: added to the
+# filters where missing, never set and reset around a call (that is not thread-safe, and
+# reset filters, as pytest's around each test, drop it). Cell coordinates, whose transform
+# is the identity at (0, 0), are meant too.
+_TRACING_FILTER = ("ignore", None, NotGeoreferencedWarning, re.compile(r"rasterio\.features"), 0)
+
+
+def _quiet_tracing() -> None:
+    if _TRACING_FILTER not in warnings.filters:
+        warnings.filterwarnings("ignore", category=NotGeoreferencedWarning, module=r"rasterio\.features")
+
+
+def mask_polygons(mask: np.ndarray, transform: Affine) -> list[shapely.Polygon]:
+    """The outlines of `mask`'s 4-connected regions, in the coordinates of `transform`
+    (cell to x, y), unsimplified."""
+    if not mask.any():
+        return []
+    _quiet_tracing()
+    shapes = features.shapes(mask.astype(np.uint8), mask=mask, connectivity=4, transform=transform)
+    return [shape(g) for g, v in shapes if v == 1]
+
+
 def cell_polygons(mask: np.ndarray, row0: int = 0, col0: int = 0) -> list[shapely.Polygon]:
     """The outlines of `mask`'s 4-connected regions in cell coordinates (x = column, y =
     row; (row0, col0) is the mask's first cell): pieces for `region_of`."""
-    if not mask.any():
-        return []
-    # Cell coordinates on purpose; at (0, 0) the transform would be the identity, which
-    # rasterio takes for a forgotten georeference and warns about, so that one is traced one
-    # column off and shifted back (exact: the corners are integers). A warnings filter
-    # instead is not thread-safe, and exports vectorise on two threads.
-    dx = 1 if (row0, col0) == (0, 0) else 0
-    shapes = features.shapes(mask.astype(np.uint8), mask=mask, connectivity=4,
-                             transform=Affine.translation(col0 + dx, row0))
-    polygons = [shape(g) for g, v in shapes if v == 1]
-    return [shapely.transform(g, lambda xy: xy - (dx, 0)) for g in polygons] if dx else polygons
+    return mask_polygons(mask, Affine.translation(col0, row0))
 
 
 def region_of(pieces: list[shapely.Polygon], transform: Affine, simplify_m: float = 0.0) -> shapely.Geometry:

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
 import pytest
+from rasterio.errors import NotGeoreferencedWarning
 
 from hdmap.build import BuildOptions, build_sequence
 from hdmap.data import open_sequence
@@ -81,7 +83,13 @@ def test_build_summary_reports_the_per_frame_ap_beside_the_whole_map(sim_log, tm
 
 
 def test_a_model_build_reports_the_per_frame_ap_too(sim_log, tmp_path):
-    summary = build_sequence(sim_log, tmp_path / "out", BuildOptions(every=10, formats=("png",)), progress=False)
+    # The per-frame AP is traced on an export thread beside the map's elements: rasterio
+    # tracing both at once warned of a missing georeference (in 2 of 3 such builds). Any
+    # such warning is caught here, but the one hdmap filters out (`hdmap.vectorize.areas`).
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.filterwarnings("always", category=NotGeoreferencedWarning, append=True)
+        summary = build_sequence(sim_log, tmp_path / "out", BuildOptions(every=10, formats=("png",)), progress=False)
+    assert not [(w.filename, str(w.message)) for w in caught if issubclass(w.category, NotGeoreferencedWarning)]
     frames = summary["per_frame_vector_ap"]
     assert frames["frames"] == {"count": 4, "indices": [0, 10, 20, 30]}
     assert frames["classes"]["road_edge"]["predicted"] > 0 and 0.0 <= frames["mean_ap"] <= 1.0
