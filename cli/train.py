@@ -34,8 +34,11 @@ from hdmap.cli.options import threads_option
               help="Frame cache folder [$XDG_CACHE_HOME/hdmap/frames].")
 @click.option("--prepare", is_flag=True,
               help="Only build (and verify) the frame cache of LOGS and --val, then exit.")
+@click.option("--minutes", type=click.FloatRange(min=0), default=None,
+              help="Train for this long, then stop after the step under way with last.pt at it (--resume "
+                   "continues it, with the weights an unbroken run has) [until the last epoch].")
 def train_command(logs, val_logs, out, config_name, epochs, batch_size, seed, every, threads, resume, init,
-                  device, workers, cache, prepare) -> None:
+                  device, workers, cache, prepare, minutes) -> None:
     """Train on LOGS (log folders, or folders of logs) with ground truth from their maps
     and annotations; validate on --val each epoch. Under `torchrun --no-python
     --nproc_per_node N hdmap train ...` the ranks share each batch (DistributedDataParallel)."""
@@ -56,6 +59,11 @@ def train_command(logs, val_logs, out, config_name, epochs, batch_size, seed, ev
     if out is None:
         raise click.UsageError("--out is required (unless --prepare)")
     click.echo(f"training {model_config.name} on {len(train_paths)} logs, validating on {len(val_paths)}")
-    last = train(train_paths, val_paths, out, model_config, train_config, resume=resume, init=init, cache=cache)
-    if last:
+    last = train(train_paths, val_paths, out, model_config, train_config, resume=resume, init=init, cache=cache,
+                 minutes=minutes)
+    if "stopped" in last:
+        at = last["stopped"]
+        click.echo(f"stopped after {minutes:g} minutes at epoch {at['epoch']}, step {at['step']} of {at['steps']}: "
+                   f"{out / 'last.pt'}; continue with --resume")
+    elif last:
         click.echo(f"done: {out / 'best.pt'} (best), {out / 'last.pt'}, {out / 'curves.png'}")

@@ -446,16 +446,23 @@ def refuse_to_replace_a_run(out: Path) -> None:
 
 def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config: ModelConfig,
           train_config: TrainConfig, resume: bool = False, max_steps: int | None = None,
-          init: Path | None = None, cache: Path | None = None) -> dict[str, Any]:
+          init: Path | None = None, cache: Path | None = None, minutes: float | None = None) -> dict[str, Any]:
     """Train and write `out/last.pt` (resumable), `out/best.pt` (best mean validation
     IoU), `out/history.json` and `out/curves.png`. Returns the final history entry.
     `init` starts from the weights of a checkpoint of the same config (fine-tuning);
     `cache` is the frame cache root (default `hdmap.data.cache.default_cache_dir()`).
     Under torchrun (WORLD_SIZE > 1) it joins the process group (NCCL on CUDA, gloo on CPU);
     ranks other than 0 return {}. Without `resume`, an `out` that holds a run's files is
-    refused (`refuse_to_replace_a_run`)."""
+    refused (`refuse_to_replace_a_run`).
+
+    `minutes`: a stretch of training. Once this many minutes of steps have run, the run
+    stops after the step it is in, with `last.pt` at that step (as the checkpoints inside
+    an epoch are), and returns {"stopped": {"epoch", "step"}}; `resume` continues it with
+    the weights an unbroken run has. None: until the last epoch."""
     out = Path(out)
     # On every rank, before the process group: all stop together, none waits on rank 0.
+    if minutes is not None and not minutes >= 0:
+        raise ConfigError(f"minutes of training: {minutes}; expected a number >= 0")
     if not resume:
         refuse_to_replace_a_run(out)
     elif not (out / "last.pt").is_file():
@@ -472,7 +479,7 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
     try:
         if not ranks.main:
             return _train(train_logs, val_logs, out, model_config, train_config, resume, max_steps, init,
-                          cache, ranks, device)
+                          cache, ranks, device, minutes)
         out.mkdir(parents=True, exist_ok=True)
         # One run per folder: a second one would interleave checkpoints with the first's.
         with FileLock(out / ".train.lock", what=str(out)):
@@ -480,7 +487,7 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
                 stale.unlink()
                 log.warning("%s: removed %s, left by a run killed while saving", out, stale.name)
             return _train(train_logs, val_logs, out, model_config, train_config, resume, max_steps, init,
-                          cache, ranks, device)
+                          cache, ranks, device, minutes)
     finally:
         if own_group:
             dist.destroy_process_group()
@@ -488,8 +495,8 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
 
 def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config: ModelConfig,
            train_config: TrainConfig, resume: bool, max_steps: int | None, init: Path | None,
-           cache: Path | None = None, ranks: Ranks = Ranks(), device: torch.device | None = None
-           ) -> dict[str, Any]:
+           cache: Path | None = None, ranks: Ranks = Ranks(), device: torch.device | None = None,
+           minutes: float | None = None) -> dict[str, Any]:
     cfg = train_config
     check_mirror(cfg, model_config)
     device = device or torch.device("cpu")
@@ -559,7 +566,10 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
     extra = {"train_config": to_dict(cfg), "class_frequencies": freq.tolist(),
              "train_logs": [str(p) for p in train_logs], "val_logs": [str(p) for p in val_logs],
              "world_size": ranks.world}
+    stretch_end = None if minutes is None else time.perf_counter() + minutes * 60
     for epoch in range(first_epoch, cfg.epochs):
+        if epoch > first_epoch and _time_is_up(stretch_end, ranks, device):   # after the last epoch's checkpoint
+            return {"stopped": {"epoch": epoch + 1, "step": 0, "steps": steps_per_epoch}}
         net.train()
         hold_frozen_statistics(model, cfg.train_only)
         generator = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
@@ -598,14 +608,19 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
                 sums[k] = sums.get(k, 0.0) + v
             rate = (step + 1) * global_batch / (time.perf_counter() - started)
             bar.set_postfix(loss=f"{sums['total'] / (step + 1):.4f}", fps=f"{rate:.1f}")
+            stop = step + 1 < steps and _time_is_up(stretch_end, ranks, device)
             if (ranks.main and step + 1 < steps
-                    and time.perf_counter() - saved_at >= cfg.checkpoint_minutes * 60):
+                    and (stop or time.perf_counter() - saved_at >= cfg.checkpoint_minutes * 60)):
                 position = {"epoch": epoch, "step": step + 1, "generator": generator.get_state(), "sums": sums,
                             "seconds": time.perf_counter() - started}
                 save_checkpoint(last, model, epoch=epoch - 1, metrics={},
                                 extra={**extra, "history": history, "optimizer": optimizer.state_dict(),
                                        "scaler": scaler.state_dict(), "partial_epoch": position})
                 saved_at = time.perf_counter()
+            if stop:
+                bar.close()
+                ranks.barrier(device)  # the others wait for rank 0's checkpoint
+                return {"stopped": {"epoch": epoch + 1, "step": step + 1, "steps": steps}}
         bar.close()
         seconds = time.perf_counter() - started
         if not ranks.main:
@@ -629,6 +644,19 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
               + f", {entry['frames_per_s']:.1f} frames/s", flush=True)
     ranks.barrier(device)  # the others wait for rank 0's last checkpoint
     return history[-1] if history else {}
+
+
+def _time_is_up(stretch_end: float | None, ranks: Ranks, device: torch.device) -> bool:
+    """Whether the stretch's minutes are spent: rank 0's clock decides for all ranks, so
+    that they stop after the same step."""
+    if stretch_end is None:
+        return False
+    up = time.perf_counter() >= stretch_end
+    if ranks.world == 1:
+        return up
+    flag = torch.tensor([1.0 if up and ranks.main else 0.0], device=device)
+    dist.all_reduce(flag)
+    return bool(flag.item() > 0)
 
 
 def _mean_over_ranks(parts: dict[str, float], ranks: Ranks, device: torch.device) -> dict[str, float]:

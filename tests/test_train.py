@@ -185,6 +185,25 @@ def test_a_run_killed_inside_an_epoch_resumes_at_its_step_with_identical_weights
     assert [h["epoch"] for h in history] == [1, 2]
 
 
+def test_stretches_of_minutes_resumed_one_after_another_give_the_weights_of_one_run(tmp_path, sim_log,
+                                                                                      tiny_model_config):
+    cfg = TrainConfig(epochs=2, batch_size=2, lr=1e-3, every=8, threads=1)   # 5 frames: 2 steps an epoch
+    train([sim_log], [sim_log], tmp_path / "whole", tiny_model_config, cfg)
+    out = tmp_path / "stretches"
+    # 0 minutes: each stretch stops after its first step, mid-epoch or at an epoch's end.
+    stops = [train([sim_log], [sim_log], out, tiny_model_config, cfg, resume=k > 0, minutes=0.0)
+             for k in range(4)]
+    assert [s.get("stopped") for s in stops] == [{"epoch": 1, "step": 1, "steps": 2},
+                                                 {"epoch": 2, "step": 0, "steps": 2},
+                                                 {"epoch": 2, "step": 1, "steps": 2}, None]
+    assert stops[-1]["epoch"] == 2                       # the last stretch ends the run
+    whole, stretched = _weights(tmp_path / "whole" / "last.pt"), _weights(out / "last.pt")
+    assert all(torch.equal(whole[k], stretched[k]) for k in whole)
+    assert [h["epoch"] for h in json.loads((out / "history.json").read_text())] == [1, 2]
+    with pytest.raises(ConfigError, match="minutes of training: -1"):
+        train([sim_log], [sim_log], tmp_path / "bad", tiny_model_config, cfg, minutes=-1)
+
+
 def test_a_second_run_in_the_same_folder_is_refused_and_stale_partials_removed(tmp_path, sim_log,
                                                                                  tiny_model_config, caplog):
     from hdmap.errors import OutputError
