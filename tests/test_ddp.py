@@ -26,7 +26,9 @@ from hdmap.train import TrainConfig, train
 log, out, cache, config = sys.argv[1:5]
 model_config = from_dict(ModelConfig, json.loads(Path(config).read_text()), config)
 cfg = TrainConfig(**json.loads(sys.argv[5]))
-train([Path(log)], [Path(log)], Path(out), model_config, cfg, max_steps=1, cache=Path(cache))
+kwargs = json.loads(sys.argv[6]) if len(sys.argv) > 6 else {"max_steps": 1}
+result = train([Path(log)], [Path(log)], Path(out), model_config, cfg, cache=Path(cache), **kwargs)
+print("RESULT", json.dumps(result.get("stopped")))
 """
 
 
@@ -48,7 +50,19 @@ def test_two_gloo_ranks_take_the_step_of_one_process_on_the_doubled_batch(tmp_pa
     ddp = load_checkpoint(tmp_path / "run" / "last.pt")
     assert ddp["world_size"] == 2
 
-    # One process, the global batch of 4 (2 a rank): same seed, order and jitter draws.
+    # One process, the global batch of 4 (2 a rank): same seed, order and jitter draws, on
+    # one thread as each rank (another thread count rounds the convolutions' gradients
+    # otherwise, and Adam's first step turns a rounding of a nearly cancelling gradient into
+    # up to lr: the test passed only after a test that had left torch on one thread).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _one_process_step(sim_log, tiny_model_config, cfg, ddp)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _one_process_step(sim_log, tiny_model_config, cfg, ddp) -> None:
     torch.manual_seed(cfg.seed)
     model = FTVP(tiny_model_config).train()
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -72,3 +86,29 @@ def test_two_gloo_ranks_take_the_step_of_one_process_on_the_doubled_batch(tmp_pa
         torch.testing.assert_close(ddp["model"][name], p.detach(), atol=1e-6, rtol=0, msg=name)
     start = FTVP(tiny_model_config).state_dict()
     assert any(not torch.equal(start[k], ddp["model"][k]) for k, _ in model.named_parameters())
+
+
+def test_two_gloo_ranks_stop_a_stretch_of_minutes_together(tmp_path, sim_log, tiny_model_config):
+    # Rank 0's clock decides for both, mid-epoch and at an epoch's start; neither waits
+    # on the other at the end (the run would hang until the collective timeout).
+    cfg = TrainConfig(epochs=2, batch_size=1, lr=1e-5, every=8, threads=1, workers=0, device="cpu")
+    script = tmp_path / "run.py"
+    script.write_text(_SCRIPT)
+    config = tmp_path / "model.json"
+    config.write_text(json.dumps(to_dict(tiny_model_config)))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+    def stretch(resume: bool) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                               str(script), str(sim_log), str(tmp_path / "run"), str(tmp_path / "cache"), str(config),
+                               json.dumps(to_dict(cfg)), json.dumps({"minutes": 0.0, "resume": resume})],
+                              env=env, capture_output=True, text=True, timeout=300)
+
+    first = stretch(False)                      # 5 frames, a global batch of 2: 2 steps an epoch
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert first.stdout.count('RESULT {"epoch": 1, "step": 1, "steps": 2}') == 2     # both ranks, the same step
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["partial_epoch"]["step"] == 1
+    second = stretch(True)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert second.stdout.count('RESULT {"epoch": 2, "step": 0, "steps": 2}') == 2
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["epoch"] == 0        # epoch 1 done, saved
