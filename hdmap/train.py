@@ -457,8 +457,9 @@ def train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config:
 
     `minutes`: a stretch of training. Once this many minutes of steps have run, the run
     stops after the step it is in, with `last.pt` at that step (as the checkpoints inside
-    an epoch are), and returns {"stopped": {"epoch", "step"}}; `resume` continues it with
-    the weights an unbroken run has. None: until the last epoch."""
+    an epoch are), and returns {"stopped": {"epoch", "step", "steps"}} (1-based epoch; the
+    step it resumes at, of the epoch's steps) on every rank; `resume` continues it with the
+    weights an unbroken run has. None: until the last epoch."""
     out = Path(out)
     # On every rank, before the process group: all stop together, none waits on rank 0.
     if minutes is not None and not minutes >= 0:
