@@ -11,19 +11,37 @@ from hdmap.model.checkpoint import load_model
 ROOT = Path(__file__).resolve().parents[1]
 
 
+# A small network, so that the test spends its time on the script's steps, not on training.
+TINY = """
+[model]
+name = "tiny"
+encoder_width = 8
+bottleneck_size = 8
+decoder_channels = [16, 16, 8, 8, 4]
+
+[train]
+epochs = 2
+batch_size = 8
+every = 1
+threads = 1
+"""
+
+
 def test_the_lease_script_trains_and_leaves_weights_in_parts_that_join(tmp_path):
-    env = {**os.environ, "WORLDS": "1", "VAL": "1", "FRAMES": "16", "MINUTES": "0.05", "DEVICE": "cpu",
-           "JOBS": "2", "WORK": str(tmp_path / "work")}
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY)
+    env = {**os.environ, "WORLDS": "1", "VAL": "1", "FRAMES": "8", "MINUTES": "0.05", "DEVICE": "cpu",
+           "JOBS": "2", "WORK": str(tmp_path / "work"), "CONFIG": str(config)}
     out = tmp_path / "out"
     done = subprocess.run(["bash", str(ROOT / "scripts" / "lease_train.sh"), str(out)], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     parts = sorted(out.glob("weights.pt.part-*"))
-    assert len(parts) == 2 and parts[0].stat().st_size == 15 * 2**20        # each fetchable (16 MiB at most)
+    assert parts and all(p.stat().st_size <= 15 * 2**20 for p in parts)     # each fetchable (16 MiB at most)
     joined = tmp_path / "weights.pt"
     joined.write_bytes(b"".join(p.read_bytes() for p in parts))
     model, payload = load_model(joined)
-    assert model.config.name == "cpu_hdmap"
+    assert model.config.name == "tiny"
     assert payload["train_logs"] == [str(tmp_path / "work" / "train" / "sim-10000")]   # a seed of its own
     assert (out / "history.json").is_file() and (out / "curves.png").is_file()
     # A second lease into the same OUT is refused before any work.

@@ -142,15 +142,18 @@ def test_fit_lines_writes_the_checkpoint_with_the_widths_that_read_styles_best(t
     _assert_shipped_weights(payload)      # the weights themselves are untouched
     again = CliRunner().invoke(cli, ["model", "fit-lines", "cpu_hdmap", str(example), "--out", str(out)])
     assert again.exit_code != 0 and "exists" in again.output
-    # Without --json: one line naming each colour's rules and the share read right.
+    # Without --json: one line naming each colour's rules and the share read right (the
+    # one-rule fit of the next test, the same report at a fraction of the full fit's time).
     text = CliRunner().invoke(cli, ["model", "fit-lines", "cpu_hdmap", str(example), "--every", "8",
-                                    "--out", str(tmp_path / "text.pt")])
+                                    "--only", "median_partner_m", "--out", str(tmp_path / "text.pt")])
     assert text.exit_code == 0, text.output
     line = text.output.strip().splitlines()[-1]
     assert "white: dashed below" in line and "yellow: dashed below" in line and "style right for" in line
+    written = lane_reading(load_checkpoint(tmp_path / "text.pt")[LINE_SETTINGS_KEY], "text.pt")
     for color in ("white", "yellow"):
         rules = line.split(f"{color}:")[1].split(";")[0]
-        assert ("firm along less than" in rules) == bool(reading.of(color).firm_share)
+        assert ("firm along less than" in rules) == bool(written.of(color).firm_share)
+        assert f"dashed below {written.of(color).solid_coverage:.0%} coverage" in rules
 
 
 def test_fit_lines_only_fits_the_named_rules_and_keeps_the_others(tmp_path):
