@@ -36,6 +36,16 @@ AV2_LOG_ID = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 AV2_LOG = SHARED_DATA / "av2" / "val" / AV2_LOG_ID
 AV1_LOG = SHARED_DATA / "av1" / "tracking" / "1"
 
+# A network small enough for a CLI or script test to train in seconds (a TOML [model]
+# table; tests add their own [train] table).
+TINY_MODEL_TOML = """
+[model]
+name = "tiny"
+encoder_width = 8
+bottleneck_size = 8
+decoder_channels = [16, 16, 8, 8, 4]
+"""
+
 # Reduced image size for the AV2 ring_front_center camera (1550 x 2048, portrait): the
 # same aspect ratio within the reader's 1 % tolerance (194 / 256 = 0.758 vs 0.757).
 AV2_SMALL_SIZE = (194, 256)

@@ -26,10 +26,22 @@ from hdmap.train import TrainConfig, train
 log, out, cache, config = sys.argv[1:5]
 model_config = from_dict(ModelConfig, json.loads(Path(config).read_text()), config)
 cfg = TrainConfig(**json.loads(sys.argv[5]))
-kwargs = json.loads(sys.argv[6]) if len(sys.argv) > 6 else {"max_steps": 1}
-result = train([Path(log)], [Path(log)], Path(out), model_config, cfg, cache=Path(cache), **kwargs)
+result = train([Path(log)], [Path(log)], Path(out), model_config, cfg, cache=Path(cache), **json.loads(sys.argv[6]))
 print("RESULT", json.dumps(result.get("stopped")))
 """
+
+
+def _two_ranks(tmp_path, sim_log, model_config, cfg: TrainConfig, kwargs: dict) -> subprocess.CompletedProcess:
+    """`train(..., **kwargs)` of `sim_log` into tmp_path/run under torchrun, two gloo ranks."""
+    script = tmp_path / "run.py"
+    script.write_text(_SCRIPT)
+    config = tmp_path / "model.json"
+    config.write_text(json.dumps(to_dict(model_config)))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           str(script), str(sim_log), str(tmp_path / "run"), str(tmp_path / "cache"), str(config),
+                           json.dumps(to_dict(cfg)), json.dumps(kwargs)], env=env, capture_output=True, text=True,
+                          timeout=300)
 
 
 def test_two_gloo_ranks_take_the_step_of_one_process_on_the_doubled_batch(tmp_path, sim_log, tiny_model_config):
@@ -38,14 +50,7 @@ def test_two_gloo_ranks_take_the_step_of_one_process_on_the_doubled_batch(tmp_pa
     # lr 1e-3), so a small lr keeps that under the tolerance; a wrong split of the batch
     # still moves BatchNorm weights by ~2 lr, above it.
     cfg = TrainConfig(epochs=1, batch_size=2, lr=1e-5, every=8, threads=1, workers=0, device="cpu")
-    script = tmp_path / "run.py"
-    script.write_text(_SCRIPT)
-    config = tmp_path / "model.json"
-    config.write_text(json.dumps(to_dict(tiny_model_config)))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    done = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                           str(script), str(sim_log), str(tmp_path / "run"), str(tmp_path / "cache"), str(config),
-                           json.dumps(to_dict(cfg))], env=env, capture_output=True, text=True, timeout=300)
+    done = _two_ranks(tmp_path, sim_log, tiny_model_config, cfg, {"max_steps": 1})
     assert done.returncode == 0, done.stderr[-3000:]
     ddp = load_checkpoint(tmp_path / "run" / "last.pt")
     assert ddp["world_size"] == 2
@@ -92,17 +97,9 @@ def test_two_gloo_ranks_stop_a_stretch_of_minutes_together(tmp_path, sim_log, ti
     # Rank 0's clock decides for both, mid-epoch and at an epoch's start; neither waits
     # on the other at the end (the run would hang until the collective timeout).
     cfg = TrainConfig(epochs=2, batch_size=1, lr=1e-5, every=8, threads=1, workers=0, device="cpu")
-    script = tmp_path / "run.py"
-    script.write_text(_SCRIPT)
-    config = tmp_path / "model.json"
-    config.write_text(json.dumps(to_dict(tiny_model_config)))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
 
     def stretch(resume: bool) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                               str(script), str(sim_log), str(tmp_path / "run"), str(tmp_path / "cache"), str(config),
-                               json.dumps(to_dict(cfg)), json.dumps({"minutes": 0.0, "resume": resume})],
-                              env=env, capture_output=True, text=True, timeout=300)
+        return _two_ranks(tmp_path, sim_log, tiny_model_config, cfg, {"minutes": 0.0, "resume": resume})
 
     first = stretch(False)                      # 5 frames, a global batch of 2: 2 steps an epoch
     assert first.returncode == 0, first.stderr[-3000:]

@@ -4,21 +4,14 @@ from __future__ import annotations
 
 import os
 import subprocess
-from pathlib import Path
 
 from hdmap.model.checkpoint import load_model
+from tests.conftest import PROJECT_ROOT, TINY_MODEL_TOML
 
-ROOT = Path(__file__).resolve().parents[1]
-
+SCRIPT = PROJECT_ROOT / "scripts" / "lease_train.sh"
 
 # A small network, so that the test spends its time on the script's steps, not on training.
-TINY = """
-[model]
-name = "tiny"
-encoder_width = 8
-bottleneck_size = 8
-decoder_channels = [16, 16, 8, 8, 4]
-
+TINY = TINY_MODEL_TOML + """
 [train]
 epochs = 2
 batch_size = 8
@@ -33,8 +26,8 @@ def test_the_lease_script_trains_and_leaves_weights_in_parts_that_join(tmp_path)
     env = {**os.environ, "WORLDS": "1", "VAL": "1", "FRAMES": "8", "MINUTES": "0.05", "DEVICE": "cpu",
            "JOBS": "2", "WORK": str(tmp_path / "work"), "CONFIG": str(config)}
     out = tmp_path / "out"
-    done = subprocess.run(["bash", str(ROOT / "scripts" / "lease_train.sh"), str(out)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=600)
+    done = subprocess.run(["bash", str(SCRIPT), str(out)], cwd=PROJECT_ROOT, env=env, capture_output=True, text=True,
+                          timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     parts = sorted(out.glob("weights.pt.part-*"))
     assert parts and all(p.stat().st_size <= 15 * 2**20 for p in parts)     # each fetchable (16 MiB at most)
@@ -45,6 +38,6 @@ def test_the_lease_script_trains_and_leaves_weights_in_parts_that_join(tmp_path)
     assert payload["train_logs"] == [str(tmp_path / "work" / "train" / "sim-10000")]   # a seed of its own
     assert (out / "history.json").is_file() and (out / "curves.png").is_file()
     # A second lease into the same OUT is refused before any work.
-    again = subprocess.run(["bash", str(ROOT / "scripts" / "lease_train.sh"), str(out)], cwd=ROOT, env=env,
-                           capture_output=True, text=True, timeout=60)
+    again = subprocess.run(["bash", str(SCRIPT), str(out)], cwd=PROJECT_ROOT, env=env, capture_output=True, text=True,
+                           timeout=60)
     assert again.returncode == 1 and "exists and is not empty" in again.stderr

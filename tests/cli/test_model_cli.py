@@ -10,16 +10,11 @@ from click.testing import CliRunner
 
 from hdmap.cli.main import cli
 from hdmap.model.checkpoint import load_checkpoint
+from tests.conftest import TINY_MODEL_TOML
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
-TINY_TOML = """
-[model]
-name = "tiny"
-encoder_width = 8
-bottleneck_size = 8
-decoder_channels = [16, 16, 8, 8, 4]
-
+TINY_TOML = TINY_MODEL_TOML + """
 [train]
 epochs = 1
 batch_size = 4
