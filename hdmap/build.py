@@ -463,7 +463,10 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
         other, other_meta = load_state(path)
         if other_meta.get("georeference") != meta.get("georeference") and origin is None:
             raise FormatError(f"{path}: georeference differs from {states[0]}'s; pass --origin to choose one")
-        merged.merge(other)
+        try:
+            merged.merge(other)
+        except FormatError as err:
+            raise FormatError(f"{path}: {err} (merging into {states[0]})") from err
     if origin is not None:
         georef = GeoReference.from_origin(*origin)
     with output:

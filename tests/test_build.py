@@ -248,6 +248,7 @@ def test_cli_build_export_merge(sim_log, tmp_path):
     result = runner.invoke(cli, ["merge", str(out), str(tmp_path / "b"), "--out", str(tmp_path / "c"),
                                  "--formats", "png"])
     assert result.exit_code == 1 and "both contain log(s) sim-5" in result.output
+    assert f"{tmp_path / 'b'}: cannot merge maps" in result.output           # the state at fault is named
     # The same drive under another log id (same city) merges: its evidence adds up.
     twin = tmp_path / "sim-5-again"
     shutil.copytree(sim_log, twin)
