@@ -17,7 +17,7 @@ from hdmap.model.losses import ftvp_loss, positive_weights
 from hdmap.train import TrainConfig, build_frameset, colour_jitter
 
 _SCRIPT = """
-import json, sys
+import json, os, sys
 from pathlib import Path
 from hdmap.config import from_dict
 from hdmap.model.config import ModelConfig
@@ -27,7 +27,8 @@ log, out, cache, config = sys.argv[1:5]
 model_config = from_dict(ModelConfig, json.loads(Path(config).read_text()), config)
 cfg = TrainConfig(**json.loads(sys.argv[5]))
 result = train([Path(log)], [Path(log)], Path(out), model_config, cfg, cache=Path(cache), **json.loads(sys.argv[6]))
-print("RESULT", json.dumps(result.get("stopped")))
+# A file a rank, not stdout: two ranks' prints interleave on the shared pipe.
+Path(out).parent.joinpath(f"result-{os.environ['RANK']}.json").write_text(json.dumps(result.get("stopped")))
 """
 
 
@@ -93,6 +94,11 @@ def _one_process_step(sim_log, tiny_model_config, cfg, ddp) -> None:
     assert any(not torch.equal(start[k], ddp["model"][k]) for k, _ in model.named_parameters())
 
 
+def _stopped(tmp_path) -> list[dict]:
+    """What each rank's `train` returned as "stopped", rank 0 first."""
+    return [json.loads((tmp_path / f"result-{rank}.json").read_text()) for rank in range(2)]
+
+
 def test_two_gloo_ranks_stop_a_stretch_of_minutes_together(tmp_path, sim_log, tiny_model_config):
     # Rank 0's clock decides for both, mid-epoch and at an epoch's start; neither waits
     # on the other at the end (the run would hang until the collective timeout).
@@ -103,9 +109,9 @@ def test_two_gloo_ranks_stop_a_stretch_of_minutes_together(tmp_path, sim_log, ti
 
     first = stretch(False)                      # 5 frames, a global batch of 2: 2 steps an epoch
     assert first.returncode == 0, first.stderr[-3000:]
-    assert first.stdout.count('RESULT {"epoch": 1, "step": 1, "steps": 2}') == 2     # both ranks, the same step
+    assert _stopped(tmp_path) == [{"epoch": 1, "step": 1, "steps": 2}] * 2     # both ranks, the same step
     assert load_checkpoint(tmp_path / "run" / "last.pt")["partial_epoch"]["step"] == 1
     second = stretch(True)
     assert second.returncode == 0, second.stderr[-3000:]
-    assert second.stdout.count('RESULT {"epoch": 2, "step": 0, "steps": 2}') == 2
+    assert _stopped(tmp_path) == [{"epoch": 2, "step": 0, "steps": 2}] * 2
     assert load_checkpoint(tmp_path / "run" / "last.pt")["epoch"] == 0        # epoch 1 done, saved
