@@ -101,6 +101,15 @@ def mask_polygons(mask: np.ndarray, transform: Affine) -> list[shapely.Polygon]:
     return [shape(g) for g, v in shapes if v == 1]
 
 
+# GDAL 3.11 and later warn once a process, on its first trace, that the 'Memory' driver
+# rasterio traces into is deprecated; rasterio's handler takes the GIL for that warning while
+# GDAL holds its driver lock, so the first traces of two threads at once can deadlock the
+# whole process (rasterio issue 3611). One trace at import, on the importing thread (the
+# main one: hdmap.build imports this module), spends that warning before any export thread
+# traces. Earlier GDALs (3.10 with rasterio 1.4.4 here) do not warn; the trace costs 0.7 ms.
+mask_polygons(np.ones((1, 1), bool), Affine.identity())
+
+
 def cell_polygons(mask: np.ndarray, row0: int = 0, col0: int = 0) -> list[shapely.Polygon]:
     """The outlines of `mask`'s 4-connected regions in cell coordinates (x = column, y =
     row; (row0, col0) is the mask's first cell): pieces for `region_of`."""

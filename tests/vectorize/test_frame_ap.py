@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -93,3 +95,24 @@ def test_a_model_build_reports_the_per_frame_ap_too(sim_log, tmp_path):
     frames = summary["per_frame_vector_ap"]
     assert frames["frames"] == {"count": 4, "indices": [0, 10, 20, 30]}
     assert frames["classes"]["road_edge"]["predicted"] > 0 and 0.0 <= frames["mean_ap"] <= 1.0
+
+
+def test_importing_the_tracer_traces_once_on_the_importing_thread():
+    # GDAL >= 3.11 warns once, on a process's first trace, inside its driver lock; two
+    # threads tracing first at once can deadlock there (rasterio issue 3611). The import
+    # spends that first trace, so the export threads never make it.
+    script = """
+import threading
+from rasterio import features
+calls = []
+real = features.shapes
+def counted(*args, **kwargs):
+    calls.append(threading.current_thread() is threading.main_thread())
+    return real(*args, **kwargs)
+features.shapes = counted
+import hdmap.vectorize.areas
+print(calls)
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "[True]"
