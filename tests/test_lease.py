@@ -29,6 +29,7 @@ def test_the_lease_script_trains_and_leaves_weights_in_parts_that_join(tmp_path)
     done = subprocess.run(["bash", str(SCRIPT), str(out)], cwd=PROJECT_ROOT, env=env, capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
+    assert "training for 0.05 minutes" in done.stdout            # MINUTES, well inside LIMIT_S
     parts = sorted(out.glob("weights.pt.part-*"))
     assert parts and all(p.stat().st_size <= 15 * 2**20 for p in parts)     # each fetchable (16 MiB at most)
     joined = tmp_path / "weights.pt"
@@ -41,3 +42,9 @@ def test_the_lease_script_trains_and_leaves_weights_in_parts_that_join(tmp_path)
     again = subprocess.run(["bash", str(SCRIPT), str(out)], cwd=PROJECT_ROOT, env=env, capture_output=True, text=True,
                            timeout=60)
     assert again.returncode == 1 and "exists and is not empty" in again.stderr
+    # A call's limit that simulation and caching leave too little of is refused before training.
+    short = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "short")], cwd=PROJECT_ROOT,
+                           env={**env, "WORK": str(tmp_path / "work-short"), "LIMIT_S": "60"},
+                           capture_output=True, text=True, timeout=120)
+    assert short.returncode == 1 and "s of LIMIT_S=60, which leaves under 30 s to train" in short.stderr
+    assert not (tmp_path / "work-short" / "run").exists() and not (tmp_path / "short").exists()
