@@ -60,7 +60,7 @@ if [ "$left" -lt 30 ]; then
   exit 1
 fi
 minutes=$(awk -v m="$MINUTES" -v s="$left" 'BEGIN { t = s / 60; printf "%.2f", (t < m ? t : m) }')
-echo "training for $minutes minutes ($((left)) s left of LIMIT_S=${LIMIT_S}, MINUTES=${MINUTES})"
+echo "training for $minutes minutes ($left s left of LIMIT_S=$LIMIT_S, MINUTES=$MINUTES)"
 hdmap train "$WORK/train" --val "$WORK/val" --config "$CONFIG" --out "$WORK/run" --cache "$WORK/cache" \
   --device "$DEVICE" --workers "$JOBS" --minutes "$minutes" ${EPOCHS:+--epochs "$EPOCHS"} ${INIT:+--init "$INIT"}
 
