@@ -44,7 +44,7 @@ from hdmap.model.config import ModelConfig, load_model_config
 from hdmap.model.ftvp import FTVP
 from hdmap.model.losses import bce_class_weights, dice_weights, ftvp_loss, positive_weights
 from hdmap.outputs import FileLock
-from hdmap.predict import InputWarp, images_to_tensor
+from hdmap.predict import InputWarp
 from hdmap.threads import configure_threads
 from hdmap.visualize import plot_curves
 
@@ -174,12 +174,28 @@ def to_tensors(images: np.ndarray, masks: np.ndarray, valid: np.ndarray
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(B, H, W, 3) uint8, (B, C, S, S) uint8, (B, S, S) bool -> network input in [0, 1],
     float masks, bool valid cells."""
-    return images_to_tensor(list(images)), torch.from_numpy(masks).float(), torch.from_numpy(valid)
+    return network_input(*raw_tensors(images, masks, valid))
+
+
+def raw_tensors(images: np.ndarray, masks: np.ndarray, valid: np.ndarray
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """`to_tensors` before the conversion to float: (B, 3, H, W) uint8 images, (B, C, S, S)
+    uint8 masks, (B, S, S) bool. What the loader's workers send, a quarter of the floats'
+    bytes through shared memory and onto a GPU."""
+    # Contiguous NCHW, as `images_to_tensor` makes it.
+    return (torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))), torch.from_numpy(masks),
+            torch.from_numpy(valid))
+
+
+def network_input(images: torch.Tensor, masks: torch.Tensor, valid: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """`raw_tensors` -> `to_tensors`, on the tensors' device: images in [0, 1], float masks."""
+    return images.float().div_(255.0), masks.float(), valid
 
 
 class BatchDataset(torch.utils.data.Dataset):
     """Whole batches of a frame set (`FrameSet` or `CachedFrames`): item `index` (an
-    array of frame indices) is `to_tensors` of those frames, so a worker reads a batch in
+    array of frame indices) is `raw_tensors` of those frames, so a worker reads a batch in
     one request."""
 
     def __init__(self, frames: FrameSet | CachedFrames):
@@ -189,12 +205,13 @@ class BatchDataset(torch.utils.data.Dataset):
         return len(self.frames)
 
     def __getitem__(self, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return to_tensors(*self.frames.read(np.asarray(index)))
+        return raw_tensors(*self.frames.read(np.asarray(index)))
 
 
 def batch_loader(frames: FrameSet | CachedFrames, batches: list[np.ndarray], workers: int,
                  pin_memory: bool = False) -> torch.utils.data.DataLoader:
-    """A DataLoader yielding `to_tensors` of each index array of `batches`, in order."""
+    """A DataLoader yielding `raw_tensors` of each index array of `batches`, in order (the
+    conversion to float, the jitter and the mirroring are the caller's, on its device)."""
     return torch.utils.data.DataLoader(BatchDataset(frames), sampler=batches, batch_size=None, num_workers=workers,
                                        pin_memory=pin_memory, prefetch_factor=2 if workers else None,
                                        worker_init_fn=_worker_init if workers else None)
@@ -305,8 +322,8 @@ def colour_jitter(images: torch.Tensor, generator: torch.Generator, cfg: TrainCo
     rows, so the draws do not depend on the number of ranks."""
     b = images.shape[0]
     n = b if total is None else total
-    def factor(r: float) -> torch.Tensor:
-        return (1 + (torch.rand(n, 1, 1, 1, generator=generator) * 2 - 1) * r)[offset:offset + b]
+    def factor(r: float) -> torch.Tensor:   # drawn on the CPU generator, applied on the images' device
+        return (1 + (torch.rand(n, 1, 1, 1, generator=generator) * 2 - 1) * r)[offset:offset + b].to(images.device)
     out = images * factor(cfg.brightness)
     mean = out.mean(dim=(1, 2, 3), keepdim=True)
     out = (out - mean) * factor(cfg.contrast) + mean
@@ -327,6 +344,7 @@ def mirror_batch(images: torch.Tensor, masks: torch.Tensor, valid: torch.Tensor,
     chosen = (torch.rand(b if total is None else total, generator=generator) < share)[offset:offset + b]
     if not chosen.any():
         return images, masks, valid
+    chosen = chosen.to(images.device)
     images, masks, valid = images.clone(), masks.clone(), valid.clone()
     images[chosen] = images[chosen].flip(-1)
     masks[chosen] = masks[chosen].flip(-1)
@@ -358,7 +376,8 @@ def validate(model: FTVP, frames: FrameSet | CachedFrames, batch_size: int = 8, 
     metrics = SegmentationMetrics(frames.classes)
     batches = [np.arange(start, min(start + batch_size, len(frames))) for start in range(0, len(frames), batch_size)]
     for images, masks, valid in batch_loader(frames, batches, workers, device.type == "cuda"):
-        logits = model(images.to(device)).logits.float()
+        images = network_input(images.to(device, non_blocking=True), masks, valid)[0]
+        logits = model(images).logits.float()
         if logits.shape[-2:] != masks.shape[-2:]:
             logits = torch.nn.functional.interpolate(logits, size=masks.shape[-2:], mode="bilinear",
                                                      align_corners=False)
@@ -590,13 +609,15 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
                                           for s in range(start_step, steps)], cfg.workers, device.type == "cuda")
         bar = tqdm(range(start_step, steps), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
                    initial=start_step, total=steps, disable=not ranks.main)
-        for step, (images, masks, valid) in zip(bar, loader, strict=True):
+        for step, raw in zip(bar, loader, strict=True):
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(epoch * steps_per_epoch + step)
+            # uint8 onto the device, and everything after it there: on a GPU the jitter and
+            # mirroring of the main process would bound the steps (2-4 ms a frame on one core).
+            images, masks, valid = network_input(*(t.to(device, non_blocking=True) for t in raw))
             images = colour_jitter(images, generator, cfg, global_batch, mine.start)
             images, masks, valid = mirror_batch(images, masks, valid, generator, cfg.mirror, global_batch,
                                                 mine.start)
-            images, masks, valid = (t.to(device, non_blocking=True) for t in (images, masks, valid))
             with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
                 loss, parts = ftvp_loss(net(images), masks, valid, pos_weight, model_config.cycle_weight, dice,
                                         class_weights)
@@ -687,4 +708,4 @@ def _write_history(out: Path, history: list[dict[str, Any]]) -> None:
 
 __all__ = ["BatchDataset", "FrameSet", "Ranks", "TrainConfig", "autocast_dtype", "batch_loader", "build_frameset",
            "cache_frames", "frozen_except", "hold_frozen_statistics", "load_model_config", "load_train_config",
-           "select_device", "to_tensors", "train"]
+           "network_input", "raw_tensors", "select_device", "to_tensors", "train"]

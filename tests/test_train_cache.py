@@ -17,7 +17,8 @@ from hdmap.data.cache import CachedFrames, cached_log, open_cache
 from hdmap.data.groundtruth import class_set
 from hdmap.geometry.grid import BevGrid
 from hdmap.model.checkpoint import load_checkpoint
-from hdmap.train import TrainConfig, batch_loader, build_frameset, cache_frames, train
+from hdmap.predict import images_to_tensor
+from hdmap.train import TrainConfig, batch_loader, build_frameset, cache_frames, network_input, train
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +49,11 @@ def test_the_dataloader_path_equals_the_in_memory_path(sim_log, tiny_model_confi
         loaded = list(batch_loader(cached, batches, workers))
         assert len(loaded) == len(batches)
         for got, index in zip(loaded, batches, strict=True):
-            for a, b in zip(got, frames.batch(index), strict=True):
+            assert [t.dtype for t in got] == [torch.uint8, torch.uint8, torch.bool]    # floats are made on the device
+            for a, b in zip(network_input(*got), frames.batch(index), strict=True):
                 assert a.dtype == b.dtype and torch.equal(a, b)
+            # The network's training input is its inference input, bit for bit.
+            assert torch.equal(network_input(*got)[0], images_to_tensor(list(frames.read(index)[0])))
 
 
 def test_a_set_of_two_logs_reads_across_them(sim_log, tiny_model_config, tmp_path):
