@@ -594,13 +594,18 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
         hold_frozen_statistics(model, cfg.train_only)
         generator = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
         order = torch.randperm(len(train_set), generator=generator).numpy()
-        sums: dict[str, float] = {}
+        # The running loss sums stay on the device (float64) and are read only to be shown,
+        # saved or logged: a read each step would make the host wait for every step's
+        # forward pass before it queues the backward pass.
+        sums: dict[str, torch.Tensor] = {}
         done_s, start_step = 0.0, 0
         if partial and partial["epoch"] == epoch:
             # The batch order comes from the epoch's seed; the augmentation draws continue
             # from the generator's saved state: the resumed run computes the same steps.
             generator.set_state(partial["generator"])
-            sums, done_s, start_step = dict(partial["sums"]), partial["seconds"], first_step
+            sums = {k: torch.tensor(v, dtype=torch.float64, device=device) for k, v in partial["sums"].items()}
+            done_s, start_step = partial["seconds"], first_step
+        shown_at = 0.0
         started = time.perf_counter() - done_s
         saved_at = time.perf_counter()
         steps = steps_per_epoch if max_steps is None else min(steps_per_epoch, max_steps)
@@ -627,13 +632,16 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
             scaler.update()
             parts = _mean_over_ranks(parts, ranks, device)
             for k, v in parts.items():
-                sums[k] = sums.get(k, 0.0) + v
-            rate = (step + 1) * global_batch / (time.perf_counter() - started)
-            bar.set_postfix(loss=f"{sums['total'] / (step + 1):.4f}", fps=f"{rate:.1f}")
+                sums[k] = sums[k] + v if k in sums else v
+            if time.perf_counter() - shown_at >= 1.0 or step + 1 == steps:     # a read a second
+                rate = (step + 1) * global_batch / (time.perf_counter() - started)
+                bar.set_postfix(loss=f"{float(sums['total']) / (step + 1):.4f}", fps=f"{rate:.1f}")
+                shown_at = time.perf_counter()
             stop = step + 1 < steps and _time_is_up(stretch_end, ranks, device)
             if (ranks.main and step + 1 < steps
                     and (stop or time.perf_counter() - saved_at >= cfg.checkpoint_minutes * 60)):
-                position = {"epoch": epoch, "step": step + 1, "generator": generator.get_state(), "sums": sums,
+                position = {"epoch": epoch, "step": step + 1, "generator": generator.get_state(),
+                            "sums": {k: float(v) for k, v in sums.items()},
                             "seconds": time.perf_counter() - started}
                 save_checkpoint(last, model, epoch=epoch - 1, metrics={},
                                 extra={**extra, "history": history, "optimizer": optimizer.state_dict(),
@@ -648,7 +656,7 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
         if not ranks.main:
             continue
         val = validate(model, val_set, workers=cfg.workers, device=device)
-        entry = {"epoch": epoch + 1, "loss": {k: v / steps for k, v in sums.items()}, "val": val,
+        entry = {"epoch": epoch + 1, "loss": {k: float(v) / steps for k, v in sums.items()}, "val": val,
                  "seconds": seconds, "frames_per_s": steps * global_batch / seconds,
                  "lr": lr_at((epoch + 1) * steps_per_epoch)}
         history.append(entry)
@@ -681,15 +689,16 @@ def _time_is_up(stretch_end: float | None, ranks: Ranks, device: torch.device) -
     return bool(flag.item() > 0)
 
 
-def _mean_over_ranks(parts: dict[str, float], ranks: Ranks, device: torch.device) -> dict[str, float]:
-    """The loss parts averaged over the ranks (the loss of the global batch), so every
-    rank's running sums, and a resumed run's, are the same."""
+def _mean_over_ranks(parts: dict[str, torch.Tensor], ranks: Ranks, device: torch.device) -> dict[str, torch.Tensor]:
+    """The loss parts (float64 scalars on `device`) averaged over the ranks (the loss of the
+    global batch), so every rank's running sums, and a resumed run's, are the same; on the
+    device, without waiting for it."""
     if ranks.world == 1:
         return parts
     keys = sorted(parts)
-    values = torch.tensor([parts[k] for k in keys], dtype=torch.float64, device=device)
+    values = torch.stack([parts[k] for k in keys])
     dist.all_reduce(values)
-    return {k: float(v) / ranks.world for k, v in zip(keys, values.tolist(), strict=True)}
+    return dict(zip(keys, values / ranks.world, strict=True))
 
 
 def _write_history(out: Path, history: list[dict[str, Any]]) -> None:

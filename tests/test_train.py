@@ -200,6 +200,10 @@ def test_stretches_of_minutes_resumed_one_after_another_give_the_weights_of_one_
     whole, stretched = _weights(tmp_path / "whole" / "last.pt"), _weights(out / "last.pt")
     assert all(torch.equal(whole[k], stretched[k]) for k in whole)
     assert [h["epoch"] for h in json.loads((out / "history.json").read_text())] == [1, 2]
+    # The epochs' mean losses too: the running sums a stretch saves are the ones it resumes with.
+    def losses(run):
+        return [h["loss"] for h in json.loads((run / "history.json").read_text())]
+    assert losses(out) == losses(tmp_path / "whole")
     with pytest.raises(ConfigError, match="minutes of training: -1"):
         train([sim_log], [sim_log], tmp_path / "bad", tiny_model_config, cfg, minutes=-1)
 

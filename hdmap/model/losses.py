@@ -95,10 +95,12 @@ def bce_class_weights(classes: tuple[str, ...], weights: dict[str, float]) -> to
 
 def ftvp_loss(output: FTVPOutput, masks: torch.Tensor, valid: torch.Tensor, pos_weight: torch.Tensor,
               cycle_weight: float, dice: torch.Tensor | None = None,
-              class_weights: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+              class_weights: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """-> (total, parts): the sum of the main and side heads' losses + cycle_weight * cycle;
     with `dice` (per-class weights, `dice_weights`), each head adds its soft Dice loss;
-    `class_weights` weighs each class's BCE (`bce_class_weights`)."""
+    `class_weights` weighs each class's BCE (`bce_class_weights`). The parts are detached
+    float64 scalars on the loss's device: reading them (`float`) would wait for the GPU, so
+    the caller reads them when it must."""
 
     def head(logits: torch.Tensor) -> torch.Tensor:
         loss = segmentation_loss(logits, masks, valid, pos_weight, class_weights)
@@ -107,9 +109,13 @@ def ftvp_loss(output: FTVPOutput, masks: torch.Tensor, valid: torch.Tensor, pos_
     main = head(output.logits)
     side = [head(s) for s in output.side_logits]
     total = main + sum(side, torch.zeros(()))
-    parts = {"main": main.item(), "side": sum(s.item() for s in side)}
+    def part(x: torch.Tensor) -> torch.Tensor:
+        return x.detach().double()
+
+    # Summed in float64 from 0, in this order: the floats of Python's sum of their items.
+    parts = {"main": part(main), "side": sum((part(s) for s in side), part(main).new_zeros(()))}
     if output.cycle_loss is not None:
         total = total + cycle_weight * output.cycle_loss
-        parts["cycle"] = output.cycle_loss.item()
-    parts["total"] = total.item()
+        parts["cycle"] = part(output.cycle_loss)
+    parts["total"] = part(total)
     return total, parts
