@@ -76,10 +76,13 @@ class SegmentationMetrics:
             s.tp, s.fp, s.fn = s.tp + tp, s.fp + fp, s.fn + fn
             s.side_fp += [np.count_nonzero(false[:, left]), np.count_nonzero(false[:, right])]
             s.side_fn += [np.count_nonzero(missed[:, left]), np.count_nonzero(missed[:, right])]
-            p, m = p[visible], m[visible]
-            bins = np.clip((p * BINS).astype(np.int64), 0, BINS - 1)
-            s.positives += np.bincount(bins[m], minlength=BINS)
-            s.negatives += np.bincount(bins[~m], minlength=BINS)
+            # One histogram of (bin, truth) over all cells, those outside `visible` in a last
+            # bin that is dropped: gathering the visible cells first took 4x as long.
+            index = np.clip((p * BINS).astype(np.int64), 0, BINS - 1) * 2 + m
+            index[~visible] = 2 * BINS
+            counts = np.bincount(index.ravel(), minlength=2 * BINS + 1)
+            s.positives += counts[1:2 * BINS:2]
+            s.negatives += counts[0:2 * BINS:2]
             if not m.any():
                 s.image_iou.append(1.0)
                 s.image_precision.append(1.0)

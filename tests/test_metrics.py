@@ -91,3 +91,24 @@ def test_errors_are_split_by_the_side_of_the_ego_they_lie_on():
     other.update(np.full((1, 1, 5), 0.9), np.zeros((1, 1, 5), bool), np.ones((1, 5), bool))
     odd.merge(other)
     assert odd.summary()["classes"]["a"]["by_side"] == {"left": {"fp": 4, "fn": 0}, "right": {"fp": 4, "fn": 0}}
+
+
+def test_the_score_histograms_count_each_visible_cell_once_in_its_bin():
+    # Against the plain count: the probabilities of the visible positive (negative) cells,
+    # binned; 1.0 falls in the last bin, and cells outside `visible` in none.
+    from hdmap.metrics import BINS
+
+    rng = np.random.default_rng(5)
+    p = rng.random((2, 33, 40)).astype(np.float32)
+    p[0, :3] = 1.0
+    p[1, :2] = 0.0
+    masks = rng.random((2, 33, 40)) > 0.6
+    visible = rng.random((33, 40)) > 0.3
+    m = SegmentationMetrics(("a", "b"))
+    m.update(p, masks, visible)
+    for k, name in enumerate(("a", "b")):
+        bins = np.minimum((p[k][visible] * BINS).astype(int), BINS - 1)
+        truth = masks[k][visible]
+        np.testing.assert_array_equal(m._stats[name].positives, np.bincount(bins[truth], minlength=BINS))
+        np.testing.assert_array_equal(m._stats[name].negatives, np.bincount(bins[~truth], minlength=BINS))
+    assert m._stats["a"].positives[-1] + m._stats["a"].negatives[-1] >= np.count_nonzero(visible[:3])
