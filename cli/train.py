@@ -19,6 +19,8 @@ from hdmap.cli.options import threads_option
               help="Model config: a packaged name (cpu_default, ftvp_paper) or a TOML path.")
 @click.option("--epochs", type=int, default=None)
 @click.option("--batch-size", type=int, default=None)
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Peak learning rate [config's]; a larger --batch-size may want a larger one.")
 @click.option("--seed", type=int, default=None)
 @click.option("--every", type=int, default=None, help="Use every n-th frame.")
 @threads_option
@@ -37,7 +39,7 @@ from hdmap.cli.options import threads_option
 @click.option("--minutes", type=click.FloatRange(min=0), default=None,
               help="Train for this long, then stop after the step under way with last.pt at it (--resume "
                    "continues it, with the weights an unbroken run has) [until the last epoch].")
-def train_command(logs, val_logs, out, config_name, epochs, batch_size, seed, every, threads, resume, init,
+def train_command(logs, val_logs, out, config_name, epochs, batch_size, lr, seed, every, threads, resume, init,
                   device, workers, cache, prepare, minutes) -> None:
     """Train on LOGS (log folders, or folders of logs) with ground truth from their maps
     and annotations; validate on --val each epoch. Under `torchrun --no-python
@@ -47,7 +49,7 @@ def train_command(logs, val_logs, out, config_name, epochs, batch_size, seed, ev
     from hdmap.train import cache_frames, load_train_config, train
 
     model_config = load_model_config(config_name)
-    train_config = load_train_config(config_name, epochs=epochs, batch_size=batch_size, seed=seed,
+    train_config = load_train_config(config_name, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
                                      every=every, threads=threads, device=device, workers=workers)
     train_paths, val_paths = expand_logs(list(logs)), expand_logs(list(val_logs))
     if prepare:

@@ -10,7 +10,8 @@
 # Settings (environment): WORLDS training worlds [96], VAL validation worlds [4], FRAMES
 # per world [200], SEED0 first seed [10000: no tuning or held-out seed of the README],
 # CONFIG [cpu_hdmap], EPOCHS [the config's; with a stretch, what the learning-rate decay
-# spans], MINUTES of training [5], INIT a checkpoint to fine-tune [none: random init],
+# spans], BATCH frames a step and LR the peak learning rate [the config's: 8 and 1e-4 for
+# cpu_hdmap, sized for a CPU], MINUTES of training [5], INIT a checkpoint to fine-tune [none: random init],
 # DEVICE [auto], JOBS processes for simulation and caching [all cores], WORK a new folder for
 # the worlds, cache and run [/tmp/hdmap-lease], LIMIT_S the seconds the whole call may take
 # [570: a device call is killed at 600 s, and what OUT lacks then is lost]: training gets
@@ -62,7 +63,8 @@ fi
 minutes=$(awk -v m="$MINUTES" -v s="$left" 'BEGIN { t = s / 60; printf "%.2f", (t < m ? t : m) }')
 echo "training for $minutes minutes ($left s left of LIMIT_S=$LIMIT_S, MINUTES=$MINUTES)"
 hdmap train "$WORK/train" --val "$WORK/val" --config "$CONFIG" --out "$WORK/run" --cache "$WORK/cache" \
-  --device "$DEVICE" --workers "$JOBS" --minutes "$minutes" ${EPOCHS:+--epochs "$EPOCHS"} ${INIT:+--init "$INIT"}
+  --device "$DEVICE" --workers "$JOBS" --minutes "$minutes" ${EPOCHS:+--epochs "$EPOCHS"} ${INIT:+--init "$INIT"} \
+  ${BATCH:+--batch-size "$BATCH"} ${LR:+--lr "$LR"}
 
 # best.pt exists once an epoch ended (validated); a stretch stopped inside the first has last.pt only.
 weights="$WORK/run/best.pt"

@@ -23,7 +23,8 @@ threads = 1
 def test_the_lease_script_trains_and_leaves_weights_in_parts_that_join(tmp_path):
     config = tmp_path / "tiny.toml"
     config.write_text(TINY)
-    env = {**os.environ, "WORLDS": "1", "VAL": "1", "FRAMES": "8", "MINUTES": "0.05", "DEVICE": "cpu",
+    env = {**os.environ, "WORLDS": "1", "VAL": "1", "FRAMES": "8", "MINUTES": "0.05", "DEVICE": "cpu", "BATCH": "4",
+           "LR": "2e-4",
            "JOBS": "2", "WORK": str(tmp_path / "work"), "CONFIG": str(config)}
     out = tmp_path / "out"
     done = subprocess.run(["bash", str(SCRIPT), str(out)], cwd=PROJECT_ROOT, env=env, capture_output=True, text=True,
@@ -36,6 +37,7 @@ def test_the_lease_script_trains_and_leaves_weights_in_parts_that_join(tmp_path)
     joined.write_bytes(b"".join(p.read_bytes() for p in parts))
     model, payload = load_model(joined)
     assert model.config.name == "tiny"
+    assert (payload["train_config"]["batch_size"], payload["train_config"]["lr"]) == (4, 2e-4)     # BATCH, LR
     assert payload["train_logs"] == [str(tmp_path / "work" / "train" / "sim-10000")]   # a seed of its own
     assert (out / "history.json").is_file() and (out / "curves.png").is_file()
     # A second lease into the same OUT is refused before any work.

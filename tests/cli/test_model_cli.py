@@ -76,15 +76,18 @@ def test_train_in_stretches_of_minutes_from_the_command_line(tmp_path, sim_log):
     config.write_text(TINY_TOML)
     runner = CliRunner()
     args = ["train", str(sim_log), "--val", str(sim_log), "--out", str(tmp_path / "run"), "--config", str(config),
-            "--epochs", "2", "--minutes", "0"]
+            "--epochs", "2", "--lr", "3e-4", "--minutes", "0"]
     first = runner.invoke(cli, args)                      # 5 frames, batches of 4: a step an epoch
     assert first.exit_code == 0, first.output
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["train_config"]["lr"] == 3e-4
     assert "stopped after 0 minutes at epoch 2, step 0 of 1" in first.output and "--resume" in first.output
     second = runner.invoke(cli, [*args, "--resume"])
     assert second.exit_code == 0 and "done:" in second.output
     assert load_checkpoint(tmp_path / "run" / "last.pt")["epoch"] == 1
     bad = runner.invoke(cli, [*args[:-1], "-1"])
     assert bad.exit_code == 2 and "--minutes" in bad.output
+    no_lr = runner.invoke(cli, [*args[:-4], "--lr", "0"])
+    assert no_lr.exit_code == 2 and "--lr" in no_lr.output
 
 
 def test_eval_of_a_missing_checkpoint_is_one_clear_line(sim_log, tmp_path):
