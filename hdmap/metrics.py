@@ -83,7 +83,7 @@ class SegmentationMetrics:
             counts = np.bincount(index.ravel(), minlength=2 * BINS + 1)
             s.positives += counts[1:2 * BINS:2]
             s.negatives += counts[0:2 * BINS:2]
-            if not m.any():
+            if tp + fn == 0:                               # no visible foreground
                 s.image_iou.append(1.0)
                 s.image_precision.append(1.0)
             else:

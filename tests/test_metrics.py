@@ -112,3 +112,13 @@ def test_the_score_histograms_count_each_visible_cell_once_in_its_bin():
         np.testing.assert_array_equal(m._stats[name].positives, np.bincount(bins[truth], minlength=BINS))
         np.testing.assert_array_equal(m._stats[name].negatives, np.bincount(bins[~truth], minlength=BINS))
     assert m._stats["a"].positives[-1] + m._stats["a"].negatives[-1] >= np.count_nonzero(visible[:3])
+
+
+def test_a_frame_whose_foreground_lies_outside_the_visible_cells_has_none():
+    m = SegmentationMetrics(("a",))
+    truth = np.zeros((1, 4, 4), bool)
+    truth[0, 0, 0] = True
+    visible = np.ones((4, 4), bool)
+    visible[0, 0] = False
+    m.update(np.zeros((1, 4, 4), np.float32), truth, visible)
+    assert m._stats["a"].image_iou == [1.0] and m._stats["a"].image_precision == [1.0]
