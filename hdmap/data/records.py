@@ -217,7 +217,9 @@ class SequenceInfo:
     that decodes; None without images), `calibrated_size` the size the calibration
     describes. They differ when images were stored resized. `duration_s` and
     `path_length_m` span the camera's frames (0 without images); the `poses_*` fields span
-    every pose of the log. Map and annotation counts are None when the log has none.
+    every pose of the log; `poses_tilted` counts those tilted more than
+    `hdmap.data.sequence.MAX_EGO_TILT_DEG` from level. Map and annotation counts are None
+    when the log has none.
     """
 
     path: str
@@ -238,6 +240,7 @@ class SequenceInfo:
     num_poses: int = 0
     poses_duration_s: float = 0.0
     poses_path_length_m: float = 0.0
+    poses_tilted: int = 0
     map_drivable_areas: int | None = None
     map_lane_segments: int | None = None
     map_pedestrian_crossings: int | None = None

@@ -27,6 +27,12 @@ _JPEG_EOI = b"\xff\xd9"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND\xaeB`\x82"  # the last chunk's type and CRC
 
+# A road vehicle's up axis stays within a few degrees of the city's (the shared Argoverse 2
+# log, in Pittsburgh: at most 2.9 degrees); far past that a pose is likely stored in another
+# convention, e.g. a quaternion as (x, y, z, w). Maps place a frame by its heading alone, so
+# such poses make a wrong map without failing: they are reported.
+MAX_EGO_TILT_DEG = 30.0
+
 # SkippedFrame.kind values, so summaries can count skips by cause.
 SKIP_KINDS = ("pose", "missing_image", "truncated_image", "corrupt_image", "image_size", "other")
 
@@ -161,6 +167,13 @@ class Sequence:
             raise FormatError(f"{self.root}: image timestamps of {self.camera.name} must be unique "
                               "and sorted")
         self.timestamps_ns = t
+        tilts = self.trajectory.tilts_deg()
+        tilted = np.flatnonzero(tilts > MAX_EGO_TILT_DEG)
+        if len(tilted):
+            log.warning("%s: %d of %d ego poses are tilted more than %g degrees from level (first: row %d, "
+                        "%.0f degrees); a road vehicle's stay within a few degrees. Are the quaternions stored "
+                        "as (w, x, y, z)? Maps place each frame by its heading alone.", self.trajectory.source,
+                        len(tilted), len(tilts), MAX_EGO_TILT_DEG, tilted[0], tilts[tilted[0]])
 
     def __len__(self) -> int:
         return len(self.image_paths)
@@ -243,6 +256,7 @@ class Sequence:
             georeferenced=self.georeference is not None, has_images=len(self) > 0,
             calibrated_cameras=self.calibrated_cameras or (self.camera.name,),
             num_poses=len(traj), poses_duration_s=(traj.end_ns - traj.start_ns) / 1e9,
+            poses_tilted=int((traj.tilts_deg() > MAX_EGO_TILT_DEG).sum()),
             poses_path_length_m=traj.path_length_m(),
             map_drivable_areas=len(vector_map.drivable_areas) if vector_map else None,
             map_lane_segments=len(vector_map.lane_segments) if vector_map else None,

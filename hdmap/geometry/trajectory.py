@@ -98,6 +98,12 @@ class Trajectory:
         rotation = self._slerp(float(tc - self.start_ns)).as_matrix()
         return SE3(rotation, translation)
 
+    def tilts_deg(self) -> np.ndarray:
+        """(N,) the angle between each pose's z axis and its frame's z axis, in degrees:
+        0 for a level pose, 180 for one upside down."""
+        _, x, y, _ = self.quats_wxyz.T
+        return np.degrees(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0)))
+
     def path_length_m(self, start_ns: int | None = None, end_ns: int | None = None) -> float:
         """Length of the polyline through the translations between two times (x/y/z)."""
         t = self.timestamps_ns

@@ -345,5 +345,6 @@ def test_log_without_images_opens_when_allowed(av1_copy):
     info = seq.info()
     assert not info.has_images and info.num_frames == 0 and info.image_size is None
     assert info.num_poses == 3 and info.poses_path_length_m == pytest.approx(2.0)
+    assert info.poses_tilted == 2            # the test log's poses 0 and 2 are turned 180 degrees
     assert info.annotation_sweeps == 3 and info.annotation_cuboids == 6
     assert info.map_drivable_areas is None

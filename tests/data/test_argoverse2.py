@@ -337,6 +337,28 @@ def test_unsorted_pose_timestamps(av2_copy):
     assert str(path) in str(err.value)
 
 
+def test_poses_stored_as_xyzw_are_reported_as_tilted(av2_copy, caplog):
+    # The real log's poses lie within 2.9 degrees of level; read in the wrong order, the
+    # same quaternions turn the vehicle onto its side or roof.
+    path = av2_copy.root / "city_SE3_egovehicle.feather"
+    with caplog.at_level(logging.WARNING, logger="hdmap.data.sequence"):
+        assert argoverse2.load(av2_copy.root).info().poses_tilted == 0
+    assert "tilted" not in caplog.text
+
+    def edit(c):
+        w, x, y, z = (c[k].copy() for k in ("qw", "qx", "qy", "qz"))
+        c["qw"], c["qx"], c["qy"], c["qz"] = x, y, z, w
+        return c
+
+    rewrite(path, edit)
+    with caplog.at_level(logging.WARNING, logger="hdmap.data.sequence"):
+        seq = argoverse2.load(av2_copy.root)
+    tilted = seq.info().poses_tilted
+    assert tilted > len(seq.trajectory) // 2
+    assert f"{path}: {tilted} of {len(seq.trajectory)} ego poses are tilted more than 30 degrees" in caplog.text
+    assert "(w, x, y, z)" in caplog.text
+
+
 def test_zero_cuboid_quaternion(av2_copy):
     path = av2_copy.root / "annotations.feather"
 

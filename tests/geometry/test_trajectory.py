@@ -185,3 +185,11 @@ def test_empty_is_format_error():
 def test_mismatched_lengths_is_format_error():
     with pytest.raises(FormatError, match="bad-poses.feather"):
         make([0, 1, 2], trans=[[0, 0, 0], [1, 1, 1]])
+
+
+def test_tilts_are_the_angles_of_the_poses_up_axes_from_the_frames():
+    rotations = Rotation.from_euler("xyz", [[0, 0, 0], [0, 0, 2.5], [np.pi, 0, 0], [0, np.pi / 2, 1.0],
+                                            [np.radians(20), 0, 0.3]])
+    xyzw = rotations.as_quat()
+    traj = Trajectory(np.arange(5), xyzw[:, [3, 0, 1, 2]], np.zeros((5, 3)))
+    np.testing.assert_allclose(traj.tilts_deg(), [0, 0, 180, 90, 20], atol=1e-6)   # yaw alone tilts nothing
