@@ -549,6 +549,10 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
         best = max((h["val"]["mean"]["iou"] for h in history), default=-math.inf)
         log.info("resuming %s at epoch %d, step %d", last, first_epoch + 1, first_step)
     model.to(device)
+    if device.type == "cuda":
+        # Training batches all have the same shapes, so cuDNN's search for the fastest convolution
+        # algorithm is paid once. (CUDA runs are not bit-reproducible anyway: module docstring.)
+        torch.backends.cudnn.benchmark = True
     optimizer = torch.optim.Adam(frozen_except(model, cfg.train_only), lr=cfg.lr)
     amp = autocast_dtype(cfg.precision, device)
     scaler = torch.amp.GradScaler(device.type, enabled=amp is torch.float16)
