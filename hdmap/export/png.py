@@ -22,7 +22,7 @@ from rasterio.warp import Resampling, reproject
 from hdmap.export.geotiff import utm_transform
 from hdmap.export.raster import MapRaster
 from hdmap.geometry.geo import GeoReference
-from hdmap.vectorize.areas import apply
+from hdmap.vectorize.areas import apply, quiet_rasterio_warnings
 from hdmap.vectorize.elements import MapVectors
 from hdmap.visualize import BACKGROUND, CLASS_COLORS
 
@@ -141,6 +141,7 @@ def _xyz_canvas(raster: MapRaster, rgba: np.ndarray, georef: GeoReference,
     px = tile_m / TILE_PX
     dst_transform = Affine(px, 0, -WEB_MERCATOR_HALF + x0 * tile_m, 0, -px, WEB_MERCATOR_HALF - y0 * tile_m)
     canvas = np.zeros((4, (y1 - y0 + 1) * TILE_PX, (x1 - x0 + 1) * TILE_PX), np.uint8)
+    quiet_rasterio_warnings()     # beside other export threads (hdmap.vectorize.areas)
     reproject(np.moveaxis(rgba, 2, 0), canvas, src_transform=src_transform, src_crs=f"EPSG:{georef.epsg}",
               dst_transform=dst_transform, dst_crs="EPSG:3857", resampling=Resampling.nearest)
     return np.moveaxis(canvas, 0, 2), x0, y0

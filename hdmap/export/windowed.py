@@ -50,7 +50,7 @@ from hdmap.export.vector import clean_regions, region_features, region_settings
 from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.fusion import FusionConfig, enough_evidence
 from hdmap.mapping.store import Key, TileStore
-from hdmap.vectorize.areas import mask_polygons
+from hdmap.vectorize.areas import mask_polygons, quiet_rasterio_warnings
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import WindowedRaster, vectorize_windows
 from hdmap.vectorize.lines import LaneReading, LineSettings
@@ -315,6 +315,7 @@ def _xyz_tiles_z_max(raster: StoreRaster, georef: GeoReference, zoom: int, progr
             continue
         win = raster.window(r0, c0, r1 - r0, c1 - c0)
         canvas = np.zeros((4, TILE_PX, TILE_PX), np.uint8)
+        quiet_rasterio_warnings()     # beside other export threads (hdmap.vectorize.areas)
         reproject(np.moveaxis(colorize(win), 2, 0), canvas, src_transform=utm @ Affine.translation(c0, r0),
                   src_crs=crs, dst_transform=Affine(px, 0, mx0, 0, -px, my1), dst_crs="EPSG:3857",
                   resampling=Resampling.nearest)

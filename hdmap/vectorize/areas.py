@@ -75,20 +75,29 @@ def array_sampler(layer: np.ndarray, fill: float) -> Sampler:
     return sample
 
 
-# rasterio traces right from several threads at once (a build traces the per-frame vector AP
-# on an export thread beside the map's elements), but then warns now and then of a missing
-# georeference that belongs to no call: 1 warning in 120 calls on 3 threads, every result
-# the same as one thread's, and in 2 of 3 builds of a 40-frame log. The coordinates are
-# right, so that warning is filtered out of rasterio's tracing for good: added to the
-# filters where missing, never set and reset around a call (that is not thread-safe, and
-# reset filters, as pytest's around each test, drop it). Cell coordinates, whose transform
-# is the identity at (0, 0), are meant too.
-_TRACING_FILTER = ("ignore", None, NotGeoreferencedWarning, re.compile(r"rasterio\.features"), 0)
+# rasterio makes an in-memory dataset for each trace, rasterisation and reprojection of an
+# array, and silences the NotGeoreferencedWarning of that dataset inside
+# `warnings.catch_warnings()`. That block saves and restores the process's filter list, so on
+# two threads at once one block's exit can undo the other's silence, and the warning leaks
+# from whichever rasterio module made the call (features when tracing, warp when
+# reprojecting the PNG beside it): 1 in 120 traces on 3 threads, in 2 of 3 builds of a
+# 40-frame log, and from warp once in a test suite. Every result is the same as one thread's.
+# So that warning of rasterio's own modules is filtered for good, and with it the one a trace
+# in cell coordinates gets (the window at (0, 0) has the identity for its transform, which
+# rasterio takes for "no georeference"; the coordinates are right): added to the filters
+# where missing, at each call, never set and reset around one (that is the race, and reset
+# filters, as pytest's around each test, drop it).
+_NOT_GEOREFERENCED = r"(Dataset has no geotransform|The given matrix is equal to Affine\.identity)"
+_RASTERIO_FILTER = ("ignore", re.compile(_NOT_GEOREFERENCED, re.I), NotGeoreferencedWarning,
+                    re.compile(r"rasterio(\.|$)"), 0)
 
 
-def _quiet_tracing() -> None:
-    if _TRACING_FILTER not in warnings.filters:
-        warnings.filterwarnings("ignore", category=NotGeoreferencedWarning, module=r"rasterio\.features")
+def quiet_rasterio_warnings() -> None:
+    """Filter the NotGeoreferencedWarnings that rasterio's in-memory datasets leak when used
+    from several threads, and that traces in cell coordinates get (above); cheap, for each
+    call that may run beside another."""
+    if _RASTERIO_FILTER not in warnings.filters:
+        warnings.filterwarnings("ignore", _NOT_GEOREFERENCED, NotGeoreferencedWarning, r"rasterio(\.|$)")
 
 
 def mask_polygons(mask: np.ndarray, transform: Affine) -> list[shapely.Polygon]:
@@ -96,7 +105,7 @@ def mask_polygons(mask: np.ndarray, transform: Affine) -> list[shapely.Polygon]:
     (cell to x, y), unsimplified."""
     if not mask.any():
         return []
-    _quiet_tracing()
+    quiet_rasterio_warnings()
     shapes = features.shapes(mask.astype(np.uint8), mask=mask, connectivity=4, transform=transform)
     return [shape(g) for g, v in shapes if v == 1]
 

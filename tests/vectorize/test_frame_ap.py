@@ -116,3 +116,23 @@ print(calls)
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip() == "[True]"
+
+
+def test_the_rasterio_filter_hides_only_the_leaked_warning_of_rasterios_own_modules():
+    # rasterio silences this warning of its in-memory datasets inside catch_warnings, which
+    # is not thread-safe: from several threads it leaks from features or warp.
+    from hdmap.vectorize.areas import quiet_rasterio_warnings
+
+    leaked = "Dataset has no geotransform, gcps, or rpcs. The identity matrix will be returned."
+    identity = "The given matrix is equal to Affine.identity or its flipped counterpart. GDAL may ignore ..."
+    shown = {}
+    for module in ("rasterio.features", "rasterio.warp", "hdmap.export.png"):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.resetwarnings()
+            warnings.simplefilter("always")
+            quiet_rasterio_warnings()
+            for message in (leaked, identity, "another warning"):
+                warnings.warn_explicit(message, NotGeoreferencedWarning, "x.py", 1, module=module)
+        shown[module] = [str(w.message) for w in caught]
+    assert shown == {"rasterio.features": ["another warning"], "rasterio.warp": ["another warning"],
+                     "hdmap.export.png": [leaked, identity, "another warning"]}
