@@ -622,7 +622,8 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(epoch * steps_per_epoch + step)
             # uint8 onto the device, and everything after it there: on a GPU the jitter and
-            # mirroring of the main process would bound the steps (2-4 ms a frame on one core).
+            # mirroring of the main process would bound the steps (1.5-1.9 ms a frame on one
+            # core: benchmarks/train_input_speed.py).
             images, masks, valid = network_input(*(t.to(device, non_blocking=True) for t in raw))
             images = colour_jitter(images, generator, cfg, global_batch, mine.start)
             images, masks, valid = mirror_batch(images, masks, valid, generator, cfg.mirror, global_batch,
@@ -634,7 +635,7 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
             scaler.scale(loss).backward()
             scaler.step(optimizer)
             scaler.update()
-            parts = _mean_over_ranks(parts, ranks, device)
+            parts = _mean_over_ranks(parts, ranks)
             for k, v in parts.items():
                 sums[k] = sums[k] + v if k in sums else v
             if time.perf_counter() - shown_at >= 1.0 or step + 1 == steps:     # a read a second
@@ -693,8 +694,8 @@ def _time_is_up(stretch_end: float | None, ranks: Ranks, device: torch.device) -
     return bool(flag.item() > 0)
 
 
-def _mean_over_ranks(parts: dict[str, torch.Tensor], ranks: Ranks, device: torch.device) -> dict[str, torch.Tensor]:
-    """The loss parts (float64 scalars on `device`) averaged over the ranks (the loss of the
+def _mean_over_ranks(parts: dict[str, torch.Tensor], ranks: Ranks) -> dict[str, torch.Tensor]:
+    """The loss parts (float64 scalars on the training device) averaged over the ranks (the loss of the
     global batch), so every rank's running sums, and a resumed run's, are the same; on the
     device, without waiting for it."""
     if ranks.world == 1:
