@@ -25,6 +25,10 @@ def forward_camera(pitch_deg: float = 5.0, width: int = 640, height: int = 480) 
 CAM = forward_camera()
 
 pixels = st.tuples(st.floats(-0.5, CAM.width_px - 0.5), st.floats(-0.5, CAM.height_px - 0.5))
+# Rows below CAM's horizon (pitched down 5 degrees): drawing from the whole image, 43 % of
+# draws saw no ground and were filtered, and Hypothesis failed its health check now and then.
+HORIZON_V = CAM.cy_px - CAM.fy_px * np.tan(np.radians(5.0))
+ground_pixels = st.tuples(st.floats(-0.5, CAM.width_px - 0.5), st.floats(HORIZON_V + 1.0, CAM.height_px - 0.5))
 cam_points = st.tuples(st.floats(-20, 20), st.floats(-20, 20), st.floats(0.5, 100)).map(np.array)
 
 
@@ -72,11 +76,10 @@ def test_real_av2_front_camera(av2_camera):
     assert axis[0] > 0.99  # looks forward
 
 
-@given(pixels)
+@given(ground_pixels)
 def test_unproject_then_project_round_trip(uv):
     ground = CAM.unproject_to_ground(np.array([uv]))
-    # Pixels at or above the horizon have no ground point.
-    assume(np.isfinite(ground).all())
+    assert np.isfinite(ground).all()           # below the horizon, every pixel sees the ground
     assert ground[0, 2] == pytest.approx(0.0, abs=1e-9)
     back, depth = CAM.project_ego(ground)
     assert depth[0] > 0
