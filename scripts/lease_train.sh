@@ -29,6 +29,20 @@ if [ -e "$out" ] && [ -n "$(ls -A "$out")" ]; then
   exit 1
 fi
 
+# The call's clock starts here. Sets `left`, the seconds LIMIT_S leaves to train now; stops
+# the script when that is under 30 s.
+started=$(date +%s)
+time_to_train() {
+  local used=$(($(date +%s) - started))
+  left=$((LIMIT_S - used - RESERVE_S))
+  if [ "$left" -lt 30 ]; then
+    echo "$used s of LIMIT_S=$LIMIT_S used, which leaves under 30 s to train (RESERVE_S=$RESERVE_S kept for" \
+         "validating and packing); raise LIMIT_S or make fewer WORLDS" >&2
+    exit 1
+  fi
+}
+time_to_train     # a LIMIT_S that could never train is refused before any work
+
 # Wheels and hdmap itself go to a folder of their own: the machine's Python may not be ours to change.
 export PYTHONPATH=/tmp/site${PYTHONPATH:+:$PYTHONPATH} PATH=/tmp/site/bin:$PATH
 if compgen -G ".whl/*.whl" > /dev/null; then
@@ -45,7 +59,6 @@ simulate() {
 }
 export -f simulate
 export FRAMES
-started=$(date +%s)
 seq "$SEED0" $((SEED0 + WORLDS - 1)) | xargs -P "$JOBS" -I{} bash -c 'simulate {} "$0"' "$WORK/train"
 seq $((SEED0 + WORLDS)) $((SEED0 + WORLDS + VAL - 1)) | xargs -P "$JOBS" -I{} bash -c 'simulate {} "$0"' "$WORK/val"
 echo "simulated $WORLDS + $VAL worlds in $(($(date +%s) - started)) s"
@@ -53,13 +66,7 @@ echo "simulated $WORLDS + $VAL worlds in $(($(date +%s) - started)) s"
 hdmap train "$WORK/train" --val "$WORK/val" --config "$CONFIG" --prepare --workers "$JOBS" --cache "$WORK/cache"
 
 # The training stretch ends in time for the call's limit.
-used=$(($(date +%s) - started))
-left=$((LIMIT_S - used - RESERVE_S))
-if [ "$left" -lt 30 ]; then
-  echo "simulation and caching took $used s of LIMIT_S=$LIMIT_S, which leaves under 30 s to train" \
-       "(RESERVE_S=$RESERVE_S kept for validating and packing); raise LIMIT_S or make fewer WORLDS" >&2
-  exit 1
-fi
+time_to_train
 minutes=$(awk -v m="$MINUTES" -v s="$left" 'BEGIN { t = s / 60; printf "%.2f", (t < m ? t : m) }')
 echo "training for $minutes minutes ($left s left of LIMIT_S=$LIMIT_S, MINUTES=$MINUTES)"
 hdmap train "$WORK/train" --val "$WORK/val" --config "$CONFIG" --out "$WORK/run" --cache "$WORK/cache" \

@@ -44,9 +44,10 @@ def test_the_lease_script_trains_and_leaves_weights_in_parts_that_join(tmp_path)
     again = subprocess.run(["bash", str(SCRIPT), str(out)], cwd=PROJECT_ROOT, env=env, capture_output=True, text=True,
                            timeout=60)
     assert again.returncode == 1 and "exists and is not empty" in again.stderr
-    # A call's limit that simulation and caching leave too little of is refused before training.
+    # A call's limit that leaves too little to train is refused before any work (the same
+    # check runs again after simulation and caching).
     short = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "short")], cwd=PROJECT_ROOT,
-                           env={**env, "WORK": str(tmp_path / "work-short"), "LIMIT_S": "60"},
-                           capture_output=True, text=True, timeout=120)
-    assert short.returncode == 1 and "s of LIMIT_S=60, which leaves under 30 s to train" in short.stderr
-    assert not (tmp_path / "work-short" / "run").exists() and not (tmp_path / "short").exists()
+                           env={**env, "WORK": str(tmp_path / "work-short"), "LIMIT_S": "100"},
+                           capture_output=True, text=True, timeout=60)
+    assert short.returncode == 1 and "s of LIMIT_S=100 used, which leaves under 30 s to train" in short.stderr
+    assert not (tmp_path / "work-short").exists() and not (tmp_path / "short").exists()
