@@ -96,12 +96,23 @@ class InputWarp:
         return self._visible[key]
 
 
-def images_to_tensor(images: list[np.ndarray]) -> torch.Tensor:
-    """list of (H, W, 3) uint8 -> (B, 3, H, W) float in [0, 1]."""
+def images_to_tensor(images: list[np.ndarray] | np.ndarray) -> torch.Tensor:
+    """list of (H, W, 3) uint8, or (B, H, W, 3) -> (B, 3, H, W) float in [0, 1]."""
+    return unit_float(images_to_uint8(images))
+
+
+def images_to_uint8(images: list[np.ndarray] | np.ndarray) -> torch.Tensor:
+    """`images_to_tensor` before the conversion to float: (B, 3, H, W) uint8 (what the
+    training loader sends, a quarter of the floats' bytes)."""
     # Contiguous NCHW: a channels-last view reaches oneDNN kernels that crash in backward
     # for narrow layers (seen with 8-channel stems on torch 2.13 CPU).
-    batch = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous()
-    return batch.float().div_(255.0)
+    batch = images if isinstance(images, np.ndarray) else np.stack(images)
+    return torch.from_numpy(batch).permute(0, 3, 1, 2).contiguous()
+
+
+def unit_float(images: torch.Tensor) -> torch.Tensor:
+    """uint8 images -> float in [0, 1], on their device."""
+    return images.float().div_(255.0)
 
 
 @dataclass(frozen=True, eq=False)

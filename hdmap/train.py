@@ -44,7 +44,7 @@ from hdmap.model.config import ModelConfig, load_model_config
 from hdmap.model.ftvp import FTVP
 from hdmap.model.losses import bce_class_weights, dice_weights, ftvp_loss, positive_weights
 from hdmap.outputs import FileLock
-from hdmap.predict import InputWarp
+from hdmap.predict import InputWarp, images_to_uint8, unit_float
 from hdmap.threads import configure_threads
 from hdmap.visualize import plot_curves
 
@@ -179,18 +179,17 @@ def to_tensors(images: np.ndarray, masks: np.ndarray, valid: np.ndarray
 
 def raw_tensors(images: np.ndarray, masks: np.ndarray, valid: np.ndarray
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """`to_tensors` before the conversion to float: (B, 3, H, W) uint8 images, (B, C, S, S)
-    uint8 masks, (B, S, S) bool. What the loader's workers send, a quarter of the floats'
-    bytes through shared memory and onto a GPU."""
-    # Contiguous NCHW, as `images_to_tensor` makes it.
-    return (torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))), torch.from_numpy(masks),
-            torch.from_numpy(valid))
+    """`to_tensors` before the conversion to float: (B, 3, H, W) uint8 images
+    (`images_to_uint8`, as inference packs them), (B, C, S, S) uint8 masks, (B, S, S) bool.
+    What the loader's workers send, a quarter of the floats' bytes through shared memory
+    and onto a GPU."""
+    return images_to_uint8(images), torch.from_numpy(masks), torch.from_numpy(valid)
 
 
 def network_input(images: torch.Tensor, masks: torch.Tensor, valid: torch.Tensor
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """`raw_tensors` -> `to_tensors`, on the tensors' device: images in [0, 1], float masks."""
-    return images.float().div_(255.0), masks.float(), valid
+    return unit_float(images), masks.float(), valid
 
 
 class BatchDataset(torch.utils.data.Dataset):
@@ -376,8 +375,7 @@ def validate(model: FTVP, frames: FrameSet | CachedFrames, batch_size: int = 8, 
     metrics = SegmentationMetrics(frames.classes)
     batches = [np.arange(start, min(start + batch_size, len(frames))) for start in range(0, len(frames), batch_size)]
     for images, masks, valid in batch_loader(frames, batches, workers, device.type == "cuda"):
-        images = network_input(images.to(device, non_blocking=True), masks, valid)[0]
-        logits = model(images).logits.float()
+        logits = model(unit_float(images.to(device, non_blocking=True))).logits.float()
         if logits.shape[-2:] != masks.shape[-2:]:
             logits = torch.nn.functional.interpolate(logits, size=masks.shape[-2:], mode="bilinear",
                                                      align_corners=False)
