@@ -33,6 +33,11 @@ _PNG_IEND = b"IEND\xaeB`\x82"  # the last chunk's type and CRC
 # such poses make a wrong map without failing: they are reported.
 MAX_EGO_TILT_DEG = 30.0
 
+
+def tilted_poses(trajectory: Trajectory) -> np.ndarray:
+    """Rows of `trajectory` tilted more than `MAX_EGO_TILT_DEG` from level."""
+    return np.flatnonzero(trajectory.tilts_deg() > MAX_EGO_TILT_DEG)
+
 # SkippedFrame.kind values, so summaries can count skips by cause.
 SKIP_KINDS = ("pose", "missing_image", "truncated_image", "corrupt_image", "image_size", "other")
 
@@ -167,13 +172,13 @@ class Sequence:
             raise FormatError(f"{self.root}: image timestamps of {self.camera.name} must be unique "
                               "and sorted")
         self.timestamps_ns = t
-        tilts = self.trajectory.tilts_deg()
-        tilted = np.flatnonzero(tilts > MAX_EGO_TILT_DEG)
+        tilted = tilted_poses(self.trajectory)
         if len(tilted):
             log.warning("%s: %d of %d ego poses are tilted more than %g degrees from level (first: row %d, "
                         "%.0f degrees); a road vehicle's stay within a few degrees. Are the quaternions stored "
                         "as (w, x, y, z)? Maps place each frame by its heading alone.", self.trajectory.source,
-                        len(tilted), len(tilts), MAX_EGO_TILT_DEG, tilted[0], tilts[tilted[0]])
+                        len(tilted), len(self.trajectory), MAX_EGO_TILT_DEG, tilted[0],
+                        self.trajectory.tilts_deg()[tilted[0]])
 
     def __len__(self) -> int:
         return len(self.image_paths)
@@ -256,7 +261,7 @@ class Sequence:
             georeferenced=self.georeference is not None, has_images=len(self) > 0,
             calibrated_cameras=self.calibrated_cameras or (self.camera.name,),
             num_poses=len(traj), poses_duration_s=(traj.end_ns - traj.start_ns) / 1e9,
-            poses_tilted=int((traj.tilts_deg() > MAX_EGO_TILT_DEG).sum()),
+            poses_tilted=len(tilted_poses(traj)),
             poses_path_length_m=traj.path_length_m(),
             map_drivable_areas=len(vector_map.drivable_areas) if vector_map else None,
             map_lane_segments=len(vector_map.lane_segments) if vector_map else None,

@@ -294,6 +294,7 @@ def _xyz_tiles_z_max(raster: StoreRaster, georef: GeoReference, zoom: int, progr
     tile_m = 2 * WEB_MERCATOR_HALF / 2 ** zoom
     utm = raster.utm_transform(georef)
     wanted: set[tuple[int, int]] = set()
+    quiet_rasterio_warnings()     # its tiles reproject beside other export threads (hdmap.vectorize.areas)
     for row0, col0, rows, cols in raster.tile_windows():
         left, top = utm @ (col0, row0)
         right, bottom = utm @ (col0 + cols, row0 + rows)
@@ -315,7 +316,6 @@ def _xyz_tiles_z_max(raster: StoreRaster, georef: GeoReference, zoom: int, progr
             continue
         win = raster.window(r0, c0, r1 - r0, c1 - c0)
         canvas = np.zeros((4, TILE_PX, TILE_PX), np.uint8)
-        quiet_rasterio_warnings()     # beside other export threads (hdmap.vectorize.areas)
         reproject(np.moveaxis(colorize(win), 2, 0), canvas, src_transform=utm @ Affine.translation(c0, r0),
                   src_crs=crs, dst_transform=Affine(px, 0, mx0, 0, -px, my1), dst_crs="EPSG:3857",
                   resampling=Resampling.nearest)
