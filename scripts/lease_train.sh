@@ -24,6 +24,9 @@ out=${1:?usage: scripts/lease_train.sh OUT}
 WORLDS=${WORLDS:-96} VAL=${VAL:-4} FRAMES=${FRAMES:-200} SEED0=${SEED0:-10000}
 CONFIG=${CONFIG:-cpu_hdmap} MINUTES=${MINUTES:-5} DEVICE=${DEVICE:-auto}
 JOBS=${JOBS:-$(nproc)} WORK=${WORK:-/tmp/hdmap-lease} LIMIT_S=${LIMIT_S:-570} RESERVE_S=${RESERVE_S:-90}
+for name in LIMIT_S RESERVE_S; do
+  [[ ${!name} =~ ^[0-9]+$ ]] || { echo "$name=${!name}: expected whole seconds" >&2; exit 1; }
+done
 if [ -e "$out" ] && [ -n "$(ls -A "$out")" ]; then
   echo "$out: exists and is not empty; choose a new folder" >&2
   exit 1

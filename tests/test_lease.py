@@ -51,3 +51,6 @@ def test_the_lease_script_trains_and_leaves_weights_in_parts_that_join(tmp_path)
                            capture_output=True, text=True, timeout=60)
     assert short.returncode == 1 and "s of LIMIT_S=100 used, which leaves under 30 s to train" in short.stderr
     assert not (tmp_path / "work-short").exists() and not (tmp_path / "short").exists()
+    bad = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "bad")], cwd=PROJECT_ROOT,
+                         env={**env, "LIMIT_S": "9m"}, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "LIMIT_S=9m: expected whole seconds" in bad.stderr
