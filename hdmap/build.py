@@ -371,10 +371,13 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
                                                  every=options.every):
                 yield frame, labels.masks.astype(np.float32), labels.visible, frame.city_SE3_cam
 
-    writer: Worker[tuple[CameraFrame, np.ndarray, np.ndarray, SE3]] = Worker(write, depth=PIPELINE_DEPTH)
+    writer: Worker[tuple[CameraFrame, np.ndarray, np.ndarray, SE3]] | None = None
+    reader = prefetch(_timed(inputs(), timings, "read"), depth=PIPELINE_DEPTH)
+    results = None
     loop_start = time.perf_counter()
     try:
-        stream = _timed(prefetch(_timed(inputs(), timings, "read"), depth=PIPELINE_DEPTH), timings, "wait_input")
+        writer = Worker(write, depth=PIPELINE_DEPTH)
+        stream = _timed(reader, timings, "wait_input")
         size = predictor.batch_size if predictor is not None else 1
         streams = predictor.streams if predictor is not None else 1
         # The network on `streams` batches at once (one per core, on ONNX Runtime), results
@@ -391,9 +394,15 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
         writer.close()
         timings["wait_output"] += time.perf_counter() - t
     except BaseException:
-        writer.abort()
+        if writer is not None:
+            writer.abort()
         raise
     finally:
+        # The network's threads and the reader stop here, not when this frame is freed:
+        # an error's traceback can hold the frame for long (the CLI's, a test runner's).
+        for stage in (results, reader):
+            if stage is not None:
+                stage.close()
         bar.close()
     loop_s = time.perf_counter() - loop_start
     skipped = [{"index": s.index, "path": s.path, "kind": s.kind, "reason": s.reason} for s in sequence.skipped]

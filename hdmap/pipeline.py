@@ -8,10 +8,18 @@ deep whatever the log's length. An exception in a worker thread is raised in the
 thread, at the next item (reading) or at `close` (writing), and a caller that stops early
 stops the workers. `ordered_map` runs one stage on several threads at once (the network,
 one frame per core), its results in the input's order.
+
+No worker thread outlives the interpreter's exit. A daemon thread still inside C++
+(OpenCV, torch, ONNX Runtime) when Python finalises is ended by `pthread_exit`, and that
+aborts the whole process ("terminate called without an active exception"). So a build
+stopped by SIGTERM, its outputs cleaned up, would still die of SIGABRT. Every thread
+started here is told to stop and is joined at exit (`_stop_threads_at_exit`), however the
+caller left it: a stream never closed, or a signal that landed while the thread started.
 """
 
 from __future__ import annotations
 
+import atexit
 import queue
 import threading
 from collections import deque
@@ -24,6 +32,47 @@ R = TypeVar("R")
 
 _DONE = object()
 _POLL_S = 0.1
+_EXIT_JOIN_S = 10.0     # at exit, how long to wait for a thread's item in hand
+
+# The threads started here that have not ended yet, each with the call that stops it.
+_running: dict[threading.Thread, Callable[[], None]] = {}
+_running_lock = threading.Lock()
+
+
+def _thread(target: Callable[[], None], name: str, stop: Callable[[], None]) -> threading.Thread:
+    """A daemon thread running `target`, known to `_stop_threads_at_exit` (with `stop`,
+    which makes `target` return soon) from before it starts until `target` returns."""
+    def run() -> None:
+        try:
+            target()
+        finally:
+            with _running_lock:
+                _running.pop(thread, None)
+
+    thread = threading.Thread(target=run, name=name, daemon=True)
+    with _running_lock:
+        _running[thread] = stop
+    return thread
+
+
+@atexit.register
+def _stop_threads_at_exit() -> None:
+    """Stop and join every thread still running, while the interpreter is whole: atexit
+    runs before Python finalises and starts ending daemon threads."""
+    with _running_lock:
+        running = list(_running.items())
+    for _, stop in running:
+        stop()
+    for thread, _ in running:
+        if thread.is_alive():
+            thread.join(_EXIT_JOIN_S)
+
+
+def _join_if_started(thread: threading.Thread) -> None:
+    # A thread whose `start` was interrupted may not count as started yet; it then sees
+    # its stop request as soon as it runs.
+    if thread.is_alive():
+        thread.join()
 
 
 class _Failure:
@@ -53,17 +102,21 @@ def prefetch(items: Iterable[T], depth: int = 4, name: str = "hdmap-reader") -> 
 
     def produce() -> None:
         try:
-            for item in items:
+            iterator = iter(items)
+            while not stop.is_set():         # a stopped reader reads nothing more
+                try:
+                    item = next(iterator)
+                except StopIteration:
+                    put(_DONE)
+                    return
                 if not put(item):
                     return
         except BaseException as err:  # handed to the consumer, raised there
             put(_Failure(err))
-            return
-        put(_DONE)
 
-    thread = threading.Thread(target=produce, name=name, daemon=True)
-    thread.start()
+    thread = _thread(produce, name, stop.set)
     try:
+        thread.start()
         while True:
             item = q.get()
             if item is _DONE:
@@ -73,7 +126,7 @@ def prefetch(items: Iterable[T], depth: int = 4, name: str = "hdmap-reader") -> 
             yield item
     finally:
         stop.set()
-        thread.join()
+        _join_if_started(thread)
 
 
 def batched(items: Iterable[T], size: int) -> Iterator[list[T]]:
@@ -128,8 +181,12 @@ class Worker(Generic[T]):
         self._handle = handle
         self._queue: queue.Queue = queue.Queue(maxsize=max(1, depth))
         self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
+        self._thread = _thread(self._run, name, self._stop)
+        try:
+            self._thread.start()
+        except BaseException:   # e.g. a signal while `start` waited: no caller can abort us
+            self.abort()
+            raise
 
     def _run(self) -> None:
         while True:
@@ -163,15 +220,18 @@ class Worker(Generic[T]):
 
     def abort(self) -> None:
         """Stop without handling what still waits (after an error in the caller)."""
+        self._stop()
+        _join_if_started(self._thread)
+
+    def _stop(self) -> None:
+        """Drop what waits and ask the thread to end after the item in hand."""
         self._error = self._error or _Aborted()
         try:
             while True:
                 self._queue.get_nowait()
         except queue.Empty:
             pass
-        if self._thread.is_alive():
-            self._queue.put(_DONE)
-            self._thread.join()
+        self._queue.put(_DONE)
 
     def _raise(self) -> None:
         error = self._error

@@ -196,6 +196,27 @@ def test_bad_weights_fail_cleanly(sim_log, tmp_path):
     assert not out.exists() and not list(tmp_path.glob(".map*"))
 
 
+def test_a_build_that_fails_in_its_loop_stops_its_threads_at_once(sim_log, tmp_path, monkeypatch):
+    import threading
+
+    add = Fuser.add
+
+    def full_disk_on_the_third_frame(self, *args, **kwargs):
+        if self.frames == 2:
+            raise OSError(28, "No space left on device")
+        return add(self, *args, **kwargs)
+
+    monkeypatch.setattr(Fuser, "add", full_disk_on_the_third_frame)
+    with pytest.raises(OSError, match="no space left") as caught:
+        build_sequence(sim_log, tmp_path / "map", BuildOptions(bev_source="groundtruth", formats=("png",)),
+                       progress=False)
+    # While the error (and with it the build's frames) is still held, as a CLI or a test
+    # runner holds it, the reader and the writer have already ended.
+    assert caught.traceback
+    assert [t.name for t in threading.enumerate() if t.name in ("hdmap-reader", "hdmap-writer")] == []
+    assert not (tmp_path / "map").exists()
+
+
 def test_empty_log_and_missing_log(sim_log, tmp_path):
     empty = tmp_path / "empty"
     shutil.copytree(sim_log, empty)

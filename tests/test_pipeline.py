@@ -146,3 +146,77 @@ def test_stopping_ordered_map_early_consumes_only_what_is_in_flight():
     stream.close()
     assert len(taken) <= 3 + 2
     assert not any(t.name.startswith("test-net") for t in threading.enumerate())
+
+
+# -- a signal or an exit while the threads work --------------------------------------------
+def _start_then_interrupt(monkeypatch):
+    """Make `Thread.start` raise once the thread runs, as SIGTERM's handler (or Ctrl-C) does
+    when it lands while `start` waits for the new thread to come up."""
+    start = threading.Thread.start
+
+    def interrupted(self):
+        start(self)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(threading.Thread, "start", interrupted)
+
+
+def test_a_signal_while_the_reader_starts_still_stops_the_reader(monkeypatch):
+    produced = []
+
+    def forever():
+        while True:
+            produced.append(1)
+            yield len(produced)
+
+    _start_then_interrupt(monkeypatch)
+    with pytest.raises(KeyboardInterrupt):
+        next(prefetch(forever(), depth=2, name="test-reader"))
+    monkeypatch.undo()
+    assert not any(t.name == "test-reader" for t in threading.enumerate())
+    taken = len(produced)
+    time.sleep(0.2)
+    assert len(produced) == taken <= 2 + 1      # the queue, the one waiting to go in; then nothing
+
+
+def test_a_signal_while_the_writer_starts_still_stops_the_writer(monkeypatch):
+    _start_then_interrupt(monkeypatch)
+    with pytest.raises(KeyboardInterrupt):
+        Worker(print, name="test-writer")
+    monkeypatch.undo()
+    time.sleep(0.1)
+    assert not any(t.name == "test-writer" for t in threading.enumerate())
+
+
+_LEFT_RUNNING = """
+import sys
+import cv2
+import numpy as np
+from hdmap.pipeline import Worker, prefetch
+
+cv2.setNumThreads(1)
+image = np.random.default_rng(0).random((1500, 1500), dtype=np.float32)
+
+def frames():                      # decoding frames: C++ with the GIL released
+    while True:
+        yield cv2.GaussianBlur(image, (31, 31), 0)
+
+stream = prefetch(frames(), depth=64)
+next(stream)                       # the reader now runs ahead; the stream is never closed
+writer = Worker(lambda x: cv2.GaussianBlur(x, (31, 31), 0), depth=64)
+for _ in range(8):
+    writer.submit(image)           # never closed either
+sys.exit(3)
+"""
+
+
+def test_threads_left_running_are_stopped_before_the_interpreter_exits():
+    # A daemon thread inside C++ when Python finalises is ended by pthread_exit, which
+    # aborts the process ("terminate called without an active exception", exit -6): a
+    # build stopped by SIGTERM, its map cleaned up, must still exit with its own code.
+    import subprocess
+    import sys
+
+    for _ in range(3):
+        done = subprocess.run([sys.executable, "-c", _LEFT_RUNNING], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 3, done.stderr
