@@ -170,3 +170,26 @@ def test_only_the_classes_asked_for_are_scored():
     assert result["lane_attributes"]["color_accuracy"] is None        # no lane class scored
     with pytest.raises(ConfigError, match="lane_red"):
         pooled_vector_ap([], classes=("lane_red",))
+
+
+def test_a_lane_matcher_scores_each_reading_as_the_metric_does():
+    # A fit scores many readings of one map: the same lines with other styles, and some
+    # lines replaced. The matcher keeps each line's pieces and distances; its sums must
+    # equal the metric's own for every reading, whatever it saw before.
+    from hdmap.vectorize.metric import LaneMatcher
+
+    rng = np.random.default_rng(3)
+    truth = hand_made_map()
+    base = [LaneLine(np.column_stack([np.linspace(-5.0, 45.0, 9), y + rng.normal(0.0, 0.2, 9)]), color, "solid", s)
+            for y, color, s in ((1.0, "white", 0.9), (4.4, "yellow", 0.8), (30.0, "white", 0.5))]
+    readings = [base, [LaneLine(ln.points_m, ln.color, "dashed", ln.score) for ln in base],
+                [base[0], LaneLine(base[1].points_m + [0.0, 0.3], "yellow", "double_solid", 0.8)], base]
+    matcher = LaneMatcher(truth)
+    for lines in readings:
+        fresh = vector_ap(MapVectors(lines), truth, classes=("lane_white", "lane_yellow"))["lane_attributes"]
+        assert matcher.sums(lines).as_dict() == fresh
+    # The styles are each reading's own, not the first one's.
+    assert matcher.sums(readings[0]).as_dict()["style_confusion_m"] == {"dashed": {"solid": 25.0},
+                                                                        "double_solid": {"solid": 25.0}}
+    assert matcher.sums(readings[1]).as_dict()["style_confusion_m"] == {"dashed": {"dashed": 25.0},
+                                                                        "double_solid": {"dashed": 25.0}}

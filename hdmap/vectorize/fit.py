@@ -18,7 +18,10 @@ than 0.5 m is one, a white one is not), for the largest share of matched lane-li
 whose style is right (`hdmap.vectorize.metric`'s `lane_attributes`), pooled over the
 maps; ties go to the rule off and the smaller values (the search order). The skeleton of
 each map is thinned and traced once; the candidates of one setting of the rules label
-the lines at once (`style_grid`), and each distinct labelling is scored once.
+the lines at once (`style_grid`), and each distinct labelling is scored once. Labellings
+differ in a few lines only (a double line merged from two stripes), so each distinct line
+is clipped to the region, cut into windows and measured against the truth once
+(`LaneMatcher`).
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from hdmap.data.groundtruth import LANE_CLASSES, LANE_DASHED
 from hdmap.export.raster import MapRaster
 from hdmap.mapping.paint import IMAGE_PAINT, NO_EVIDENCE
 from hdmap.vectorize.areas import Sampler, array_sampler, clipped
-from hdmap.vectorize.elements import MapVectors
+from hdmap.vectorize.elements import LaneLine, MapVectors
 from hdmap.vectorize.lines import (
     LaneReading,
     LineMeasures,
@@ -48,7 +51,7 @@ from hdmap.vectorize.lines import (
     styled_lines,
     traced_lines,
 )
-from hdmap.vectorize.metric import AttributeSums, lane_attribute_sums
+from hdmap.vectorize.metric import AttributeSums, LaneMatcher
 
 DASHED_WIDTHS_M = tuple(np.round(np.arange(0.0, 0.81, 0.05), 2).tolist())
 DOUBLE_WIDTHS_M = tuple(np.round(np.arange(0.25, 1.21, 0.05), 2).tolist())
@@ -97,6 +100,10 @@ class LaneMap:
     _sums: dict = field(default_factory=dict, repr=False)
     # {(colour, tracing settings, firm margin): measures the style rules read}
     _measures: dict = field(default_factory=dict, repr=False)
+    # {a line's points: its pieces inside `region`}, and {classes: `LaneMatcher` of the
+    # truth}: readings share most of their lines, so each is clipped and measured once.
+    _clips: dict = field(default_factory=dict, repr=False)
+    _matchers: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def of(cls, raster: MapRaster, truth: MapVectors) -> LaneMap:
@@ -125,7 +132,22 @@ class LaneMap:
             s = reading.of(color)
             styles = style_names(*style_flags(self.measures(color, s), s))
             found += styled_lines(self.traced(color, s), color, styles, s)
-        return clipped(MapVectors(found, [], []), self.region)
+        return MapVectors(self._clipped(found), [], [])
+
+    def _clipped(self, lines: list[LaneLine]) -> list[LaneLine]:
+        """`lines` cut to the region (`clipped`), each distinct line cut once."""
+        out = []
+        for ln in lines:
+            key = np.ascontiguousarray(ln.points_m, np.float64).tobytes()
+            if key not in self._clips:
+                self._clips[key] = [p.points_m for p in clipped(MapVectors([ln], [], []), self.region).lane_lines]
+            out += [LaneLine(points, ln.color, ln.style, ln.score) for points in self._clips[key]]
+        return out
+
+    def _matcher(self, classes: tuple[str, ...]) -> LaneMatcher:
+        if classes not in self._matchers:
+            self._matchers[classes] = LaneMatcher(self.truth, classes)
+        return self._matchers[classes]
 
     def attribute_sums(self, settings: LineSettings | LaneReading) -> AttributeSums:
         """The lane attributes of the map read with `settings` against its truth, as sums."""
@@ -134,7 +156,7 @@ class LaneMap:
                     for color, s in ((color, reading.of(color)) for color in self.skeletons))
         if key not in self._sums:
             classes = tuple(LANE_CLASSES[c] for c in self.skeletons)
-            self._sums[key] = lane_attribute_sums(self.lines(reading), self.truth, classes)
+            self._sums[key] = self._matcher(classes).sums(self.lines(reading).lane_lines)
         return self._sums[key]
 
     def _styles(self, color: str, settings: LineSettings) -> tuple[bytes, bytes]:
@@ -157,8 +179,7 @@ class LaneMap:
                double.tobytes())
         if key not in self._sums:
             lines = styled_lines(self.traced(color, settings), color, style_names(dashed, double), settings)
-            self._sums[key] = lane_attribute_sums(clipped(MapVectors(lines, [], []), self.region), self.truth,
-                                                  (LANE_CLASSES[color],))
+            self._sums[key] = self._matcher((LANE_CLASSES[color],)).sums(self._clipped(lines))
         return self._sums[key]
 
     def traced(self, color: str, settings: LineSettings) -> list[TracedLine]:
@@ -178,7 +199,7 @@ class LaneMap:
         truth = MapVectors([ln for ln in self.truth.lane_lines if ln.color == color], [], [])
         skeletons = {c: k for c, k in self.skeletons.items() if c == color}
         return LaneMap(skeletons, self.region, truth, self.transform, self.resolution_m, self.image_paint,
-                       self._traced, {}, self._measures)
+                       self._traced, {}, self._measures, self._clips)
 
 
 def _tracing(color: str, settings: LineSettings) -> tuple:

@@ -29,7 +29,7 @@ import shapely
 from shapely.geometry import LineString
 
 from hdmap.errors import ConfigError
-from hdmap.vectorize.elements import ROAD_EDGE, MapVectors
+from hdmap.vectorize.elements import ROAD_EDGE, LaneLine, MapVectors
 
 THRESHOLDS_M = (0.5, 1.0, 1.5)
 SPACING_M = 0.25
@@ -271,12 +271,16 @@ class AttributeSums:
                 "style_confusion_m": confusion}
 
 
-def attribute_sums(preds: list[Instance], truths: list[Instance], threshold_m: float = 1.0) -> AttributeSums:
+def attribute_sums(preds: list[Instance], truths: list[Instance], threshold_m: float = 1.0,
+                   distances: list[list[tuple[float, int]]] | None = None) -> AttributeSums:
     """Lane lines of both colours matched one to one within `threshold_m` (closest first):
     the matched truth length, the part of it whose colour and style the prediction got
     right, that length by (true, read) style, and how far each predicted line lies from
-    the true one (mean distance of its points, weighted by its length)."""
-    pairs = sorted((d, i, j) for i, cand in enumerate(_distances(preds, truths)) for d, j in cand if d <= threshold_m)
+    the true one (mean distance of its points, weighted by its length). `distances`:
+    what `_distances(preds, truths)` gives, where the caller already has it."""
+    if distances is None:
+        distances = _distances(preds, truths)
+    pairs = sorted((d, i, j) for i, cand in enumerate(distances) for d, j in cand if d <= threshold_m)
     used_p, used_t = set(), set()
     sums = AttributeSums()
     for _, i, j in pairs:
@@ -341,9 +345,40 @@ def pooled_vector_ap(pairs: Sequence[tuple[MapVectors, MapVectors]], thresholds:
 def lane_attribute_sums(predicted: MapVectors, truth: MapVectors,
                         classes: tuple[str, ...] = ("lane_white", "lane_yellow")) -> AttributeSums:
     """The `AttributeSums` of one (predicted, truth) pair's lane lines of `classes`, without
-    the APs (what a fit of the style rules scores, candidate after candidate)."""
-    return _lane_sums(instances(MapVectors(predicted.lane_lines, [], [])),
-                      instances(MapVectors(truth.lane_lines, [], [])), classes)
+    the APs."""
+    return LaneMatcher(truth, classes).sums(predicted.lane_lines)
+
+
+class LaneMatcher:
+    """`lane_attribute_sums` of many sets of lane lines against one truth. Each distinct
+    line is cut into windows, resampled and measured against the truth once: a fit of the
+    style rules (`hdmap.vectorize.fit`) scores hundreds of readings of one map, and most
+    of their lines are the same lines with other styles."""
+
+    def __init__(self, truth: MapVectors, classes: tuple[str, ...] = ("lane_white", "lane_yellow")):
+        self.lanes = tuple(c for c in ("lane_white", "lane_yellow") if c in classes)
+        self.truths = [x for x in instances(MapVectors(truth.lane_lines, [], [])) if x.cls in self.lanes]
+        # {a line's points: [(piece, window, resampled points, (distance, truth) of its window)]}
+        self._measured: dict[bytes, list[tuple[LineString, tuple[int, int], np.ndarray, list]]] = {}
+
+    def sums(self, lines: Sequence[LaneLine]) -> AttributeSums:
+        """The `AttributeSums` of `lines` (those of the matcher's classes) against the truth."""
+        preds, distances = [], []
+        for ln in lines:
+            if ln.cls not in self.lanes:
+                continue
+            for piece, window, points, candidates in self._pieces(ln.points_m):
+                preds.append(Instance(piece, points, ln.cls, ln.score, window, ln.color, ln.style))
+                distances.append(candidates)
+        return attribute_sums(preds, self.truths, distances=distances)
+
+    def _pieces(self, xy: np.ndarray) -> list[tuple[LineString, tuple[int, int], np.ndarray, list]]:
+        key = np.ascontiguousarray(xy, np.float64).tobytes()
+        if key not in self._measured:
+            pieces = [Instance(g, resample(np.asarray(g.coords)), "", 0.0, w) for g, w in _pieces(xy)]
+            self._measured[key] = [(p.line, p.window, p.points, candidates)
+                                   for p, candidates in zip(pieces, _distances(pieces, self.truths), strict=True)]
+        return self._measured[key]
 
 
 def _lane_sums(preds: list[Instance], truths: list[Instance], classes: tuple[str, ...]) -> AttributeSums:
