@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
 BINS = 1000
 
@@ -89,6 +90,51 @@ class SegmentationMetrics:
             else:
                 s.image_iou.append(tp / (tp + fp + fn))
                 s.image_precision.append(tp / (tp + fp) if tp + fp else 0.0)
+
+    def update_batch(self, probabilities: torch.Tensor, masks: torch.Tensor, visible: torch.Tensor) -> None:
+        """`update` with each frame of a batch, counted where the tensors lie: on a
+        training run's GPU only the counts come to the host, one small copy a batch.
+
+        Args:
+            probabilities: (B, C, H, W) float.
+            masks: (B, C, H, W) bool, or 0/1 of any dtype.
+            visible: (B, H, W) bool, or 0/1.
+        """
+        if probabilities.shape != masks.shape or probabilities.shape[1] != len(self.classes) \
+                or visible.shape != probabilities.shape[:1] + probabilities.shape[2:]:
+            raise ValueError(f"shapes differ: probabilities {tuple(probabilities.shape)}, masks "
+                             f"{tuple(masks.shape)}, visible {tuple(visible.shape)}, classes {self.classes}")
+        frames, classes, _, width = probabilities.shape
+        half = width // 2   # odd: the centre column on neither side, as in `update`
+        truth, seen = masks.bool(), visible.bool()[:, None]
+        pred = probabilities >= self.threshold
+        hit, false, missed = pred & truth & seen, pred & ~truth & seen, ~pred & truth & seen
+
+        def cells(x: torch.Tensor) -> torch.Tensor:
+            return x.sum(dim=(2, 3))
+
+        counts = torch.stack([cells(hit), cells(false), cells(missed), cells(false[..., :half]),
+                              cells(false[..., width - half:]), cells(missed[..., :half]),
+                              cells(missed[..., width - half:])], dim=-1)        # (B, C, 7)
+        # The histograms of all frames of a class at once, each class in a block of its own
+        # (the cells outside `visible` in the block's last bin, dropped).
+        block = 2 * BINS + 1
+        index = (probabilities * BINS).long().clamp(0, BINS - 1) * 2 + truth.long()
+        index = torch.where(seen, index, 2 * BINS)
+        index = index + torch.arange(classes, device=index.device).view(1, classes, 1, 1) * block
+        hist = torch.bincount(index.flatten(), minlength=classes * block).view(classes, block)
+        counts, hist = counts.cpu().numpy(), hist.cpu().numpy()
+        self.frames += frames
+        for c, name in enumerate(self.classes):
+            s = self._stats[name]
+            s.positives += hist[c, 1:2 * BINS:2]
+            s.negatives += hist[c, 0:2 * BINS:2]
+            for tp, fp, fn, fp_left, fp_right, fn_left, fn_right in counts[:, c].tolist():
+                s.tp, s.fp, s.fn = s.tp + tp, s.fp + fp, s.fn + fn
+                s.side_fp += [fp_left, fp_right]
+                s.side_fn += [fn_left, fn_right]
+                s.image_iou.append(1.0 if tp + fn == 0 else tp / (tp + fp + fn))
+                s.image_precision.append(1.0 if tp + fn == 0 else (tp / (tp + fp) if tp + fp else 0.0))
 
     def merge(self, other: SegmentationMetrics) -> None:
         """Add the frames `other` accumulated (same classes and threshold), as if they had

@@ -379,8 +379,13 @@ def validate(model: FTVP, frames: FrameSet | CachedFrames, batch_size: int = 8, 
         if logits.shape[-2:] != masks.shape[-2:]:
             logits = torch.nn.functional.interpolate(logits, size=masks.shape[-2:], mode="bilinear",
                                                      align_corners=False)
-        probs = torch.sigmoid(logits).cpu().numpy()
-        for p, m, v in zip(probs, masks.numpy().astype(bool), valid.numpy(), strict=True):
+        probs = torch.sigmoid(logits)
+        if device.type == "cuda":   # counted on the GPU: the host gets counts, not probabilities
+            metrics.update_batch(probs, masks.to(device, non_blocking=True), valid.to(device, non_blocking=True))
+            continue
+        # On a CPU numpy counts a frame in 3 ms, torch in 6, and 18 beside a busy process
+        # (benchmarks/scoring_speed.py).
+        for p, m, v in zip(probs.numpy(), masks.numpy().astype(bool), valid.numpy(), strict=True):
             metrics.update(p, m, v)
     return metrics.summary()
 

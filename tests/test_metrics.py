@@ -122,3 +122,47 @@ def test_a_frame_whose_foreground_lies_outside_the_visible_cells_has_none():
     visible[0, 0] = False
     m.update(np.zeros((1, 4, 4), np.float32), truth, visible)
     assert m._stats["a"].image_iou == [1.0] and m._stats["a"].image_precision == [1.0]
+
+
+def test_a_batch_counted_by_torch_scores_as_its_frames_one_by_one():
+    # Training on a GPU scores validation batches where they lie (`update_batch`); the
+    # figures must be those of `update`, frame by frame: odd width (the centre column on
+    # neither side), a class with no foreground, probabilities on the threshold and on
+    # the histogram's edges, masks as 0/1 bytes.
+    import json
+
+    import torch
+
+    rng = np.random.default_rng(5)
+    probs = rng.random((3, 3, 9, 11), dtype=np.float32)
+    probs[0, 0, :3] = [[0.5], [1.0], [0.0]]
+    masks = (rng.random(probs.shape) < 0.4).astype(np.uint8)
+    masks[:, 2] = 0
+    visible = rng.random((3, 9, 11)) > 0.25
+    by_frame, by_batch = SegmentationMetrics(("a", "b", "c")), SegmentationMetrics(("a", "b", "c"))
+    for p, m, v in zip(probs, masks.astype(bool), visible, strict=True):
+        by_frame.update(p, m, v)
+    by_batch.update_batch(torch.from_numpy(probs[:2]), torch.from_numpy(masks[:2]), torch.from_numpy(visible[:2]))
+    by_batch.update_batch(torch.from_numpy(probs[2:]), torch.from_numpy(masks[2:]), torch.from_numpy(visible[2:]))
+    assert by_batch.frames == 3
+    assert json.dumps(by_batch.summary(), sort_keys=True) == json.dumps(by_frame.summary(), sort_keys=True)
+    assert by_frame.summary()["classes"]["a"]["by_side"] != {"left": {"fp": 0, "fn": 0}, "right": {"fp": 0, "fn": 0}}
+    with pytest.raises(ValueError, match="shapes differ"):
+        by_batch.update_batch(torch.from_numpy(probs), torch.from_numpy(masks), torch.from_numpy(visible[:1]))
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs a CUDA GPU")
+def test_a_batch_counted_on_the_gpu_scores_as_on_the_host():
+    import json
+
+    import torch
+
+    rng = np.random.default_rng(6)
+    probs = rng.random((4, 5, 256, 256), dtype=np.float32)
+    masks = rng.random(probs.shape) < 0.3
+    visible = rng.random((4, 256, 256)) > 0.3
+    on_host, on_gpu = SegmentationMetrics(tuple("abcde")), SegmentationMetrics(tuple("abcde"))
+    for p, m, v in zip(probs, masks, visible, strict=True):
+        on_host.update(p, m, v)
+    on_gpu.update_batch(*(torch.from_numpy(x).cuda() for x in (probs, masks, visible)))
+    assert json.dumps(on_gpu.summary(), sort_keys=True) == json.dumps(on_host.summary(), sort_keys=True)
