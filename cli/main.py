@@ -69,10 +69,24 @@ def _on_sigterm(signum: int, frame: object) -> None:
     raise Terminated
 
 
+def _terminated(err: BaseException | None) -> bool:
+    """Whether `err` is `Terminated`, or came of it: raised inside an extension's callback
+    (Ray's, while it waits for a task), the signal can surface as a SystemError caused by it."""
+    seen = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, Terminated):
+            return True
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return False
+
+
 def main() -> None:
     signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         cli(obj={})
-    except Terminated:
+    except BaseException as err:
+        if not _terminated(err):
+            raise
         click.echo("hdmap: terminated (SIGTERM); nothing half-written was left behind", err=True)
         sys.exit(128 + signal.SIGTERM)

@@ -32,8 +32,11 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -203,7 +206,8 @@ class RayEngine:
         self._started = not ray.is_initialized()
         if self._started:
             local = {} if address else {"num_cpus": available_cores(), "object_store_memory": RAY_OBJECT_STORE_BYTES}
-            ray.init(address=address, include_dashboard=False, configure_logging=False, **local)
+            with _signal_handlers_kept():
+                ray.init(address=address, include_dashboard=False, configure_logging=False, **local)
         total = max(1, int(ray.cluster_resources().get("CPU", 1)))
         self.cpus = min(threads, total)
         self.workers = workers or max(1, total // self.cpus)
@@ -243,6 +247,21 @@ class RayEngine:
 
         if self._started:
             ray.shutdown()
+
+
+@contextmanager
+def _signal_handlers_kept() -> Iterator[None]:
+    """Put SIGTERM's handler back as it was after the block. `ray.init` replaces it with its
+    own (in Python, `sys.exit(15)`; in C++, a handler that dumps a stack and aborts), and
+    then SIGTERM would not clean up as it does without Ray (the CLI's `Terminated`)."""
+    if threading.current_thread() is not threading.main_thread():   # only there can it be set
+        yield
+        return
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before if before is not None else signal.SIG_DFL)
 
 
 def make_engine(options: CityOptions) -> LocalEngine | RayEngine:

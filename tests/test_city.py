@@ -216,6 +216,23 @@ def test_a_killed_run_resumes_with_the_logs_it_finished(local_city, logs, tmp_pa
     assert again["logs"]["built"] == 3
 
 
+def test_starting_ray_leaves_the_sigterm_handler_as_it_was():
+    # `ray.init` installs its own SIGTERM handlers (Python's `sys.exit(15)`, and a C++ one
+    # that aborts); without ours back, SIGTERM would not clean up a city build.
+    from hdmap.city import _signal_handlers_kept
+
+    def ours(signum, frame):
+        pass
+
+    before = signal.signal(signal.SIGTERM, ours)
+    try:
+        with _signal_handlers_kept():
+            signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(signum))   # as ray.init does
+        assert signal.getsignal(signal.SIGTERM) is ours
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
 def test_bad_options_are_refused():
     with pytest.raises(ConfigError, match="--engine"):
         CityOptions(engine="spark")

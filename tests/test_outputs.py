@@ -260,6 +260,27 @@ def test_sigterm_cleans_up_like_ctrl_c(sim_log, tmp_path):
     assert not out.exists() and hidden_siblings(out) == []
 
 
+def test_sigterm_that_surfaces_inside_another_error_still_exits_as_terminated(monkeypatch, capsys):
+    # Raised inside an extension's callback (Ray's, while it waits for a task), the
+    # signal's exception can reach the CLI as the cause of a SystemError.
+    import hdmap.cli.main as cli_main
+
+    def waits_in_ray(obj):
+        try:
+            raise cli_main.Terminated
+        except cli_main.Terminated as err:
+            raise SystemError("<built-in method __new__> returned a result with an exception set") from err
+
+    monkeypatch.setattr(cli_main, "cli", waits_in_ray)
+    with pytest.raises(SystemExit) as exited:
+        cli_main.main()
+    assert exited.value.code == 128 + signal.SIGTERM and "terminated (SIGTERM)" in capsys.readouterr().err
+    monkeypatch.setattr(cli_main, "cli", lambda obj: (_ for _ in ()).throw(SystemError("a real one")))
+    with pytest.raises(SystemError, match="a real one"):
+        cli_main.main()
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def test_after_kill_9_the_next_run_removes_the_staging_folder_and_says_so(sim_log, tmp_path):
     out = tmp_path / "map"
     build = _start_build(sim_log, out)
