@@ -29,27 +29,21 @@ else:
     import hdmap  # noqa: F401 - before torch, so that its PASSIVE wait policy reaches libgomp
 
 import argparse
+import contextlib
 import json
-import multiprocessing as mp
 import os
 import platform
 import time
 
 import numpy as np
 import torch
+from busy import one_busy_process
 
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER
 from hdmap.model import FTVP, load_model_config
 from hdmap.pipeline import ordered_map
 from hdmap.predict import InputWarp, Predictor, images_to_tensor
 from hdmap.threads import configure_threads
-
-
-def busy(stop) -> None:
-    """One core's worth of competing work: elementwise numpy (no BLAS threads)."""
-    x = np.random.default_rng(0).random(100_000)
-    while not stop.is_set():
-        x = np.sin(x) + 1.0
 
 
 def time_frames(predictor: Predictor, threads: int, frames: int, warmup: int = 2) -> list[float]:
@@ -130,22 +124,12 @@ def main() -> None:
                                                                 streams=args.streams)
     modes = ["idle", "load"] if args.load else ["idle"]
     times: dict[tuple[str, str, str], list[float]] = {(m, b, n): [] for m in modes for b, n in predictors}
-    ctx = mp.get_context("spawn")
     for _ in range(args.rounds):
         for mode in modes:
-            stop, worker = ctx.Event(), None
-            if mode == "load":
-                worker = ctx.Process(target=busy, args=(stop,), daemon=True)
-                worker.start()
-                time.sleep(0.5)
-            try:
+            with one_busy_process() if mode == "load" else contextlib.nullcontext():
                 for (b, n), predictor in predictors.items():
                     times[(mode, b, n)] += (time_streams(predictor, args.frames) if "x" in n
                                             else time_frames(predictor, int(n[:-1]), args.frames))
-            finally:
-                if worker is not None:
-                    stop.set()
-                    worker.join()
     results = {f"{m}/{b}/{n}": summary(t) for (m, b, n), t in times.items()}
     med = {k: v["median_ms"] for k, v in results.items()}
     ratios = {}

@@ -19,20 +19,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import time
 
 import numpy as np
 import torch
+from busy import one_busy_process
 
 from hdmap.metrics import SegmentationMetrics
-
-
-def busy(stop) -> None:
-    """One core's worth of competing work: elementwise numpy (no BLAS threads)."""
-    x = np.random.default_rng(0).random(100_000)
-    while not stop.is_set():
-        x = np.sin(x) + 1.0
 
 
 def _sync(device: torch.device) -> None:
@@ -82,14 +75,8 @@ def main() -> None:
     result = {"device": args.device, "threads": torch.get_num_threads(), "batch_size": args.batch_size,
               "idle": score(batches, args.rounds, device)}
     if not args.no_load:
-        stop = multiprocessing.Event()
-        spinner = multiprocessing.Process(target=busy, args=(stop,), daemon=True)
-        spinner.start()
-        try:
+        with one_busy_process():
             result["with_one_busy_process"] = score(batches, args.rounds, device)
-        finally:
-            stop.set()
-            spinner.join()
     print(json.dumps(result, indent=1))
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import sys
 import tempfile
 import time
@@ -31,13 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-
-def busy(stop) -> None:
-    """One core's worth of competing work: elementwise numpy (no BLAS threads)."""
-    x = np.random.default_rng(0).random(100_000)
-    while not stop.is_set():
-        x = np.sin(x) + 1.0
+from busy import one_busy_process
 
 
 def _sync(device: torch.device) -> None:
@@ -111,15 +104,9 @@ def main() -> None:
         result: dict = {"frames": len(frames), "device": str(device), "threads": 1,
                         "idle": [time_placements(frames, b, args.rounds, device) for b in args.batch_size]}
         if not args.no_load:
-            stop = multiprocessing.Event()
-            spinner = multiprocessing.Process(target=busy, args=(stop,), daemon=True)
-            spinner.start()
-            try:
+            with one_busy_process():
                 result["with_one_busy_process"] = [time_placements(frames, b, args.rounds, device)
                                                    for b in args.batch_size]
-            finally:
-                stop.set()
-                spinner.join()
     json.dump(result, sys.stdout, indent=1)
     print()
 
