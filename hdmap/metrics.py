@@ -35,6 +35,24 @@ class _ClassStats:
     side_fp: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=np.int64))  # (left, right)
     side_fn: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=np.int64))
 
+    def add_frame(self, tp: int, fp: int, fn: int, side_fp: tuple[int, int], side_fn: tuple[int, int]) -> None:
+        """One frame's visible counts: (left, right) for the sides; a frame without visible
+        foreground scores 1 in the paper protocol."""
+        self.tp, self.fp, self.fn = self.tp + tp, self.fp + fp, self.fn + fn
+        self.side_fp += side_fp
+        self.side_fn += side_fn
+        if tp + fn == 0:
+            self.image_iou.append(1.0)
+            self.image_precision.append(1.0)
+        else:
+            self.image_iou.append(tp / (tp + fp + fn))
+            self.image_precision.append(tp / (tp + fp) if tp + fp else 0.0)
+
+    def add_histogram(self, counts: np.ndarray) -> None:
+        """Counts of (bin, truth) cells, at index 2 * bin + truth (a last, dropped bin beyond)."""
+        self.positives += counts[1:2 * BINS:2]
+        self.negatives += counts[0:2 * BINS:2]
+
 
 def average_precision(positives: np.ndarray, negatives: np.ndarray) -> float:
     """AP from score histograms (bin i holds scores in [i/B, (i+1)/B)): the
@@ -72,24 +90,15 @@ class SegmentationMetrics:
             s = self._stats[name]
             pred, m = p >= self.threshold, m.astype(bool)
             false, missed = pred & ~m & visible, ~pred & m & visible
-            tp = int(np.count_nonzero(pred & m & visible))
-            fp, fn = int(np.count_nonzero(false)), int(np.count_nonzero(missed))
-            s.tp, s.fp, s.fn = s.tp + tp, s.fp + fp, s.fn + fn
-            s.side_fp += [np.count_nonzero(false[:, left]), np.count_nonzero(false[:, right])]
-            s.side_fn += [np.count_nonzero(missed[:, left]), np.count_nonzero(missed[:, right])]
+            s.add_frame(int(np.count_nonzero(pred & m & visible)), int(np.count_nonzero(false)),
+                        int(np.count_nonzero(missed)),
+                        (np.count_nonzero(false[:, left]), np.count_nonzero(false[:, right])),
+                        (np.count_nonzero(missed[:, left]), np.count_nonzero(missed[:, right])))
             # One histogram of (bin, truth) over all cells, those outside `visible` in a last
             # bin that is dropped: gathering the visible cells first took 4x as long.
             index = np.clip((p * BINS).astype(np.int64), 0, BINS - 1) * 2 + m
             index[~visible] = 2 * BINS
-            counts = np.bincount(index.ravel(), minlength=2 * BINS + 1)
-            s.positives += counts[1:2 * BINS:2]
-            s.negatives += counts[0:2 * BINS:2]
-            if tp + fn == 0:                               # no visible foreground
-                s.image_iou.append(1.0)
-                s.image_precision.append(1.0)
-            else:
-                s.image_iou.append(tp / (tp + fp + fn))
-                s.image_precision.append(tp / (tp + fp) if tp + fp else 0.0)
+            s.add_histogram(np.bincount(index.ravel(), minlength=2 * BINS + 1))
 
     def update_batch(self, probabilities: torch.Tensor, masks: torch.Tensor, visible: torch.Tensor) -> None:
         """`update` with each frame of a batch, counted where the tensors lie: on a
@@ -127,14 +136,9 @@ class SegmentationMetrics:
         self.frames += frames
         for c, name in enumerate(self.classes):
             s = self._stats[name]
-            s.positives += hist[c, 1:2 * BINS:2]
-            s.negatives += hist[c, 0:2 * BINS:2]
+            s.add_histogram(hist[c])
             for tp, fp, fn, fp_left, fp_right, fn_left, fn_right in counts[:, c].tolist():
-                s.tp, s.fp, s.fn = s.tp + tp, s.fp + fp, s.fn + fn
-                s.side_fp += [fp_left, fp_right]
-                s.side_fn += [fn_left, fn_right]
-                s.image_iou.append(1.0 if tp + fn == 0 else tp / (tp + fp + fn))
-                s.image_precision.append(1.0 if tp + fn == 0 else (tp / (tp + fp) if tp + fp else 0.0))
+                s.add_frame(tp, fp, fn, (fp_left, fp_right), (fn_left, fn_right))
 
     def merge(self, other: SegmentationMetrics) -> None:
         """Add the frames `other` accumulated (same classes and threshold), as if they had
