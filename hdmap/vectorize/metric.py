@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import shapely
@@ -358,8 +358,8 @@ class LaneMatcher:
     def __init__(self, truth: MapVectors, classes: tuple[str, ...] = ("lane_white", "lane_yellow")):
         self.lanes = tuple(c for c in ("lane_white", "lane_yellow") if c in classes)
         self.truths = [x for x in instances(MapVectors(truth.lane_lines, [], [])) if x.cls in self.lanes]
-        # {a line's points: [(piece, window, resampled points, (distance, truth) of its window)]}
-        self._measured: dict[bytes, list[tuple[LineString, tuple[int, int], np.ndarray, list]]] = {}
+        # {a line's points: [(a piece of it, unlabelled; (distance, truth) of its window)]}
+        self._measured: dict[bytes, list[tuple[Instance, list[tuple[float, int]]]]] = {}
 
     def sums(self, lines: Sequence[LaneLine]) -> AttributeSums:
         """The `AttributeSums` of `lines` (those of the matcher's classes) against the truth."""
@@ -367,17 +367,16 @@ class LaneMatcher:
         for ln in lines:
             if ln.cls not in self.lanes:
                 continue
-            for piece, window, points, candidates in self._pieces(ln.points_m):
-                preds.append(Instance(piece, points, ln.cls, ln.score, window, ln.color, ln.style))
+            for piece, candidates in self._pieces(ln.points_m):
+                preds.append(replace(piece, cls=ln.cls, score=ln.score, color=ln.color, style=ln.style))
                 distances.append(candidates)
         return attribute_sums(preds, self.truths, distances=distances)
 
-    def _pieces(self, xy: np.ndarray) -> list[tuple[LineString, tuple[int, int], np.ndarray, list]]:
+    def _pieces(self, xy: np.ndarray) -> list[tuple[Instance, list[tuple[float, int]]]]:
         key = np.ascontiguousarray(xy, np.float64).tobytes()
         if key not in self._measured:
             pieces = [Instance(g, resample(np.asarray(g.coords)), "", 0.0, w) for g, w in _pieces(xy)]
-            self._measured[key] = [(p.line, p.window, p.points, candidates)
-                                   for p, candidates in zip(pieces, _distances(pieces, self.truths), strict=True)]
+            self._measured[key] = list(zip(pieces, _distances(pieces, self.truths), strict=True))
         return self._measured[key]
 
 
