@@ -359,6 +359,7 @@ def _build_one_city(city: str, logs: list[LogEntry], out: Path, options: CityOpt
         build_options = replace(options.build, formats=LOG_FORMATS, threads=engine.cpus)
         todo = []
         for e in logs:
+            OutputFolder(logs_dir / e.log_id).tidy()    # what a run killed after publishing it left
             if state_is_complete(logs_dir / e.log_id, build_options):
                 per_log[e.log_id]["status"] = "reused"
             else:

@@ -16,6 +16,9 @@ Every command that writes a folder (`build sequence`, `export`, `merge`, `demo`)
   the next run puts it back before it does anything else, and says so. A staging folder left
   by a killed run is removed by the next run (which holds the lock, so it is stale), and it
   says so too.
+- A run killed after publishing leaves its lock file (and may leave `.NAME.old`): the next
+  run that writes NAME, or that reuses it as it is (`tidy`: a city's finished logs), takes
+  the lock, removes them and releases it.
 - Errors of the file system (disk full, read-only, not a folder, permission denied) become
   one `OutputError` naming the path.
 """
@@ -222,6 +225,22 @@ class OutputFolder:
                 raise
             raise converted from err
         return self.staging
+
+    def tidy(self) -> None:
+        """For an output kept as it is (a city's finished log, reused): take its lock,
+        recover what a killed run left beside it (as `open` does), and release the lock,
+        which also removes the lock file of a run killed after publishing.
+
+        Raises:
+            OutputError: another run holds the lock, or the file system refused.
+        """
+        try:
+            with FileLock(self.lock_path, what=str(self.out)):
+                self._recover()
+        except OutputError:
+            raise
+        except OSError as err:
+            raise as_output_error(err, self.out, any_errno=True) from err
 
     def _recover(self) -> None:
         carried = [name for name in self.keep if (self.staging / name).is_dir()]

@@ -216,6 +216,20 @@ def test_a_killed_run_resumes_with_the_logs_it_finished(local_city, logs, tmp_pa
     assert again["logs"]["built"] == 3
 
 
+def test_a_log_reused_after_a_kill_that_followed_its_publishing_leaves_nothing_behind(local_city, logs, tmp_path):
+    # A run killed between publishing a log and releasing its lock leaves the lock file (and
+    # maybe the log's previous output, moved aside); the next run reuses the log and tidies.
+    city_dir, _ = local_city
+    out = tmp_path / "out"
+    shutil.copytree(city_dir.parent, out)
+    logs_dir = out / f"SIM-{SEED}" / "logs"
+    (logs_dir / ".drive-1.lock").write_text("12345")
+    (logs_dir / ".drive-2.old").mkdir()
+    report = build_city([logs / "split"], out, options(), progress=False)
+    assert report["cities"][f"SIM-{SEED}"]["logs"]["reused"] == 3
+    assert not [p.name for p in out.rglob(".*") if p.name.endswith((".partial", ".lock", ".old"))]
+
+
 def test_starting_ray_leaves_the_sigterm_handler_as_it_was():
     # `ray.init` installs its own SIGTERM handlers (Python's `sys.exit(15)`, and a C++ one
     # that aborts); without ours back, SIGTERM would not clean up a city build.

@@ -167,6 +167,25 @@ def test_a_stale_staging_folder_is_removed_and_reported(sim_log, tmp_path, caplo
     assert "left by a run that was killed" in caplog.text
 
 
+def test_tidy_removes_what_a_run_killed_after_publishing_left_and_keeps_the_output(tmp_path):
+    out = tmp_path / "map"
+    with OutputFolder(out) as run:
+        (run.staging / "map.png").write_bytes(b"kept")
+        run.publish({"map": {}})
+    before = tree(out)
+    # As if killed after the renames: its lock file (the kernel released the lock) and the
+    # previous output it had moved aside are still there.
+    out.with_name(".map.lock").write_text("12345")
+    out.with_name(".map.old").mkdir()
+    OutputFolder(out).tidy()
+    assert tree(out) == before and hidden_siblings(out) == []
+    # A run that holds the lock is never tidied away.
+    with OutputFolder(out):
+        with pytest.raises(OutputError, match="another hdmap run is writing it"):
+            OutputFolder(out).tidy()
+        assert out.with_name(".map.lock").exists()
+
+
 def test_a_second_run_into_the_same_output_is_refused_at_once(sim_log, tmp_path):
     out = tmp_path / "map"
     with OutputFolder(out) as first:
