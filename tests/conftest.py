@@ -7,6 +7,7 @@ The shared data lives next to the project, at `<project root>/../shared/data` (s
 
 from __future__ import annotations
 
+import atexit
 import os
 import shutil
 import tempfile
@@ -27,8 +28,11 @@ settings.register_profile("hdmap", deadline=None)
 settings.load_profile("hdmap")
 
 # The ONNX export cache (hdmap.backends) of tests goes to a folder of the test session, not
-# to the user's ~/.cache; subprocesses started by tests inherit it.
-os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="hdmap-test-cache-")
+# to the user's ~/.cache; subprocesses started by tests inherit it. Removed when the session's
+# process exits (each xdist worker has its own): left behind, every run kept 50-170 MB.
+TEST_CACHE = tempfile.mkdtemp(prefix="hdmap-test-cache-")
+os.environ["XDG_CACHE_HOME"] = TEST_CACHE
+atexit.register(shutil.rmtree, TEST_CACHE, ignore_errors=True)
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = PROJECT_ROOT.parent / "shared" / "data"
