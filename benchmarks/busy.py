@@ -1,4 +1,4 @@
-"""One competing busy process for the benchmarks' rounds "beside a busy process": the
+"""Competing busy processes for the benchmarks' rounds "beside a busy process": the
 shared, noisy machine that hdmap's defaults must hold up on (README, Threads)."""
 
 from __future__ import annotations
@@ -19,16 +19,23 @@ def busy(stop) -> None:
 
 
 @contextmanager
-def one_busy_process(settle_s: float = 0.5) -> Iterator[None]:
-    """Run the block beside one busy process (spawned, so it holds no copy of the
+def busy_processes(count: int = 1, settle_s: float = 0.5) -> Iterator[None]:
+    """Run the block beside `count` busy processes (spawned, so they hold no copy of the
     benchmark's state), started `settle_s` before the block and stopped after it."""
     ctx = multiprocessing.get_context("spawn")
     stop = ctx.Event()
-    worker = ctx.Process(target=busy, args=(stop,), daemon=True)
-    worker.start()
-    time.sleep(settle_s)
+    workers = [ctx.Process(target=busy, args=(stop,), daemon=True) for _ in range(count)]
+    for worker in workers:
+        worker.start()
+    time.sleep(settle_s if count else 0.0)
     try:
         yield
     finally:
         stop.set()
-        worker.join()
+        for worker in workers:
+            worker.join()
+
+
+def one_busy_process(settle_s: float = 0.5):
+    """`busy_processes(1)`: the benchmarks' rounds "beside a busy process"."""
+    return busy_processes(1, settle_s)

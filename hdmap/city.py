@@ -67,6 +67,10 @@ LOG_FORMATS = ("png",)  # a log's own folder: its state, and a picture to look a
 # The options a finished log's state must have been built with to be reused.
 STATE_OPTIONS = ("camera", "every", "bev_source", "classes", "origin", "fusion")
 RAY_OBJECT_STORE_BYTES = 256 * 2**20  # the tasks pass paths, not arrays: a small store suffices
+# Ray starts its workers at nice 15, and they do all of a build's work: beside two busy
+# processes on 2 cores each got about 4 % of a core, and 3 logs took 208 s instead of 6.9 s
+# (13 s at nice 0). A local instance's workers share the cores as any process does.
+RAY_LOCAL_SYSTEM_CONFIG = {"worker_niceness": 0}
 
 
 @dataclass(frozen=True)
@@ -205,9 +209,7 @@ class RayEngine:
         t0 = time.perf_counter()
         self._started = not ray.is_initialized()
         if self._started:
-            local = {} if address else {"num_cpus": available_cores(), "object_store_memory": RAY_OBJECT_STORE_BYTES}
-            with _signal_handlers_kept():
-                ray.init(address=address, include_dashboard=False, configure_logging=False, **local)
+            start_ray(address)
         total = max(1, int(ray.cluster_resources().get("CPU", 1)))
         self.cpus = min(threads, total)
         self.workers = workers or max(1, total // self.cpus)
@@ -247,6 +249,19 @@ class RayEngine:
 
         if self._started:
             ray.shutdown()
+
+
+def start_ray(address: str | None = None) -> None:
+    """Start Ray as hdmap uses it: a local instance on the cores this process may use, with
+    a small object store and its workers at nice 0 (`RAY_LOCAL_SYSTEM_CONFIG`), or, with
+    `address`, connect to that cluster (its workers' niceness is the cluster's own: start it
+    with `RAY_worker_niceness=0 ray start ...` to have the same). SIGTERM keeps its handler."""
+    import ray
+
+    local = {} if address else {"num_cpus": available_cores(), "object_store_memory": RAY_OBJECT_STORE_BYTES,
+                                "_system_config": RAY_LOCAL_SYSTEM_CONFIG}
+    with _signal_handlers_kept():
+        ray.init(address=address, include_dashboard=False, configure_logging=False, **local)
 
 
 @contextmanager

@@ -17,7 +17,7 @@ import pytest
 import rasterio
 
 from hdmap.build import BuildOptions, export_states
-from hdmap.city import CityOptions, build_city, find_logs, group_by_city
+from hdmap.city import CityOptions, build_city, find_logs, group_by_city, start_ray
 from hdmap.data.simulate.log import SimulationConfig, simulate_log
 from hdmap.errors import ConfigError
 from hdmap.export import FORMATS
@@ -55,8 +55,9 @@ def local_city(logs, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ray_session():
+    """Ray started as `RayEngine` starts it (`start_ray`)."""
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, configure_logging=False, object_store_memory=100 * 2**20)
+    start_ray()
     yield ray
     ray.shutdown()
 
@@ -175,6 +176,13 @@ def test_ray_gives_the_same_map_whatever_the_workers(local_city, logs, ray_sessi
         assert summary["engine"] == "ray" and summary["workers"] == workers
         assert summary["threads_per_worker"] == 1
         assert np.array_equal(tif(out / f"SIM-{SEED}" / "map.tif"), expected, equal_nan=True)
+
+
+def test_ray_workers_share_the_cores_as_any_process_does(ray_session):
+    # Ray's default starts workers at nice 15, and beside busy processes they starved: 3 logs
+    # took 208 s instead of 13 s beside two busy processes on 2 cores.
+    niceness = ray_session.get(ray_session.remote(lambda: os.nice(0)).remote())
+    assert niceness == os.nice(0)
 
 
 def test_a_failing_log_is_retried_reported_and_the_others_mapped(logs, ray_session, tmp_path):
