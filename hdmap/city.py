@@ -71,6 +71,7 @@ RAY_OBJECT_STORE_BYTES = 256 * 2**20  # the tasks pass paths, not arrays: a smal
 # processes on 2 cores each got about 4 % of a core, and 3 logs took 208 s instead of 6.9 s
 # (13 s at nice 0). A local instance's workers share the cores as any process does.
 RAY_LOCAL_SYSTEM_CONFIG = {"worker_niceness": 0}
+RAY_NO_FAILURE_HANDLER = "RAY_DISABLE_FAILURE_SIGNAL_HANDLER"   # read by ray._raylet when a core worker starts
 
 
 @dataclass(frozen=True)
@@ -208,14 +209,18 @@ class RayEngine:
 
         t0 = time.perf_counter()
         self._started = not ray.is_initialized()
-        if self._started:
-            start_ray(address)
-        total = max(1, int(ray.cluster_resources().get("CPU", 1)))
-        self.cpus = min(threads, total)
-        self.workers = workers or max(1, total // self.cpus)
-        # Start the workers and load hdmap in them: start-up, not build time.
-        warm = ray.remote(num_cpus=self.cpus)(_warm_task)
-        ray.get([warm.remote() for _ in range(self.workers)])
+        try:
+            if self._started:
+                start_ray(address)
+            total = max(1, int(ray.cluster_resources().get("CPU", 1)))
+            self.cpus = min(threads, total)
+            self.workers = workers or max(1, total // self.cpus)
+            # Start the workers and load hdmap in them: start-up, not build time.
+            warm = ray.remote(num_cpus=self.cpus)(_warm_task)
+            ray.get([warm.remote() for _ in range(self.workers)])
+        except BaseException:     # a SIGTERM held while Ray started lands here too
+            self.close()
+            raise
         self.startup_s = time.perf_counter() - t0
 
     def run(self, fn: Callable[..., Any], jobs: list[tuple]) -> Iterator[tuple[int, Any]]:
@@ -255,28 +260,51 @@ def start_ray(address: str | None = None) -> None:
     """Start Ray as hdmap uses it: a local instance on the cores this process may use, with
     a small object store and its workers at nice 0 (`RAY_LOCAL_SYSTEM_CONFIG`), or, with
     `address`, connect to that cluster (its workers' niceness is the cluster's own: start it
-    with `RAY_worker_niceness=0 ray start ...` to have the same). SIGTERM keeps its handler."""
+    with `RAY_worker_niceness=0 ray start ...` to have the same). A SIGTERM while Ray
+    starts is held and delivered after (`_sigterm_held`)."""
     import ray
 
     local = {} if address else {"num_cpus": available_cores(), "object_store_memory": RAY_OBJECT_STORE_BYTES,
                                 "_system_config": RAY_LOCAL_SYSTEM_CONFIG}
-    with _signal_handlers_kept():
+    with _sigterm_held():
         ray.init(address=address, include_dashboard=False, configure_logging=False, **local)
 
 
 @contextmanager
-def _signal_handlers_kept() -> Iterator[None]:
-    """Put SIGTERM's handler back as it was after the block. `ray.init` replaces it with its
-    own (in Python, `sys.exit(15)`; in C++, a handler that dumps a stack and aborts), and
-    then SIGTERM would not clean up as it does without Ray (the CLI's `Terminated`)."""
+def _sigterm_held() -> Iterator[None]:
+    """Hold SIGTERM for the block (`ray.init`), then give it to the handler from before.
+
+    `ray.init` installs SIGTERM handlers of its own: in Python `sys.exit(15)` (and, for the
+    local instance it starts, one that kills it), and in C++ a failure handler that dumps a
+    stack and aborts. A SIGTERM while Ray started (by `timeout`, CI, systemd) ended in exit
+    15 or 134 with a stack dump, or left Ray's processes running, instead of exiting 143
+    with hdmap's clean-up. So for the block SIGTERM only sets a flag: Ray's Python
+    handlers are not installed, nor its C++ one in this process (`RAY_DISABLE_FAILURE_
+    SIGNAL_HANDLER`; the local instance's processes inherit the setting, so a crashing
+    worker is reported by Ray without its C++ stack). After the block the handler from
+    before is back and a held SIGTERM is sent again.
+    """
     if threading.current_thread() is not threading.main_thread():   # only there can it be set
         yield
         return
-    before = signal.getsignal(signal.SIGTERM)
+    import ray._private.utils as ray_utils
+
+    held: list[int] = []
+    before = signal.signal(signal.SIGTERM, lambda signum, frame: held.append(signum))
+    set_handler, ray_utils.set_sigterm_handler = ray_utils.set_sigterm_handler, lambda handler: None
+    env_before = os.environ.get(RAY_NO_FAILURE_HANDLER)
+    os.environ[RAY_NO_FAILURE_HANDLER] = "1"
     try:
         yield
     finally:
+        if env_before is None:
+            os.environ.pop(RAY_NO_FAILURE_HANDLER, None)
+        else:
+            os.environ[RAY_NO_FAILURE_HANDLER] = env_before
+        ray_utils.set_sigterm_handler = set_handler
         signal.signal(signal.SIGTERM, before if before is not None else signal.SIG_DFL)
+        if held:
+            os.kill(os.getpid(), signal.SIGTERM)
 
 
 def make_engine(options: CityOptions) -> LocalEngine | RayEngine:

@@ -238,19 +238,32 @@ def test_a_log_reused_after_a_kill_that_followed_its_publishing_leaves_nothing_b
     assert not [p.name for p in out.rglob(".*") if p.name.endswith((".partial", ".lock", ".old"))]
 
 
-def test_starting_ray_leaves_the_sigterm_handler_as_it_was():
+def test_a_sigterm_while_ray_starts_is_held_and_given_to_our_handler_after():
     # `ray.init` installs its own SIGTERM handlers (Python's `sys.exit(15)`, and a C++ one
-    # that aborts); without ours back, SIGTERM would not clean up a city build.
-    from hdmap.city import _signal_handlers_kept
+    # that dumps a stack and aborts): a SIGTERM while Ray started ended in exit 15 or 134,
+    # or left Ray's processes running, instead of hdmap's clean-up (exit 143).
+    pytest.importorskip("ray")
+    import ray._private.utils as ray_utils
+
+    from hdmap.city import RAY_NO_FAILURE_HANDLER, _sigterm_held
+
+    received = []
 
     def ours(signum, frame):
-        pass
+        received.append(signum)
 
+    env_before = os.environ.get(RAY_NO_FAILURE_HANDLER)
     before = signal.signal(signal.SIGTERM, ours)
     try:
-        with _signal_handlers_kept():
-            signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(signum))   # as ray.init does
-        assert signal.getsignal(signal.SIGTERM) is ours
+        with _sigterm_held():
+            ray_utils.set_sigterm_handler(lambda signum, frame: sys.exit(signum))   # as ray.init does
+            assert os.environ[RAY_NO_FAILURE_HANDLER] == "1"      # no C++ handler in this process
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+            assert received == []                                 # held, not lost
+        time.sleep(0.05)
+        assert received == [signal.SIGTERM]                       # then ours, once
+        assert signal.getsignal(signal.SIGTERM) is ours and os.environ.get(RAY_NO_FAILURE_HANDLER) == env_before
     finally:
         signal.signal(signal.SIGTERM, before)
 
