@@ -34,6 +34,16 @@ TEST_CACHE = tempfile.mkdtemp(prefix="hdmap-test-cache-")
 os.environ["XDG_CACHE_HOME"] = TEST_CACHE
 atexit.register(shutil.rmtree, TEST_CACHE, ignore_errors=True)
 
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    """`-n auto` (pyproject.toml): one worker per core this process may use, its CPU
+    affinity (`hdmap.threads.available_cores`); xdist alone counts physical cores where
+    psutil is installed, and ignores the affinity."""
+    from hdmap.threads import available_cores
+
+    return available_cores()
+
+
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = PROJECT_ROOT.parent / "shared" / "data"
 AV2_LOG_ID = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
