@@ -68,8 +68,9 @@ LOG_FORMATS = ("png",)  # a log's own folder: its state, and a picture to look a
 STATE_OPTIONS = ("camera", "every", "bev_source", "classes", "origin", "fusion")
 RAY_OBJECT_STORE_BYTES = 256 * 2**20  # the tasks pass paths, not arrays: a small store suffices
 # Ray starts its workers at nice 15, and they do all of a build's work: beside two busy
-# processes on 2 cores each got about 4 % of a core, and 3 logs took 208 s instead of 6.9 s
-# (13 s at nice 0). A local instance's workers share the cores as any process does.
+# processes on 2 cores each got about 4 % of a core, and a build with 2 workers took 66 s
+# against 4.8 s at nice 0 (benchmarks/city_speed.py --busy 2; idle, the same 2 s). A local
+# instance's workers share the cores as any process does.
 RAY_LOCAL_SYSTEM_CONFIG = {"worker_niceness": 0}
 RAY_NO_FAILURE_HANDLER = "RAY_DISABLE_FAILURE_SIGNAL_HANDLER"   # read by ray._raylet when a core worker starts
 
@@ -279,10 +280,10 @@ def _sigterm_held() -> Iterator[None]:
     stack and aborts. A SIGTERM while Ray started (by `timeout`, CI, systemd) ended in exit
     15 or 134 with a stack dump, or left Ray's processes running, instead of exiting 143
     with hdmap's clean-up. So for the block SIGTERM only sets a flag: Ray's Python
-    handlers are not installed, nor its C++ one in this process (`RAY_DISABLE_FAILURE_
-    SIGNAL_HANDLER`; the local instance's processes inherit the setting, so a crashing
-    worker is reported by Ray without its C++ stack). After the block the handler from
-    before is back and a held SIGTERM is sent again.
+    handlers are not installed, nor its C++ one in this process (`RAY_NO_FAILURE_HANDLER`
+    set to 1; the local instance's processes inherit the setting, so a crashing worker is
+    reported by Ray without its C++ stack). After the block the handler from before is
+    back and a held SIGTERM is sent again.
     """
     if threading.current_thread() is not threading.main_thread():   # only there can it be set
         yield
