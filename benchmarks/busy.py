@@ -35,7 +35,3 @@ def busy_processes(count: int = 1, settle_s: float = 0.5) -> Iterator[None]:
         for worker in workers:
             worker.join()
 
-
-def one_busy_process(settle_s: float = 0.5):
-    """`busy_processes(1)`: the benchmarks' rounds "beside a busy process"."""
-    return busy_processes(1, settle_s)

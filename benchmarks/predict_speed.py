@@ -37,7 +37,7 @@ import time
 
 import numpy as np
 import torch
-from busy import one_busy_process
+from busy import busy_processes
 
 from hdmap.data.simulate.log import AV2_RING_FRONT_CENTER
 from hdmap.model import FTVP, load_model_config
@@ -126,7 +126,7 @@ def main() -> None:
     times: dict[tuple[str, str, str], list[float]] = {(m, b, n): [] for m in modes for b, n in predictors}
     for _ in range(args.rounds):
         for mode in modes:
-            with one_busy_process() if mode == "load" else contextlib.nullcontext():
+            with busy_processes() if mode == "load" else contextlib.nullcontext():
                 for (b, n), predictor in predictors.items():
                     times[(mode, b, n)] += (time_streams(predictor, args.frames) if "x" in n
                                             else time_frames(predictor, int(n[:-1]), args.frames))

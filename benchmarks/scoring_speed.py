@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 import torch
-from busy import one_busy_process
+from busy import busy_processes
 
 from hdmap.metrics import SegmentationMetrics
 
@@ -75,7 +75,7 @@ def main() -> None:
     result = {"device": args.device, "threads": torch.get_num_threads(), "batch_size": args.batch_size,
               "idle": score(batches, args.rounds, device)}
     if not args.no_load:
-        with one_busy_process():
+        with busy_processes():
             result["with_one_busy_process"] = score(batches, args.rounds, device)
     print(json.dumps(result, indent=1))
 

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from busy import one_busy_process
+from busy import busy_processes
 
 
 def _sync(device: torch.device) -> None:
@@ -104,7 +104,7 @@ def main() -> None:
         result: dict = {"frames": len(frames), "device": str(device), "threads": 1,
                         "idle": [time_placements(frames, b, args.rounds, device) for b in args.batch_size]}
         if not args.no_load:
-            with one_busy_process():
+            with busy_processes():
                 result["with_one_busy_process"] = [time_placements(frames, b, args.rounds, device)
                                                    for b in args.batch_size]
     json.dump(result, sys.stdout, indent=1)

@@ -179,8 +179,8 @@ def test_ray_gives_the_same_map_whatever_the_workers(local_city, logs, ray_sessi
 
 
 def test_ray_workers_share_the_cores_as_any_process_does(ray_session):
-    # Ray's default starts workers at nice 15, and beside busy processes they starved: 3 logs
-    # took 208 s instead of 13 s beside two busy processes on 2 cores.
+    # Ray's default starts workers at nice 15, and beside busy processes they starved: beside
+    # two on 2 cores a build took 66 s against 4.8 s at nice 0 (benchmarks/city_speed.py).
     niceness = ray_session.get(ray_session.remote(lambda: os.nice(0)).remote())
     assert niceness == os.nice(0)
 

@@ -356,7 +356,7 @@ class LaneMatcher:
     of their lines are the same lines with other styles."""
 
     def __init__(self, truth: MapVectors, classes: tuple[str, ...] = ("lane_white", "lane_yellow")):
-        self.lanes = tuple(c for c in ("lane_white", "lane_yellow") if c in classes)
+        self.lanes = _lane_classes(classes)
         self.truths = [x for x in instances(MapVectors(truth.lane_lines, [], [])) if x.cls in self.lanes]
         # {a line's points: [(a piece of it, unlabelled; (distance, truth) of its window)]}
         self._measured: dict[bytes, list[tuple[Instance, list[tuple[float, int]]]]] = {}
@@ -380,6 +380,10 @@ class LaneMatcher:
         return self._measured[key]
 
 
+def _lane_classes(classes: tuple[str, ...]) -> tuple[str, ...]:
+    return tuple(c for c in ("lane_white", "lane_yellow") if c in classes)
+
+
 def _lane_sums(preds: list[Instance], truths: list[Instance], classes: tuple[str, ...]) -> AttributeSums:
-    lanes = tuple(c for c in ("lane_white", "lane_yellow") if c in classes)
+    lanes = _lane_classes(classes)
     return attribute_sums([x for x in preds if x.cls in lanes], [x for x in truths if x.cls in lanes])
