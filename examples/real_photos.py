@@ -4,8 +4,8 @@
 
 The photographs (../shared/data/av1/images/ring_front_center_*.jpg, 1920 x 1200) have no
 log of their own; they are placed with the ring_front_center calibration of the Argoverse 1
-test log (same vehicle fleet), undistorted, resampled into the network's input camera and
-predicted. There is no ground truth for them: the picture shows photograph | the input the
+test log (same vehicle fleet), used as published (Argoverse images are already undistorted),
+resampled into the network's input camera and predicted. There is no ground truth for them: the picture shows photograph | the input the
 network sees | its BEV (drivable grey, vehicles blue, cells outside the view dimmed).
 Both photographs come from the argoverse-api documentation and carry its drawn overlays
 (lidar points, cuboids, lane lines), which the network also sees.
@@ -32,18 +32,16 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "examples" / "real_photos.png")
     args = parser.parse_args()
     camera = open_sequence(SHARED / "tracking" / "1", "ring_front_center").camera
-    maps = camera.undistort_maps()
-    undistorted = camera.undistorted()
     predictor = Predictor(backend="torch")
     rows = []
     for path in sorted((SHARED / "images").glob("ring_front_center_*.jpg")):
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        rgb = cv2.remap(bgr, *maps, cv2.INTER_LINEAR)[:, :, ::-1]
-        if rgb.shape[1::-1] != undistorted.size:
-            raise SystemExit(f"{path}: {rgb.shape[1]}x{rgb.shape[0]}, expected {undistorted.size}")
-        net_input = predictor.warp(np.ascontiguousarray(rgb), undistorted)
+        rgb = bgr[:, :, ::-1]
+        if rgb.shape[1::-1] != camera.size:
+            raise SystemExit(f"{path}: {rgb.shape[1]}x{rgb.shape[0]}, expected {camera.size}")
+        net_input = predictor.warp(np.ascontiguousarray(rgb), camera)
         probabilities = predictor.probabilities([net_input])[0]
-        bev = bev_to_rgb(probabilities, predictor.classes, predictor.warp.visible(predictor.grid, undistorted))
+        bev = bev_to_rgb(probabilities, predictor.classes, predictor.warp.visible(predictor.grid, camera))
         h = 256
         photo = cv2.resize(np.ascontiguousarray(rgb), (round(rgb.shape[1] * h / rgb.shape[0]), h),
                            interpolation=cv2.INTER_AREA)

@@ -49,12 +49,13 @@ class CameraFrame:
 
     Attributes:
         timestamp_ns: camera exposure time.
-        image: (H, W, 3) uint8 RGB, undistorted, matching `camera`'s size.
+        image: (H, W, 3) uint8 RGB as stored (Argoverse publishes undistorted images),
+            matching `camera`'s size.
         camera: intrinsics/extrinsics valid for `image`.
         city_SE3_ego: ego pose interpolated at `timestamp_ns`.
         index: position of the frame in its sequence.
-        jpeg: the stored JPEG file of `image` when it is exactly that image (not
-            undistorted), so a recording can keep it instead of encoding it again.
+        jpeg: the stored JPEG file of `image` (None for a PNG), so a recording can keep it
+            instead of encoding it again.
     """
 
     timestamp_ns: int

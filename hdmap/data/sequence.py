@@ -139,7 +139,8 @@ class Sequence:
         root: the log folder.
         format: "argoverse2" or "argoverse1".
         log_id, city: from the log.
-        camera: calibration of the camera as stored (full size, possibly distorted).
+        camera: calibration of the camera as stored (full size; its distortion coefficients are
+            metadata: the images are published undistorted).
         image_paths: (N,) paths of the camera's images, by timestamp; empty for a log opened
             with `require_images=False` that has none.
         timestamps_ns: (N,) int64 strictly increasing image timestamps.
@@ -209,12 +210,9 @@ class Sequence:
         city_SE3_ego = self.trajectory.at(t, self.pose_tolerance_ns)
         bgr, data = read_encoded_image(path)
         camera = self._camera_for(bgr.shape[1], bgr.shape[0], path)
-        # The stored JPEG is the image only where nothing was undistorted.
-        jpeg = data if data.startswith(_JPEG_SOI) and not camera.is_distorted else None
-        if camera.is_distorted:
-            map1, map2 = self._undistort_maps(camera)
-            bgr = cv2.remap(bgr, map1, map2, cv2.INTER_LINEAR)
-            camera = camera.undistorted()
+        # Argoverse images are published undistorted (their k1..k3 are information only):
+        # the image is used as stored, so the stored JPEG is exactly it.
+        jpeg = data if data.startswith(_JPEG_SOI) else None
         rgb = np.ascontiguousarray(bgr[:, :, ::-1])
         return CameraFrame(t, rgb, camera, city_SE3_ego, index, jpeg)
 
@@ -288,9 +286,3 @@ class Sequence:
                 f"{path}: image is {width}x{height}, expected {cam.width_px}x{cam.height_px} "
                 f"(or the same aspect ratio) for camera {cam.name}")
         return cam.resized(width, height)
-
-    def _undistort_maps(self, camera: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
-        cache = self.__dict__.setdefault("_maps", {})
-        if camera.size not in cache:
-            cache[camera.size] = camera.undistort_maps()
-        return cache[camera.size]

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 
 from hdmap.errors import FormatError
@@ -24,8 +23,10 @@ class PinholeCamera:
         fx_px, fy_px, cx_px, cy_px: focal lengths and principal point in pixels.
         width_px, height_px: image size the intrinsics belong to.
         ego_SE3_cam: camera pose in the ego frame (camera frame: x right, y down, z forward).
-        distortion: radial coefficients (k1, k2, k3); zeros for an ideal pinhole. Projection
-            here is distortion-free: readers undistort images before they reach the model.
+        distortion: radial coefficients (k1, k2, k3) as the calibration states them, kept as
+            metadata. Projection here is the pinhole model: Argoverse 1 and 2 publish their
+            images already undistorted, the coefficients for information only
+            (argoverse-api#81, av2-api#219/#226), so images are used as stored.
     """
 
     name: str
@@ -142,11 +143,5 @@ class PinholeCamera:
                        width_px=width_px, height_px=height_px)
 
     def undistorted(self) -> PinholeCamera:
-        """The same camera with its distortion removed (keeping K)."""
+        """The same camera with zero distortion coefficients (keeping K), e.g. for rendered images."""
         return replace(self, distortion=(0.0, 0.0, 0.0))
-
-    def undistort_maps(self) -> tuple[np.ndarray, np.ndarray]:
-        """cv2.remap maps taking a distorted image of this camera to the ideal pinhole one."""
-        k1, k2, k3 = self.distortion
-        coeffs = np.array([k1, k2, 0.0, 0.0, k3])
-        return cv2.initUndistortRectifyMap(self.K, coeffs, None, self.K, self.size, cv2.CV_16SC2)

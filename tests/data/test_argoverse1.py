@@ -69,7 +69,7 @@ def test_frames(av1_log):
     f = frames[0]
     assert f.image.shape == (125, 200, 3)
     cam = f.camera
-    assert cam.size == (200, 125) and not cam.is_distorted
+    assert cam.size == (200, 125) and cam.distortion == seq.camera.distortion  # used as published
     s = 200 / 1920
     assert cam.fx_px == pytest.approx(FX * s)
     assert cam.cx_px == pytest.approx((CX + 0.5) * s - 0.5)

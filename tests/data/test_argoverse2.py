@@ -142,13 +142,12 @@ def test_frame_image_and_rescaled_camera(av2_copy):
     w, h = av2_copy.image_size
     assert frame.image.shape == (h, w, 3) and frame.image.dtype == np.uint8
     assert frame.index == 0 and frame.timestamp_ns == av2_copy.image_timestamps_ns[0]
-    # RGB order: the JPEG was written as RGB (200, 30, 40); the undistorted image keeps
-    # the colour in the middle (its border may be black from the remap).
-    np.testing.assert_allclose(frame.image[h // 2, w // 2], [200, 30, 40], atol=6)
+    # RGB order: the JPEG was written as RGB (200, 30, 40), and is used as stored.
+    np.testing.assert_allclose(frame.image[[0, h // 2, h - 1], [0, w // 2, w - 1]], [[200, 30, 40]] * 3, atol=6)
     cam = frame.camera
     full = seq.camera
     assert cam.size == (w, h)
-    assert not cam.is_distorted  # the reader undistorts
+    assert cam.distortion == full.distortion  # published coefficients kept as metadata only
     sx, sy = w / FULL_W, h / FULL_H
     assert cam.fx_px == pytest.approx(full.fx_px * sx)
     assert cam.fy_px == pytest.approx(full.fy_px * sy)
@@ -758,3 +757,24 @@ def test_skip_kinds(av2_copy, make_jpeg, av2_pose_timestamps):
         (0, "missing_image"), (1, "corrupt_image"), (2, "image_size"), (3, "pose")]
     assert all(s.kind in SKIP_KINDS for s in seq.skipped)
     assert str(av2_copy.image_path(0)) in seq.skipped[0].reason
+
+
+def test_a_known_ground_point_stays_at_its_pinhole_pixel(av2_copy):
+    """Argoverse images are published undistorted: the reader must not undistort them again.
+    A dot drawn where the pinhole model puts a ground point 8 m ahead and 2 m left is read
+    back at that pixel (the shared log's k1..k3 would move it by about 9 % of its distance
+    from the principal point), and the frame's camera projects the point there."""
+    seq = argoverse2.load(av2_copy.root)
+    w, h = av2_copy.image_size
+    cam = seq.camera.resized(w, h)
+    ground_ego = np.array([[8.0, 2.0, 0.0]])
+    (u, v), = np.rint(cam.project_ego(ground_ego)[0]).astype(int)
+    assert 10 < u < w - 10 and h // 2 < v < h - 10
+    image = np.zeros((h, w, 3), np.uint8)
+    cv2.circle(image, (int(u), int(v)), 3, (255, 255, 255), -1)
+    cv2.imwrite(str(av2_copy.image_dir / f"{av2_copy.image_timestamps_ns[0]}.png"), image)
+    (av2_copy.image_dir / f"{av2_copy.image_timestamps_ns[0]}.jpg").unlink()
+    frame = argoverse2.load(av2_copy.root).frame(0)
+    bright = np.argwhere(frame.image[:, :, 0] > 128)
+    np.testing.assert_allclose(bright.mean(axis=0), [v, u], atol=0.5)
+    np.testing.assert_allclose(frame.camera.project_ego(ground_ego)[0][0], [u, v], atol=0.5)

@@ -172,17 +172,3 @@ def test_invalid_intrinsics_are_format_errors(kwargs):
     args.update(kwargs)
     with pytest.raises(FormatError, match="camera bad"):
         PinholeCamera(**args)
-
-
-def test_undistort_maps_follow_the_radial_model(av2_camera):
-    cam = av2_camera.scaled(0.125)
-    map1, _ = cam.undistort_maps()
-    assert map1.shape[:2] == (cam.height_px, cam.width_px)
-    k1, k2, k3 = cam.distortion
-    for u, v in [(10, 10), (cam.width_px - 20, cam.height_px // 2), (cam.width_px // 2, 5)]:
-        x, y = (u - cam.cx_px) / cam.fx_px, (v - cam.cy_px) / cam.fy_px
-        r2 = x * x + y * y
-        f = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
-        src = np.array([cam.fx_px * x * f + cam.cx_px, cam.fy_px * y * f + cam.cy_px])
-        # map1 holds the integer part of the source pixel (CV_16SC2).
-        np.testing.assert_allclose(map1[v, u], src, atol=1.0)
