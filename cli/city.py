@@ -22,6 +22,10 @@ from hdmap.cli.options import (
 )
 from hdmap.export import parse_formats
 
+# Exit status of `build city` when the city maps were written but some input log failed or
+# could not be read (0: every log mapped or left out by --city; 1: an error, nothing mapped).
+EXIT_SOME_LOGS_FAILED = 3
+
 
 @click.command("city")
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
@@ -49,7 +53,10 @@ def city_command(logs, out, engine, address, workers, city, weights, camera, eve
                  origin, fusion_path, threads, as_json) -> None:
     """Build the city maps of LOGS (log folders or folders of logs, e.g. an Argoverse 2
     split): each city's map in DIR/<city>/, each log's state in DIR/<city>/logs/<log_id>/.
-    A rerun reuses the logs already built."""
+    A rerun reuses the logs already built. Every input log is listed in each city's
+    summary.json (built, reused, failed, left out or unreadable, with why). Exit status: 0
+    when every log was mapped (or left out by --city), 3 when the maps were written but
+    some log failed or could not be read, 1 on an error."""
     from hdmap.build import BuildOptions
     from hdmap.city import CityOptions, build_city
 
@@ -60,13 +67,22 @@ def city_command(logs, out, engine, address, workers, city, weights, camera, eve
     report = build_city(list(logs), out, options, progress=not as_json)
     if as_json:
         click.echo(json.dumps(report, indent=2, default=str))
-        return
+    else:
+        _print_report(report, out)
+    if not report["all_mapped"]:
+        raise click.exceptions.Exit(EXIT_SOME_LOGS_FAILED)
+
+
+def _print_report(report: dict, out: Path) -> None:
     for name, s in report["cities"].items():
         n = s["logs"]
-        click.echo(f"{name}: {n['built']} logs built, {n['reused']} reused, {n['failed']} failed "
+        click.echo(f"{name}: not mapped, all {n['total']} logs failed" if s["status"] == "failed" else
+                   f"{name}: {n['built']} logs built, {n['reused']} reused, {n['failed']} failed "
                    f"({s['engine']}, {s['workers']} workers x {s['threads_per_worker']} threads)")
         for failed in s["failed"]:
             click.echo(f"  failed {failed['log_id']}: {failed['error']}")
+        if s["status"] == "failed":
+            continue
         fps = s.get("frames_per_s")
         click.echo(f"  mapped {s['map']['observed_area_m2']:.0f} m2 in {s['map']['tiles']} tiles"
                    + (f", {fps:.1f} frames/s" if fps else "")
@@ -78,3 +94,6 @@ def city_command(logs, out, engine, address, workers, city, weights, camera, eve
         click.echo(f"left out (city {item['city']}): {item['path']}")
     for item in report["unreadable"]:
         click.echo(f"unreadable: {item['path']}: {item['error']}")
+    if not report["all_mapped"]:
+        click.echo(f"not every log was mapped (exit status {EXIT_SOME_LOGS_FAILED}); each input log is "
+                   f"listed in {out}/<city>/summary.json")

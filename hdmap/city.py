@@ -30,6 +30,7 @@ bit whatever the engine and the number of workers (measured: 2 of 8 drives diffe
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -138,7 +139,8 @@ def group_by_city(entries: list[LogEntry], city: str | None = None) -> tuple[dic
     left_out = []
     for e in entries:
         if city is not None and e.city != city:
-            left_out.append({"path": str(e.path), "log_id": e.log_id, "city": e.city})
+            left_out.append({"path": str(e.path), "log_id": e.log_id, "city": e.city,
+                             "reason": f"of city {e.city}; this run maps only --city {city}"})
             continue
         same = [o for o in groups.get(e.city, []) if o.log_id == e.log_id]
         if same:
@@ -337,15 +339,11 @@ class CityFolder(OutputFolder):
 
 
 def _jsonable(value: Any) -> Any:
-    import json
-
     return json.loads(json.dumps(value, default=str))
 
 
 def state_is_complete(folder: Path, options: BuildOptions) -> bool:
     """Whether `folder` holds a finished build of a log with these options (reusable)."""
-    import json
-
     if not is_hdmap_output(folder) or not (folder / STATE_DIR / "map.json").is_file():
         return False
     try:
@@ -369,13 +367,21 @@ def build_city(paths: list[Path], out: Path, options: CityOptions, progress: boo
         options: engine and build options.
         progress: show progress bars.
 
+    Every input log is accounted for in each city's summary: its own logs under "per_log"
+    (built, reused or failed, with the error), the logs of other cities under "left_out"
+    (with the reason), and the logs that could not be opened (whose city is unknown) under
+    "unreadable" (with the error); "inputs" counts them. A city none of whose logs could be
+    mapped is reported (its summary says so, its earlier map, if any, is kept) and the
+    other cities are mapped.
+
     Returns:
         {"out", "cities": {city: its summary (also in out/<city>/summary.json)},
-        "left_out", "unreadable"}.
+        "left_out", "unreadable", "all_mapped": whether every input log was mapped or
+        left out by `options.city` (none failed, none unreadable)}.
 
     Raises:
         MissingFileError: a path is neither a log nor a folder of logs.
-        FormatError: no log to map, or logs that cannot merge.
+        FormatError: no log to map, no log of any city could be mapped, or logs that cannot merge.
     """
     entries, unreadable = find_logs(paths, options.build.camera)
     groups, left_out = group_by_city(entries, options.city)
@@ -385,15 +391,50 @@ def build_city(paths: list[Path], out: Path, options: CityOptions, progress: boo
                           + (f" ({len(unreadable)} unreadable: {unreadable[0]['error']})" if unreadable else ""))
     engine = make_engine(options)
     try:
-        cities = {city: _build_one_city(city, logs, Path(out) / city, options, engine, progress, left_out)
+        cities = {city: _build_one_city(city, logs, Path(out) / city, options, engine, progress, left_out, unreadable)
                   for city, logs in sorted(groups.items())}
     finally:
         engine.close()
-    return {"out": str(out), "cities": cities, "left_out": left_out, "unreadable": unreadable}
+    if all(s.get("status") == "failed" for s in cities.values()):
+        first = next(iter(cities.values()))
+        raise FormatError(f"{out}: no log could be mapped ({sum(s['logs']['failed'] for s in cities.values())} "
+                          f"failed; first: {first['failed'][0]['log_id']}: {first['failed'][0]['error']})")
+    all_mapped = not unreadable and all(s["logs"]["failed"] == 0 for s in cities.values())
+    return {"out": str(out), "cities": cities, "left_out": left_out, "unreadable": unreadable,
+            "all_mapped": all_mapped}
+
+
+def _inputs(logs: dict[str, int], left_out: list[dict], unreadable: list[dict]) -> dict[str, Any]:
+    """The count of every input log, by what became of it (a city's summary's "inputs")."""
+    mapped = logs["built"] + logs["reused"]
+    return {"logs": logs["total"] + len(left_out) + len(unreadable), "mapped": mapped, "failed": logs["failed"],
+            "left_out": len(left_out), "unreadable": len(unreadable),
+            "all_mapped": logs["failed"] == 0 and not unreadable}
+
+
+def _failed_city(city: str, out: Path, logs: list[LogEntry], per_log: dict[str, dict], left_out: list[dict],
+                 unreadable: list[dict]) -> dict[str, Any]:
+    """The summary of a city none of whose logs could be mapped: written as the city's
+    summary.json unless an earlier run published a map there (kept as it was)."""
+    counts = {"total": len(logs), "built": 0, "reused": 0, "failed": len(logs)}
+    summary = {"city": city, "status": "failed", "error": f"no log of city {city} could be mapped",
+               "logs": counts, "inputs": _inputs(counts, left_out, unreadable),
+               "per_log": [per_log[e.log_id] for e in logs],
+               "failed": [{"log_id": p["log_id"], "path": p["path"], "error": p["error"], "attempts": p["attempts"]}
+                          for p in per_log.values()],
+               "left_out": left_out, "unreadable": unreadable}
+    try:
+        published = "map" in json.loads((out / SUMMARY).read_text())
+    except (OSError, ValueError):
+        published = False
+    if not published:
+        write_json(out / SUMMARY, {"output_format": OUTPUT_FORMAT, "output_kind": "city", **summary})
+    log.warning("%s: no log of city %s could be mapped (%d failed)", out, city, len(logs))
+    return summary
 
 
 def _build_one_city(city: str, logs: list[LogEntry], out: Path, options: CityOptions, engine,
-                    progress: bool, left_out: list[dict]) -> dict[str, Any]:
+                    progress: bool, left_out: list[dict], unreadable: list[dict]) -> dict[str, Any]:
     started = time.perf_counter()
     output = CityFolder(out, [e.path for e in logs], "city", keep=(LOGS_DIR,))
     output.open()
@@ -414,8 +455,7 @@ def _build_one_city(city: str, logs: list[LogEntry], out: Path, options: CityOpt
         built_frames = sum(p.get("frames", 0) for p in per_log.values() if p.get("status") == "built")
         done = [e for e in logs if per_log[e.log_id]["status"] in ("built", "reused")]
         if not done:
-            errors = [p.get("error") for p in per_log.values()]
-            raise FormatError(f"{out}: no log of city {city} could be mapped ({len(logs)} failed; first: {errors[0]})")
+            return _failed_city(city, out, logs, per_log, left_out, unreadable)
         t0 = time.perf_counter()
         states = [StateIndex.read(logs_dir / e.log_id) for e in done]
         check_mergeable(states)
@@ -432,16 +472,17 @@ def _build_one_city(city: str, logs: list[LogEntry], out: Path, options: CityOpt
         export_s = time.perf_counter() - t0
         for state in states:
             _add_log_figures(per_log[state.logs[0]], state.folder.parent)
+        counts = {"total": len(logs), "built": sum(p["status"] == "built" for p in per_log.values()),
+                  "reused": sum(p["status"] == "reused" for p in per_log.values()),
+                  "failed": sum(p["status"] == "failed" for p in per_log.values())}
         summary = {
-            "city": city, "engine": engine.name, "workers": engine.workers, "threads_per_worker": engine.cpus,
-            "startup_s": engine.startup_s,
-            "logs": {"total": len(logs), "built": sum(p["status"] == "built" for p in per_log.values()),
-                     "reused": sum(p["status"] == "reused" for p in per_log.values()),
-                     "failed": sum(p["status"] == "failed" for p in per_log.values())},
+            "city": city, "status": "mapped", "engine": engine.name, "workers": engine.workers,
+            "threads_per_worker": engine.cpus, "startup_s": engine.startup_s,
+            "logs": counts, "inputs": _inputs(counts, left_out, unreadable),
             "per_log": [per_log[e.log_id] for e in logs],
             "failed": [{"log_id": p["log_id"], "path": p["path"], "error": p["error"], "attempts": p["attempts"]}
                        for p in per_log.values() if p["status"] == "failed"],
-            "left_out": left_out,
+            "left_out": left_out, "unreadable": unreadable,
             **exported["summary"],
             "frames": {"used": sum(p.get("frames") or 0 for p in per_log.values()), "built": built_frames},
             "frames_per_s": built_frames / build_s if build_s > 0 and built_frames else None,
@@ -522,8 +563,6 @@ def _common_georef(states: list[StateIndex]):
 
 def _add_log_figures(entry: dict[str, Any], folder: Path) -> None:
     """The log's own map figures (from its summary), for comparison with the city's."""
-    import json
-
     summary = json.loads((folder / SUMMARY).read_text())
     entry["frames"] = summary.get("frames", {}).get("used", entry.get("frames"))
     entry["observed_area_m2"] = summary.get("map", {}).get("observed_area_m2")
@@ -534,8 +573,6 @@ def _add_log_figures(entry: dict[str, Any], folder: Path) -> None:
 def _lane_reading(state_folder: Path) -> LaneReading:
     """The lane-line settings a log's build read its weights' paint with (all logs of a
     city are built with the same weights)."""
-    import json
-
     meta = state_folder / "map.json"
     return lane_reading(json.loads(meta.read_text()).get(LINE_SETTINGS_KEY), str(meta))
 

@@ -15,11 +15,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rasterio
+from click.testing import CliRunner
 
 from hdmap.build import BuildOptions, export_states
 from hdmap.city import CityOptions, build_city, find_logs, group_by_city, start_ray
+from hdmap.cli.city import EXIT_SOME_LOGS_FAILED
+from hdmap.cli.main import cli
 from hdmap.data.simulate.log import SimulationConfig, simulate_log
-from hdmap.errors import ConfigError
+from hdmap.errors import ConfigError, FormatError
 from hdmap.export import FORMATS
 
 SMALL = dict(frames=20, fps=10.0, camera_scale=0.1, traffic=3)
@@ -70,9 +73,14 @@ def test_logs_are_grouped_by_city_and_others_left_out(local_city, logs):
     city_dir, report = local_city
     assert list(report["cities"]) == [f"SIM-{SEED}"]
     assert report["left_out"] == [{"path": str((logs / "other" / "drive-9").absolute()), "log_id": "drive-9",
-                                   "city": f"SIM-{OTHER_SEED}"}]
+                                   "city": f"SIM-{OTHER_SEED}",
+                                   "reason": f"of city SIM-{OTHER_SEED}; this run maps only --city SIM-{SEED}"}]
     summary = json.loads((city_dir / "summary.json").read_text())
     assert summary["output_kind"] == "city" and summary["logs"] == {"total": 3, "built": 3, "reused": 0, "failed": 0}
+    # Every input log is in the city's summary: its own three, and the one left out.
+    assert summary["left_out"] == report["left_out"] and summary["unreadable"] == [] and report["all_mapped"]
+    assert summary["inputs"] == {"logs": 4, "mapped": 3, "failed": 0, "left_out": 1, "unreadable": 0,
+                                 "all_mapped": True}
     assert sorted(p.name for p in (city_dir / "logs").iterdir()) == ["drive-1", "drive-2", "drive-3"]
     assert not (city_dir.parent / f"SIM-{OTHER_SEED}").exists()
 
@@ -197,6 +205,40 @@ def test_a_failing_log_is_retried_reported_and_the_others_mapped(logs, ray_sessi
     assert failed["log_id"] == "drive-2" and failed["attempts"] == 2 and "no frame could be used" in failed["error"]
     assert json.loads((tmp_path / "out" / f"SIM-{SEED}" / "summary.json").read_text())["failed"] == [failed]
     assert summary["map"]["observed_area_m2"] > 0
+
+
+def test_an_unreadable_log_is_listed_in_the_summary_and_the_exit_status_says_so(logs, tmp_path):
+    split = tmp_path / "split"
+    shutil.copytree(logs / "split", split)
+    poses = split / "drive-3" / "city_SE3_egovehicle.feather"
+    poses.write_bytes(poses.read_bytes()[:100])
+    out = tmp_path / "out"
+    result = CliRunner().invoke(cli, ["build", "city", str(split), "--out", str(out), "--bev-source", "groundtruth",
+                                      "--formats", "geotiff", "--origin", ",".join(map(str, ORIGIN))])
+    assert result.exit_code == EXIT_SOME_LOGS_FAILED == 3, result.output
+    assert f"unreadable: {split / 'drive-3'}" in result.output and "not every log was mapped" in result.output
+    summary = json.loads((out / f"SIM-{SEED}" / "summary.json").read_text())
+    (unreadable,) = summary["unreadable"]
+    assert unreadable["path"] == str(split / "drive-3") and "city_SE3_egovehicle.feather" in unreadable["error"]
+    assert summary["inputs"] == {"logs": 3, "mapped": 2, "failed": 0, "left_out": 0, "unreadable": 1,
+                                 "all_mapped": False}
+    assert [p["log_id"] for p in summary["per_log"]] == ["drive-1", "drive-2"]
+
+
+def test_a_city_none_of_whose_logs_maps_is_reported_and_the_others_mapped(logs, tmp_path):
+    other = tmp_path / "other"
+    shutil.copytree(logs / "other", other)
+    for jpg in other.rglob("*.jpg"):
+        jpg.write_bytes(b"not a jpeg")
+    out = tmp_path / "out"
+    report = build_city([logs / "split", other], out, options(retries=0), progress=False)
+    assert not report["all_mapped"]
+    assert report["cities"][f"SIM-{SEED}"]["status"] == "mapped"
+    failed = json.loads((out / f"SIM-{OTHER_SEED}" / "summary.json").read_text())
+    assert failed["status"] == "failed" and failed["logs"] == {"total": 1, "built": 0, "reused": 0, "failed": 1}
+    assert failed["failed"][0]["log_id"] == "drive-9" and "no frame could be used" in failed["failed"][0]["error"]
+    with pytest.raises(FormatError, match="no log could be mapped"):
+        build_city([other], tmp_path / "out2", options(retries=0), progress=False)
 
 
 def test_a_killed_run_resumes_with_the_logs_it_finished(local_city, logs, tmp_path):
