@@ -7,7 +7,8 @@ Every command that writes a folder (`build sequence`, `export`, `merge`, `demo`)
   `summary.json`, which carries the tag `"output_format": "hdmap-output/1"` (outputs written
   before the tag existed by a `summary.json` with `outputs` and `map` beside
   `map_state/map.json`). A non-empty folder without it, a file, an input of
-  the run, or a folder that contains an input is refused before any work starts.
+  the run, a folder that contains an input, or a folder inside an input (`LOG/maps`) is
+  refused before any work starts.
 - One run at a time per output: a lock file `.NAME.lock` beside the output (flock, released
   by the kernel when the process dies) makes a second run fail at once.
 - Work is staged in `.NAME.partial` beside the output and published by renames: the earlier
@@ -153,7 +154,8 @@ class OutputFolder:
 
     Args:
         out: the folder to write.
-        inputs: files and folders the run reads; `out` may be none of them and contain none.
+        inputs: files and folders the run reads; `out` may be none of them, contain none
+            and lie inside none.
         kind: what writes it ("build", "export", "merge", ...), recorded in its summary.
         keep: subfolders of an earlier output that live on in the new one (a city's
             per-log states): moved into the staging folder just before the renames, and
@@ -184,6 +186,10 @@ class OutputFolder:
             if _contains(target, resolved):
                 what = "is" if resolved == target else "contains"
                 raise OutputError(f"--out {out} {what} an input of this run ({path}); choose another folder")
+            if _contains(resolved, target):
+                # Written into a log, the maps would be met by a later glob over the dataset.
+                raise OutputError(f"--out {out} is inside an input of this run ({path}): hdmap does not write "
+                                  f"into its inputs; choose a folder outside it")
         if out.is_symlink():
             raise OutputError(f"--out {out} is a symbolic link; hdmap replaces only folders it wrote")
         if out.exists() and not out.is_dir():

@@ -60,6 +60,15 @@ def test_the_input_log_and_its_parents_are_refused(sim_log):
     assert tree(sim_log) == before
 
 
+def test_a_folder_inside_the_input_log_is_refused(sim_log):
+    before = tree(sim_log)
+    result = invoke("build", "sequence", str(sim_log), "--bev-source", "groundtruth", "--out", str(sim_log / "maps"))
+    assert result.exit_code == 1 and "inside an input of this run" in result.output, result.output
+    city = invoke("build", "city", str(sim_log), "--bev-source", "groundtruth", "--out", str(sim_log / "maps"))
+    assert city.exit_code == 1 and "inside an input of this run" in city.output, city.output
+    assert tree(sim_log) == before and not (sim_log / "maps").exists()
+
+
 def test_a_file_is_refused(sim_log, tmp_path):
     target = tmp_path / "notes.txt"
     target.write_text("keep me")
