@@ -36,6 +36,7 @@ import copy
 import json
 import os
 import platform
+import sys
 import time
 
 import numpy as np
@@ -107,7 +108,8 @@ def runners(model: FTVP, variants: list[str], threads: list[int]) -> dict[str, d
     if "onnx" in variants:
         t = time.perf_counter()
         data = export_onnx(model)
-        print(f"# {model.config.name}: ONNX export and check {time.perf_counter() - t:.1f} s", flush=True)
+        print(f"{model.config.name}: ONNX export and check {time.perf_counter() - t:.1f} s",
+              file=sys.stderr, flush=True)
         out["onnx"] = {n: OnnxBackend(data, n) for n in threads}
     return out
 

@@ -13,13 +13,15 @@ line between two opposing lanes is one solid line (1) or dashed or double (0). S
 "grid" worlds, N "varied" worlds, N "detailed" worlds (all driven by the simulator's own
 routes) and the real log's map with its own poses. Writes `stats.json`, `stats.md` (a
 table of medians and ranges) and `stats.png` (histograms: grid blue, varied orange,
-detailed green, Argoverse 2 black) into `--out`, and prints the table.
+detailed green, Argoverse 2 black) into `--out`; prints the statistics as JSON (stats.json's
+content) on stdout and the table on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import cv2
@@ -268,7 +270,8 @@ def main() -> None:
     md = table(sources)
     (args.out / "stats.md").write_text(md + "\n")
     picture(sources, args.out / "stats.png")
-    print(md)
+    print(md, file=sys.stderr)
+    print(json.dumps(sources, indent=1))
 
 
 if __name__ == "__main__":
