@@ -22,6 +22,7 @@ from hdmap.cli.options import (
     classes_option,
     device_option,
     every_option,
+    example,
     formats_option,
     fusion_option,
     json_option,
@@ -61,7 +62,7 @@ def print_report(summary: dict, out: Path) -> None:
     click.echo(f"  outputs in {out}/: " + ", ".join(sorted(k for k in summary["outputs"])))
 
 
-@click.group("build")
+@click.group("build", epilog=example("hdmap build sequence examples/sim-0042 --origin 40.44,-79.99"))
 def build_group() -> None:
     """Build maps."""
 
@@ -69,7 +70,7 @@ def build_group() -> None:
 build_group.add_command(city_command)
 
 
-@build_group.command("sequence")
+@build_group.command("sequence", epilog=example("hdmap build sequence examples/sim-0042 --origin 40.44,-79.99"))
 @click.argument("log", type=click.Path(path_type=Path))
 @weights_option
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="Output folder [hdmap-out/<log>].")
@@ -108,7 +109,7 @@ def sequence_command(log, weights, out, camera, every, bev_source, classes, form
         print_report(summary, out)
 
 
-@click.command("export")
+@click.command("export", epilog=example("hdmap export hdmap-out/sim-0042 --formats geotiff --out sim-0042-tif"))
 @click.argument("state", type=click.Path(path_type=Path))
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="Output folder [beside STATE].")
 @formats_option
@@ -124,7 +125,7 @@ def export_command(state, out, formats, origin) -> None:
     print_report(summary, out)
 
 
-@click.command("merge")
+@click.command("merge", epilog=example("hdmap merge hdmap-out/drive-1 hdmap-out/drive-2 --out hdmap-out/both"))
 @click.argument("states", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--out", type=click.Path(path_type=Path), required=True)
 @formats_option
@@ -137,7 +138,7 @@ def merge_command(states, out, formats, origin) -> None:
     print_report(summary, out)
 
 
-@click.command("view")
+@click.command("view", epilog=example("hdmap view hdmap-out/sim-0042"))
 @click.argument("folder", type=click.Path(path_type=Path))
 def view_command(folder) -> None:
     """Open FOLDER/map.rrd (or a .rrd file) in the Rerun viewer."""
@@ -172,7 +173,7 @@ def view_command(folder) -> None:
                f"  - or drop the file onto https://app.rerun.io/version/{rr.__version__}/")
 
 
-@click.command("demo")
+@click.command("demo", epilog=example("hdmap demo --out hdmap-demo --seed 7"))
 @click.option("--out", type=click.Path(path_type=Path), default=Path("hdmap-demo"), show_default=True)
 @click.option("--seed", type=int, default=7, show_default=True)
 @click.option("--frames", type=int, default=150, show_default=True)

@@ -12,6 +12,7 @@ from hdmap.cli.options import (
     camera_option,
     classes_option,
     every_option,
+    example,
     formats_option,
     fusion_option,
     json_option,
@@ -27,7 +28,7 @@ from hdmap.export import parse_formats
 EXIT_SOME_LOGS_FAILED = 3
 
 
-@click.command("city")
+@click.command("city", epilog=example("hdmap build city ../shared/data/av2/val --out city-maps --engine ray"))
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Output folder: one DIR/<city>/ each.")
 @click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True,

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import click
 
-from hdmap.cli.options import backend_option, device_option, json_option, threads_option
+from hdmap.cli.options import backend_option, device_option, example, json_option, threads_option
 
 
-@click.command("eval")
+@click.command("eval", epilog=example("hdmap eval examples/sim-0042 --weights cpu_hdmap --baseline cpu_default"))
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--weights", type=click.Path(path_type=Path), default=None,
               help="Checkpoint (default: the shipped CPU-default weights).")

@@ -6,10 +6,10 @@ import dataclasses
 
 import click
 
-from hdmap.cli.options import camera_option, echo_record, json_option
+from hdmap.cli.options import camera_option, echo_record, example, json_option
 
 
-@click.command("inspect")
+@click.command("inspect", epilog=example("hdmap inspect examples/sim-0042"))
 @click.argument("log", type=click.Path(path_type=str))
 @camera_option
 @json_option

@@ -12,6 +12,7 @@ from hdmap.cli.build import build_group, demo_command, export_command, merge_com
 from hdmap.cli.evaluate import eval_command
 from hdmap.cli.inspect import inspect_command
 from hdmap.cli.model import model_group
+from hdmap.cli.options import example
 from hdmap.cli.simulate import simulate_command
 from hdmap.cli.train import train_command
 from hdmap.errors import HdmapError
@@ -37,7 +38,8 @@ class HdmapGroup(click.Group):
             raise click.ClickException(f"{where}{err.strerror or err}") from err
 
 
-@click.group(cls=HdmapGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=HdmapGroup, context_settings={"help_option_names": ["-h", "--help"]},
+             epilog=example("hdmap build sequence examples/sim-0042 --origin 40.44,-79.99"))
 @click.option("--debug", is_flag=True, help="Show tracebacks of errors.")
 @click.option("-v", "--verbose", is_flag=True, help="More log output.")
 @click.version_option(package_name="hdmap")

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 import click
 
-from hdmap.cli.options import json_option, threads_option
+from hdmap.cli.options import example, json_option, threads_option
 
 if TYPE_CHECKING:  # the commands import torch lazily
     from hdmap.model.ftvp import FTVP
@@ -21,12 +21,12 @@ if TYPE_CHECKING:  # the commands import torch lazily
 PAPER = {"params_m": 24.43, "gflops": 48.04, "fps_titan_xp": 25}
 
 
-@click.group("model")
+@click.group("model", epilog=example("hdmap model info --config cpu_hdmap"))
 def model_group() -> None:
     """Model configs and their cost."""
 
 
-@model_group.command("info")
+@model_group.command("info", epilog=example("hdmap model info --config cpu_hdmap"))
 @click.option("--config", "config_name", default="cpu_default", show_default=True,
               help="Packaged config name (cpu_default, ftvp_paper) or a TOML path.")
 @json_option
@@ -64,7 +64,7 @@ def info_command(config_name: str, as_json: bool) -> None:
                "(1024x1024; counts a multiply-accumulate as one FLOP)")
 
 
-@model_group.command("pack")
+@model_group.command("pack", epilog=example("hdmap model pack runs/mine/best.pt runs/mine-packed.pt"))
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--full", is_flag=True, help="Keep float32 weights (default: float16, half the size).")
@@ -108,7 +108,9 @@ def pack_command(checkpoint: Path, out: Path, full: bool, fitted_from: Path | No
                f"{'float32' if full else 'float16'}")
 
 
-@model_group.command("add-classes")
+@model_group.command("add-classes", epilog=example(
+    "hdmap model add-classes cpu_hdmap --config configs/training/cpu_hdmap_dash.toml --like lane_dashed=lane_white "
+    "--out runs/dash-init.pt"))
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.option("--config", "config_name", required=True,
               help="Model config of the widened network (packaged name or TOML path): CHECKPOINT's, with a larger "
@@ -165,7 +167,8 @@ def _write_reshaped(checkpoint: Path, out: Path, command: str, keep_fitted: bool
     return model, new
 
 
-@model_group.command("add-branch")
+@model_group.command("add-branch", epilog=example(
+    "hdmap model add-branch cpu_hdmap --config configs/training/cpu_hdmap_branch.toml --out runs/branch-init.pt"))
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.option("--config", "config_name", required=True,
               help="Model config of the new network (packaged name or TOML path): CHECKPOINT's, with "
@@ -186,7 +189,8 @@ def add_branch_command(checkpoint: Path, config_name: str, out: Path) -> None:
                f"{new.config.thin_branch_blocks} blocks, {out.stat().st_size / 1e6:.1f} MB")
 
 
-@model_group.command("fit-lines")
+@model_group.command("fit-lines", epilog=example(
+    "hdmap model fit-lines runs/mine-packed.pt data/val --out runs/mine-lines.pt"))
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path),
@@ -243,7 +247,8 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
                f"matched lane line on these logs (was {b['style_accuracy']:.1%})")
 
 
-@model_group.command("calibrate")
+@model_group.command("calibrate", epilog=example(
+    "hdmap model calibrate runs/mine-lines.pt data/val --out runs/mine-calibrated.pt"))
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path),

@@ -10,7 +10,7 @@ import click
 
 from hdmap.config import from_dict, packaged_config, read_toml
 from hdmap.errors import ConfigError, MissingFileError
-from hdmap.export import FORMATS
+from hdmap.export import DEFAULT_FORMATS, FORMATS
 from hdmap.shipped import resolve_weights
 from hdmap.threads import available_cores, check_threads
 
@@ -91,6 +91,11 @@ def parse_origin(text: str | None) -> tuple[float, float] | None:
     return lat, lon
 
 
+def example(*commands: str) -> str:
+    """A command's help epilog: its example commands, kept as written (click's \\b)."""
+    return "\b\nExample:\n" + "\n".join(f"  {c}" for c in commands)
+
+
 def load_fusion_config(path: str | None):
     """The fusion config of `--fusion PATH` (None: configs/fusion.toml), checked on load."""
     from hdmap.mapping.fusion import FusionConfig
@@ -99,8 +104,9 @@ def load_fusion_config(path: str | None):
     return from_dict(FusionConfig, read_toml(source), str(source))
 
 
-formats_option = click.option("--formats", default=",".join(FORMATS), show_default=True,
-                              help="Comma-separated outputs.")
+formats_option = click.option("--formats", default=",".join(DEFAULT_FORMATS), show_default=True,
+                              help=f"Comma-separated outputs, of {','.join(FORMATS)} (web and pmtiles "
+                                   "also write tiles).")
 origin_option = click.option("--origin", default=None, metavar="LAT,LON",
                              help="WGS84 position of the city origin (for logs without a known city, "
                                   "e.g. simulated ones).")

@@ -6,10 +6,11 @@ from pathlib import Path
 
 import click
 
-from hdmap.cli.options import threads_option
+from hdmap.cli.options import example, threads_option
 
 
-@click.command("train")
+@click.command("train", epilog=example(
+    "hdmap train data/train --val data/val --out runs/mine --config cpu_hdmap --epochs 4"))
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--val", "val_logs", multiple=True, required=True, type=click.Path(path_type=Path),
               help="Validation log (or folder of logs); repeatable.")
