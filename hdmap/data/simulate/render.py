@@ -1,4 +1,4 @@
-"""A fast renderer for the front camera: textured ground by homography, boxes by painter.
+"""A fast renderer for one camera: textured ground by homography, boxes by painter.
 
 Everything is drawn in the ego frame on flat ground (ego z = 0), the same assumption the
 BEV ground truth makes, so what the image shows at a ground pixel is what the BEV holds
@@ -306,7 +306,11 @@ class Renderer:
         self.palette = palette
         self.rng = np.random.default_rng(seed)
         self.ego_SE3_bev = BevGrid.ego_SE3_bev(camera)
-        self.rasters = [_GroundRaster(200.0, 100.0, 0.25), _GroundRaster(39.0, 19.5, 0.06)]
+        # A coarse raster out to 200 m and a fine one near the camera, each as wide as the
+        # view at its far edge (at least as wide as ring_front_center's rasters).
+        tan_half = max(camera.cx_px + 0.5, camera.width_px - 0.5 - camera.cx_px) / camera.fx_px
+        self.rasters = [_GroundRaster(200.0, max(100.0, float(np.ceil(200.0 * tan_half))), 0.25),
+                        _GroundRaster(39.0, max(19.5, float(np.ceil(39.0 * tan_half))), 0.06)]
         bev_to_image = camera.ground_homography() @ self.ego_SE3_bev.as_matrix()[[0, 1, 3]][:, [0, 1, 3]]
         self._homographies = [bev_to_image @ np.linalg.inv(r.pixel_from_bev()) for r in self.rasters]
         self._cam_SE3_ego = camera.ego_SE3_cam.inverse()
