@@ -9,6 +9,7 @@ import sys
 import click
 
 from hdmap.cli.build import build_group, demo_command, export_command, merge_command, view_command
+from hdmap.cli.convert import convert_command
 from hdmap.cli.evaluate import eval_command
 from hdmap.cli.inspect import inspect_command
 from hdmap.cli.model import model_group
@@ -54,6 +55,7 @@ def cli(ctx: click.Context, debug: bool, verbose: bool) -> None:
 
 cli.add_command(simulate_command)
 cli.add_command(inspect_command)
+cli.add_command(convert_command)
 cli.add_command(train_command)
 cli.add_command(eval_command)
 cli.add_command(model_group)

@@ -138,6 +138,12 @@ def find_map_file(root: Path) -> Path | None:
     return files[0] if files else None
 
 
+def map_city(path: Path) -> str | None:
+    """The city a map archive's name gives (`..._PIT_city_<n>.json` -> "PIT"), or None."""
+    match = _MAP_NAME.search(Path(path).name)
+    return match.group("city") if match else None
+
+
 def read_vector_map(path: Path) -> VectorMap:
     """The vector map of a map archive JSON (drivable areas, lane segments, crossings).
 
@@ -157,7 +163,9 @@ def read_vector_map(path: Path) -> VectorMap:
             LaneSegment(_typed(s["id"], int), _xyz(s["left_lane_boundary"]), _xyz(s["right_lane_boundary"]),
                         _typed(s.get("left_lane_mark_type", "NONE"), str),
                         _typed(s.get("right_lane_mark_type", "NONE"), str),
-                        _typed(s.get("is_intersection", False), bool), _typed(s.get("lane_type", "VEHICLE"), str))
+                        _typed(s.get("is_intersection", False), bool), _typed(s.get("lane_type", "VEHICLE"), str),
+                        tuple(_typed(j, int) for j in s.get("successors") or ()),
+                        _neighbor(s.get("left_neighbor_id")), _neighbor(s.get("right_neighbor_id")))
             for s in (data.get("lane_segments") or {}).values()]
         crossings = [(_xyz(c["edge1"]), _xyz(c["edge2"]))
                      for c in (data.get("pedestrian_crossings") or {}).values()]
@@ -173,6 +181,10 @@ def _typed(value: object, kind: type) -> object:
     if kind is int and not -(2**63) <= value < 2**63:  # ids end up in int64 arrays
         raise ValueError(f"id {value} does not fit 64 bits")
     return value
+
+
+def _neighbor(value: object) -> int | None:
+    return None if value is None else _typed(value, int)
 
 
 def _xyz(points: list[dict]) -> np.ndarray:
@@ -286,6 +298,10 @@ def write_vector_map(root: Path, log_id: str, city: str, vector_map: VectorMap) 
         return [{"x": round(float(x), 4), "y": round(float(y), 4), "z": round(float(z), 4)}
                 for x, y, z in a]
 
+    predecessors: dict[int, list[int]] = {}
+    for s in vector_map.lane_segments:
+        for j in s.successors:
+            predecessors.setdefault(j, []).append(s.id)
     data = {
         "drivable_areas": {str(i): {"area_boundary": pts(a), "id": i}
                            for i, a in enumerate(vector_map.drivable_areas)},
@@ -293,8 +309,9 @@ def write_vector_map(root: Path, log_id: str, city: str, vector_map: VectorMap) 
             "id": s.id, "is_intersection": s.is_intersection, "lane_type": s.lane_type,
             "left_lane_boundary": pts(s.left_boundary_m), "left_lane_mark_type": s.left_mark_type,
             "right_lane_boundary": pts(s.right_boundary_m),
-            "right_lane_mark_type": s.right_mark_type, "successors": [], "predecessors": [],
-            "right_neighbor_id": None, "left_neighbor_id": None}
+            "right_lane_mark_type": s.right_mark_type, "successors": list(s.successors),
+            "predecessors": predecessors.get(s.id, []),
+            "right_neighbor_id": s.right_neighbor_id, "left_neighbor_id": s.left_neighbor_id}
             for s in vector_map.lane_segments},
         "pedestrian_crossings": {str(i): {"edge1": pts(e1), "edge2": pts(e2), "id": i}
                                  for i, (e1, e2) in enumerate(vector_map.pedestrian_crossings)},

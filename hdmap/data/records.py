@@ -182,6 +182,10 @@ class LaneSegment:
         left_boundary_m, right_boundary_m: (N, 3) polylines.
         left_mark_type, right_mark_type: Argoverse 2 mark types ("DASHED_WHITE", "NONE", ...).
         is_intersection: lies inside an intersection.
+        lane_type: "VEHICLE", "BUS" or "BIKE".
+        successors: ids of the lanes that continue this one (Argoverse 2 `successors`;
+            some may lie outside the log's map).
+        left_neighbor_id, right_neighbor_id: the lane beside it, or None.
     """
 
     id: int
@@ -191,6 +195,9 @@ class LaneSegment:
     right_mark_type: str = "NONE"
     is_intersection: bool = False
     lane_type: str = "VEHICLE"
+    successors: tuple[int, ...] = ()
+    left_neighbor_id: int | None = None
+    right_neighbor_id: int | None = None
 
 
 @dataclass(frozen=True)

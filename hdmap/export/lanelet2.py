@@ -59,16 +59,25 @@ def write_lanelet2(vectors: MapVectors, path: Path, georef: GeoReference) -> dic
     Raises:
         OutputError: lanelet2 could not write the file.
     """
+    llmap = lanelet_map(vectors)
+    write_lanelet_map(llmap, Path(path), georef)
+    return {"line_strings": len(vectors.lane_lines) + len(vectors.road_edges),
+            "crosswalks": len(llmap.laneletLayer)}
+
+
+def write_lanelet_map(llmap, path: Path, georef: GeoReference) -> None:
+    """Write a `lanelet2.core.LaneletMap` in city metres to `path` (OSM XML, WGS84), via a
+    temporary file renamed into place.
+
+    Raises:
+        OutputError: lanelet2 could not write the file.
+    """
     from lanelet2.io import write
 
-    path = Path(path)
     tmp = path.with_name(f".{path.stem}.partial.osm")
-    llmap = lanelet_map(vectors)
     try:
         write(str(tmp), llmap, projector(georef))
     except RuntimeError as err:
         tmp.unlink(missing_ok=True)
         raise OutputError(f"{path}: lanelet2 could not write the map ({err})") from err
     os.replace(tmp, path)
-    return {"line_strings": len(vectors.lane_lines) + len(vectors.road_edges),
-            "crosswalks": len(llmap.laneletLayer)}
