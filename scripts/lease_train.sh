@@ -58,7 +58,7 @@ simulate() {
   local seed=$1 dir=$2 layout="--layout varied"
   [ $((seed % 4)) = 3 ] && layout=""
   hdmap simulate "$dir/sim-$seed" --seed "$seed" $layout --frames "$FRAMES" \
-    --config configs/simulation_painted.toml --threads 1 --json > /dev/null
+    --config configs/training/simulation_painted.toml --threads 1 --json > /dev/null
 }
 export -f simulate
 export FRAMES

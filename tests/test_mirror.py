@@ -58,7 +58,7 @@ def test_for_a_level_centred_input_camera_the_mirror_image_is_the_mirrored_world
     """A ground point (x, y) and its mirror (x, -y): the BEV cells are mirror columns exactly,
     the pixels mirror columns within the half pixel cx 128 lies off the centre column."""
     grid = BevGrid()
-    camera = load_model_config("cpu_hdmap_stage13").input.camera(AV2_RING_FRONT_CENTER.ego_SE3_cam)
+    camera = load_model_config("training/cpu_hdmap_stage13").input.camera(AV2_RING_FRONT_CENTER.ego_SE3_cam)
     bev = np.array([[10.0, 3.0], [25.0, -6.5], [38.0, 1.2], [6.0, 0.4]])
     mirrored = bev * [1.0, -1.0]
     cells, cells_m = grid.bev_to_cell(bev), grid.bev_to_cell(mirrored)
@@ -74,7 +74,7 @@ def test_for_a_level_centred_input_camera_the_mirror_image_is_the_mirrored_world
 
 
 def test_mirroring_is_refused_for_a_camera_whose_mirror_image_is_no_view():
-    model = load_model_config("cpu_hdmap_stage13")
+    model = load_model_config("training/cpu_hdmap_stage13")
     check_mirror(TrainConfig(mirror=0.5), model)
     for inp in (dataclasses.replace(model.input, rectify=False), dataclasses.replace(model.input, cx_px=130.0)):
         with pytest.raises(ConfigError, match="mirror"):
@@ -86,10 +86,10 @@ def test_mirroring_is_refused_for_a_camera_whose_mirror_image_is_no_view():
 
 
 def test_the_stage_13_config_is_stage_12s_with_half_the_frames_mirrored():
-    assert load_model_config("cpu_hdmap_stage13") == load_model_config("cpu_hdmap_stage12")
-    assert load_train_config("cpu_hdmap_stage13").mirror == 0.5
-    assert dataclasses.replace(load_train_config("cpu_hdmap_stage13"), mirror=0.0) \
-        == load_train_config("cpu_hdmap_stage12")
+    assert load_model_config("training/cpu_hdmap_stage13") == load_model_config("training/cpu_hdmap_stage12")
+    assert load_train_config("training/cpu_hdmap_stage13").mirror == 0.5
+    assert dataclasses.replace(load_train_config("training/cpu_hdmap_stage13"), mirror=0.0) \
+        == load_train_config("training/cpu_hdmap_stage12")
 
 
 def test_training_with_mirroring_is_deterministic_and_not_training_without(tmp_path, sim_log, tiny_model_config):

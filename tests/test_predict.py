@@ -150,7 +150,7 @@ def test_onnx_backend_matches_eager_on_the_example_log(onnx_cache):
 def test_the_shipped_hdmap_weights_predict_the_hdmap_classes_alike_in_both_backends(onnx_cache):
     eager = Predictor("cpu_hdmap", backend="torch")
     onnx = Predictor("cpu_hdmap", backend="onnx")
-    assert eager.config == load_model_config("cpu_hdmap_stage4")  # the schedule's last stages: rectified input
+    assert eager.config == load_model_config("training/cpu_hdmap_stage4")  # the schedule's last stages: rectified input
     assert eager.classes == ("drivable", "vehicle", "lane_white", "lane_yellow", "ped_crossing")
     frames = list(open_sequence(EXAMPLE_LOG).frames(stop=40, every=20))
     for (_, a), (_, b) in zip(eager.predict(frames), onnx.predict(frames), strict=True):

@@ -107,7 +107,7 @@ def test_adding_a_branch_refuses_other_changes(hdmap_network):
 
 
 def test_a_widened_network_takes_a_branch_of_its_three_line_classes(hdmap_network, image):
-    """Widen, then branch (configs/cpu_hdmap_dash_branch.toml's recipe): the line type's
+    """Widen, then branch (configs/training/cpu_hdmap_dash_branch.toml's recipe): the line type's
     channel starts as lane_white's, in the branch, and every other class keeps its logits."""
     dash = replace(hdmap_network.config, classes="hdmap_dash", thin_classes=(*THIN, "lane_dashed"))
     wide = widened(hdmap_network, dash, {"lane_dashed": "lane_white"})
@@ -118,7 +118,7 @@ def test_a_widened_network_takes_a_branch_of_its_three_line_classes(hdmap_networ
 
 
 def test_a_branch_may_take_some_of_the_thin_classes(hdmap_network, image):
-    """`thin_classes` picks what the branch decodes (configs/cpu_hdmap_dash_type.toml: the
+    """`thin_classes` picks what the branch decodes (configs/training/cpu_hdmap_dash_type.toml: the
     lines' type alone, their paint left to the shared decoder); the logits stay."""
     new = branched(hdmap_network, replace(branch_config(hdmap_network), thin_classes=("lane_yellow",)))
     assert new.decoder.thin == (3,) and new.decoder.branch_head.out_channels == 1
@@ -130,15 +130,15 @@ def test_a_branch_may_take_some_of_the_thin_classes(hdmap_network, image):
 
 
 def test_the_packaged_branch_configs_differ_in_their_classes_alone():
-    plain, dash = load_model_config("cpu_hdmap_branch"), load_model_config("cpu_hdmap_dash_branch")
+    plain, dash = load_model_config("training/cpu_hdmap_branch"), load_model_config("training/cpu_hdmap_dash_branch")
     assert dash.classes == "hdmap_dash" and dash.thin_classes == (*THIN, "lane_dashed")
     assert replace(dash, classes=plain.classes, thin_classes=plain.thin_classes) == plain
-    assert load_train_config("cpu_hdmap_dash_branch") == load_train_config("cpu_hdmap_branch")
-    assert replace(load_model_config("cpu_hdmap_dash_type"), thin_classes=dash.thin_classes) == dash
+    assert load_train_config("training/cpu_hdmap_dash_branch") == load_train_config("training/cpu_hdmap_branch")
+    assert replace(load_model_config("training/cpu_hdmap_dash_type"), thin_classes=dash.thin_classes) == dash
 
 
 def test_the_vehicles_may_take_the_branch_and_train_alone_in_it(hdmap_network, image):
-    """configs/cpu_hdmap_vehicle_branch.toml: the branch decodes the vehicle layer (not a
+    """configs/training/cpu_hdmap_vehicle_branch.toml: the branch decodes the vehicle layer (not a
     lane line); the logits stay, and training the branch moves the vehicles alone."""
     net = branched(hdmap_network, replace(branch_config(hdmap_network), thin_classes=("vehicle",)))
     assert net.decoder.thin == (1,) and net.decoder.head_classes == [0, 2, 3, 4]
@@ -155,9 +155,11 @@ def test_the_vehicles_may_take_the_branch_and_train_alone_in_it(hdmap_network, i
     after = logits(net.eval(), image)
     assert torch.equal(after[:, [0, 2, 3, 4]], before[:, [0, 2, 3, 4]])
     assert not torch.allclose(after[:, 1], before[:, 1])
-    packaged, lanes = load_model_config("cpu_hdmap_vehicle_branch"), load_model_config("cpu_hdmap_branch")
+    packaged = load_model_config("training/cpu_hdmap_vehicle_branch")
+    lanes = load_model_config("training/cpu_hdmap_branch")
     assert packaged.thin_classes == ("vehicle",) and replace(packaged, thin_classes=lanes.thin_classes) == lanes
-    train, lane_train = load_train_config("cpu_hdmap_vehicle_branch"), load_train_config("cpu_hdmap_branch")
+    train = load_train_config("training/cpu_hdmap_vehicle_branch")
+    lane_train = load_train_config("training/cpu_hdmap_branch")
     assert train.train_only == ("decoder.branch",) and train.class_weights == {"vehicle": 2.5}
     assert replace(train, class_weights=lane_train.class_weights, epochs=lane_train.epochs) == lane_train
 

@@ -50,25 +50,25 @@ def test_unknown_classes_and_non_positive_weights_are_refused():
 
 def test_the_stage_2_config_is_the_stage_1_network_with_vehicles_weighted():
     """`--init` needs the same model config; only the [train] table differs."""
-    assert load_model_config("cpu_hdmap_stage2") == load_model_config("cpu_hdmap")
-    assert load_train_config("cpu_hdmap_stage2").class_weights == {"vehicle": 2.5}
+    assert load_model_config("training/cpu_hdmap_stage2") == load_model_config("cpu_hdmap")
+    assert load_train_config("training/cpu_hdmap_stage2").class_weights == {"vehicle": 2.5}
     assert load_train_config("cpu_hdmap").class_weights == {}
 
 
 def test_the_stage_4_config_is_the_same_network_on_rectified_input():
     """Stage 4 starts (`--init`) from stage 3: the network is the same, its input camera level."""
-    stage2, stage4 = load_model_config("cpu_hdmap_stage2"), load_model_config("cpu_hdmap_stage4")
+    stage2, stage4 = load_model_config("training/cpu_hdmap_stage2"), load_model_config("training/cpu_hdmap_stage4")
     assert stage4.input == dataclasses.replace(stage2.input, rectify=True)
     assert dataclasses.replace(stage4, input=stage2.input) == stage2
-    assert load_train_config("cpu_hdmap_stage4").class_weights == {"vehicle": 2.5}
+    assert load_train_config("training/cpu_hdmap_stage4").class_weights == {"vehicle": 2.5}
 
 
 def test_the_stage_12_config_is_stage_4s_network_with_the_lane_lines_weighted_too():
-    assert load_model_config("cpu_hdmap_stage12") == load_model_config("cpu_hdmap_stage4")
-    assert load_train_config("cpu_hdmap_stage12").class_weights == {"vehicle": 2.5, "lane_white": 2.0,
+    assert load_model_config("training/cpu_hdmap_stage12") == load_model_config("training/cpu_hdmap_stage4")
+    assert load_train_config("training/cpu_hdmap_stage12").class_weights == {"vehicle": 2.5, "lane_white": 2.0,
                                                                    "lane_yellow": 2.0}
-    assert dataclasses.replace(load_train_config("cpu_hdmap_stage12"), class_weights={"vehicle": 2.5}) \
-        == load_train_config("cpu_hdmap_stage4")
+    assert dataclasses.replace(load_train_config("training/cpu_hdmap_stage12"), class_weights={"vehicle": 2.5}) \
+        == load_train_config("training/cpu_hdmap_stage4")
 
 
 def test_a_config_file_with_weights_for_foreign_classes_is_refused_naming_it(tmp_path):
