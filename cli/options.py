@@ -41,7 +41,8 @@ def _weights_callback(ctx: click.Context, param: click.Parameter, value: Path | 
 
 
 weights_option = click.option("--weights", type=click.Path(path_type=Path), default=None, callback=_weights_callback,
-                              help="Checkpoint, or the name of shipped weights (hdmap/weights) [cpu_default].")
+                              help="Checkpoint, or the name of shipped weights (hdmap/weights) [cpu_hdmap: the HD-map "
+                                   "elements; cpu_default is the faster map of drivable area and vehicles].")
 
 every_option = click.option("--every", type=int, default=1, show_default=True, help="Fuse every n-th frame.")
 

@@ -39,6 +39,7 @@ from hdmap.mapping.paint import IMAGE_PAINT, PaintObserver, reads_image_paint
 from hdmap.mapping.tiles import TiledMap
 from hdmap.outputs import OutputFolder
 from hdmap.pipeline import Worker, batched, ordered_map, prefetch
+from hdmap.shipped import MAP_WEIGHTS, resolve_weights
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +51,8 @@ CUDA_BATCH = 8  # frames per network call on a GPU, where batches pay (on 2 CPU 
 @dataclass(frozen=True)
 class BuildOptions:
     """Attributes:
-        weights: checkpoint (None: the shipped weights); unused for groundtruth.
+        weights: checkpoint (None: the shipped HD-map weights, `hdmap.shipped.MAP_WEIGHTS`);
+            unused for groundtruth.
         camera: camera name (None: the format's default).
         every: fuse every n-th frame.
         bev_source: "model" (FTVP predictions) or "groundtruth" (BEVs from map + cuboids).
@@ -205,8 +207,9 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
 
         device = select_device(options.device)
         batch_size = options.batch_size or (CUDA_BATCH if device.type == "cuda" else 1)
-        predictor = Predictor(options.weights, batch_size=batch_size, threads=options.threads,
-                              backend=options.backend, device=options.device, streams=options.streams)
+        predictor = Predictor(options.weights or resolve_weights(MAP_WEIGHTS), batch_size=batch_size,
+                              threads=options.threads, backend=options.backend, device=options.device,
+                              streams=options.streams)
         classes = predictor.classes
     # The paint the camera sees, beside the network's layers, where lane lines are read.
     paint = (PaintObserver(grid) if predictor is not None and options.image_paint and reads_image_paint(classes)

@@ -9,6 +9,10 @@ from pathlib import Path
 from hdmap.errors import MissingFileError
 
 DEFAULT_WEIGHTS = "cpu_default.pt"
+# What a map is built with when no weights are named: the HD-map weights (lane lines,
+# crossings, road edges, map.osm). cpu_default stays the faster map of drivable area and
+# vehicles (`--weights cpu_default`); docs/training.md has the figures of both.
+MAP_WEIGHTS = "cpu_hdmap"
 
 
 def default_weights() -> Path:

@@ -525,3 +525,16 @@ def test_streams_must_be_a_positive_whole_number():
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ConfigError, match="streams"):
             BuildOptions(streams=bad)
+
+
+def test_a_build_with_no_weights_named_maps_the_hdmap_elements(sim_log, tmp_path):
+    """The default weights of a map are the HD-map ones (`MAP_WEIGHTS`): lane lines,
+    crossings and map.osm without --weights; cpu_default is asked for by name."""
+    out = tmp_path / "map"
+    summary = build_sequence(sim_log, out, BuildOptions(every=10, formats=("osm",), origin=ORIGIN), progress=False)
+    assert summary["config"]["weights"].endswith("cpu_hdmap.pt")
+    assert {"lane_white", "lane_yellow", "ped_crossing"} <= set(summary["map"]["class_area_m2"])
+    assert (out / "map.osm").stat().st_size > 0
+    fast = build_sequence(sim_log, tmp_path / "fast", BuildOptions(weights="cpu_default", every=10, formats=("png",)),
+                          progress=False)
+    assert sorted(fast["map"]["class_area_m2"]) == ["drivable", "vehicle"]
