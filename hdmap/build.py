@@ -27,7 +27,7 @@ from hdmap.data.groundtruth import DRIVABLE, GroundTruthRasterizer, class_set, l
 from hdmap.data.records import CameraFrame, VectorMap
 from hdmap.devices import DEVICES, select_device
 from hdmap.errors import ConfigError, FormatError, HdmapError
-from hdmap.export import FORMATS
+from hdmap.export import DEFAULT_FORMATS, FORMATS
 from hdmap.export.files import RASTER_ONLY_FORMATS, export_raster, needs_vectors
 from hdmap.export.raster import MapRaster
 from hdmap.export.rerun import RerunRecorder
@@ -75,7 +75,7 @@ class BuildOptions:
     camera: str | None = None
     every: int = 1
     bev_source: str = "model"
-    formats: tuple[str, ...] = FORMATS
+    formats: tuple[str, ...] = DEFAULT_FORMATS
     origin: tuple[float, float] | None = None
     fusion: FusionConfig = field(default_factory=FusionConfig)
     batch_size: int | None = None
@@ -255,7 +255,8 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
             vectors = (vectorize_raster(raster, reading) if truth is not None or needs_vectors(raster, options.formats)
                        else None)
             whole_ap = pool.submit(map_vector_ap, raster, vector_map, vectors, truth) if truth is not None else None
-            written = export_raster(raster, tmp, tuple(f for f in options.formats if f not in early), georef, vectors)
+            written = export_raster(raster, tmp, tuple(f for f in options.formats if f not in early), georef, vectors,
+                                    {sequence.log_id: sequence.trajectory.translations_m}, sequence.log_id)
             if early_written is not None:
                 written.update(early_written.result())
             if recorder is not None:
@@ -487,7 +488,7 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
                                             LINE_SETTINGS_KEY: to_dict(reading)})
         raster = MapRaster.from_map(merged, fusion)
         vectors = vectorize_raster(raster, reading) if needs_vectors(raster, formats) else None  # once for all formats
-        written = export_raster(raster, tmp, formats, georef, vectors)
+        written = export_raster(raster, tmp, formats, georef, vectors, title="+".join(merged.logs))
         if "rrd" in formats:
             recorder = RerunRecorder(tmp / "map.rrd", merged.classes, georef, "+".join(merged.logs))
             recorder.close(raster, vectors=vectors)

@@ -6,12 +6,17 @@ import logging
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from hdmap.data.groundtruth import LANE_CLASSES
+from hdmap.export import with_implied
 from hdmap.export.geotiff import write_geotiff
 from hdmap.export.lanelet2 import write_lanelet2
+from hdmap.export.pmtiles_archive import ARCHIVE, write_pmtiles
 from hdmap.export.png import write_map_png, write_tiles
 from hdmap.export.raster import MapRaster
 from hdmap.export.vector import write_geojson, write_vectors_geojson
+from hdmap.export.web import write_web_page
 from hdmap.geometry.geo import GeoReference
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import vectorize_raster
@@ -29,15 +34,18 @@ def draws_vectors(raster: MapRaster) -> bool:
 
 def needs_vectors(raster: MapRaster, formats: tuple[str, ...]) -> bool:
     """Whether `export_raster(raster, ..., formats)` uses the raster's vector elements."""
-    return draws_vectors(raster) or bool({"vectors", "osm"} & set(formats))
+    return draws_vectors(raster) or bool({"vectors", "osm", "web"} & set(formats))
 
 
 def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
-                  georef: GeoReference | None, vectors: MapVectors | None = None) -> dict[str, Any]:
+                  georef: GeoReference | None, vectors: MapVectors | None = None,
+                  trajectories: dict[str, np.ndarray] | None = None, title: str = "hdmap") -> dict[str, Any]:
     """Write the raster exports (everything but rrd) into `out`; returns what was written.
 
     `vectors`: `vectorize_raster(raster)` where the caller already has it (extracted here
-    when needed and not given)."""
+    when needed and not given). `trajectories` (ego positions by log id, city metres) and
+    `title`: for the web page. `web` and `pmtiles` write the tiles they are made of too."""
+    formats = with_implied(formats)
     written: dict[str, Any] = {}
     draw = draws_vectors(raster)
     if vectors is None and needs_vectors(raster, formats):
@@ -49,6 +57,14 @@ def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
         index = write_tiles(raster, out / "tiles", georef, vectors=vectors if draw else None)
         written["tiles"] = {"folder": "tiles", "scheme": index["scheme"], "tiles": index["tiles"],
                             "zoom": [index["zoom_min"], index["zoom_max"]]}
+        h, w = raster.shape
+        r = raster.resolution_m
+        extent = (raster.left_m, raster.top_m - h * r, raster.left_m + w * r, raster.top_m)
+        if "pmtiles" in formats:
+            written["pmtiles"] = write_pmtiles(out / "tiles", out / ARCHIVE, index, extent, georef, title)
+        if "web" in formats:
+            written["web"] = write_web_page(out, index, extent, georef, vectors, trajectories, title,
+                                            ARCHIVE if "pmtiles" in formats else None)
     if "geotiff" in formats:
         write_geotiff(raster, out / "map.tif", georef)
         written["geotiff"] = {"file": "map.tif", "crs": f"EPSG:{georef.epsg}" if georef else None}

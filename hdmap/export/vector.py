@@ -40,10 +40,15 @@ def clean_regions(polys: list[shapely.Geometry], simplify_m: float, min_area_m2:
     return [p for p in parts if p.area >= min_area_m2]
 
 
-def _to_wgs84(geom: shapely.Geometry, georef: GeoReference) -> shapely.Geometry:
-    lonlat = shapely.transform(geom, lambda xy: georef.city_to_wgs84(xy))
-    lonlat = shapely.set_precision(lonlat, 10 ** -PRECISION_DEG)
-    return orient(lonlat, sign=1.0) if lonlat.geom_type == "Polygon" else lonlat
+def _to_output(geom: shapely.Geometry, georef: GeoReference | None) -> shapely.Geometry:
+    """`geom` (city metres) in WGS84 lon/lat; with no georeference, in city metres to the
+    millimetre (the web page of a map that is not on the Earth draws it so)."""
+    if georef is None:
+        out = shapely.set_precision(geom, 1e-3)
+    else:
+        out = shapely.set_precision(shapely.transform(geom, lambda xy: georef.city_to_wgs84(xy)),
+                                    10 ** -PRECISION_DEG)
+    return orient(out, sign=1.0) if out.geom_type == "Polygon" else out
 
 
 def region_settings(name: str, simplify_m: float = 0.2) -> tuple[float, float]:
@@ -60,12 +65,12 @@ def region_features(name: str, regions: list[shapely.Geometry], georef: GeoRefer
             box = region.minimum_rotated_rectangle
             xy = np.asarray(box.exterior.coords)[:4]
             sides = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)
-            feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(box, georef)),
+            feats.append({"type": "Feature", "geometry": mapping(_to_output(box, georef)),
                           "properties": {"class": name, "kind": "footprint", "area_m2": round(region.area, 2),
                                          "length_m": round(float(sides.max()), 2),
                                          "width_m": round(float(sides.min()), 2)}})
         else:
-            feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(region, georef)),
+            feats.append({"type": "Feature", "geometry": mapping(_to_output(region, georef)),
                           "properties": {"class": name, "kind": "area", "area_m2": round(region.area, 2)}})
     return feats
 
@@ -92,22 +97,23 @@ def write_geojson(raster: MapRaster, path: Path, georef: GeoReference) -> int:
 # crossings as Polygons, with the attributes DESIGN.md fixes ("class", and for lane lines
 # "color" and "style").
 
-def vector_features(vectors: MapVectors, georef: GeoReference) -> list[dict[str, Any]]:
-    """GeoJSON features (WGS84) of lane lines, crossings and road edges (city metres)."""
+def vector_features(vectors: MapVectors, georef: GeoReference | None) -> list[dict[str, Any]]:
+    """GeoJSON features (WGS84; city metres where `georef` is None) of lane lines,
+    crossings and road edges (city metres)."""
     feats = []
     for ln in vectors.lane_lines:
         line = LineString(ln.points_m)
-        feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(line, georef)),
+        feats.append({"type": "Feature", "geometry": mapping(_to_output(line, georef)),
                       "properties": {"class": ln.cls, "color": ln.color, "style": ln.style,
                                      "score": round(ln.score, 3), "length_m": round(line.length, 2)}})
     for c in vectors.crossings:
         poly = c.polygon()
-        feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(poly, georef)),
+        feats.append({"type": "Feature", "geometry": mapping(_to_output(poly, georef)),
                       "properties": {"class": "ped_crossing", "score": round(c.score, 3),
                                      "area_m2": round(poly.area, 2)}})
     for e in vectors.road_edges:
         line = LineString(e.points_m)
-        feats.append({"type": "Feature", "geometry": mapping(_to_wgs84(line, georef)),
+        feats.append({"type": "Feature", "geometry": mapping(_to_output(line, georef)),
                       "properties": {"class": ROAD_EDGE, "score": round(e.score, 3),
                                      "length_m": round(line.length, 2)}})
     return feats
