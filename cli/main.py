@@ -14,6 +14,7 @@ from hdmap.cli.evaluate import eval_command
 from hdmap.cli.inspect import inspect_command
 from hdmap.cli.model import model_group
 from hdmap.cli.options import example
+from hdmap.cli.serve import serve_command
 from hdmap.cli.simulate import simulate_command
 from hdmap.cli.train import train_command
 from hdmap.errors import HdmapError
@@ -59,6 +60,7 @@ cli.add_command(convert_command)
 cli.add_command(train_command)
 cli.add_command(eval_command)
 cli.add_command(model_group)
+cli.add_command(serve_command)
 for command in (build_group, export_command, merge_command, view_command, demo_command):
     cli.add_command(command)
 
