@@ -49,14 +49,17 @@ from hdmap.build import BuildOptions, build_sequence, georef_dict, georef_from_d
 from hdmap.config import to_dict
 from hdmap.data import expand_logs, open_sequence
 from hdmap.errors import ConfigError, FormatError, HdmapError
-from hdmap.export import windowed
+from hdmap.export import windowed, with_implied
 from hdmap.export.lanelet2 import write_lanelet2
+from hdmap.export.pmtiles_archive import ARCHIVE, write_pmtiles
 from hdmap.export.rerun import record_city
 from hdmap.export.vector import write_vectors_geojson
+from hdmap.export.web import write_web_page
 from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.store import StateIndex, TileStore, check_mergeable, merge_block, plan_blocks
 from hdmap.outputs import OUTPUT_FORMAT, SUMMARY, OutputFolder, is_hdmap_output, write_json
 from hdmap.threads import available_cores, configure_threads
+from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LaneReading, lane_reading
 
 log = logging.getLogger(__name__)
@@ -581,7 +584,7 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
             progress: bool, reading: LaneReading | None = None) -> dict[str, Any]:
     """The city's exports from the store, by windows (lane lines read with `reading`); its
     map figures and accuracy."""
-    formats = options.build.formats
+    formats = with_implied(options.build.formats)
     raster = windowed.StoreRaster(store, options.build.fusion, progress=progress)
     written: dict[str, Any] = {}
     if "geotiff" in formats:
@@ -603,8 +606,21 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
         else:
             written["geojson"] = {"file": "map.geojson",
                                   "features": windowed.write_geojson_windowed(raster, folder / "map.geojson", georef)}
-    written.update(_write_vectors(raster, folder, formats, georef, reading))
+    # Vectorised once, for the vector files and the web page (which draws them in city
+    # metres where the city has no georeference).
+    vectors = (windowed.vectorize_windowed(raster, settings=reading)
+               if "web" in formats or ({"vectors", "osm"} & set(formats) and georef is not None) else None)
+    written.update(_write_vectors(folder, formats, georef, vectors))
     truth, trajectories = _log_maps_and_paths(logs, options.build.camera)
+    if "tiles" in formats:
+        r = raster.resolution_m
+        bounds = (raster.left_m, raster.top_m - raster.shape[0] * r, raster.left_m + raster.shape[1] * r, raster.top_m)
+        if "pmtiles" in formats:
+            written["pmtiles"] = write_pmtiles(folder / "tiles", folder / ARCHIVE, index, bounds, georef,
+                                               store.layout.city)
+        if "web" in formats:
+            written["web"] = write_web_page(folder, index, bounds, georef, vectors, trajectories, store.layout.city,
+                                            ARCHIVE if "pmtiles" in formats else None)
     if "rrd" in formats:
         r = raster.resolution_m
         extent = (raster.left_m, raster.top_m, raster.left_m + raster.shape[1] * r, raster.top_m - raster.shape[0] * r)
@@ -623,10 +639,10 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
     return {"written": written, "summary": summary}
 
 
-def _write_vectors(raster: windowed.StoreRaster, folder: Path, formats: tuple[str, ...],
-                   georef: GeoReference | None, reading: LaneReading | None = None) -> dict[str, Any]:
-    """vectors.geojson and map.osm, of the HD-map elements vectorised by windows; both are
-    in WGS84, so a city without a georeference skips them."""
+def _write_vectors(folder: Path, formats: tuple[str, ...], georef: GeoReference | None,
+                   vectors: MapVectors | None) -> dict[str, Any]:
+    """vectors.geojson and map.osm of the HD-map elements (`vectors`, vectorised by windows
+    where either is wanted); both are in WGS84, so a city without a georeference skips them."""
     wanted = {fmt: name for fmt, name in (("vectors", "vectors.geojson"), ("osm", "map.osm")) if fmt in formats}
     if not wanted:
         return {}
@@ -634,7 +650,6 @@ def _write_vectors(raster: windowed.StoreRaster, folder: Path, formats: tuple[st
         for fmt in wanted:
             log.warning("%s skipped: the city has no georeference (pass --origin LAT,LON)", fmt)
         return {fmt: {"skipped": "no georeference; pass --origin LAT,LON"} for fmt in wanted}
-    vectors = windowed.vectorize_windowed(raster, settings=reading)
     written: dict[str, Any] = {}
     if "vectors" in wanted:
         written["vectors"] = {"file": wanted["vectors"],

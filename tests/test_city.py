@@ -121,6 +121,24 @@ def test_windowed_exports_are_valid(local_city):
     assert outputs["vectors"]["features"] == len(vectors) and outputs["osm"]["file"] == "map.osm"
 
 
+def test_the_city_has_its_web_page_and_pmtiles(local_city):
+    from tests.export.conftest import read_page_data
+
+    city_dir, report = local_city
+    outputs = report["cities"][f"SIM-{SEED}"]["outputs"]
+    index = json.loads((city_dir / "tiles" / "index.json").read_text())
+    assert outputs["web"]["file"] == "map.html" and (city_dir / "web" / "leaflet-1.9.4" / "leaflet.js").is_file()
+    assert outputs["pmtiles"] == {"file": "map.pmtiles", "tiles": index["tiles"],
+                                  "bytes": (city_dir / "map.pmtiles").stat().st_size}
+    data = read_page_data(city_dir)
+    assert data["crs"] == "EPSG:3857" and data["pmtiles"] == "map.pmtiles" and data["title"] == f"SIM-{SEED}"
+    features = data["features"]["features"]
+    paths = sorted(f["properties"]["log_id"] for f in features if f["properties"]["class"] == "trajectory")
+    assert paths == sorted(p.name for p in (city_dir / "logs").iterdir()) and len(paths) == 3
+    vectors = json.loads((city_dir / "vectors.geojson").read_text())["features"]
+    assert [f for f in features if f["properties"]["class"] != "trajectory"] == vectors
+
+
 @pytest.fixture(scope="module")
 def hdmap_city(logs, tmp_path_factory):
     """Two drives mapped with lane lines and crossings, exporting only the vectors."""
