@@ -1,4 +1,4 @@
-"""Every command's `--help` ends with an example of the command."""
+"""Every command's `--help` ends with an example of the command (`hdmap.cli.options.example`)."""
 
 from __future__ import annotations
 
@@ -21,5 +21,6 @@ def test_help_ends_with_an_example(path):
     result = CliRunner().invoke(cli, [*path, "--help"])
     assert result.exit_code == 0, result.output
     lines = [line.strip() for line in result.output.splitlines() if line.strip()]
-    assert lines[-2] == "Example:", result.output
-    assert lines[-1].startswith(" ".join(("hdmap", *path)) + " "), lines[-1]
+    assert "Example:" in lines, result.output
+    examples = lines[len(lines) - lines[::-1].index("Example:"):]
+    assert examples and all(e.startswith(" ".join(("hdmap", *path)) + " ") for e in examples), examples

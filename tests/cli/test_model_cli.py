@@ -103,8 +103,8 @@ def test_readme_main_command_runs_on_the_shipped_example(tmp_path):
                                       "--out", str(out), "--every", "10"])
     assert result.exit_code == 0, result.output
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["frames"]["used"] == 10 and summary["config"]["weights"].endswith("cpu_default.pt")
-    assert {"rrd", "png", "tiles", "geotiff", "geojson"} <= set(summary["outputs"])
+    assert summary["frames"]["used"] == 10 and summary["config"]["weights"].endswith("cpu_hdmap.pt")
+    assert {"rrd", "png", "tiles", "geotiff", "geojson", "vectors", "osm"} <= set(summary["outputs"])
 
 
 def test_demo(tmp_path):
