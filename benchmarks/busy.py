@@ -1,5 +1,5 @@
 """Competing busy processes for the benchmarks' rounds "beside a busy process": the
-shared, noisy machine that hdmap's defaults must hold up on (README, Threads)."""
+shared, noisy machine that hdmap's defaults must hold up on (docs/performance.md)."""
 
 from __future__ import annotations
 

@@ -10,7 +10,7 @@
 - Errors by side: the false and missed cells left and right of the ego (the BEV's two
   halves of columns, `BevGrid`: column 0 is the far left), which pooled IoU cannot tell
   apart. A network that learned on which side road lies from right-hand traffic shows it
-  here (README, stage 12 and 13).
+  here (stages 12 and 13, docs/training.md's configs).
 """
 
 from __future__ import annotations

@@ -366,7 +366,7 @@ def _opposing_marks(world: World) -> list[str]:
 
 
 def test_the_stage9_config_makes_the_worlds_of_before_solid_lane_lines(worlds):
-    """configs/training/simulation_stage9.toml (the README's stage 9) keeps every lane line dashed and
+    """configs/training/simulation_stage9.toml (docs/training.md's stage 9) keeps every lane line dashed and
     the rest of today's markings."""
     config = _simulation_config("training/simulation_stage9")
     world = generate_varied_world(0, config.varied)
@@ -396,7 +396,7 @@ def test_solid_centre_lines_follow_their_fraction_on_undivided_one_lane_roads_al
 
 
 def test_the_stage12_config_makes_the_worlds_of_before_solid_centre_lines(worlds):
-    """configs/training/simulation_stage12.toml (the README's stage 12 worlds) keeps every single
+    """configs/training/simulation_stage12.toml (docs/training.md's stage 12 worlds) keeps every single
     yellow centre line dashed and the rest of today's markings."""
     config = _simulation_config("training/simulation_stage12")
     world = generate_varied_world(0, config.varied)
@@ -406,7 +406,7 @@ def test_the_stage12_config_makes_the_worlds_of_before_solid_centre_lines(worlds
 
 
 def test_the_painted_config_makes_the_worlds_of_before_unmarked_streets():
-    """configs/training/simulation_painted.toml (the README's schedule of stages 1-8) paints every
+    """configs/training/simulation_painted.toml (docs/training.md's schedule of stages 1-8) paints every
     road, so its worlds are the ones the simulator made before `Road.markings`."""
     config = _simulation_config("training/simulation_painted")
     world = generate_varied_world(0, config.varied)
