@@ -47,12 +47,13 @@ def simulate_command(out: str, config_path: str | None, seed: int | None, drive:
     configure_threads(threads)
     path = config_path or packaged_config("simulation")
     config = from_dict(SimulationConfig, read_toml(path), str(path), seed=seed, drive=drive, frames=frames,
-                       camera_scale=camera_scale, traffic=traffic, layout=layout, cameras=cameras,
+                       camera_scale=camera_scale, traffic=traffic, layout=layout,
+                       cameras=None if from_log else cameras,  # a real log may name any camera it calibrates
                        fps=fps if fps is not None or from_log else None)
     if from_log:
         summary = render_real_log(from_log, out, camera_scale=config.camera_scale, fps=fps or 20.0,
                                   seed=config.seed, jpeg_quality=config.jpeg_quality, max_frames=frames,
-                                  cameras=config.cameras)
+                                  cameras=cameras or config.cameras)
     else:
         summary = simulate_log(out, config)
     echo_record(summary, as_json, f"wrote {summary.path}")

@@ -23,6 +23,7 @@ from hdmap.errors import ConfigError
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3, matrix_to_quat_wxyz, yaw_to_matrix
 from hdmap.geometry.trajectory import Trajectory
+from tests.conftest import AV2_LOG
 
 SMALL = dict(frames=3, camera_scale=0.05, traffic=3)
 # When each camera fires after its sweep starts, as a share of the period (its heading in
@@ -257,3 +258,24 @@ def test_each_cameras_ground_truth_with_its_own_view_agrees_with_its_image(name)
         assert (gt.masks[0][rc[:, 0], rc[:, 1]] == expected).mean() > 0.98
         counts.append(len(rc))
     assert min(counts) > 300, counts
+
+
+def test_from_log_renders_the_named_cameras_of_the_log_and_keeps_the_others_rows(tmp_path):
+    out = tmp_path / "two"
+    result = CliRunner().invoke(cli, ["simulate", str(out), "--from-log", str(AV2_LOG), "--cameras",
+                                      "ring_side_left,stereo_front_left", "--frames", "2", "--scale", "0.05",
+                                      "--fps", "10"])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in (out / argoverse2.CAMERAS_DIR).iterdir()) == ["ring_side_left", "stereo_front_left"]
+    cameras, real = argoverse2.read_cameras(out), argoverse2.read_cameras(AV2_LOG)
+    assert list(cameras)[:2] == ["ring_side_left", "stereo_front_left"] and set(cameras) == set(real)
+    for name in ("ring_side_left", "stereo_front_left"):
+        assert cameras[name].distortion == (0.0, 0.0, 0.0) and cameras[name].size == real[name].scaled(0.05).size
+        stamps = _stamps(out, name)
+        assert len(stamps) == 2
+        assert stamps[0] - argoverse2.read_trajectory(AV2_LOG).start_ns == trigger_offset_ns(real[name], 1e8)
+    # The cameras not rendered keep their rows as the log had them.
+    assert cameras["ring_front_center"].distortion == real["ring_front_center"].distortion != (0.0, 0.0, 0.0)
+    result = CliRunner().invoke(cli, ["simulate", str(tmp_path / "bad"), "--from-log", str(AV2_LOG),
+                                      "--cameras", "ring_rear_middle"])
+    assert result.exit_code != 0 and "ring_rear_middle" in result.output and "stereo_front_right" in result.output
