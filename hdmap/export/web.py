@@ -47,13 +47,14 @@ TRAJECTORY_STEP_M = 0.5  # poses kept at least this far apart: the line, not the
 
 # Vector layers, bottom to top, with their colours (RGB): painted lines and crossings as the
 # PNG exports draw them; centerlines (where the map has them) and the ego path in their own.
+# The path at the bottom: a click on a line beside it finds the line.
 VECTOR_LAYERS: dict[str, tuple[int, int, int]] = {
+    "trajectory": (0, 255, 120),
     "ped_crossing": VECTOR_COLORS["ped_crossing"],
     ROAD_EDGE: VECTOR_COLORS["road_edge"],
     "lane_white": VECTOR_COLORS["white"],
     "lane_yellow": VECTOR_COLORS["yellow"],
     "lane_centerline": (120, 230, 255),
-    "trajectory": (0, 255, 120),
 }
 
 
@@ -164,7 +165,7 @@ def copy_assets(out: Path) -> None:
 def write_web_page(out: Path, index: dict[str, Any], extent_m: tuple[float, float, float, float],
                    georef: GeoReference | None, vectors: MapVectors | None,
                    trajectories: dict[str, np.ndarray] | None = None, title: str = "hdmap",
-                   pmtiles: str | None = None) -> dict[str, Any]:
+                   pmtiles: str | None = None, extra_features: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """Write map.html, map-data.js and web/ into `out`, beside the tile pyramid `out/tiles/`.
 
     Args:
@@ -176,6 +177,8 @@ def write_web_page(out: Path, index: dict[str, Any], extent_m: tuple[float, floa
         trajectories: ego positions (N, 2 or 3, city metres) of each log, by log id.
         title: the page's title.
         pmtiles: the name of the PMTiles archive beside the page (None: there is none).
+        extra_features: more GeoJSON features in the page's coordinates, drawn by their
+            `class` (such as the lane centerlines, `lane_centerline`).
 
     Returns:
         What was written: {"file", "data", "crs", "features", "pmtiles"}.
@@ -187,7 +190,7 @@ def write_web_page(out: Path, index: dict[str, Any], extent_m: tuple[float, floa
     tiles = tile_list(out / "tiles")
     if not tiles:
         raise FormatError(f"{out / 'tiles'}: no tile to show; the web page needs the tile pyramid (--formats tiles)")
-    features = (vector_features(vectors, georef) if vectors is not None else [])
+    features = (vector_features(vectors, georef) if vectors is not None else []) + list(extra_features or [])
     features += trajectory_features(trajectories or {}, georef)
     data = page_data(index, tiles, extent_m, georef, features, title, pmtiles)
     copy_assets(out)

@@ -68,7 +68,9 @@ def test_a_georeferenced_page_is_in_web_mercator_with_the_vector_files_features(
     assert data["crs"] == "EPSG:3857"
     vectors = json.loads((folder / "vectors.geojson").read_text())["features"]
     page = data["features"]["features"]
-    assert [f for f in page if f["properties"]["class"] != "trajectory"] == vectors
+    # The page draws the map's elements, not the lane graph's centerlines.
+    assert [f for f in page if f["properties"]["class"] != "trajectory"] == [
+        f for f in vectors if f["properties"]["class"] != "lane_centerline"]
     classes = {f["properties"]["class"] for f in page}
     assert {"lane_white", "road_edge", "ped_crossing", "trajectory"} <= classes
     assert [layer["name"] for layer in data["layers"]] == [c for c in VECTOR_LAYERS if c in classes]
@@ -160,3 +162,18 @@ def test_the_pmtiles_archive_holds_every_tile_unchanged(web_maps, name):
         (south, west), (north, east) = read_page_data(folder)["bounds"]
         assert header["min_lon_e7"] / 1e7 == pytest.approx(west, abs=1e-6)
         assert header["max_lat_e7"] / 1e7 == pytest.approx(north, abs=1e-6)
+
+
+def test_extra_features_get_their_layers_known_classes_in_their_colours(web_maps, tmp_path):
+    import shutil
+
+    folder = tmp_path / "m"
+    shutil.copytree(web_maps["local"] / "tiles", folder / "tiles")
+    index = json.loads((folder / "tiles" / "index.json").read_text())
+    line = {"type": "LineString", "coordinates": [[110.0, -120.0], [110.0, -100.0]]}
+    extra = [{"type": "Feature", "geometry": line, "properties": {"class": "lane_centerline", "lanelet_id": 7}},
+             {"type": "Feature", "geometry": line, "properties": {"class": "stop_line"}}]
+    written = write_web_page(folder, index, (103.0, -157.0, 131.0, -93.0), None, None, extra_features=extra)
+    data = read_page_data(folder)
+    assert written["features"] == 2 and data["features"]["features"] == extra
+    assert data["layers"] == [{"name": "lane_centerline", "color": "#78e6ff"}, {"name": "stop_line", "color": "#a0a0a0"}]
