@@ -6,10 +6,10 @@ without lens distortion: the simulator renders ideal pinhole images.
 
 Timing: the Argoverse 2 ring cameras are triggered by the spinning lidars, so at every
 sweep each camera fires when the lidar passes its heading. A sweep starts facing forward
-and turns clockwise seen from above (towards the right, as Velodyne sensors spin), so a
-camera whose heading is `a` degrees to the right of ahead fires `a / 360` of the sweep
-period after the sweep starts: ring_front_center at 0, ring_front_right at 0.125 of the
-period, ..., ring_front_left at 0.875.
+and turns clockwise seen from above (towards the right, as the Argoverse 2 VLP-32C lidars
+spin: av2-api issue 227), so a camera whose heading is `a` degrees to the right of ahead
+fires `a / 360` of the sweep period after the sweep starts: ring_front_center at 0,
+ring_front_right at 0.125 of the period, ..., ring_front_left at 0.875.
 """
 
 from __future__ import annotations
