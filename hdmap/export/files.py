@@ -20,6 +20,7 @@ from hdmap.export.web import write_web_page
 from hdmap.geometry.geo import GeoReference
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import vectorize_raster
+from hdmap.vectorize.lanegraph import build_lane_graph
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +75,9 @@ def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
             written["geojson"] = {"skipped": "no georeference; pass --origin LAT,LON"}
         else:
             written["geojson"] = {"file": "map.geojson", "features": write_geojson(raster, out / "map.geojson", georef)}
+    graph = None
+    if georef is not None and {"vectors", "osm"} & set(formats) and set(LANE_CLASSES.values()) & set(raster.classes):
+        graph = build_lane_graph(vectors, list((trajectories or {}).values()))
     for fmt, name in (("vectors", "vectors.geojson"), ("osm", "map.osm")):
         if fmt not in formats:
             continue
@@ -81,9 +85,9 @@ def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
             log.warning("%s skipped: the log has no georeference (pass --origin LAT,LON)", fmt)
             written[fmt] = {"skipped": "no georeference; pass --origin LAT,LON"}
         elif fmt == "vectors":
-            written[fmt] = {"file": name, "features": write_vectors_geojson(vectors, out / name, georef)}
+            written[fmt] = {"file": name, "features": write_vectors_geojson(vectors, out / name, georef, graph)}
         else:
-            written[fmt] = {"file": name, **write_lanelet2(vectors, out / name, georef)}
+            written[fmt] = {"file": name, **write_lanelet2(vectors, out / name, georef, graph)}
     return written
 
 

@@ -153,35 +153,41 @@ def _tag_issues(attributes, kind: str, element_id: int) -> list[Issue]:
     return out
 
 
-def lanelets_at(llmap, rules, xy: np.ndarray, heading_rad: float) -> list:
-    """The lanelets `rules` may pass that hold the point `xy` and run within
-    `HEADING_TOLERANCE_DEG` of `heading_rad` there, the closest in heading first."""
+def lanelets_at(llmap, rules, xy: np.ndarray, heading_rad: float, reach_m: float = 0.0) -> list:
+    """The lanelets `rules` may pass that hold the point `xy` (or, where none does, lie
+    within `reach_m` of it) and run within `HEADING_TOLERANCE_DEG` of `heading_rad` there,
+    the nearest first, then the closest in heading."""
     from lanelet2.core import BasicPoint2d
-    from lanelet2.geometry import findWithin2d, inside
+    from lanelet2.geometry import findWithin2d
 
     point = BasicPoint2d(float(xy[0]), float(xy[1]))
     found = []
-    for _, ll in findWithin2d(llmap.laneletLayer, point, 0.0):
-        if not rules.canPass(ll) or not inside(ll, point):
+    for distance, ll in findWithin2d(llmap.laneletLayer, point, float(reach_m)):
+        if not rules.canPass(ll):
             continue
         centre = np.array([[p.x, p.y] for p in ll.centerline])
         k = int(np.argmin(np.linalg.norm(centre - xy, axis=1)))
         d = centre[min(k + 1, len(centre) - 1)] - centre[max(k - 1, 0)]
         off = abs((np.arctan2(d[1], d[0]) - heading_rad + np.pi) % (2 * np.pi) - np.pi)
         if np.degrees(off) <= HEADING_TOLERANCE_DEG:
-            found.append((off, ll.id, ll))
-    return [ll for _, _, ll in sorted(found, key=lambda f: f[:2])]
+            found.append((round(float(distance), 3), off, ll.id, ll))
+    if found and found[0][0] == 0.0:
+        found = [f for f in found if f[0] == 0.0]
+    return [ll for *_, ll in sorted(found, key=lambda f: f[:3])]
 
 
-def drive_route(llmap, graph, rules, trajectory: Trajectory) -> list[int] | None:
+def drive_route(llmap, graph, rules, trajectory: Trajectory, reach_m: float = 0.0) -> list[int] | None:
     """Lanelet ids of the shortest route (lane changes included) from a lanelet holding
-    the drive's first pose to one holding its last, or None when there is none."""
+    the drive's first pose to one holding its last (`lanelets_at`, within `reach_m` where
+    none holds it), or None when there is none."""
     ends = []
     for k in (0, -1):
         pose = trajectory.at(int(trajectory.timestamps_ns[k]))
-        ends.append(lanelets_at(llmap, rules, pose.translation[:2], pose.yaw_rad))
+        ends.append(lanelets_at(llmap, rules, pose.translation[:2], pose.yaw_rad, reach_m))
     for start in ends[0]:
         for end in ends[1]:
+            if start.id == end.id:
+                return [start.id]
             route = graph.getRoute(start, end, 0, True)
             if route is not None:
                 return [ll.id for ll in route.shortestPath()]

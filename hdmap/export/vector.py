@@ -19,6 +19,7 @@ from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.fusion import DYNAMIC_CLASSES
 from hdmap.vectorize.areas import mask_polygons
 from hdmap.vectorize.elements import ROAD_EDGE, MapVectors
+from hdmap.vectorize.lanegraph import LANE_CENTERLINE, LaneGraph
 
 PRECISION_DEG = 8  # ~1 mm of latitude
 
@@ -119,9 +120,30 @@ def vector_features(vectors: MapVectors, georef: GeoReference | None) -> list[di
     return feats
 
 
-def write_vectors_geojson(vectors: MapVectors, path: Path, georef: GeoReference) -> int:
-    """Write the vector elements as a FeatureCollection at `path`; returns the feature count."""
-    collection = {"type": "FeatureCollection", "features": vector_features(vectors, georef)}
+def lane_features(graph: LaneGraph, georef: GeoReference | None) -> list[dict[str, Any]]:
+    """GeoJSON LineStrings of the lane graph's centerlines (`class: lane_centerline`), in
+    driving direction, with their lanelet id (the one in map.osm), successors, the lanelets
+    beside them, turn direction (junction lanelets), width and the rule that gave their
+    direction (`hdmap.vectorize.lanegraph`)."""
+    feats = []
+    for lane in graph.lanes:
+        left, right = graph.neighbours(lane)
+        line = LineString(graph.centerline_m(lane))
+        feats.append({"type": "Feature", "geometry": mapping(_to_output(line, georef)),
+                      "properties": {"class": LANE_CENTERLINE, "lanelet_id": lane.id,
+                                     "successors": list(lane.successors), "left_neighbor": left,
+                                     "right_neighbor": right, "turn_direction": lane.turn_direction,
+                                     "one_way": lane.one_way, "width_m": round(graph.width_m(lane), 2),
+                                     "direction_rule": lane.rule, "length_m": round(line.length, 2)}})
+    return feats
+
+
+def write_vectors_geojson(vectors: MapVectors, path: Path, georef: GeoReference,
+                          graph: LaneGraph | None = None) -> int:
+    """Write the vector elements (and the lane centerlines of `graph`, where given) as a
+    FeatureCollection at `path`; returns the feature count."""
+    features = vector_features(vectors, georef) + (lane_features(graph, georef) if graph else [])
+    collection = {"type": "FeatureCollection", "features": features}
     path = Path(path)
     tmp = path.with_name(f".{path.name}.partial")
     tmp.write_text(json.dumps(collection))

@@ -27,7 +27,7 @@ def vectors() -> MapVectors:
 def test_map_osm_loads_back_with_its_tags_and_positions(tmp_path):
     path = tmp_path / "map.osm"
     counts = write_lanelet2(vectors(), path, GEOREF)
-    assert counts == {"line_strings": 4, "crosswalks": 1}
+    assert counts == {"line_strings": 4, "lanelets": 0, "crosswalks": 1}
     loaded = lanelet2.io.load(str(path), projector(GEOREF))
     tags = sorted((ls.attributes["type"], ls.attributes["subtype"] if "subtype" in ls.attributes else "",
                    ls.attributes["color"] if "color" in ls.attributes else "")

@@ -61,7 +61,8 @@ def test_exports_write_vectors_osm_and_draw_on_the_tiles(tmp_path):
     written = export_raster(raster(), tmp_path, ("png", "tiles", "vectors", "osm"), GEOREF)
     assert written["vectors"]["file"] == "vectors.geojson" and written["osm"]["file"] == "map.osm"
     classes = {f["properties"]["class"] for f in json.loads((tmp_path / "vectors.geojson").read_text())["features"]}
-    assert classes == {"lane_white", "ped_crossing", "road_edge"}
+    # A map with lane lines has a lane graph: its centerlines too (hdmap.vectorize.lanegraph).
+    assert classes == {"lane_white", "ped_crossing", "road_edge", "lane_centerline"}
     tiles = sorted((tmp_path / "tiles").rglob("*.png"))
     white = sum(int((cv2.imread(str(t), cv2.IMREAD_UNCHANGED)[:, :, :3] == (255, 255, 255)).all(axis=2).sum())
                 for t in tiles)

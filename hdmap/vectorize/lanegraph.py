@@ -1,0 +1,796 @@
+"""The lane graph of a map's vectors: lanes between its lines, their driving directions,
+successors, neighbours and the junction lanes that join them (city metres).
+
+- Boundaries: the lane lines and road edges. Each is sampled every `STEP_M`; from each
+  sample a ray goes out on either side, and the nearest other boundary it meets, running
+  within `PARALLEL_DEG` of it, is the neighbour there when it lies `MIN_WIDTH_M` to
+  `MAX_WIDTH_M` away (two lines), or up to `MAX_EDGE_WIDTH_M` (one of them a road edge: as
+  in Argoverse 2's maps, a lane beside the kerb takes in its parking strip or shoulder). A
+  run of samples with one neighbour is a strip: a lane between two boundaries, as wide as
+  the rays measured. Two boundaries with nothing between, wider apart than one lane and at
+  most two for `WIDE_RUN_M`, hold two unmarked lanes: a virtual line down their middle
+  parts them.
+- Lanelets: strips are cut into cross-sections where any strip of the road begins or ends
+  (a cut on one boundary of a strip is carried over to its other boundary, until every
+  strip's cuts match), so every lanelet's bounds are whole pieces of the map's lines,
+  shared by the lanelets on either side (the same piece, in the same direction when they
+  drive the same way), and successive lanelets of a strip share the cut's points.
+- Driving direction, strip by strip, the first rule that applies: (1) the ego drove along
+  it (poses inside it, heading within `PARALLEL_DEG`); (2) keep right of a yellow line:
+  the nearest yellow line across the road (within `ACROSS_M`, no road edge between) lies on
+  the lane's left; (3) the nearest pass of the ego along the road (within `ACROSS_M`) drives
+  it: with the ego driving both ways a road without a yellow line is two-way, the lanes on
+  each side of its middle taking the pass nearer to them; (4) a road edge is on the lane's
+  right; (5) none: the lanelet is two-way (`one_way=no`).
+- Connections: a lanelet end without successor (an entry) is joined to a lanelet start
+  without predecessor (an exit) ahead of it, within `JUNCTION_M`, turning less than
+  `MAX_TURN_DEG`, on a path no road edge crosses: per pair of arms, straight lanes each to
+  the laterally nearest (so lanes may merge or split across a gap), left turns from the
+  leftmost lane to the leftmost, right turns rightmost to rightmost; a junction lanelet
+  (virtual bounds, cubic curves tangent to both lanes) carries `turn_direction`. Where a
+  lane ends beside one that goes on (a merge: the exit shares a point with the entry's
+  end), the exit's first lanelet is replaced by one lanelet per lane merging into it, all
+  ending at its end; a lane that begins beside one (a split) likewise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString
+
+from hdmap.vectorize.elements import MapVectors
+
+LANE_CENTERLINE = "lane_centerline"   # the GeoJSON class of a lane's centerline
+STEP_M = 1.0
+MIN_WIDTH_M = 2.6        # narrower strips are parking or bike lanes (Argoverse 2 lanes: 2.7 m and up)
+MAX_WIDTH_M = 5.0        # between two lines
+MAX_EDGE_WIDTH_M = 8.5   # beside a road edge: Argoverse 2's lanes take in the parking strip
+PARALLEL_DEG = 30.0
+MIN_LANE_M = 4.0         # shorter strips are not lanes
+SNAP_M = 1.5             # cuts closer than this on one line are one cut
+JOIN_M = 2.0             # a line ending this close to another's start continues it
+ACROSS_M = 15.0
+JUNCTION_M = 45.0
+MAX_TURN_DEG = 150.0
+TURN_DEG = 30.0
+ARM_M = 15.0             # ends of one arm of a junction lie this close
+WIDE_RUN_M = 10.0        # a gap of two lanes this long gets a virtual line
+
+
+@dataclass(frozen=True, eq=False)
+class Boundary:
+    """A piece of a line between two cuts: the shared bound of the lanelets beside it.
+
+    Attributes:
+        start, end: node ids (`LaneGraph.nodes`) of its end points.
+        inner_m: (M, 2) points between them.
+        kind: "line_thin" (a lane line), "road_border" or "virtual".
+        style, color: the lane line's (empty for the others).
+    """
+
+    start: int
+    end: int
+    inner_m: np.ndarray
+    kind: str
+    style: str = ""
+    color: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class Lane:
+    """A lanelet of the graph.
+
+    Attributes:
+        id: its id (1, 2, ...).
+        left, right: (boundary index, reversed) of its bounds, each oriented in the driving
+            direction.
+        one_way: False where no rule gave a direction (drivable both ways).
+        successors: ids of the lanelets that continue it.
+        turn_direction: "straight", "left" or "right" for junction lanelets, else None.
+        rule: which direction rule decided it ("ego", "yellow", "ego_pass", "road_edge",
+            "none", or "connection").
+    """
+
+    id: int
+    left: tuple[int, bool]
+    right: tuple[int, bool]
+    one_way: bool = True
+    successors: tuple[int, ...] = ()
+    turn_direction: str | None = None
+    rule: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class LaneGraph:
+    """Lanelets with shared bounds and points.
+
+    Attributes:
+        nodes_m: (K, 2) the boundaries' end points.
+        boundaries: the pieces of every line (lanes' bounds among them).
+        lanes: the lanelets.
+    """
+
+    nodes_m: np.ndarray
+    boundaries: list[Boundary]
+    lanes: list[Lane]
+    _by_id: dict[int, Lane] = field(default_factory=dict, repr=False)
+    _on_boundary: dict[int, list] = field(default_factory=dict, repr=False)   # boundary -> (lane, 0 left/1 right, ref)
+
+    def __post_init__(self) -> None:
+        self._by_id.update({lane.id: lane for lane in self.lanes})
+        for lane in self.lanes:
+            for side, ref in enumerate((lane.left, lane.right)):
+                self._on_boundary.setdefault(ref[0], []).append((lane, side, ref))
+
+    def lane(self, lane_id: int) -> Lane:
+        return self._by_id[lane_id]
+
+    def bound_m(self, ref: tuple[int, bool]) -> np.ndarray:
+        """(N, 2) points of a bound (boundary index, reversed), in its lane's direction."""
+        b = self.boundaries[ref[0]]
+        xy = np.vstack([self.nodes_m[b.start], b.inner_m.reshape(-1, 2), self.nodes_m[b.end]])
+        return xy[::-1] if ref[1] else xy
+
+    def centerline_m(self, lane: Lane, count: int = 11) -> np.ndarray:
+        """(count, 2) midpoints of the lane's bounds resampled evenly, in driving order."""
+        return (_resampled(self.bound_m(lane.left), count) + _resampled(self.bound_m(lane.right), count)) / 2
+
+    def width_m(self, lane: Lane) -> float:
+        """Mean distance between the lane's bounds."""
+        left, right = _resampled(self.bound_m(lane.left), 11), _resampled(self.bound_m(lane.right), 11)
+        return float(np.linalg.norm(left - right, axis=1).mean())
+
+    def neighbours(self, lane: Lane) -> tuple[int | None, int | None]:
+        """(left, right) lanelet ids beside `lane`: those sharing its bound (in either
+        direction, as Argoverse 2's neighbour ids; one driving alike first), None where
+        there is none."""
+        out = []
+        for ref, other_side in ((lane.left, 1), (lane.right, 0)):
+            alike = opposite = None
+            for cand, side, cref in self._on_boundary.get(ref[0], ()):
+                if cand is lane:
+                    continue
+                if side == other_side and cref[1] == ref[1]:
+                    alike = alike or cand.id
+                elif side != other_side and cref[1] != ref[1]:
+                    opposite = opposite or cand.id
+            out.append(alike or opposite)
+        return out[0], out[1]
+
+
+def _resampled(xy: np.ndarray, count: int) -> np.ndarray:
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    t = np.linspace(0.0, s[-1], count)
+    return np.column_stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])])
+
+
+def turn_of(heading_change_rad: float) -> str:
+    deg = np.degrees(heading_change_rad)
+    return "left" if deg > TURN_DEG else "right" if deg < -TURN_DEG else "straight"
+
+
+def _wrap(a: float | np.ndarray) -> float | np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+# --- boundaries and strips --------------------------------------------------------------
+
+
+@dataclass
+class _Line:
+    xy: np.ndarray          # (N, 2) resampled every STEP_M
+    s: np.ndarray           # (N,) arc length
+    kind: str
+    style: str = ""
+    color: str = ""
+
+    @property
+    def geom(self) -> LineString:
+        return LineString(self.xy)
+
+    def tangent(self) -> np.ndarray:
+        d = np.gradient(self.xy, axis=0)
+        return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+
+    def at(self, s: float) -> np.ndarray:
+        return np.array([np.interp(s, self.s, self.xy[:, 0]), np.interp(s, self.s, self.xy[:, 1])])
+
+    def heading(self, s: float) -> float:
+        k = int(np.clip(np.searchsorted(self.s, s), 1, len(self.s) - 1))
+        d = self.xy[k] - self.xy[k - 1]
+        return float(np.arctan2(d[1], d[0]))
+
+
+def _sampled(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    xy = np.asarray(xy, np.float64)[:, :2]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    n = max(int(np.ceil(s[-1] / STEP_M)), 1)
+    t = np.linspace(0.0, s[-1], n + 1)
+    return np.column_stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])]), t
+
+
+def _lines(vectors: MapVectors) -> list[_Line]:
+    out = []
+    for ln in vectors.lane_lines:
+        out.append(_Line(*_sampled(ln.points_m), "line_thin", ln.style, ln.color))
+    for e in vectors.road_edges:
+        out.append(_Line(*_sampled(e.points_m), "road_border"))
+    return [ln for ln in out if ln.s[-1] >= STEP_M]
+
+
+def _rays(lines: list[_Line], tree: shapely.STRtree, i: int, reach_m: float) -> np.ndarray:
+    """(N, 2, 4) per sample of line i and side (left, right): (neighbour index, distance,
+    its arc length there, parallel 1/0), neighbour -1 where none within `reach_m`.
+    `tree`: the STRtree of the lines' geometries."""
+    line = lines[i]
+    normals = line.tangent() @ np.array([[0.0, 1.0], [-1.0, 0.0]])   # rotate +90 degrees: left
+    out = np.full((len(line.xy), 2, 4), -1.0)
+    for side, sign in enumerate((1.0, -1.0)):
+        a = line.xy + sign * normals * 0.2
+        b = line.xy + sign * normals * reach_m
+        rays = shapely.linestrings(np.stack([a, b], axis=1))
+        hits_r, hits_l = tree.query(rays, predicate="intersects")
+        for r, j in zip(hits_r, hits_l, strict=True):
+            if j == i:
+                continue
+            hit = shapely.intersection(rays[r], lines[j].geom)
+            if hit.is_empty:
+                continue
+            d = float(shapely.distance(shapely.points(line.xy[r]), hit))
+            if out[r, side, 0] >= 0 and out[r, side, 1] <= d:
+                continue
+            sj = float(lines[j].geom.project(shapely.points(line.xy[r] + sign * normals[r] * d)))
+            hj = lines[j].heading(sj)
+            hi = np.arctan2(normals[r, 0], -normals[r, 1])
+            parallel = abs(np.cos(hj - hi)) >= np.cos(np.radians(PARALLEL_DEG))
+            out[r, side] = (j, d, sj, float(parallel))
+    return out
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(start, end) index pairs (end exclusive) of the True runs of `mask`."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return list(zip(edges[::2], edges[1::2], strict=True))
+
+
+def _max_width(a: _Line, b: _Line) -> float:
+    return MAX_EDGE_WIDTH_M if "road_border" in (a.kind, b.kind) else MAX_WIDTH_M
+
+
+def _virtual_lines(lines: list[_Line]) -> list[_Line]:
+    """Virtual lines down the middle of unmarked pairs of lanes: two boundaries (lines or
+    road edges) more than one lane (`_max_width`) and at most two apart, with nothing
+    between, for `WIDE_RUN_M`."""
+    tree = shapely.STRtree([ln.geom for ln in lines])
+    out = []
+    for i, line in enumerate(lines):
+        rays = _rays(lines, tree, i, 2 * MAX_EDGE_WIDTH_M)
+        for side, sign in ((0, 1.0), (1, -1.0)):
+            j, d, par = rays[:, side, 0].astype(int), rays[:, side, 1], rays[:, side, 3] > 0
+            limit = np.array([_max_width(line, lines[k]) if k >= 0 else np.inf for k in j])
+            # Each pair once: from the road edge, or from the line of lower index.
+            first = np.array([k >= 0 and (line.kind, -i) > (lines[k].kind, -k) for k in j])
+            wide = first & par & (d > limit) & (d <= 2 * limit)
+            for a, b in _runs(wide):
+                if (b - a) * STEP_M < WIDE_RUN_M:
+                    continue
+                normals = line.tangent()[a:b] @ np.array([[0.0, 1.0], [-1.0, 0.0]])
+                out.append(_Line(*_sampled(line.xy[a:b] + sign * normals * d[a:b, None] / 2), "virtual"))
+    return out
+
+
+@dataclass
+class _Strip:
+    a: int                  # line index
+    b: int
+    side: int               # +1: b lies left of a's direction
+    s0: float               # extent on a
+    s1: float
+    t0: float               # extent on b (at s0, s1)
+    t1: float
+    cuts: list[tuple[float, float]] = field(default_factory=list)   # (s on a, t on b), increasing s
+    direction: int = 0      # +1 along a, -1 against, 0 unknown (two-way)
+    rule: str = "none"
+
+
+def _strips(lines: list[_Line]) -> list[_Strip]:
+    found: dict[tuple[int, int], list[tuple[float, float, float]]] = {}   # (a, b) -> (s on a, t on b, side)
+    tree = shapely.STRtree([ln.geom for ln in lines])
+    for i in range(len(lines)):
+        rays = _rays(lines, tree, i, MAX_EDGE_WIDTH_M)
+        for side, sign in ((0, 1), (1, -1)):
+            j, d, t, par = rays[:, side, 0], rays[:, side, 1], rays[:, side, 2], rays[:, side, 3] > 0
+            limit = np.array([_max_width(lines[i], lines[int(k)]) if k >= 0 else 0.0 for k in j])
+            ok = (j >= 0) & par & (d >= MIN_WIDTH_M) & (d <= limit)
+            for k in np.flatnonzero(ok):
+                jj = int(j[k])
+                if i < jj:
+                    found.setdefault((i, jj), []).append((lines[i].s[k], t[k], sign))
+                else:   # seen from b: put it on a by projection
+                    sa = float(lines[jj].geom.project(shapely.points(lines[i].xy[k])))
+                    found.setdefault((jj, i), []).append((sa, lines[i].s[k], 0))
+    strips = []
+    for (a, b), samples in sorted(found.items()):
+        samples.sort()
+        s = np.array([x[0] for x in samples])
+        t = np.array([x[1] for x in samples])
+        signs = [x[2] for x in samples if x[2] != 0]
+        if signs:
+            sign = 1 if sum(signs) > 0 else -1
+        else:   # only seen from b: which side of a is b?
+            k = len(s) // 2
+            n = lines[a].tangent()[int(np.clip(np.searchsorted(lines[a].s, s[k]), 0, len(lines[a].s) - 1))]
+            v = lines[b].at(t[k]) - lines[a].at(s[k])
+            sign = 1 if n[0] * v[1] - n[1] * v[0] > 0 else -1
+        breaks = np.flatnonzero(np.diff(s) > 3 * STEP_M) + 1
+        for part in np.split(np.arange(len(s)), breaks):
+            if s[part[-1]] - s[part[0]] < MIN_LANE_M:
+                continue
+            strips.append(_Strip(a, b, sign, float(s[part[0]]), float(s[part[-1]]),
+                                 float(t[part[0]]), float(t[part[-1]])))
+    return strips
+
+
+# --- cuts --------------------------------------------------------------------------------
+
+
+def _cut_strips(lines: list[_Line], strips: list[_Strip]) -> list[list[float]]:
+    """Cut positions on every line, carried across strips until they match; each strip's
+    `cuts` are its (s, t) pairs. Returns the cuts of each line, sorted."""
+    cuts: list[list[float]] = [[] for _ in lines]
+
+    def snap(i: int, s: float) -> float:
+        for c in cuts[i]:
+            if abs(c - s) < SNAP_M:
+                return c
+        cuts[i].append(s)
+        return s
+
+    for st in strips:
+        st.s0, st.s1 = snap(st.a, st.s0), snap(st.a, st.s1)
+        st.t0, st.t1 = snap(st.b, st.t0), snap(st.b, st.t1)
+    for _ in range(6):
+        changed = False
+        for st in strips:
+            lo_t, hi_t = min(st.t0, st.t1), max(st.t0, st.t1)
+            for s in list(cuts[st.a]):
+                if st.s0 < s < st.s1:
+                    t = float(lines[st.b].geom.project(shapely.points(lines[st.a].at(s))))
+                    if lo_t < t < hi_t and not any(abs(c - t) < SNAP_M for c in cuts[st.b]):
+                        cuts[st.b].append(t)
+                        changed = True
+            for t in list(cuts[st.b]):
+                if lo_t < t < hi_t:
+                    s = float(lines[st.a].geom.project(shapely.points(lines[st.b].at(t))))
+                    if st.s0 < s < st.s1 and not any(abs(c - s) < SNAP_M for c in cuts[st.a]):
+                        cuts[st.a].append(s)
+                        changed = True
+        if not changed:
+            break
+    for c in cuts:
+        c.sort()
+    for st in strips:
+        pairs = [(st.s0, st.t0)]
+        for s in cuts[st.a]:
+            if st.s0 < s < st.s1:
+                t = float(lines[st.b].geom.project(shapely.points(lines[st.a].at(s))))
+                near = min(cuts[st.b], key=lambda c: abs(c - t))
+                pairs.append((s, near))
+        pairs.append((st.s1, st.t1))
+        # Keep the pairs whose t runs one way, without repeats (each piece is whole).
+        rising = st.t1 >= st.t0
+        kept = [pairs[0]]
+        for p in pairs[1:]:
+            if p[0] - kept[-1][0] >= SNAP_M / 2 and ((p[1] > kept[-1][1]) if rising else (p[1] < kept[-1][1])):
+                kept.append(p)
+        if len(kept) >= 2 and kept[-1] != pairs[-1]:
+            kept[-1] = pairs[-1]
+        st.cuts = kept if len(kept) >= 2 else []
+    return cuts
+
+
+# --- directions --------------------------------------------------------------------------
+
+
+def _ego_samples(trajectories: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) positions every metre or so of the drives, and their (N,) headings."""
+    xy_all, h_all = [], []
+    for traj in trajectories:
+        xy = np.asarray(traj, np.float64).reshape(-1, np.asarray(traj).shape[-1])[:, :2]
+        if len(xy) < 2:
+            continue
+        step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        keep = np.concatenate([[0], np.flatnonzero(np.cumsum(step) // 1.0 != np.roll(np.cumsum(step) // 1.0, 1)) + 1])
+        keep = np.unique(np.clip(keep, 0, len(xy) - 1))
+        pts = xy[keep]
+        if len(pts) < 2:
+            continue
+        d = np.gradient(pts, axis=0)
+        xy_all.append(pts)
+        h_all.append(np.arctan2(d[:, 1], d[:, 0]))
+    if not xy_all:
+        return np.zeros((0, 2)), np.zeros(0)
+    return np.concatenate(xy_all), np.concatenate(h_all)
+
+
+def _strip_polygon(lines: list[_Line], st: _Strip) -> shapely.Polygon:
+    a = np.array([lines[st.a].at(s) for s in np.linspace(st.s0, st.s1, 8)])
+    b = np.array([lines[st.b].at(t) for t in np.linspace(st.t0, st.t1, 8)])
+    return shapely.Polygon(np.vstack([a, b[::-1]])).buffer(0)
+
+
+def _directions(lines: list[_Line], strips: list[_Strip], ego_xy: np.ndarray, ego_h: np.ndarray) -> None:
+    cos_par = np.cos(np.radians(PARALLEL_DEG))
+    edges = [ln.geom for ln in lines if ln.kind == "road_border"]
+    edge_union = shapely.union_all(edges) if edges else None
+    yellow = [(k, ln) for k, ln in enumerate(lines) if ln.color == "yellow"]
+    ego_pts = shapely.points(ego_xy) if len(ego_xy) else None
+    for st in strips:
+        a = lines[st.a]
+        mid_s = (st.s0 + st.s1) / 2
+        ha = a.heading(mid_s)
+        centre = (a.at(mid_s) + lines[st.b].at((st.t0 + st.t1) / 2)) / 2
+        # (1) the ego drove in it
+        if ego_pts is not None:
+            inside = shapely.contains(_strip_polygon(lines, st), ego_pts)
+            if inside.sum() >= 3:
+                c = np.cos(ego_h[inside] - np.array([a.heading(float(a.geom.project(p)))
+                                                      for p in shapely.points(ego_xy[inside])]))
+                if abs(c.mean()) >= cos_par:
+                    st.direction, st.rule = (1 if c.mean() > 0 else -1), "ego"
+                    continue
+        normal = np.array([-np.sin(ha), np.cos(ha)])    # left of a's direction
+        # (2) keep right of the nearest yellow line across the road
+        best = None
+        for sign in (1.0, -1.0):
+            ray = LineString([centre, centre + sign * normal * ACROSS_M])
+            for _, ln in yellow:
+                hit = ray.intersection(ln.geom)
+                if hit.is_empty:
+                    continue
+                d = float(shapely.distance(shapely.points(centre), hit))
+                if edge_union is not None and LineString([centre, centre + sign * normal * d]).crosses(edge_union):
+                    continue
+                if best is None or d < best[0]:
+                    best = (d, sign)
+        if best is not None:
+            st.direction, st.rule = (1 if best[1] > 0 else -1), "yellow"
+            continue
+        # (3) the nearest parallel pass of the ego across the road
+        if ego_pts is not None:
+            rel = ego_xy - centre
+            along = rel @ np.array([np.cos(ha), np.sin(ha)])
+            across = rel @ normal
+            near = (np.abs(along) < 5.0) & (np.abs(across) < ACROSS_M) & (np.abs(np.cos(ego_h - ha)) >= cos_par)
+            if near.any():
+                k = np.flatnonzero(near)[np.argmin(np.abs(across[near]))]
+                st.direction, st.rule = (1 if np.cos(ego_h[k] - ha) > 0 else -1), "ego_pass"
+                continue
+        # (4) a road edge on the lane's right
+        if lines[st.a].kind == "road_border" or lines[st.b].kind == "road_border":
+            edge_side = -st.side if lines[st.a].kind == "road_border" else st.side   # side of the edge, +1 left
+            st.direction, st.rule = (-1 if edge_side > 0 else 1), "road_edge"
+            continue
+        st.direction, st.rule = 0, "none"
+
+
+# --- assembly ----------------------------------------------------------------------------
+
+
+class _Assembler:
+    def __init__(self, lines: list[_Line], cuts: list[list[float]]):
+        self.lines = lines
+        self.nodes: list[np.ndarray] = []
+        self.node_of: dict[tuple[int, float], int] = {}
+        self.boundaries: list[Boundary] = []
+        self.piece_of: dict[tuple[int, float, float], int] = {}
+        self.virtual_of: dict[tuple[int, int], int] = {}
+        for i, line in enumerate(lines):
+            marks = [0.0, *[c for c in cuts[i] if 0.0 < c < line.s[-1]], float(line.s[-1])]
+            marks = sorted(set(marks))
+            for s0, s1 in zip(marks[:-1], marks[1:], strict=True):
+                if s1 - s0 <= 1e-6:
+                    continue
+                inner = line.xy[(line.s > s0 + 1e-6) & (line.s < s1 - 1e-6)]
+                self.piece_of[(i, s0, s1)] = len(self.boundaries)
+                self.boundaries.append(Boundary(self.node(i, s0), self.node(i, s1), inner, line.kind, line.style,
+                                                line.color))
+
+    def node(self, i: int, s: float) -> int:
+        key = (i, float(s))
+        if key not in self.node_of:
+            self.node_of[key] = len(self.nodes)
+            self.nodes.append(self.lines[i].at(s))
+        return self.node_of[key]
+
+    def piece(self, i: int, s0: float, s1: float) -> tuple[int, bool]:
+        """(boundary, reversed) of line i from cut s0 to cut s1: its piece between them
+        where they are consecutive cuts, else (a cut of another strip between them that
+        has no counterpart on this strip's other line) a bound of its own along the line,
+        between the same end points."""
+        lo, hi = float(min(s0, s1)), float(max(s0, s1))
+        if (i, lo, hi) not in self.piece_of:
+            line = self.lines[i]
+            inner = line.xy[(line.s > lo + 1e-6) & (line.s < hi - 1e-6)]
+            self.piece_of[(i, lo, hi)] = len(self.boundaries)
+            self.boundaries.append(Boundary(self.node(i, lo), self.node(i, hi), inner, line.kind, line.style,
+                                            line.color))
+        return self.piece_of[(i, lo, hi)], s0 > s1
+
+    def virtual(self, start: int, end: int, inner: np.ndarray) -> tuple[int, bool]:
+        """A virtual bound from node `start` to node `end`: the one between them made before
+        (lanelets side by side through a junction share it), else a new one along `inner`."""
+        for key, reverse in (((start, end), False), ((end, start), True)):
+            if key in self.virtual_of:
+                return self.virtual_of[key], reverse
+        self.virtual_of[(start, end)] = len(self.boundaries)
+        self.boundaries.append(Boundary(start, end, inner, "virtual"))
+        return len(self.boundaries) - 1, False
+
+    def ends(self, ref: tuple[int, bool]) -> tuple[int, int]:
+        b = self.boundaries[ref[0]]
+        return (b.end, b.start) if ref[1] else (b.start, b.end)
+
+
+def _hermite(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, count: int = 8) -> np.ndarray:
+    """(count - 2, 2) inner points of a cubic from p0 (heading h0) to p1 (heading h1)."""
+    d = float(np.linalg.norm(p1 - p0))
+    m0, m1 = d * np.array([np.cos(h0), np.sin(h0)]), d * np.array([np.cos(h1), np.sin(h1)])
+    t = np.linspace(0.0, 1.0, count)[1:-1, None]
+    return ((2 * t**3 - 3 * t**2 + 1) * p0 + (t**3 - 2 * t**2 + t) * m0 + (-2 * t**3 + 3 * t**2) * p1
+            + (t**3 - t**2) * m1)
+
+
+def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None = None) -> LaneGraph:
+    """The lane graph of `vectors` (see the module's description).
+
+    Args:
+        vectors: the map's lane lines and road edges (crossings are not used).
+        trajectories: the ego's positions of each drive ((N, 2) or (N, 3), city metres, in
+            time order), for the driving directions.
+    """
+    lines = _lines(vectors)
+    lines += _virtual_lines(lines)
+    strips = _strips(lines)
+    cuts = _cut_strips(lines, strips)
+    ego_xy, ego_h = _ego_samples(trajectories or [])
+    _directions(lines, strips, ego_xy, ego_h)
+    asm = _Assembler(lines, cuts)
+    lanes: list[dict] = []
+    for st in strips:
+        if len(st.cuts) < 2:
+            continue
+        pieces = list(zip(st.cuts[:-1], st.cuts[1:], strict=True))
+        forward = st.direction >= 0
+        if not forward:
+            pieces = [((s1, t1), (s0, t0)) for (s0, t0), (s1, t1) in pieces[::-1]]
+        previous = None
+        for (s0, t0), (s1, t1) in pieces:
+            on_a = asm.piece(st.a, s0, s1)
+            on_b = asm.piece(st.b, t0, t1)
+            # b on the left of the driving direction when it is on a's left and we drive along a.
+            b_left = (st.side > 0) == forward
+            lane = {"id": len(lanes) + 1, "left": on_b if b_left else on_a, "right": on_a if b_left else on_b,
+                    "one_way": st.direction != 0, "successors": [], "turn": None, "rule": st.rule}
+            if previous is not None:
+                previous["successors"].append(lane["id"])
+            lanes.append(lane)
+            previous = lane
+    _join_broken_lines(asm, lanes)
+    _connect(asm, lanes)
+    return LaneGraph(np.array(asm.nodes).reshape(-1, 2), asm.boundaries,
+                     [Lane(x["id"], x["left"], x["right"], x["one_way"], tuple(x["successors"]), x["turn"], x["rule"])
+                      for x in lanes if not x.get("dropped")])
+
+
+def _lane_ends(asm: _Assembler, lane: dict) -> tuple[tuple[int, int], tuple[int, int]]:
+    """((left start, right start), (left end, right end)) node ids."""
+    ls, le = asm.ends(lane["left"])
+    rs, re = asm.ends(lane["right"])
+    return (ls, rs), (le, re)
+
+
+def _join_broken_lines(asm: _Assembler, lanes: list[dict]) -> None:
+    """A lanelet ending where another begins, one point shared and the other within
+    `JOIN_M` (a line broken in the map), continues into it: the other point is made one."""
+    starts = {}
+    for lane in lanes:
+        starts.setdefault(_lane_ends(asm, lane)[0], []).append(lane)
+    ends_free = [lane for lane in lanes if not lane["successors"]]
+    for lane in ends_free:
+        (le, re) = _lane_ends(asm, lane)[1]
+        for other in lanes:
+            if other is lane or not lane["one_way"] == other["one_way"]:
+                continue
+            (ls, rs) = _lane_ends(asm, other)[0]
+            if any(other["id"] in x["successors"] for x in lanes):
+                continue
+            for shared, a, b in ((le == ls, re, rs), (re == rs, le, ls)):
+                if shared and a != b and np.linalg.norm(asm.nodes[a] - asm.nodes[b]) < JOIN_M:
+                    _merge_node(asm, keep=a, drop=b)
+                    lane["successors"].append(other["id"])
+                    break
+            if lane["successors"]:
+                break
+
+
+def _merge_node(asm: _Assembler, keep: int, drop: int) -> None:
+    for k, b in enumerate(asm.boundaries):
+        if drop in (b.start, b.end):
+            asm.boundaries[k] = Boundary(keep if b.start == drop else b.start, keep if b.end == drop else b.end,
+                                         b.inner_m, b.kind, b.style, b.color)
+
+
+def _heading(xy_from: np.ndarray, xy_to: np.ndarray) -> float:
+    d = xy_to - xy_from
+    return float(np.arctan2(d[1], d[0]))
+
+
+def _connect(asm: _Assembler, lanes: list[dict]) -> None:
+    """Junction lanelets from entries to exits, and merge/split lanelets (see the module's
+    description)."""
+    has_pred = {j for lane in lanes for j in lane["successors"]}
+    entries = [x for x in lanes if not x["successors"] and x["one_way"]]
+    exits = [x for x in lanes if x["id"] not in has_pred and x["one_way"]]
+    nodes = np.array(asm.nodes)
+
+    def end_pose(lane: dict, at_end: bool) -> tuple[np.ndarray, float, tuple[int, int]]:
+        pair = _lane_ends(asm, lane)[1 if at_end else 0]
+        left = np.vstack([nodes[n] for n in _bound_nodes(asm, lane["left"])])
+        right = np.vstack([nodes[n] for n in _bound_nodes(asm, lane["right"])])
+        centre = (nodes[pair[0]] + nodes[pair[1]]) / 2
+        if at_end:
+            h = _heading((left[-2] + right[-2]) / 2, centre)
+        else:
+            h = _heading(centre, (left[1] + right[1]) / 2)
+        return centre, h, pair
+
+    # Merges and splits: an exit starting at a point of an entry's end.
+    def beside(e: dict, x: dict) -> bool:
+        # e's end and x's start are one cross-section of lanes driving alike, sharing a point.
+        pe, he, pair_e = end_pose(e, True)
+        px, hx, pair_x = end_pose(x, False)
+        return (e is not x and bool(set(pair_e) & set(pair_x)) and np.cos(he - hx) > np.cos(np.radians(PARALLEL_DEG))
+                and float(np.linalg.norm(pe - px)) < MAX_WIDTH_M)
+
+    for x in exits:
+        merging = [e for e in entries if beside(e, x)]
+        if merging and len(x["successors"]) <= 1:
+            (xl, xr), (el_end, er_end) = _lane_ends(asm, x)
+            for e in merging:
+                (ml, mr) = _lane_ends(asm, e)[1]
+                left = x["left"] if ml == xl else _curve(asm, e, ml, el_end, x, "left")
+                right = x["right"] if mr == xr else _curve(asm, e, mr, er_end, x, "right")
+                conn = {"id": max(y["id"] for y in lanes) + 1, "left": left, "right": right, "one_way": True,
+                        "successors": list(x["successors"]), "turn": None, "rule": "connection"}
+                lanes.append(conn)
+                e["successors"].append(conn["id"])
+            x["dropped"] = True
+            for y in lanes:
+                y["successors"] = [j for j in y["successors"] if j != x["id"]]
+    entries = [x for x in lanes if not x["successors"] and x["one_way"] and not x.get("dropped")]
+    has_pred = {j for lane in lanes for j in lane["successors"]}
+    exits = [x for x in lanes if x["id"] not in has_pred and x["one_way"] and not x.get("dropped")]
+    splits = []
+    for e in entries:
+        starting = [x for x in exits if beside(e, x)]
+        if starting:
+            splits.append((e, starting))
+    for e, starting in splits:
+        (sl, sr) = _lane_ends(asm, e)[0]
+        (el, er) = _lane_ends(asm, e)[1]
+        for x in starting:
+            (xl, xr) = _lane_ends(asm, x)[0]
+            left = e["left"] if xl == el else _curve_from(asm, sl, xl, e, x, "left")
+            right = e["right"] if xr == er else _curve_from(asm, sr, xr, e, x, "right")
+            conn = {"id": max(y["id"] for y in lanes) + 1, "left": left, "right": right, "one_way": True,
+                    "successors": [x["id"]], "turn": None, "rule": "connection"}
+            lanes.append(conn)
+            for y in lanes:
+                if e["id"] in y["successors"]:
+                    y["successors"].append(conn["id"])
+        e["dropped"] = True
+        for y in lanes:
+            y["successors"] = [j for j in y["successors"] if j != e["id"]]
+    # Junctions.
+    live = [x for x in lanes if not x.get("dropped")]
+    has_pred = {j for lane in live for j in lane["successors"]}
+    entries = [x for x in live if not x["successors"] and x["one_way"] and x["rule"] != "connection"]
+    exits = [x for x in live if x["id"] not in has_pred and x["one_way"] and x["rule"] != "connection"]
+    if not entries or not exits:
+        return
+    edges = [LineString(np.vstack([nodes[b.start], b.inner_m.reshape(-1, 2), nodes[b.end]]))
+             for b in asm.boundaries if b.kind == "road_border"]
+    edge_union = shapely.union_all(edges) if edges else None
+    e_pose = [end_pose(e, True) for e in entries]
+    x_pose = [end_pose(x, False) for x in exits]
+    candidates = []
+    for i, (pe, he, _) in enumerate(e_pose):
+        for j, (px, hx, _) in enumerate(x_pose):
+            d = px - pe
+            dist = float(np.linalg.norm(d))
+            if not 1.0 <= dist <= JUNCTION_M:
+                continue
+            if d @ np.array([np.cos(he), np.sin(he)]) <= 0.5 or d @ np.array([np.cos(hx), np.sin(hx)]) <= 0.5:
+                continue
+            change = float(_wrap(hx - he))
+            if abs(np.degrees(change)) > MAX_TURN_DEG:
+                continue
+            path = LineString(np.vstack([pe, _hermite(pe, he, px, hx), px]))
+            if edge_union is not None and path.intersects(edge_union):
+                continue
+            candidates.append((i, j, turn_of(change)))
+    arm_e = _arms([(p, h) for p, h, _ in e_pose])
+    arm_x = _arms([(p, h) for p, h, _ in x_pose])
+    chosen = set()
+    groups: dict[tuple[int, int, str], list[tuple[int, int]]] = {}
+    for i, j, turn in candidates:
+        groups.setdefault((arm_e[i], arm_x[j], turn), []).append((i, j))
+    for (_, _, turn), pairs in sorted(groups.items()):
+        ins = sorted({i for i, _ in pairs}, key=lambda i: _lateral(e_pose[i]))
+        outs = sorted({j for _, j in pairs}, key=lambda j: _lateral(x_pose[j]))
+        if turn == "straight":   # each lane to the laterally nearest one (lanes merge or split)
+            h = e_pose[ins[0]][1]
+            for i in ins:
+                chosen.add((i, min(outs, key=lambda j: abs(_lateral(x_pose[j], h) - _lateral(e_pose[i], h))), turn))
+            for j in outs:
+                chosen.add((min(ins, key=lambda i: abs(_lateral(x_pose[j], h) - _lateral(e_pose[i], h))), j, turn))
+        elif turn == "left":
+            chosen.add((ins[-1], outs[-1], turn))   # leftmost: largest lateral (left positive)
+        else:
+            chosen.add((ins[0], outs[0], turn))
+    for i, j, turn in sorted(chosen):
+        e, x = entries[i], exits[j]
+        (el, er), (xl, xr) = _lane_ends(asm, e)[1], _lane_ends(asm, x)[0]
+        he, hx = e_pose[i][1], x_pose[j][1]
+        left = asm.virtual(el, xl, _hermite(nodes[el], he, nodes[xl], hx))
+        right = asm.virtual(er, xr, _hermite(nodes[er], he, nodes[xr], hx))
+        conn = {"id": max(y["id"] for y in lanes) + 1, "left": left, "right": right, "one_way": True,
+                "successors": [x["id"]], "turn": turn, "rule": "connection"}
+        lanes.append(conn)
+        e["successors"].append(conn["id"])
+
+
+def _lateral(pose: tuple, heading: float | None = None) -> float:
+    """Position across a heading (left positive): orders the lanes of an arm."""
+    p, h = pose[0], pose[1] if heading is None else heading
+    return float(p @ np.array([-np.sin(h), np.cos(h)]))
+
+
+def _arms(poses: list[tuple[np.ndarray, float]]) -> list[int]:
+    """Arm number of each lane end: ends within `ARM_M` heading alike are one arm."""
+    arm = list(range(len(poses)))
+    for i in range(len(poses)):
+        for j in range(i):
+            if (np.linalg.norm(poses[i][0] - poses[j][0]) < ARM_M
+                    and np.cos(poses[i][1] - poses[j][1]) > np.cos(np.radians(PARALLEL_DEG))):
+                arm[i] = arm[j]
+                break
+    return arm
+
+
+def _bound_nodes(asm: _Assembler, ref: tuple[int, bool]) -> list[int]:
+    b = asm.boundaries[ref[0]]
+    return [b.end, b.start] if ref[1] else [b.start, b.end]
+
+
+def _curve(asm: _Assembler, entry: dict, start: int, end: int, exit_lane: dict, side: str) -> tuple[int, bool]:
+    """A virtual bound of a merge lanelet from `start` (the entry's end) to `end` (the
+    exit's first lanelet's end), tangent to the exit's bound on that side."""
+    nodes = np.array(asm.nodes)
+    ref = exit_lane[side]
+    xs, xe = _bound_nodes(asm, ref)
+    h = _heading(nodes[xs], nodes[xe])
+    return asm.virtual(start, end, _hermite(nodes[start], h, nodes[end], h))
+
+
+def _curve_from(asm: _Assembler, start: int, end: int, entry: dict, exit_lane: dict, side: str) -> tuple[int, bool]:
+    """A virtual bound of a split lanelet from `start` (the entry's first lanelet's start)
+    to `end` (the exit's start)."""
+    nodes = np.array(asm.nodes)
+    es, ee = _bound_nodes(asm, entry[side])
+    h = _heading(nodes[es], nodes[ee])
+    return asm.virtual(start, end, _hermite(nodes[start], h, nodes[end], h))

@@ -1,0 +1,203 @@
+"""The lane graph of a map's vectors (`hdmap.vectorize.lanegraph`), on worlds with known
+lanes, written to map.osm and read back through lanelet2: lanelet counts, successors,
+lane changes and routes as a Lanelet2 user finds them."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+lanelet2 = pytest.importorskip("lanelet2")
+
+from hdmap.export import lanelet2_check  # noqa: E402
+from hdmap.export.lanelet2 import write_lanelet2  # noqa: E402
+from hdmap.export.vector import write_vectors_geojson  # noqa: E402
+from hdmap.geometry.geo import GeoReference  # noqa: E402
+from hdmap.vectorize.elements import LaneLine, MapVectors, RoadEdge  # noqa: E402
+from hdmap.vectorize.lanegraph import build_lane_graph  # noqa: E402
+
+PIT = GeoReference.for_city("PIT")
+
+
+def seg(p0, p1, n=11) -> np.ndarray:
+    return np.linspace(p0, p1, n)
+
+
+def arc(centre, r, a0, a1, n=8) -> np.ndarray:
+    t = np.linspace(a0, a1, n)
+    return np.column_stack([centre[0] + r * np.cos(t), centre[1] + r * np.sin(t)])
+
+
+def two_lanes_each_way() -> MapVectors:
+    """100 m along +x: edges at y = -7 and 7, dashed white at -3.5 and 3.5, double yellow at 0."""
+    lines = [LaneLine(seg((0, y), (100, y), 21), c, s) for y, c, s in
+             ((-3.5, "white", "dashed"), (0, "yellow", "double_solid"), (3.5, "white", "dashed"))]
+    return MapVectors(lines, [], [RoadEdge(seg((0, y), (100, y), 21)) for y in (-7, 7)])
+
+
+def t_junction() -> MapVectors:
+    """Two lanes each way along x (arms west and east of a junction at the origin), and a
+    side road of two lanes each way going south; lines stop 10 m from the junction's centre."""
+    lines = []
+    for x0, x1 in ((-100, -10), (10, 100)):
+        lines += [LaneLine(seg((x0, y), (x1, y)), c, s) for y, c, s in
+                  ((-3.5, "white", "dashed"), (0, "yellow", "double_solid"), (3.5, "white", "dashed"))]
+    lines += [LaneLine(seg((x, -10), (x, -100)), c, s) for x, c, s in
+              ((-3.5, "white", "dashed"), (0, "yellow", "double_solid"), (3.5, "white", "dashed"))]
+    edges = [RoadEdge(seg((-100, 7), (100, 7), 21)),
+             RoadEdge(np.vstack([seg((-100, -7), (-10, -7)), arc((-10, -10), 3, np.pi / 2, 0)[1:],
+                                 seg((-7, -10), (-7, -100))[1:]])),
+             RoadEdge(np.vstack([seg((100, -7), (10, -7)), arc((10, -10), 3, np.pi / 2, np.pi)[1:],
+                                 seg((7, -10), (7, -100))[1:]]))]
+    return MapVectors(lines, [], edges)
+
+
+def lane_drop() -> MapVectors:
+    """Eastbound two lanes (solid yellow at y = 0, dashed white at -3.5 up to x = 50), the
+    right one ending: the edge at -7 narrows to -3.5 between x = 50 and 60."""
+    return MapVectors([LaneLine(seg((0, 0), (100, 0), 21), "yellow", "solid"),
+                       LaneLine(seg((0, -3.5), (50, -3.5)), "white", "dashed")], [],
+                      [RoadEdge(np.array([[0, -7], [50, -7], [60, -3.5], [100, -3.5]], float)),
+                       RoadEdge(seg((0, 3.5), (100, 3.5), 21))])
+
+
+def written(vectors: MapVectors, graph, tmp_path):
+    path = tmp_path / "map.osm"
+    write_lanelet2(vectors, path, PIT, graph)
+    llmap, errors = lanelet2_check.load(path, PIT)
+    assert errors == []
+    rules = lanelet2_check.vehicle_rules()
+    graph_ll = lanelet2_check.routing_graph(llmap, rules)
+    assert [i for i in lanelet2_check.validate(llmap, graph_ll) if i.severity == "error"] == []
+    return llmap, rules, graph_ll
+
+
+def at(llmap, rules, x, y, heading_deg):
+    """The lanelet a vehicle at (x, y) heading so drives in (None if none)."""
+    found = lanelet2_check.lanelets_at(llmap, rules, np.array([x, y]), np.radians(heading_deg))
+    return found[0] if found else None
+
+
+def route(graph_ll, a, b):
+    r = graph_ll.getRoute(a, b, 0, True)
+    return None if r is None else [ll.id for ll in r.shortestPath()]
+
+
+def test_two_lanes_each_way_keep_right_of_the_yellow_line(tmp_path):
+    vectors = two_lanes_each_way()
+    graph = build_lane_graph(vectors)
+    assert len(graph.lanes) == 4
+    assert {lane.rule for lane in graph.lanes} == {"yellow"}
+    assert all(abs(graph.width_m(lane) - 3.5) < 0.05 for lane in graph.lanes)
+    llmap, rules, g = written(vectors, graph, tmp_path)
+    assert sum(ll.attributes["subtype"] == "road" for ll in llmap.laneletLayer) == 4
+    east_right, east_left = at(llmap, rules, 50, -5.25, 0), at(llmap, rules, 50, -1.75, 0)
+    west_left, west_right = at(llmap, rules, 50, 1.75, 180), at(llmap, rules, 50, 5.25, 180)
+    assert len({east_right.id, east_left.id, west_left.id, west_right.id}) == 4
+    assert lanelet2_check.lanelets_at(llmap, rules, np.array([50, -5.25]), np.pi) == []
+    # The dashed line between lanes of one direction: one line string, lane changes both ways.
+    assert lanelet2.geometry.leftOf(east_left, east_right)
+    assert g.left(east_right).id == east_left.id and g.right(east_left).id == east_right.id
+    # The double yellow line: shared by opposite lanes (inverted), no change across it.
+    assert east_left.leftBound.id == west_left.leftBound.id
+    assert east_left.leftBound.inverted() != west_left.leftBound.inverted()
+    assert g.left(east_left) is None
+    assert route(g, east_right, east_left) == [east_right.id, east_left.id]
+    assert route(g, east_right, west_left) is None
+
+
+def test_t_junction_has_its_turns(tmp_path):
+    vectors = t_junction()
+    graph = build_lane_graph(vectors)
+    roads = [lane for lane in graph.lanes if lane.turn_direction is None]
+    junction = [lane for lane in graph.lanes if lane.turn_direction is not None]
+    assert len(roads) == 12
+    # Straight across: 2 lanes each way; right turns from the rightmost lanes, left turns from the leftmost.
+    assert sorted(lane.turn_direction for lane in junction) == ["left", "left", "right", "right"] + ["straight"] * 4
+    llmap, rules, g = written(vectors, graph, tmp_path)
+    assert {ll.attributes["turn_direction"] for ll in llmap.laneletLayer if "turn_direction" in ll.attributes} == {
+        "left", "right", "straight"}
+    for lane in graph.lanes:   # every successor is a following relation of lanelet2's graph
+        assert {x.id for x in g.following(llmap.laneletLayer[lane.id])} == set(lane.successors)
+    west_in_right = at(llmap, rules, -50, -5.25, 0)
+    south_out_right = at(llmap, rules, -5.25, -50, -90)
+    south_out_left = at(llmap, rules, -1.75, -50, -90)
+    north_in_left = at(llmap, rules, 1.75, -50, 90)
+    west_out_left = at(llmap, rules, -50, 1.75, 180)
+    east_out = at(llmap, rules, 50, -5.25, 0)
+    turn = route(g, west_in_right, south_out_right)
+    assert len(turn) == 3 and llmap.laneletLayer[turn[1]].attributes["turn_direction"] == "right"
+    turn = route(g, north_in_left, west_out_left)
+    assert len(turn) == 3 and llmap.laneletLayer[turn[1]].attributes["turn_direction"] == "left"
+    assert route(g, west_in_right, east_out) is not None
+    # Turning left into the side road is for the leftmost lane of the east arm only.
+    east_in_left, east_in_right = at(llmap, rules, 50, 1.75, 180), at(llmap, rules, 50, 5.25, 180)
+    assert [x.id for x in g.following(east_in_right)] == [graph.lane(east_in_right.id).successors[0]]
+    lefts = [j for j in graph.lane(east_in_left.id).successors if graph.lane(j).turn_direction == "left"]
+    assert len(lefts) == 1 and graph.lane(lefts[0]).successors == (south_out_left.id,)
+
+
+def test_a_lane_ending_merges_into_the_one_beside_it(tmp_path):
+    vectors = lane_drop()
+    graph = build_lane_graph(vectors)
+    llmap, rules, g = written(vectors, graph, tmp_path)
+    left, right, after = at(llmap, rules, 25, -1.75, 0), at(llmap, rules, 25, -5.25, 0), at(llmap, rules, 90, -1.75, 0)
+    assert g.right(left).id == right.id and g.left(right).id == left.id   # dashed: both ways
+    assert route(g, right, after) is not None and route(g, left, after) is not None
+    merged = {j for lane_id in (left.id, right.id) for j in graph.lane(lane_id).successors}
+    assert len(merged) == 2   # one merge lanelet from each, ending where the lane goes on
+    ends = {tuple(graph.centerline_m(graph.lane(j))[-1].round(1)) for j in merged}
+    assert len(ends) == 1
+    # Westbound: one lane, the yellow line on its left.
+    west = at(llmap, rules, 50, 1.75, 180)
+    assert west is not None and g.left(west) is None
+
+
+def test_a_road_without_yellow_line_driven_both_ways_is_two_way(tmp_path):
+    vectors = MapVectors([LaneLine(seg((0, 0), (100, 0), 21), "white", "dashed")], [],
+                         [RoadEdge(seg((0, y), (100, y), 21)) for y in (-4, 4)])
+    out = np.column_stack([np.linspace(5, 95, 60), np.full(60, -2.0)])
+    back = np.column_stack([np.linspace(95, 5, 60), np.full(60, 2.0)])
+    graph = build_lane_graph(vectors, [np.vstack([out, back])])
+    assert sorted(lane.rule for lane in graph.lanes) == ["ego", "ego"]
+    llmap, rules, g = written(vectors, graph, tmp_path)
+    assert at(llmap, rules, 50, -2, 0) is not None and at(llmap, rules, 50, 2, 180) is not None
+    assert lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, 2.0]), 0.0) == []
+    # Driven one way only, the white line says both lanes run alike: a one-way road.
+    graph = build_lane_graph(vectors, [out])
+    assert sorted(lane.rule for lane in graph.lanes) == ["ego", "ego_pass"]
+    llmap, rules, g = written(vectors, graph, tmp_path)
+    a, b = at(llmap, rules, 50, -2, 0), at(llmap, rules, 50, 2, 0)
+    assert g.left(a).id == b.id
+    # Not driven at all: each lane keeps its road edge on the right.
+    graph = build_lane_graph(vectors)
+    assert [lane.rule for lane in graph.lanes] == ["road_edge", "road_edge"]
+    llmap, rules, g = written(vectors, graph, tmp_path)
+    assert at(llmap, rules, 50, -2, 0) is not None and at(llmap, rules, 50, 2, 180) is not None
+
+
+def test_centerlines_in_vectors_geojson(tmp_path):
+    vectors = t_junction()
+    graph = build_lane_graph(vectors)
+    write_vectors_geojson(vectors, tmp_path / "v.geojson", PIT, graph)
+    feats = [f for f in json.loads((tmp_path / "v.geojson").read_text())["features"]
+             if f["properties"]["class"] == "lane_centerline"]
+    assert len(feats) == len(graph.lanes) == 20
+    by_id = {f["properties"]["lanelet_id"]: f["properties"] for f in feats}
+    for lane in graph.lanes:
+        assert by_id[lane.id]["successors"] == list(lane.successors)
+        assert by_id[lane.id]["turn_direction"] == lane.turn_direction
+    inner = next(p for p in by_id.values()
+                 if p["turn_direction"] is None and p["left_neighbor"] and p["right_neighbor"])
+    assert by_id[inner["right_neighbor"]]["left_neighbor"] == inner["lanelet_id"]
+    lon, lat = feats[0]["geometry"]["coordinates"][0]
+    assert abs(lat - 40.44) < 0.01 and abs(lon + 80.01) < 0.01
+
+
+def test_the_graph_is_deterministic():
+    a, b = build_lane_graph(t_junction()), build_lane_graph(t_junction())
+    assert [(x.id, x.left, x.right, x.successors) for x in a.lanes] == [(x.id, x.left, x.right, x.successors)
+                                                                        for x in b.lanes]
+    assert np.array_equal(a.nodes_m, b.nodes_m)
