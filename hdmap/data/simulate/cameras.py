@@ -76,17 +76,19 @@ def select_cameras(spec: str, available: Iterable[str] = RING) -> tuple[str, ...
     ring cameras, in sweep order) or a comma-separated list of names from `available`.
 
     Raises:
-        ConfigError: an unknown or unavailable name (the message lists the valid ones), a
-            name given twice, an empty list, or a ring camera missing from `available`.
+        ConfigError: not a string, an unknown or unavailable name (the message lists the
+            valid ones), a name given twice or an empty one.
     """
     names = tuple(available)
     valid = f"expected front, ring or a comma-separated list of {', '.join(names)}"
+    if not isinstance(spec, str):
+        raise ConfigError(f"cameras {spec!r}: {valid}, as one string")
     if spec == "front":
         chosen: tuple[str, ...] = (FRONT,)
     elif spec == "ring":
         chosen = RING
     else:
-        chosen = tuple(s.strip() for s in str(spec).split(","))
+        chosen = tuple(s.strip() for s in spec.split(","))
         if not all(chosen):
             raise ConfigError(f"cameras {spec!r}: an empty camera name; {valid}")
         twice = sorted({c for c in chosen if chosen.count(c) > 1})

@@ -113,6 +113,8 @@ def test_an_unknown_camera_is_an_error_naming_it_and_the_valid_ones(tmp_path):
         select_cameras("ring_side_left,ring_side_left")
     with pytest.raises(ConfigError, match="empty camera name"):
         select_cameras("ring_side_left,")
+    with pytest.raises(ConfigError, match="as one string"):
+        SimulationConfig(cameras=("ring_side_left",))
     result = CliRunner().invoke(cli, ["simulate", str(tmp_path / "x"), "--cameras", "ring_rear_middle",
                                       "--frames", "2", "--scale", "0.05"])
     assert result.exit_code != 0
