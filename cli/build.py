@@ -7,7 +7,6 @@ and argument errors answer at once.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -18,7 +17,7 @@ from hdmap.cli.city import city_command
 from hdmap.cli.options import (
     backend_option,
     bev_source_option,
-    camera_option,
+    cameras_option,
     classes_option,
     device_option,
     every_option,
@@ -26,6 +25,7 @@ from hdmap.cli.options import (
     formats_option,
     fusion_option,
     json_option,
+    live_options,
     load_fusion_config,
     origin_option,
     parse_origin,
@@ -50,9 +50,19 @@ def print_report(summary: dict, out: Path) -> None:
     if f:
         fps = summary.get("frames_per_s")
         kinds = ", ".join(f"{n} {kind}" for kind, n in f.get("skipped_by_kind", {}).items())
-        click.echo(f"{summary['log_id']}: {f['used']} frames fused, {f['skipped']} skipped"
-                   + (f" ({kinds})" if kinds else "")
-                   + (f", {fps:.1f} frames/s" if fps else ""))
+        cameras = summary.get("cameras", [])
+        if len(cameras) > 1:
+            views = summary.get("views_per_s")
+            click.echo(f"{summary['log_id']}: {summary.get('moments', f['used'])} frames of {len(cameras)} cameras "
+                       f"({f['used']} views) fused, {f['skipped']} views skipped"
+                       + (f" ({kinds})" if kinds else "")
+                       + (f", {fps:.1f} frames/s ({views:.1f} views/s)" if fps else ""))
+        else:
+            click.echo(f"{summary['log_id']}: {f['used']} frames fused, {f['skipped']} skipped"
+                       + (f" ({kinds})" if kinds else "")
+                       + (f", {fps:.1f} frames/s" if fps else ""))
+        if summary.get("skipped_cameras"):
+            click.echo("  cameras without images: " + ", ".join(c["name"] for c in summary["skipped_cameras"]))
     click.echo(f"  mapped {m['observed_area_m2']:.0f} m2: "
                + ", ".join(f"{c} {a:.0f} m2" for c, a in m["class_area_m2"].items()))
     if "accuracy" in summary:
@@ -74,7 +84,7 @@ build_group.add_command(city_command)
 @click.argument("log", type=click.Path(path_type=Path))
 @weights_option
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="Output folder [hdmap-out/<log>].")
-@camera_option
+@cameras_option
 @every_option
 @bev_source_option
 @classes_option
@@ -88,9 +98,10 @@ build_group.add_command(city_command)
 @threads_option
 @backend_option
 @device_option
+@live_options
 @json_option
-def sequence_command(log, weights, out, camera, every, bev_source, classes, formats, origin, fusion_path,
-                     batch_size, image_paint, threads, backend, device, as_json) -> None:
+def sequence_command(log, weights, out, cameras, every, bev_source, classes, formats, origin, fusion_path,
+                     batch_size, image_paint, threads, backend, device, live, as_json) -> None:
     """Build the map of LOG (Argoverse 2, Argoverse 1 or simulated)."""
     if not Path(log).is_dir():
         raise MissingFileError(f"{log}: no such log folder")
@@ -98,10 +109,10 @@ def sequence_command(log, weights, out, camera, every, bev_source, classes, form
     from hdmap.build import BuildOptions, build_sequence
 
     out = out or Path("hdmap-out") / Path(log).name
-    options = BuildOptions(weights=weights, camera=camera, every=every, bev_source=bev_source, classes=classes,
+    options = BuildOptions(weights=weights, cameras=cameras, every=every, bev_source=bev_source, classes=classes,
                            formats=formats, origin=origin, fusion=load_fusion_config(fusion_path),
                            batch_size=batch_size, image_paint=image_paint,
-                           threads=threads, backend=backend, device=device)
+                           threads=threads, backend=backend, device=device, live=live)
     summary = build_sequence(Path(log), out, options, progress=not as_json)
     if as_json:
         click.echo(json.dumps(summary, indent=2, default=str))
@@ -158,9 +169,9 @@ def view_command(folder) -> None:
     # where the script's folder is not on PATH.
     script = shutil.which("rerun")
     viewer = [script] if script else [sys.executable, "-m", "rerun"]
-    has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
-                       or os.name == "nt" or os.uname().sysname == "Darwin")
-    if has_display:
+    from hdmap.export.rerun import has_display
+
+    if has_display():
         subprocess.run([*viewer, str(rrd)], check=False)
         return
     shown = "rerun" if script else "python -m rerun"
@@ -177,22 +188,23 @@ def view_command(folder) -> None:
 @click.option("--out", type=click.Path(path_type=Path), default=Path("hdmap-demo"), show_default=True)
 @click.option("--seed", type=int, default=7, show_default=True)
 @click.option("--frames", type=int, default=150, show_default=True)
+@cameras_option
 @threads_option
-def demo_command(out, seed, frames, threads) -> None:
-    """Simulate a log and build its map with the shipped weights."""
+def demo_command(out, seed, frames, cameras, threads) -> None:
+    """Simulate a log (with the cameras chosen) and build its map with the shipped weights."""
     from hdmap.build import BuildOptions, build_sequence
     from hdmap.data.simulate.log import SimulationConfig, simulate_log
     from hdmap.outputs import OutputFolder
 
     out = Path(out)
     cfg = from_dict(SimulationConfig, read_toml(packaged_config("simulation")), "simulation.toml",
-                    seed=seed, frames=frames)
+                    seed=seed, frames=frames, cameras=cameras)
     # The demo's folder (log and map) is one hdmap output: it replaces only an earlier demo.
     with OutputFolder(out, kind="demo") as output:
         log_dir = output.staging / f"sim-{seed}"
         click.echo(f"simulating {frames} frames (seed {seed})")
         simulate_log(log_dir, cfg)
-        options = BuildOptions(origin=DEMO_ORIGIN, fusion=load_fusion_config(None), threads=threads)
+        options = BuildOptions(origin=DEMO_ORIGIN, fusion=load_fusion_config(None), threads=threads, cameras=cameras)
         summary = build_sequence(log_dir, output.staging / "map", options)
         output.publish({"log": log_dir.name, "map": "map", "seed": seed, "frames": frames})
     map_dir = out / "map"

@@ -9,13 +9,14 @@ import click
 
 from hdmap.cli.options import (
     bev_source_option,
-    camera_option,
+    cameras_option,
     classes_option,
     every_option,
     example,
     formats_option,
     fusion_option,
     json_option,
+    live_options,
     load_fusion_config,
     origin_option,
     parse_origin,
@@ -39,7 +40,7 @@ EXIT_SOME_LOGS_FAILED = 3
               help="Tasks at a time with --engine ray [the CPUs Ray has / --threads].")
 @click.option("--city", default=None, help="Map only this city; logs of other cities are left out and listed.")
 @weights_option
-@camera_option
+@cameras_option
 @every_option
 @bev_source_option
 @classes_option
@@ -49,9 +50,10 @@ EXIT_SOME_LOGS_FAILED = 3
 @click.option("--threads", type=int, default=None, metavar="N",
               help="Network threads (and Ray CPUs) per task [1: the map is then the same bit for bit "
                    "whatever the engine and the workers].")
+@live_options
 @json_option
-def city_command(logs, out, engine, address, workers, city, weights, camera, every, bev_source, classes, formats,
-                 origin, fusion_path, threads, as_json) -> None:
+def city_command(logs, out, engine, address, workers, city, weights, cameras, every, bev_source, classes, formats,
+                 origin, fusion_path, threads, live, as_json) -> None:
     """Build the city maps of LOGS (log folders or folders of logs, e.g. an Argoverse 2
     split): each city's map in DIR/<city>/, each log's state in DIR/<city>/logs/<log_id>/.
     A rerun reuses the logs already built. Every input log is listed in each city's
@@ -61,9 +63,9 @@ def city_command(logs, out, engine, address, workers, city, weights, camera, eve
     from hdmap.build import BuildOptions
     from hdmap.city import CityOptions, build_city
 
-    build = BuildOptions(weights=weights, camera=camera, every=every, bev_source=bev_source, classes=classes,
+    build = BuildOptions(weights=weights, cameras=cameras, every=every, bev_source=bev_source, classes=classes,
                          formats=parse_formats(formats), origin=parse_origin(origin),
-                         fusion=load_fusion_config(fusion_path), threads=threads)
+                         fusion=load_fusion_config(fusion_path), threads=threads, live=live)
     options = CityOptions(build=build, engine=engine, address=address, workers=workers, city=city)
     report = build_city(list(logs), out, options, progress=not as_json)
     if as_json:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from hdmap.cli.options import backend_option, device_option, example, json_option, threads_option
+from hdmap.cli.options import backend_option, cameras_option, device_option, example, json_option, threads_option
 
 
 @click.command("eval", epilog=example("hdmap eval examples/sim-0042 --weights cpu_hdmap --baseline cpu_default"))
@@ -22,11 +22,12 @@ from hdmap.cli.options import backend_option, device_option, example, json_optio
 @click.option("--baseline", type=click.Path(path_type=Path), default=None,
               help="Also evaluate these weights on the same logs, and report how much --weights beats them "
                    "on each pooled figure, with a paired bootstrap interval over the logs.")
+@cameras_option
 @threads_option
 @backend_option
 @device_option
 @json_option
-def eval_command(logs, weights, every, out, pictures, baseline, threads, backend, device, as_json) -> None:
+def eval_command(logs, weights, every, out, pictures, baseline, cameras, threads, backend, device, as_json) -> None:
     """Evaluate on LOGS (log folders or folders of logs): dataset-level IoU and average
     precision per class on visible cells, and the paper's per-image protocol; for logs
     with a map, the Chamfer AP of the vector elements of the fused map and of single
@@ -42,9 +43,10 @@ def eval_command(logs, weights, every, out, pictures, baseline, threads, backend
     paths = expand_logs(list(logs))
     # Both checkpoints are loaded first: a bad --baseline fails before the first evaluation, not after it.
     main_predictor, baseline_predictor = predictor(weights), predictor(baseline) if baseline is not None else None
-    summary, parts = evaluate_with_parts(paths, main_predictor, every=every, pictures=pictures, out=out)
+    summary, parts = evaluate_with_parts(paths, main_predictor, every=every, pictures=pictures, out=out,
+                                         cameras=cameras)
     if baseline_predictor is not None:
-        other, other_parts = evaluate_with_parts(paths, baseline_predictor, every=every, pictures=0)
+        other, other_parts = evaluate_with_parts(paths, baseline_predictor, every=every, pictures=0, cameras=cameras)
         summary = compare(summary, parts, other, other_parts)
     if as_json:
         click.echo(json.dumps(summary, indent=2))
@@ -69,6 +71,12 @@ def eval_command(logs, weights, every, out, pictures, baseline, threads, backend
         for log in summary["per_log"].values():
             click.echo(f"  {log['log_id'][:24]:<24} {log['frames']:>6}"
                        + "".join(f" {log['classes'][name]['iou']:12.3f}" for name in names))
+    if len(summary.get("per_camera", {})) > 1:
+        names = list(summary["classes"])
+        click.echo("IoU per camera:")
+        click.echo(f"  {'camera':<24} {'frames':>6}" + "".join(f" {name[:12]:>12}" for name in names))
+        for camera, v in summary["per_camera"].items():
+            click.echo(f"  {camera[:24]:<24} {v['frames']:>6}" + "".join(f" {v['iou'][name]:12.3f}" for name in names))
     if summary["vector_ap"]:
         _echo_vector_ap(summary["vector_ap"])
     _echo_intervals(summary["intervals"])

@@ -14,7 +14,8 @@ from hdmap.cli.options import camera_option, echo_record, example, json_option
 @camera_option
 @json_option
 def inspect_command(log: str, camera: str | None, as_json: bool) -> None:
-    """Print the summary of LOG: format, city, camera, frames, poses, map, annotations.
+    """Print the summary of LOG: format, city, camera, frames, poses, map, annotations,
+    and every calibrated camera with its frame count and rate.
 
     A log without images (such as a real Argoverse 2 log before `hdmap simulate
     --from-log` renders them) is summarised too, with a note that it has no frames.
@@ -31,6 +32,8 @@ def inspect_command(log: str, camera: str | None, as_json: bool) -> None:
         data["hint"] = hint
     if not as_json:
         data["calibrated_cameras"] = ", ".join(info.calibrated_cameras)
+        data["cameras"] = "; ".join(f"{c.name} {c.frames} frames" + (f" at {c.rate_hz:.1f} Hz" if c.rate_hz else "")
+                                    for c in info.cameras)
         data.pop("hint", None)
     echo_record(data, as_json, f"log {log}")
     if hint and not as_json:

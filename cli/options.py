@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 
@@ -19,6 +20,23 @@ json_option = click.option("--json", "as_json", is_flag=True, help="Print machin
 camera_option = click.option(
     "--camera", default=None, metavar="NAME",
     help="Camera to read (default ring_front_center; stereo_front_left for Argoverse 1).")
+
+
+def cameras_option(fn):  # noqa: ANN001, ANN201 - a click decorator
+    """`--cameras front|ring|NAME[,NAME...]` and its one-camera form `--camera NAME`,
+    given to the command as one `cameras` argument (None: front)."""
+    @functools.wraps(fn)
+    def command(*args, camera=None, cameras=None, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        if camera is not None and cameras is not None:
+            raise click.UsageError("--camera and --cameras: give one of them")
+        return fn(*args, cameras=cameras if cameras is not None else camera, **kwargs)
+
+    command = click.option(
+        "--cameras", default=None, metavar="front|ring|NAME[,NAME...]",
+        help="Cameras to map: front (ring_front_center), ring (every ring camera the log has: seven in "
+             "Argoverse 1 and 2), or a list of camera names [front].")(command)
+    return click.option("--camera", default=None, metavar="NAME", help="One camera: the same as --cameras NAME.")(
+        command)
 
 
 
@@ -111,3 +129,39 @@ formats_option = click.option("--formats", default=",".join(DEFAULT_FORMATS), sh
 origin_option = click.option("--origin", default=None, metavar="LAT,LON",
                              help="WGS84 position of the city origin (for logs without a known city, "
                                   "e.g. simulated ones).")
+
+
+def live_options(fn):  # noqa: ANN001, ANN201 - a click decorator
+    """Rerun's operating modes, as its SDK names them: `--spawn`, `--connect [URL]`,
+    `--serve-grpc [--grpc-port P]` (one of them), given to the command as one `live`
+    argument (`hdmap.export.rerun.LiveOptions`, None: no live stream)."""
+    @functools.wraps(fn)
+    def command(*args, spawn=False, connect=None, serve_grpc=False, grpc_port=None, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        modes = [m for m, on in (("spawn", spawn), ("connect", connect is not None), ("serve_grpc", serve_grpc)) if on]
+        if len(modes) > 1:
+            raise click.UsageError("--spawn, --connect and --serve-grpc: give one of them")
+        if grpc_port is not None and modes not in (["spawn"], ["serve_grpc"]):
+            raise click.UsageError("--grpc-port is the port of --spawn or --serve-grpc")
+        live = None
+        if modes:
+            from hdmap.export.rerun import DEFAULT_GRPC_PORT, LiveOptions
+
+            live = LiveOptions(modes[0], url=connect or None, grpc_port=grpc_port or DEFAULT_GRPC_PORT)
+            if live.mode == "serve_grpc":
+                click.echo(f"streaming to viewers that connect to {live.target} "
+                           f"(`rerun --connect {live.target}`) while the build runs", err=True)
+        return fn(*args, live=live, **kwargs)
+
+    for option in reversed((
+            click.option("--spawn", is_flag=True,
+                         help="Start a Rerun viewer (or use the one on --grpc-port) and stream the build to it."),
+            click.option("--connect", is_flag=False, flag_value="", default=None, metavar="[URL]",
+                         help="Stream the build to a running Rerun viewer or receiver at URL "
+                              "[Rerun's default: rerun+http://127.0.0.1:9876/proxy]."),
+            click.option("--serve-grpc", is_flag=True,
+                         help="Serve the build's stream over gRPC on 127.0.0.1 for Rerun viewers to connect "
+                              "to while it runs."),
+            click.option("--grpc-port", type=int, default=None, metavar="P",
+                         help="Port of --spawn's viewer or of --serve-grpc's server [9876]."))):
+        command = option(command)
+    return command

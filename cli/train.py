@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from hdmap.cli.options import example, threads_option
+from hdmap.cli.options import cameras_option, example, threads_option
 
 
 @click.command("train", epilog=example(
@@ -40,8 +40,9 @@ from hdmap.cli.options import example, threads_option
 @click.option("--minutes", type=click.FloatRange(min=0), default=None,
               help="Train for this long, then stop after the step under way with last.pt at it (--resume "
                    "continues it, with the weights an unbroken run has) [until the last epoch].")
+@cameras_option
 def train_command(logs, val_logs, out, config_name, epochs, batch_size, lr, seed, every, threads, resume, init,
-                  device, workers, cache, prepare, minutes) -> None:
+                  device, workers, cache, prepare, minutes, cameras) -> None:
     """Train on LOGS (log folders, or folders of logs) with ground truth from their maps
     and annotations; validate on --val each epoch. Under `torchrun --no-python
     --nproc_per_node N hdmap train ...` the ranks share each batch (DistributedDataParallel)."""
@@ -51,12 +52,13 @@ def train_command(logs, val_logs, out, config_name, epochs, batch_size, lr, seed
 
     model_config = load_model_config(config_name)
     train_config = load_train_config(config_name, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                                     every=every, threads=threads, device=device, workers=workers)
+                                     every=every, threads=threads, device=device, workers=workers,
+                                     cameras=cameras)
     train_paths, val_paths = expand_logs(list(logs)), expand_logs(list(val_logs))
     if prepare:
         for paths, what in ((train_paths, "training"), (val_paths, "validation")):
             frames = cache_frames(paths, model_config, train_config.every, cache, f"caching {what} frames",
-                                  verify=True, workers=train_config.workers)
+                                  verify=True, workers=train_config.workers, cameras=train_config.cameras)
             click.echo(f"cached {len(frames)} {what} frames of {len(paths)} logs")
         return
     if out is None:

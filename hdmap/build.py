@@ -22,15 +22,16 @@ from rasterio import features
 from tqdm import tqdm
 
 from hdmap.config import from_dict, to_dict
-from hdmap.data import open_sequence
+from hdmap.data import open_rig
 from hdmap.data.groundtruth import DRIVABLE, GroundTruthRasterizer, class_set, labelled_frames, same_camera
 from hdmap.data.records import CameraFrame, VectorMap
+from hdmap.data.rig import parse_selection
 from hdmap.devices import DEVICES, select_device
 from hdmap.errors import ConfigError, FormatError, HdmapError
 from hdmap.export import DEFAULT_FORMATS, FORMATS
 from hdmap.export.files import RASTER_ONLY_FORMATS, export_raster, needs_vectors
 from hdmap.export.raster import MapRaster
-from hdmap.export.rerun import RerunRecorder
+from hdmap.export.rerun import LiveOptions, RerunRecorder
 from hdmap.geometry.geo import GeoReference
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
@@ -38,13 +39,14 @@ from hdmap.mapping.fusion import DYNAMIC_CLASSES, Fuser, FusionConfig
 from hdmap.mapping.paint import IMAGE_PAINT, PaintObserver, reads_image_paint
 from hdmap.mapping.tiles import TiledMap
 from hdmap.outputs import OutputFolder
-from hdmap.pipeline import Worker, batched, ordered_map, prefetch
+from hdmap.pipeline import Worker, batched_groups, ordered_map, prefetch
 from hdmap.shipped import MAP_WEIGHTS, resolve_weights
 
 log = logging.getLogger(__name__)
 
 STATE_DIR = "map_state"
 PIPELINE_DEPTH = 4  # frames queued between reader, network and writer
+MOMENTS = ""  # the key counting moments among the frames used per camera
 CUDA_BATCH = 8  # frames per network call on a GPU, where batches pay (on 2 CPU cores they do not)
 
 
@@ -53,7 +55,8 @@ class BuildOptions:
     """Attributes:
         weights: checkpoint (None: the shipped HD-map weights, `hdmap.shipped.MAP_WEIGHTS`);
             unused for groundtruth.
-        camera: camera name (None: the format's default).
+        cameras: the cameras to map: "front", "ring" or "NAME[,NAME...]" (`hdmap.data.rig`;
+            None: front).
         every: fuse every n-th frame.
         bev_source: "model" (FTVP predictions) or "groundtruth" (BEVs from map + cuboids).
         formats: subset of FORMATS.
@@ -69,10 +72,12 @@ class BuildOptions:
             "default"). Only for bev_source "groundtruth": a network's classes are its own.
         image_paint: beside a network with lane lines, also fuse the paint seen in the
             images (`hdmap.mapping.paint`), which the lane-line reading uses.
+        live: stream the build to Rerun while it runs (`hdmap.export.rerun.LiveOptions`),
+            beside `map.rrd` when "rrd" is among the formats.
     """
 
     weights: Path | None = None
-    camera: str | None = None
+    cameras: str | None = None
     every: int = 1
     bev_source: str = "model"
     formats: tuple[str, ...] = DEFAULT_FORMATS
@@ -85,6 +90,7 @@ class BuildOptions:
     streams: int | None = None
     classes: str | None = None
     image_paint: bool = True
+    live: LiveOptions | None = None
 
     @property
     def groundtruth_classes(self) -> str:
@@ -103,6 +109,7 @@ class BuildOptions:
             raise ConfigError(f"streams {self.streams!r}: expected a whole number of batches >= 1")
         if self.bev_source not in ("model", "groundtruth"):
             raise ConfigError(f"bev source {self.bev_source!r}; expected 'model' or 'groundtruth'")
+        parse_selection(self.cameras)  # a malformed selection fails before any work
         if self.classes is not None:
             if self.bev_source != "groundtruth":
                 raise ConfigError(f"--classes {self.classes}: only for --bev-source groundtruth; a network's "
@@ -191,9 +198,7 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
     started = time.perf_counter()
     output = OutputFolder(out, [log_dir, *([options.weights] if options.weights else [])], "build")
     output.check()
-    sequence = open_sequence(log_dir, options.camera)
-    if len(sequence) == 0:
-        raise FormatError(f"{log_dir}: the log has no images for camera {sequence.camera.name}")
+    sequence = open_rig(log_dir, options.cameras)
     georef = georeference_for(sequence.city, options.origin)
     vector_map = sequence.vector_map
     grid = BevGrid()
@@ -233,8 +238,9 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
         tmp = output.staging
         try:
             output.require_space(expected_output_bytes(sequence, classes, options))
-            if "rrd" in options.formats:
-                recorder = RerunRecorder(tmp / "map.rrd", classes, georef, sequence.log_id)
+            if "rrd" in options.formats or options.live is not None:
+                recorder = RerunRecorder(tmp / "map.rrd" if "rrd" in options.formats else None, classes, georef,
+                                         sequence.log_id, live=options.live, fuser=fuser)
             summary, kept = _run(sequence, predictor, fuser, recorder, grid, vector_map, truth, options, progress,
                                  classes, paint)
             if fuser.frames == 0:
@@ -262,7 +268,8 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
             if recorder is not None:
                 recorder.close(raster, vectors=vectors)
                 recorder = None
-                written["rrd"] = "map.rrd"
+                if "rrd" in options.formats:
+                    written["rrd"] = "map.rrd"
             written = {f: written[f] for f in FORMATS if f in written}
             summary["timings_s"]["export"] = time.perf_counter() - t0
             summary.update(_map_summary(raster, fuser.map))
@@ -321,40 +328,51 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
     timings = dict.fromkeys(("read", "wait_input", "predict", "wait_output", "image_paint", "fuse",
                              "per_frame_accuracy", "record"), 0.0)
     drivable = classes.index(DRIVABLE) if DRIVABLE in classes else None
-    per_frame_iou: list[float] = []
-    rasterizer: GroundTruthRasterizer | None = None
+    per_frame_iou: dict[str, list[float]] = {name: [] for name in sequence.cameras}
+    used_frames: Counter[str] = Counter()
+    rasterizers: dict[str, GroundTruthRasterizer] = {}
+    moment_ns: dict[int, int] = {}  # each moment's time: its first frame's (frames come in time order)
+    reference = sequence.camera.name
     total = sequence.count(options.every)
     from hdmap.vectorize.evaluate import BevFrame, sampled_frames
 
     # The frames of the per-frame vector AP (`truth`: the map's elements, None where none
-    # are scored), copied as they pass: a bounded few, not the log.
-    sampled = set(sampled_frames(total, options.every)) if truth is not None else set()
+    # are scored), copied as they pass: a bounded few of the reference camera's, not the log.
+    sampled = (set(sampled_frames(sequence.reference.count(options.every), options.every)) if truth is not None
+               else set())
     kept: list[BevFrame] = []
     bar = tqdm(total=total, desc=f"building {sequence.log_id}", unit="frame", disable=not progress)
 
     def write(item: tuple[CameraFrame, np.ndarray, np.ndarray, SE3]) -> None:
-        nonlocal rasterizer
         frame, probabilities, visible, city_SE3_bev_cam = item
+        name = frame.camera.name
         if paint is not None:
             t = time.perf_counter()
             view = predictor.warp.camera(frame.camera)
             probabilities = paint.appended(probabilities, frame.image, frame.camera, view)
             timings["image_paint"] += time.perf_counter() - t
         t = time.perf_counter()
-        fuser.add(probabilities, visible, city_SE3_bev_cam, frame.timestamp_ns)
+        # The cameras of one moment are one observation of the moving vehicles: the same time.
+        if frame.moment not in moment_ns:
+            moment_ns[frame.moment] = frame.timestamp_ns
+            moment_ns.pop(frame.moment - 2, None)
+            used_frames[MOMENTS] += 1
+        fuser.add(probabilities, visible, city_SE3_bev_cam, moment_ns[frame.moment])
+        used_frames[name] += 1
         timings["fuse"] += time.perf_counter() - t
-        if frame.index in sampled:
+        if name == reference and frame.index in sampled:
             kept.append(BevFrame(frame.index, probabilities.copy(), visible.copy(), city_SE3_bev_cam,
                                  frame.timestamp_ns))
         t = time.perf_counter()
         if predictor is not None and vector_map is not None and drivable is not None:
+            rasterizer = rasterizers.get(name)
             if rasterizer is None or not same_camera(rasterizer.camera, frame.camera):
-                rasterizer = GroundTruthRasterizer(grid, frame.camera, class_set("default")[:1],
-                                                   predictor.warp.camera(frame.camera))
+                rasterizer = rasterizers[name] = GroundTruthRasterizer(grid, frame.camera, class_set("default")[:1],
+                                                                       predictor.warp.camera(frame.camera))
             road = rasterizer(frame.city_SE3_ego, vector_map, None).masks[0]
             iou = _frame_iou(probabilities[drivable] > options.fusion.threshold, road, visible)
             if iou is not None:
-                per_frame_iou.append(iou)
+                per_frame_iou[name].append(iou)
         timings["per_frame_accuracy"] += time.perf_counter() - t
         t = time.perf_counter()
         if recorder is not None:
@@ -387,7 +405,9 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
         # The network on `streams` batches at once (one per core, on ONNX Runtime), results
         # in frame order. `results` pulls its inputs from `stream`, so the time in it is the
         # wait for inputs (all of `wait_input`, subtracted below) or for the network.
-        results = ordered_map(lambda batch: _predict(batch, predictor), batched(stream, size), streams)
+        # A batch holds whole moments: the cameras of one moment go through the network together.
+        batches = batched_groups(stream, size, key=lambda item: item[0].moment)
+        results = ordered_map(lambda batch: _predict(batch, predictor), batches, streams)
         for _, predicted in _timed(results, timings, "predict"):
             for result in predicted:
                 t = time.perf_counter()
@@ -409,22 +429,39 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
                 stage.close()
         bar.close()
     loop_s = time.perf_counter() - loop_start
-    skipped = [{"index": s.index, "path": s.path, "kind": s.kind, "reason": s.reason} for s in sequence.skipped]
-    by_kind = dict(sorted(Counter(s.kind for s in sequence.skipped).items()))
+    skipped = [{"camera": seq.camera.name, "index": s.index, "path": s.path, "kind": s.kind, "reason": s.reason}
+               for seq in sequence.sequences for s in seq.skipped]
+    by_kind = dict(sorted(Counter(s["kind"] for s in skipped).items()))
     if skipped:
         log.warning("%d of %d frames skipped (%s; see summary.json)", len(skipped), total,
                     ", ".join(f"{n} {kind}" for kind, n in by_kind.items()))
+    # A frame is one moment of the cameras, a view one camera's image of it (one camera: the same).
+    moments = used_frames[MOMENTS]
+    all_ious = [iou for ious in per_frame_iou.values() for iou in ious]
+    cameras = []
+    for seq in sequence.sequences:
+        name = seq.camera.name
+        entry: dict[str, Any] = {"name": name, "frames": len(seq), "considered": seq.count(options.every),
+                                 "used": used_frames[name], "skipped": sum(s["camera"] == name for s in skipped)}
+        if per_frame_iou[name]:
+            entry["per_frame"] = {"drivable_iou_mean": float(np.mean(per_frame_iou[name])),
+                                  "frames": len(per_frame_iou[name])}
+        cameras.append(entry)
     summary: dict[str, Any] = {
         "log_id": sequence.log_id, "city": sequence.city, "format": sequence.format,
-        "camera": sequence.camera.name, "bev_source": options.bev_source,
+        "camera": sequence.camera.name, "cameras": cameras,
+        "skipped_cameras": [{"name": c.name, "reason": c.reason} for c in sequence.skipped_cameras],
+        "bev_source": options.bev_source,
         "frames": {"total": len(sequence), "considered": total, "used": fuser.frames, "skipped": len(skipped),
                    "skipped_by_kind": by_kind},
+        "moments": moments,
         "skipped": skipped,
         "timings_s": {**timings, "loop": loop_s},
-        "frames_per_s": fuser.frames / loop_s if loop_s > 0 else None,
+        "frames_per_s": moments / loop_s if loop_s > 0 else None,
+        "views_per_s": fuser.frames / loop_s if loop_s > 0 else None,
     }
-    if per_frame_iou:
-        summary["per_frame"] = {"drivable_iou_mean": float(np.mean(per_frame_iou)), "frames": len(per_frame_iou)}
+    if all_ious:
+        summary["per_frame"] = {"drivable_iou_mean": float(np.mean(all_ious)), "frames": len(all_ious)}
     return summary, kept
 
 

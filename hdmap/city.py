@@ -52,7 +52,7 @@ from hdmap.errors import ConfigError, FormatError, HdmapError
 from hdmap.export import windowed, with_implied
 from hdmap.export.lanelet2 import write_lanelet2
 from hdmap.export.pmtiles_archive import ARCHIVE, write_pmtiles
-from hdmap.export.rerun import record_city
+from hdmap.export.rerun import LiveHost, record_city
 from hdmap.export.vector import write_vectors_geojson
 from hdmap.export.web import write_web_page
 from hdmap.geometry.geo import GeoReference
@@ -69,7 +69,7 @@ LOGS_DIR = "logs"
 STATE_DIR = "map_state"
 LOG_FORMATS = ("png",)  # a log's own folder: its state, and a picture to look at
 # The options a finished log's state must have been built with to be reused.
-STATE_OPTIONS = ("camera", "every", "bev_source", "classes", "origin", "fusion")
+STATE_OPTIONS = ("cameras", "every", "bev_source", "classes", "origin", "fusion")
 RAY_OBJECT_STORE_BYTES = 256 * 2**20  # the tasks pass paths, not arrays: a small store suffices
 # Ray starts its workers at nice 15, and they do all of a build's work: beside two busy
 # processes on 2 cores each got about 4 % of a core, and a build with 2 workers took 66 s
@@ -115,8 +115,9 @@ class LogEntry:
     city: str
 
 
-def find_logs(paths: list[Path], camera: str | None = None) -> tuple[list[LogEntry], list[dict[str, str]]]:
-    """The logs under `paths` (logs or folders of logs) with their cities.
+def find_logs(paths: list[Path]) -> tuple[list[LogEntry], list[dict[str, str]]]:
+    """The logs under `paths` (logs or folders of logs) with their cities (from the logs'
+    poses, calibration and map: whichever cameras a build maps).
 
     Returns:
         (entries sorted by city and log id, logs that could not be opened with the error).
@@ -124,7 +125,7 @@ def find_logs(paths: list[Path], camera: str | None = None) -> tuple[list[LogEnt
     entries, unreadable = [], []
     for path in expand_logs(list(paths)):
         try:
-            seq = open_sequence(path, camera, require_images=False)
+            seq = open_sequence(path, require_images=False)
         except HdmapError as err:
             unreadable.append({"path": str(path), "error": str(err)})
             continue
@@ -386,18 +387,24 @@ def build_city(paths: list[Path], out: Path, options: CityOptions, progress: boo
         MissingFileError: a path is neither a log nor a folder of logs.
         FormatError: no log to map, no log of any city could be mapped, or logs that cannot merge.
     """
-    entries, unreadable = find_logs(paths, options.build.camera)
+    entries, unreadable = find_logs(paths)
     groups, left_out = group_by_city(entries, options.city)
     if not groups:
         which = f"of city {options.city} " if options.city else ""
         raise FormatError(f"{', '.join(map(str, paths))}: no log {which}to map"
                           + (f" ({len(unreadable)} unreadable: {unreadable[0]['error']})" if unreadable else ""))
+    # A live viewer or server starts once, here; every log's build (and each city map) connects to it.
+    live = LiveHost(options.build.live) if options.build.live is not None else None
+    if live is not None:
+        options = replace(options, build=replace(options.build, live=live.connect))
     engine = make_engine(options)
     try:
         cities = {city: _build_one_city(city, logs, Path(out) / city, options, engine, progress, left_out, unreadable)
                   for city, logs in sorted(groups.items())}
     finally:
         engine.close()
+        if live is not None:
+            live.close()
     if all(s.get("status") == "failed" for s in cities.values()):
         first = next(iter(cities.values()))
         raise FormatError(f"{out}: no log could be mapped ({sum(s['logs']['failed'] for s in cities.values())} "
@@ -611,7 +618,7 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
     vectors = (windowed.vectorize_windowed(raster, settings=reading)
                if "web" in formats or ({"vectors", "osm"} & set(formats) and georef is not None) else None)
     written.update(_write_vectors(folder, formats, georef, vectors))
-    truth, trajectories = _log_maps_and_paths(logs, options.build.camera)
+    truth, trajectories = _log_maps_and_paths(logs)
     if "tiles" in formats:
         r = raster.resolution_m
         bounds = (raster.left_m, raster.top_m - raster.shape[0] * r, raster.left_m + raster.shape[1] * r, raster.top_m)
@@ -624,7 +631,8 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
     if "rrd" in formats:
         r = raster.resolution_m
         extent = (raster.left_m, raster.top_m, raster.left_m + raster.shape[1] * r, raster.top_m - raster.shape[0] * r)
-        record_city(folder / "map.rrd", raster.classes, georef, store.layout.city, ids, rgba, extent, trajectories)
+        record_city(folder / "map.rrd", raster.classes, georef, store.layout.city, ids, rgba, extent, trajectories,
+                    options.build.live)
         written["rrd"] = "map.rrd"
     cell = raster.cell_m2
     summary: dict[str, Any] = {"map": {
@@ -659,13 +667,13 @@ def _write_vectors(folder: Path, formats: tuple[str, ...], georef: GeoReference 
     return written
 
 
-def _log_maps_and_paths(logs: list[LogEntry], camera: str | None) -> tuple[list[np.ndarray], dict[str, np.ndarray]]:
+def _log_maps_and_paths(logs: list[LogEntry]) -> tuple[list[np.ndarray], dict[str, np.ndarray]]:
     """The drivable areas of the logs' maps (each distinct area once: logs of one city share
     them) and each log's trajectory (thinned to about one pose a metre)."""
     areas: dict[bytes, np.ndarray] = {}
     paths: dict[str, np.ndarray] = {}
     for e in logs:
-        seq = open_sequence(e.path, camera, require_images=False)
+        seq = open_sequence(e.path, require_images=False)
         xyz = seq.trajectory.translations_m
         step = np.linalg.norm(np.diff(xyz[:, :2], axis=0), axis=1).mean() if len(xyz) > 1 else 1.0
         paths[e.log_id] = xyz[::max(1, int(1.0 / max(step, 1e-6)))]

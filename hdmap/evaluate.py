@@ -13,7 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hdmap.config import to_dict
-from hdmap.data import open_sequence
+from hdmap.data import open_rig
 from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.errors import ConfigError, FormatError
 from hdmap.intervals import DRAWS, LEVEL, LogParts, differences, log_intervals
@@ -58,16 +58,16 @@ def side_by_side(image: np.ndarray, probabilities: np.ndarray, masks: np.ndarray
     return np.concatenate([img, gap, pred, gap, gt], axis=1)
 
 
-def picture_name(log_id: str, frame_index: int) -> str:
-    """File name of the picture of one frame: prefixed, so it cannot be mistaken for (or
-    overwrite) a file eval did not write."""
-    return f"hdmap-eval_{log_id}_{frame_index:05d}.png"
+def picture_name(log_id: str, frame_index: int, camera: str | None = None) -> str:
+    """File name of the picture of one frame (of `camera`, when several are evaluated):
+    prefixed, so it cannot be mistaken for (or overwrite) a file eval did not write."""
+    return f"hdmap-eval_{log_id}_{camera + '_' if camera else ''}{frame_index:05d}.png"
 
 
 def evaluate(logs: list[Path], predictor: Predictor, every: int = 1, pictures: int = 4,
-             out: Path | None = None) -> dict[str, Any]:
+             out: Path | None = None, cameras: str | None = None) -> dict[str, Any]:
     """The summary of `evaluate_with_parts`."""
-    return evaluate_with_parts(logs, predictor, every, pictures, out)[0]
+    return evaluate_with_parts(logs, predictor, every, pictures, out, cameras)[0]
 
 
 def compare(summary: dict[str, Any], parts: list[LogParts], baseline: dict[str, Any],
@@ -84,11 +84,12 @@ def compare(summary: dict[str, Any], parts: list[LogParts], baseline: dict[str, 
 
 
 def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, pictures: int = 4,
-                        out: Path | None = None) -> tuple[dict[str, Any], list[LogParts]]:
+                        out: Path | None = None, cameras: str | None = None,
+                        ) -> tuple[dict[str, Any], list[LogParts]]:
     """Metrics of `predictor` on the frames of `logs`; with `out`, writes `pictures`
     evenly spaced side-by-side PNGs per log there.
 
-    The pictures are named `picture_name(log_id, frame_index)`: eval overwrites only its
+    The pictures are named `picture_name(log_id, frame_index[, camera])`: eval overwrites only its
     own pictures of an earlier run, never another file in `out`.
 
     Args:
@@ -97,9 +98,11 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
         every: use every n-th frame.
         pictures: pictures per log (0: none).
         out: folder for the pictures, created when the first one is written.
+        cameras: the cameras of each log (`hdmap.data.rig`: front, ring or names; None: front).
 
     Returns:
-        The metrics (`SegmentationMetrics.summary`, pooled over all frames) plus `weights`,
+        The metrics (`SegmentationMetrics.summary`, pooled over all frames) plus `per_camera`
+        (each camera's pooled `iou` per class and `frames`), `weights`,
         `config`, `logs`, `per_log` (per log folder: `log_id`, `frames` and per class its
         `iou`, `tp`, `fp`, `fn`: the worst log is what pooling hides),
         `pictures` (the paths written), `pictures_dir` (absolute; None without pictures),
@@ -126,8 +129,10 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
     map_classes = (*metrics.classes, IMAGE_PAINT) if paint is not None else metrics.classes
     vector_logs: dict[str, _LogVectors] = {}
     per_log: dict[str, dict[str, Any]] = {}
+    per_camera: dict[str, SegmentationMetrics] = {}
     for path in logs:
-        sequence = open_sequence(path)
+        sequence = open_rig(path, cameras)
+        several = len(sequence.cameras) > 1
         if sequence.vector_map is None and sequence.annotations is None:
             raise FormatError(f"{path}: evaluation needs a log with a map and/or annotations")
         n = sequence.count(every)
@@ -136,7 +141,7 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
         # scored alone, for the vector AP of the map and of the frames.
         fuser = (Fuser.new_map(map_classes, fusion, city=sequence.city)
                  if sequence.vector_map is not None and metric_classes(metrics.classes) else None)
-        sampled = set(sampled_frames(n, every)) if fuser is not None else set()
+        sampled = set(sampled_frames(sequence.reference.count(every), every)) if fuser is not None else set()
         kept: list[BevFrame] = []
         log_metrics = SegmentationMetrics(metrics.classes, metrics.threshold)
         labelled = labelled_frames(sequence, classes, predictor.grid, every=every, view=predictor.warp.camera)
@@ -145,19 +150,22 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
                                                              unit="frame", leave=False)):
             visible = labels.visible & prediction.visible
             log_metrics.update(prediction.probabilities, labels.masks, visible)
+            camera_metrics = per_camera.setdefault(frame.camera.name,
+                                                   SegmentationMetrics(metrics.classes, metrics.threshold))
+            camera_metrics.update(prediction.probabilities, labels.masks, visible)
             if fuser is not None:
                 layers = (paint.appended(prediction.probabilities, frame.image, frame.camera,
                                          predictor.warp.camera(frame.camera))
                           if paint is not None else prediction.probabilities)
                 fuser.add(layers, prediction.visible, prediction.city_SE3_cam, frame.timestamp_ns)
-                if frame.index in sampled:
+                if frame.camera.name == sequence.camera.name and frame.index in sampled:
                     kept.append(BevFrame(frame.index, layers.copy(), prediction.visible.copy(),
                                          prediction.city_SE3_cam, frame.timestamp_ns))
             if k in chosen:
                 picture = side_by_side(frame.image, prediction.probabilities, labels.masks, visible,
                                        metrics.classes)
                 out.mkdir(parents=True, exist_ok=True)
-                target = out / picture_name(sequence.log_id, frame.index)
+                target = out / picture_name(sequence.log_id, frame.index, frame.camera.name if several else None)
                 tmp = target.with_name(f".{target.name}.partial.png")
                 cv2.imwrite(str(tmp), picture[:, :, ::-1])
                 os.replace(tmp, target)
@@ -174,6 +182,9 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
                                                  frame_pairs(kept, map_classes, truth, fusion, reading),
                                                  frames_scored(kept))
     summary = metrics.summary()
+    summary["per_camera"] = {name: {"frames": m.frames,
+                                    "iou": {c: v["iou"] for c, v in m.summary()["classes"].items()}}
+                             for name, m in per_camera.items()}
     summary["weights"] = str(predictor.weights)
     summary["config"] = predictor.config.name
     summary["logs"] = [str(p) for p in logs]

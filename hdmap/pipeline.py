@@ -141,6 +141,22 @@ def batched(items: Iterable[T], size: int) -> Iterator[list[T]]:
         yield batch
 
 
+def batched_groups(items: Iterable[T], size: int, key: Callable[[T], object]) -> Iterator[list[T]]:
+    """`items` in lists of whole groups (runs of consecutive items with the same `key`),
+    each list closed at the first group boundary once it holds at least `size` items."""
+    batch: list[T] = []
+    last = None
+    for item in items:
+        k = key(item)
+        if batch and k != last and len(batch) >= size:
+            yield batch
+            batch = []
+        batch.append(item)
+        last = k
+    if batch:
+        yield batch
+
+
 def ordered_map(fn: Callable[[T], R], items: Iterable[T], workers: int,
                 name: str = "hdmap-network") -> Iterator[tuple[T, R]]:
     """(item, fn(item)) for each of `items`, in their order, with up to `workers` calls

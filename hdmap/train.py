@@ -32,7 +32,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from hdmap.config import config_path, from_dict, read_toml, to_dict
-from hdmap.data import open_sequence
+from hdmap.data import open_rig
 from hdmap.data.cache import CachedFrames, cached_log, default_cache_dir, open_cache
 from hdmap.data.groundtruth import class_set, labelled_frames
 from hdmap.devices import DEVICES, select_device
@@ -57,7 +57,8 @@ class TrainConfig:
         epochs, batch_size: as usual.
         lr, poly_power: Adam learning rate with poly decay lr * (1 - step/steps) ** power.
         seed: seeds the weights, the batch order and the augmentation.
-        every: use every n-th frame of each log.
+        every: use every n-th frame of each log (of each camera).
+        cameras: the cameras of each log that train (`hdmap.data.rig`: front, ring or names).
         brightness, contrast, saturation: colour-jitter ranges (factor in [1 - r, 1 + r]).
         threads: threads of torch and OpenCV (hdmap.threads.configure_threads).
         checkpoint_minutes: `last.pt` is also written inside an epoch this often, so a
@@ -88,6 +89,7 @@ class TrainConfig:
     poly_power: float = 0.9
     seed: int = 0
     every: int = 1
+    cameras: str = "front"
     brightness: float = 0.3
     contrast: float = 0.3
     saturation: float = 0.3
@@ -231,7 +233,7 @@ _M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
 
 def cache_frames(logs: list[Path], config: ModelConfig, every: int = 1, cache: Path | None = None,
                  desc: str = "caching", verify: bool = False, rank: int = 0, world: int = 1,
-                 workers: int = 0) -> CachedFrames | None:
+                 workers: int = 0, cameras: str | None = None) -> CachedFrames | None:
     """Build (where missing or stale) and open the frame cache of `logs`.
 
     Args:
@@ -240,10 +242,11 @@ def cache_frames(logs: list[Path], config: ModelConfig, every: int = 1, cache: P
         rank, world: under DDP each rank builds its share; only the share is built and
             None returned when `world` > 1 (open the whole set after a barrier).
         workers: build up to this many logs at once in separate processes.
+        cameras: each log's cameras (`hdmap.data.rig`; None: front).
     """
     classes = class_set(config.classes)
     root = Path(cache) if cache is not None else default_cache_dir()
-    args = (config.input, classes, BevGrid(), every, root, verify)
+    args = (config.input, classes, BevGrid(), every, root, verify, cameras)
     if world > 1 or workers > 1:
         share = logs[rank::world]
         if workers > 1 and len(share) > 1:
@@ -262,7 +265,7 @@ def cache_frames(logs: list[Path], config: ModelConfig, every: int = 1, cache: P
             return None
     bar = tqdm(total=len(logs), desc=desc, unit="log", leave=False)
     try:
-        return open_cache(logs, *args, progress=bar.update)
+        return open_cache(logs, *args[:-1], progress=bar.update, cameras=cameras)
     finally:
         bar.close()
 
@@ -271,8 +274,10 @@ def _cache_one(args: tuple[Any, ...]) -> None:
     cached_log(*args)
 
 
-def build_frameset(logs: list[Path], config: ModelConfig, every: int = 1, desc: str = "loading") -> FrameSet:
-    """Load and label every `every`-th frame of each log.
+def build_frameset(logs: list[Path], config: ModelConfig, every: int = 1, desc: str = "loading",
+                   cameras: str | None = None) -> FrameSet:
+    """Load and label every `every`-th frame of each log's `cameras` (`hdmap.data.rig`;
+    None: front).
 
     The arrays are allocated once for the frame count the logs announce and filled in
     place: stacking lists at the end would need twice the memory of the set at its peak
@@ -281,7 +286,7 @@ def build_frameset(logs: list[Path], config: ModelConfig, every: int = 1, desc: 
     classes = class_set(config.classes)
     grid = BevGrid()
     warp = InputWarp(config.input)
-    sequences = [open_sequence(path) for path in logs]
+    sequences = [open_rig(path, cameras) for path in logs]
     for path, sequence in zip(logs, sequences, strict=True):
         if sequence.vector_map is None and sequence.annotations is None:
             raise FormatError(f"{path}: training needs a log with a map and/or annotations")
@@ -570,11 +575,13 @@ def _train(train_logs: list[Path], val_logs: list[Path], out: Path, model_config
 
     if ranks.world > 1:
         # Each rank builds its share of the missing cache entries, then all open them.
-        cache_frames(train_logs + val_logs, model_config, cfg.every, cache, "caching frames",
+        cache_frames(train_logs + val_logs, model_config, cfg.every, cache, "caching frames", cameras=cfg.cameras,
                      rank=ranks.rank, world=ranks.world)
         ranks.barrier(device)
-    train_set = cache_frames(train_logs, model_config, cfg.every, cache, "caching training frames")
-    val_set = (cache_frames(val_logs, model_config, cfg.every, cache, "caching validation frames")
+    train_set = cache_frames(train_logs, model_config, cfg.every, cache, "caching training frames",
+                             cameras=cfg.cameras)
+    val_set = (cache_frames(val_logs, model_config, cfg.every, cache, "caching validation frames",
+                            cameras=cfg.cameras)
                if ranks.main else None)
     freq = train_set.class_frequencies()
     pos_weight = positive_weights(torch.tensor(freq, dtype=torch.float32)).to(device)

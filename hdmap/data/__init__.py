@@ -6,11 +6,12 @@ from pathlib import Path
 
 from hdmap.data import argoverse1, argoverse2
 from hdmap.data.records import CameraFrame, Cuboids, SequenceInfo, VectorMap
+from hdmap.data.rig import Rig, open_rig
 from hdmap.data.sequence import SKIP_KINDS, Sequence, SkippedFrame
 from hdmap.errors import MissingFileError
 
-__all__ = ["SKIP_KINDS", "CameraFrame", "Cuboids", "Sequence", "SequenceInfo", "SkippedFrame", "VectorMap",
-           "expand_logs", "is_log", "open_sequence"]
+__all__ = ["SKIP_KINDS", "CameraFrame", "Cuboids", "Rig", "Sequence", "SequenceInfo", "SkippedFrame", "VectorMap",
+           "expand_logs", "is_log", "open_rig", "open_sequence"]
 
 
 def open_sequence(path: str | Path, camera: str | None = None, *, require_images: bool = True) -> Sequence:

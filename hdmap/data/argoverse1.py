@@ -233,4 +233,13 @@ def load(root: Path, camera: str = DEFAULT_CAMERA, *, require_images: bool = Tru
     return Sequence(
         root=root, format=FORMAT, log_id=root.name, city=city_info["city_name"].upper(),
         camera=cameras[camera], image_paths=paths, timestamps_ns=stamps, trajectory=trajectory,
-        annotations=annotations, calibrated_cameras=tuple(sorted(cameras)))
+        annotations=annotations, calibrated_cameras=tuple(sorted(cameras)), image_folder=root / camera,
+        cameras=cameras, camera_images=lambda name: camera_images(root, name))
+
+
+def camera_images(root: Path, camera: str) -> tuple[Path, list[Path], np.ndarray]:
+    """(image folder, image paths, timestamps) of `camera`; none when it has no folder."""
+    folder = root / camera
+    if not folder.is_dir():
+        return folder, [], np.zeros(0, dtype=np.int64)
+    return (folder, *list_images(root, camera))

@@ -253,7 +253,16 @@ def load(root: Path, camera: str = DEFAULT_CAMERA, *, require_images: bool = Tru
         root=root, format=FORMAT, log_id=match.group("log") if match else root.name, city=city, camera=cameras[camera],
         image_paths=paths, timestamps_ns=stamps, trajectory=trajectory, annotations=annotations,
         load_vector_map=(lambda: read_vector_map(map_file)) if map_file else None,
-        calibrated_cameras=tuple(sorted(cameras)))
+        calibrated_cameras=tuple(sorted(cameras)), image_folder=root / CAMERAS_DIR / camera, cameras=cameras,
+        camera_images=lambda name: camera_images(root, name))
+
+
+def camera_images(root: Path, camera: str) -> tuple[Path, list[Path], np.ndarray]:
+    """(image folder, image paths, timestamps) of `camera`; none when it has no folder."""
+    folder = root / CAMERAS_DIR / camera
+    if not folder.is_dir():
+        return folder, [], np.zeros(0, dtype=np.int64)
+    return (folder, *list_images(root, camera))
 
 
 # --- writing (used by the simulator) -------------------------------------------------

@@ -78,10 +78,13 @@ def log_identity(path: Path) -> str:
     return h.hexdigest()
 
 
-def config_key(input_config: Any, grid: BevGrid, classes: tuple[Any, ...], every: int) -> dict[str, Any]:
-    """The configuration part of the key, as plain data (stored in the manifest)."""
+def config_key(input_config: Any, grid: BevGrid, classes: tuple[Any, ...], every: int,
+               cameras: str | None = None) -> dict[str, Any]:
+    """The configuration part of the key, as plain data (stored in the manifest). The front
+    camera keeps the key it had before other cameras could be chosen ("default")."""
+    camera = "default" if cameras in (None, "", "front") else cameras
     return {"format": CACHE_FORMAT, "input": asdict(input_config), "grid": asdict(grid),
-            "classes": [[c.name, sorted(c.categories)] for c in classes], "every": int(every), "camera": "default"}
+            "classes": [[c.name, sorted(c.categories)] for c in classes], "every": int(every), "camera": camera}
 
 
 def _digest(data: Any) -> str:
@@ -224,7 +227,7 @@ def entry_folder(root: Path, log_path: Path, key: str) -> Path:
 
 
 def cached_log(log_path: Path, model_input: Any, classes: tuple[Any, ...], grid: BevGrid, every: int,
-               root: Path, verify: bool = False) -> CacheEntry:
+               root: Path, verify: bool = False, cameras: str | None = None) -> CacheEntry:
     """The cache entry of one log, built if absent, stale or damaged.
 
     Args:
@@ -235,12 +238,13 @@ def cached_log(log_path: Path, model_input: Any, classes: tuple[Any, ...], grid:
         every: use every n-th frame.
         root: the cache root.
         verify: check every file's CRC32, not only sizes (and CRC where mtimes moved).
+        cameras: the log's cameras to cache (`hdmap.data.rig`; None: front).
 
     Raises:
         FormatError: the log has neither map nor annotations.
         OutputError: the cache root is not writable.
     """
-    parts = config_key(model_input, grid, classes, every)
+    parts = config_key(model_input, grid, classes, every, cameras)
     identity = log_identity(log_path)
     key = _digest({"config": parts, "log": identity})
     folder = entry_folder(root, log_path, key)
@@ -250,16 +254,16 @@ def cached_log(log_path: Path, model_input: Any, classes: tuple[Any, ...], grid:
         pass
     except (CorruptFileError, KeyError, TypeError) as err:
         log.warning("%s: damaged frame cache entry (%s); rebuilding it", folder, err)
-    return _build(log_path, model_input, classes, grid, every, folder, key, parts, identity)
+    return _build(log_path, model_input, classes, grid, every, folder, key, parts, identity, cameras)
 
 
 def _build(log_path: Path, model_input: Any, classes: tuple[Any, ...], grid: BevGrid, every: int,
-           folder: Path, key: str, parts: dict[str, Any], identity: str) -> CacheEntry:
-    from hdmap.data import open_sequence
+           folder: Path, key: str, parts: dict[str, Any], identity: str, cameras: str | None = None) -> CacheEntry:
+    from hdmap.data import open_rig
     from hdmap.data.groundtruth import labelled_frames
     from hdmap.predict import InputWarp
 
-    sequence = open_sequence(log_path)
+    sequence = open_rig(log_path, cameras)
     if sequence.vector_map is None and sequence.annotations is None:
         raise FormatError(f"{log_path}: training needs a log with a map and/or annotations")
     folder.parent.mkdir(parents=True, exist_ok=True)
@@ -313,7 +317,7 @@ def _write(stage: Path, sequence: Any, labelled_frames: Any, warp: Any, model_in
         if k == len(visible):
             visible.append(packed)
         vis_index.append(k)
-        frame_index.append(frame.index)
+        frame_index.append([frame.camera.name, frame.index] if len(sequence.cameras) > 1 else frame.index)
         counts += labels.masks[:, vis].sum(axis=1)
         valid_cells += int(vis.sum())
         n += 1
@@ -427,7 +431,8 @@ class CachedFrames:
 
 
 def open_cache(logs: list[Path], model_input: Any, classes: tuple[Any, ...], grid: BevGrid, every: int,
-               root: Path | None = None, verify: bool = False, progress: Any = None) -> CachedFrames:
+               root: Path | None = None, verify: bool = False, progress: Any = None,
+               cameras: str | None = None) -> CachedFrames:
     """The cached frames of `logs`, building the entries that are missing or stale.
 
     Raises:
@@ -436,7 +441,7 @@ def open_cache(logs: list[Path], model_input: Any, classes: tuple[Any, ...], gri
     root = Path(root) if root is not None else default_cache_dir()
     entries = []
     for path in logs:
-        entries.append(cached_log(path, model_input, classes, grid, every, root, verify))
+        entries.append(cached_log(path, model_input, classes, grid, every, root, verify, cameras))
         if progress is not None:
             progress()
     frames = CachedFrames(entries)

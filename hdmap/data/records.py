@@ -56,6 +56,8 @@ class CameraFrame:
         index: position of the frame in its sequence.
         jpeg: the stored JPEG file of `image` (None for a PNG), so a recording can keep it
             instead of encoding it again.
+        moment: the round of the log's cameras the frame belongs to (`hdmap.data.rig`);
+            for one camera, its `index`.
     """
 
     timestamp_ns: int
@@ -64,6 +66,11 @@ class CameraFrame:
     city_SE3_ego: SE3
     index: int = 0
     jpeg: bytes | None = None
+    moment: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.moment is None:
+            object.__setattr__(self, "moment", self.index)
 
     @property
     def city_SE3_cam(self) -> SE3:  # noqa: N802
@@ -218,6 +225,16 @@ class VectorMap:
 
 
 @dataclass(frozen=True)
+class CameraImagesInfo:
+    """The images of one calibrated camera: how many, and their median rate (None for
+    fewer than two)."""
+
+    name: str
+    frames: int
+    rate_hz: float | None
+
+
+@dataclass(frozen=True)
 class SequenceInfo:
     """Summary of a log, as `hdmap inspect` prints it.
 
@@ -254,3 +271,4 @@ class SequenceInfo:
     map_pedestrian_crossings: int | None = None
     annotation_sweeps: int | None = None
     annotation_cuboids: int | None = None
+    cameras: tuple[CameraImagesInfo, ...] = ()

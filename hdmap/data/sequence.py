@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from hdmap.data.annotations import Annotations
-from hdmap.data.records import CameraFrame, Cuboids, SequenceInfo, VectorMap
+from hdmap.data.records import CameraFrame, CameraImagesInfo, Cuboids, SequenceInfo, VectorMap
 from hdmap.errors import CorruptFileError, FormatError, HdmapError, MissingFileError, PoseError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.geo import GeoReference
@@ -149,6 +149,12 @@ class Sequence:
         load_vector_map: returns the log's vector map, if it has one.
         calibrated_cameras: names of every camera the log's calibration describes.
         skipped: frames the latest `frames()` pass had to skip, with the reason.
+        image_folder: where the camera's images are (or would be).
+        cameras: every calibrated camera, by name, as stored.
+        camera_images: name -> (image folder, image paths, timestamps) of any camera of the
+            log (no images: empty), for `with_camera`.
+        warn_tilt: warn about tilted poses on construction (a log's other cameras share the
+            poses, so only its first `Sequence` warns).
     """
 
     root: Path
@@ -164,6 +170,10 @@ class Sequence:
     pose_tolerance_ns: int = DEFAULT_TOLERANCE_NS
     calibrated_cameras: tuple[str, ...] = ()
     skipped: list[SkippedFrame] = field(default_factory=list)
+    image_folder: Path | None = None
+    cameras: dict[str, PinholeCamera] = field(default_factory=dict, repr=False)
+    camera_images: Callable[[str], tuple[Path, list[Path], np.ndarray]] | None = field(default=None, repr=False)
+    warn_tilt: bool = field(default=True, repr=False)
 
     def __post_init__(self) -> None:
         t = np.asarray(self.timestamps_ns, dtype=np.int64)
@@ -173,7 +183,7 @@ class Sequence:
             raise FormatError(f"{self.root}: image timestamps of {self.camera.name} must be unique "
                               "and sorted")
         self.timestamps_ns = t
-        tilted = tilted_poses(self.trajectory)
+        tilted = tilted_poses(self.trajectory) if self.warn_tilt else ()
         if len(tilted):
             log.warning("%s: %d of %d ego poses are tilted more than %g degrees from level (first: row %d, "
                         "%.0f degrees); a road vehicle's stay within a few degrees. Are the quaternions stored "
@@ -183,6 +193,23 @@ class Sequence:
 
     def __len__(self) -> int:
         return len(self.image_paths)
+
+    def with_camera(self, name: str) -> Sequence:
+        """The log's camera `name` as a `Sequence` sharing these poses, annotations and map
+        (no images for it: an empty one).
+
+        Raises:
+            FormatError: the log's calibration has no camera `name`, or this sequence was
+                built without the log's other cameras.
+        """
+        if name == self.camera.name:
+            return self
+        if name not in self.cameras or self.camera_images is None:
+            raise FormatError(f"{self.root}: no calibration for camera {name!r}; the log calibrates "
+                              f"{sorted(self.cameras or self.calibrated_cameras)}")
+        folder, paths, stamps = self.camera_images(name)
+        return replace(self, camera=self.cameras[name], image_paths=paths, timestamps_ns=stamps, skipped=[],
+                       image_folder=folder, warn_tilt=False)
 
     def count(self, every: int = 1) -> int:
         """How many frames `frames(every=every)` visits (before any bad one is skipped)."""
@@ -224,11 +251,19 @@ class Sequence:
             raise FormatError(f"every must be >= 1, got {every}")
         self.skipped.clear()
         for i in range(start, len(self) if stop is None else min(stop, len(self)), every):
-            try:
-                yield self.frame(i)
-            except HdmapError as err:
-                self.skipped.append(SkippedFrame(i, str(self.image_paths[i]), str(err), skip_kind(err)))
-                log.warning("skipping frame %d: %s", i, err)
+            frame = self.load_frame(i)
+            if frame is not None:
+                yield frame
+
+    def load_frame(self, index: int) -> CameraFrame | None:
+        """`frame(index)`, or None for a bad frame: skipped with a warning and recorded in
+        `skipped` with its `kind`."""
+        try:
+            return self.frame(index)
+        except HdmapError as err:
+            self.skipped.append(SkippedFrame(index, str(self.image_paths[index]), str(err), skip_kind(err)))
+            log.warning("skipping frame %d of %s: %s", index, self.camera.name, err)
+            return None
 
     def cuboids_at(self, timestamp_ns: int, city_SE3_ego: SE3 | None = None) -> Cuboids | None:  # noqa: N803
         """Annotated cuboids in the ego frame at `timestamp_ns`; None if the log has none."""
@@ -265,7 +300,18 @@ class Sequence:
             map_lane_segments=len(vector_map.lane_segments) if vector_map else None,
             map_pedestrian_crossings=len(vector_map.pedestrian_crossings) if vector_map else None,
             annotation_sweeps=len(ann) if ann is not None else None,
-            annotation_cuboids=len(ann.cuboids_city) if ann is not None else None)
+            annotation_cuboids=len(ann.cuboids_city) if ann is not None else None,
+            cameras=self._camera_images_info())
+
+    def _camera_images_info(self) -> tuple[CameraImagesInfo, ...]:
+        """Frames and rate of every calibrated camera (only this one's without `camera_images`)."""
+        out = []
+        for name in sorted(self.cameras) or [self.camera.name]:
+            stamps = (self.timestamps_ns if name == self.camera.name or self.camera_images is None
+                      else self.camera_images(name)[2])
+            rate = 1e9 / float(np.median(np.diff(stamps))) if len(stamps) > 1 else None
+            out.append(CameraImagesInfo(name, len(stamps), rate))
+        return tuple(out)
 
     def _stored_image_size(self) -> tuple[int, int] | None:
         for path in self.image_paths[:5]:

@@ -12,7 +12,9 @@ Dynamic classes (vehicles) therefore keep two mergeable layers: the probability 
 cell's latest confident observation (merged by time) and the weighted sum of their
 probabilities (merged by addition). At export a cell is a vehicle only where both the
 latest view and the weighted mean of all views say so: parked cars stay, cars that drove
-on leave neither a ghost nor a trail. The log-odds sums are kept for them too.
+on leave neither a ghost nor a trail. The log-odds sums are kept for them too. Views
+given the same time (the cameras of one moment, `hdmap.data.rig`) are one observation of
+the latest layer: where they overlap it keeps the larger probability.
 """
 
 from __future__ import annotations
@@ -217,6 +219,7 @@ class Fuser:
         # Per tile, its latest_t array (weakly: a merge replaces it) and an upper bound on
         # its times: a frame at least as new skips the per-cell time comparison.
         self._newest_t: dict[tuple[int, int], tuple[weakref.ref[np.ndarray], int]] = {}
+        self._changed: set[tuple[int, int]] = set()     # tiles `add` wrote since `take_changed`
         self.frames = 0
 
     @classmethod
@@ -322,6 +325,12 @@ class Fuser:
         self._add_patches(tile_patches(view.footprint, cell_from_pixel, self.map.tile_px), timestamp_ns)
         self.frames += 1
 
+    def take_changed(self) -> list[tuple[int, int]]:
+        """The keys of the tiles that `add` wrote since the last call, sorted; forgets them.
+        A live view redraws just those (`hdmap.export.rerun.RerunRecorder`)."""
+        changed, self._changed = sorted(self._changed), set()
+        return changed
+
     def _scratch(self, cells: int) -> None:
         """Make the per-frame buffers hold at least `cells` cells."""
         if cells <= self._capacity:
@@ -382,6 +391,7 @@ class Fuser:
                 np.minimum(p, 1.0, out=p)
         for patch, values, (h, w), end in zip(patches, warped, shapes, ends, strict=True):
             tile = self.map.tile(patch.key)
+            self._changed.add(patch.key)
             if len(values) == 1:
                 # OpenCV adds these strided blocks a third faster than numpy (same sums).
                 block = tile.sums[patch.rows, patch.cols]
@@ -398,13 +408,20 @@ class Fuser:
                 continue
             latest_t = tile.latest_t[patch.rows, patch.cols]
             newest = self._newest(patch.key, tile)
-            if timestamp_ns >= newest:          # frames in time order: every cell seen is newer
+            same = None
+            if timestamp_ns > newest:           # frames in time order: every cell seen is newer
                 newer = patch_seen
             else:
-                newer = np.less_equal(latest_t, timestamp_ns, out=self._newer[start:end].reshape(h, w))
+                newer = np.less(latest_t, timestamp_ns, out=self._newer[start:end].reshape(h, w))
                 np.logical_and(newer, patch_seen, out=newer)
+                # Cells another camera saw at this same moment: one observation, the larger
+                # vehicle probability of the two views (a car either camera sees is there).
+                same = np.equal(latest_t, timestamp_ns) & patch_seen
             np.copyto(latest_t, timestamp_ns, where=newer)
             self._newest_t[patch.key] = (weakref.ref(tile.latest_t), max(newest, timestamp_ns))
             latest = tile.latest[patch.rows, patch.cols]
             for k in range(d):
-                np.copyto(latest[:, :, k], latest_p[k, start:end].reshape(h, w), where=newer)
+                view_p = latest_p[k, start:end].reshape(h, w)
+                np.copyto(latest[:, :, k], view_p, where=newer)
+                if same is not None and same.any():
+                    np.copyto(latest[:, :, k], np.maximum(latest[:, :, k], view_p), where=same)

@@ -1,0 +1,81 @@
+"""Maps of every ring camera: ground-truth views fused into one map, the cameras of a moment
+batched through the network, and what a ring build reports."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hdmap.build import BuildOptions, build_sequence
+from hdmap.data import open_rig
+from hdmap.data.rig import RING_CAMERAS
+
+
+@pytest.fixture(scope="module")
+def ring_log(tmp_path_factory):
+    """A small simulated log with all seven ring cameras (16 moments at 10 Hz)."""
+    from hdmap.data.simulate.log import SimulationConfig, simulate_log
+
+    out = tmp_path_factory.mktemp("ring") / "sim-11"
+    simulate_log(out, SimulationConfig(seed=11, frames=16, traffic=10, camera_scale=0.1, cameras="ring"),
+                 preview=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def ring_builds(ring_log, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ring-build")
+    front = build_sequence(ring_log, out / "front", BuildOptions(bev_source="groundtruth", formats=("png",)),
+                           progress=False)
+    ring = build_sequence(ring_log, out / "ring", BuildOptions(bev_source="groundtruth", cameras="ring",
+                                                               formats=("png",)), progress=False)
+    return front, ring, out
+
+
+def test_ground_truth_of_every_ring_camera_fuses_into_the_logs_polygons(ring_builds):
+    front, ring, _ = ring_builds
+    assert [c["name"] for c in ring["cameras"]] == list(RING_CAMERAS)
+    # The cameras firing in the second half of a sweep are nearer the next front frame, and
+    # join its moment: 16 sweeps make 17 moments, the first and last of them partial.
+    assert ring["frames"]["used"] == 7 * 16 and ring["moments"] == 17
+    assert ring["accuracy"]["drivable_iou"] >= 0.99
+    # The side and rear cameras see what the front one never does: the map grows.
+    assert ring["map"]["observed_area_m2"] >= 1.8 * front["map"]["observed_area_m2"]
+
+
+def test_a_ring_summary_lists_each_camera(ring_builds):
+    _, ring, out = ring_builds
+    written = json.loads((out / "ring" / "summary.json").read_text())
+    assert written["cameras"] == ring["cameras"]
+    for camera in written["cameras"]:
+        assert camera["frames"] == camera["considered"] == camera["used"] == 16 and camera["skipped"] == 0
+    assert written["skipped_cameras"] == [] and written["config"]["cameras"] == "ring"
+
+
+def test_a_missing_camera_is_skipped_and_reported(ring_log, tmp_path):
+    import shutil
+
+    log = tmp_path / "log"
+    shutil.copytree(ring_log, log)
+    shutil.rmtree(log / "sensors" / "cameras" / "ring_rear_left")
+    summary = build_sequence(log, tmp_path / "map", BuildOptions(bev_source="groundtruth", cameras="ring",
+                                                                 formats=("png",)), progress=False)
+    assert [c["name"] for c in summary["skipped_cameras"]] == ["ring_rear_left"]
+    assert len(summary["cameras"]) == 6 and summary["frames"]["used"] == 6 * 16
+
+
+@pytest.mark.parametrize("backend", ["torch", "onnx"])
+def test_the_cameras_of_a_moment_batched_equal_one_at_a_time(ring_log, backend):
+    """The network on a moment's seven views at once gives what it gives each alone."""
+    from hdmap.predict import Predictor
+
+    predictor = Predictor("cpu_default", backend=backend, batch_size=7, threads=1)
+    moment = list(open_rig(ring_log, "ring").moments())[1]  # a whole one: the first is partial
+    assert len(moment.frames) == 7
+    images = [predictor.warp(f.image, f.camera) for f in moment.frames]
+    batched = predictor.probabilities(images)
+    alone = np.stack([predictor.probabilities([image])[0] for image in images])
+    assert batched.shape == alone.shape == (7, len(predictor.classes), 256, 256)
+    np.testing.assert_allclose(batched, alone, atol=1e-4)
