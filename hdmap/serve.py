@@ -170,12 +170,16 @@ class ReadOnlyHandler(BaseHTTPRequestHandler):
             if send_body and last >= first:
                 f.seek(first)
                 remaining = last - first + 1
-                while remaining > 0:
-                    chunk = f.read(min(CHUNK, remaining))
-                    if not chunk:
-                        break
-                    self.wfile.write(chunk)
-                    remaining -= len(chunk)
+                try:
+                    while remaining > 0:
+                        chunk = f.read(min(CHUNK, remaining))
+                        if not chunk:
+                            break
+                        self.wfile.write(chunk)
+                        remaining -= len(chunk)
+                except (BrokenPipeError, ConnectionResetError):
+                    # The browser dropped the request (a tile panned out of view): not an error.
+                    self.close_connection = True
 
     def _listing(self, folder: Path, send_body: bool) -> None:
         index = folder / "index.html"

@@ -155,3 +155,16 @@ def test_cli_serves_until_ctrl_c(site):
             proc.kill()
     assert proc.returncode == 0, err
     assert "stopped" in out and "Traceback" not in err
+
+
+def test_a_client_that_hangs_up_mid_file_is_no_error(server, site, capsys):
+    import socket
+    import time
+
+    (site / "big.bin").write_bytes(bytes(20 * 2**20))
+    with socket.create_connection(("127.0.0.1", server.server_address[1]), timeout=10) as s:
+        s.sendall(b"GET /big.bin HTTP/1.1\r\nHost: x\r\n\r\n")
+        assert s.recv(64).startswith(b"HTTP/1.1 200")
+    time.sleep(0.5)
+    assert request(server, "/map.html")[0] == 200
+    assert "Traceback" not in capsys.readouterr().err
