@@ -79,11 +79,27 @@ def eval_command(logs, weights, every, out, pictures, baseline, cameras, threads
             click.echo(f"  {camera[:24]:<24} {v['frames']:>6}" + "".join(f" {v['iou'][name]:12.3f}" for name in names))
     if summary["vector_ap"]:
         _echo_vector_ap(summary["vector_ap"])
+    if summary.get("lane_graph"):
+        _echo_lane_graph(summary["lane_graph"])
     _echo_intervals(summary["intervals"])
     if "difference" in summary:
         _echo_difference(summary["difference"], summary["baseline"]["weights"])
     if summary["pictures"]:
         click.echo(f"{len(summary['pictures'])} pictures written to {summary['pictures_dir']}/")
+
+
+def _echo_lane_graph(lane_graph: dict) -> None:
+    def f(v: float | None) -> str:
+        return "     -" if v is None else f"{v:6.3f}"
+
+    click.echo("lane graph against the log's lanes (centerlines within 1 m and 30 degrees; links on matched lanes):")
+    click.echo(f"  {'log':<24} {'prec':>6} {'recall':>6} {'F1':>6} {'links':>6} {'l.prec':>6} {'TOP_ll':>6} "
+               f"{'lanes':>6}")
+    for v in lane_graph.values():
+        s = v["score"]
+        click.echo(f"  {v['log_id'][:24]:<24} {f(s['centerline']['precision'])} {f(s['centerline']['recall'])} "
+                   f"{f(s['centerline']['f1'])} {f(s['links']['recall'])} {f(s['links']['precision'])} "
+                   f"{f(s['top_ll'])} {v['lanelets']:>6}")
 
 
 def _echo_vector_ap(vector_ap: dict) -> None:

@@ -223,7 +223,13 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
         classes = (*classes, IMAGE_PAINT)
     fuser = Fuser.new_map(classes, options.fusion, city=sequence.city)
     fuser.map.logs.append(sequence.log_id)
-    from hdmap.vectorize.evaluate import frame_vector_ap, map_vector_ap, metric_classes
+    from hdmap.vectorize.evaluate import (
+        frame_vector_ap,
+        lane_graph_of,
+        lane_graph_summary,
+        map_vector_ap,
+        metric_classes,
+    )
     from hdmap.vectorize.extract import vectorize_raster
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LaneReading
     from hdmap.vectorize.truth import map_elements
@@ -261,8 +267,9 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
             vectors = (vectorize_raster(raster, reading) if truth is not None or needs_vectors(raster, options.formats)
                        else None)
             whole_ap = pool.submit(map_vector_ap, raster, vector_map, vectors, truth) if truth is not None else None
+            graph = lane_graph_of(raster, vectors, [sequence.trajectory.translations_m])
             written = export_raster(raster, tmp, tuple(f for f in options.formats if f not in early), georef, vectors,
-                                    {sequence.log_id: sequence.trajectory.translations_m}, sequence.log_id)
+                                    {sequence.log_id: sequence.trajectory.translations_m}, sequence.log_id, graph)
             if early_written is not None:
                 written.update(early_written.result())
             if recorder is not None:
@@ -277,6 +284,9 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
                 summary["accuracy"] = drivable_accuracy(raster, vector_map)
             if whole_ap is not None:
                 summary["vector_ap"] = whole_ap.result()
+            if graph is not None:
+                osm = tmp / "map.osm" if "file" in written.get("osm", {}) else None
+                summary["lane_graph"] = lane_graph_summary(raster, graph, vector_map, osm, georef, sequence.trajectory)
             if per_frame_ap is not None:
                 summary["per_frame_vector_ap"], summary["timings_s"]["per_frame_vector_ap"] = per_frame_ap.result()
             summary["outputs"] = {**written, "map_state": STATE_DIR, "summary": "summary.json"}

@@ -26,6 +26,8 @@ from hdmap.vectorize.evaluate import (
     VectorPair,
     frame_pairs,
     frames_scored,
+    lane_graph_of,
+    lane_graph_summary,
     map_elements,
     map_pair,
     metric_classes,
@@ -33,6 +35,7 @@ from hdmap.vectorize.evaluate import (
     sampled_frames,
     score_pairs,
 )
+from hdmap.vectorize.extract import vectorize_raster
 from hdmap.vectorize.metric import PairMatches, lane_attribute_sums, vector_matches
 from hdmap.visualize import bev_to_rgb
 
@@ -107,9 +110,10 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
         `iou`, `tp`, `fp`, `fn`: the worst log is what pooling hides),
         `pictures` (the paths written), `pictures_dir` (absolute; None without pictures),
         `vector_ap` (`_vector_summary`; None where no log has a map, or the classes
-        give no vector elements) and `intervals` (`_interval_summary`); and each log's
-        `LogParts`, what a comparison with another checkpoint on the same logs needs
-        (`compare`).
+        give no vector elements), `lane_graph` (per log folder with a map, the
+        `lane_graph_summary` of its map's lane graph; None for classes without lane
+        lines) and `intervals` (`_interval_summary`); and each log's `LogParts`, what a
+        comparison with another checkpoint on the same logs needs (`compare`).
 
     Raises:
         ConfigError: `out` exists and is not a folder, or `pictures` is negative.
@@ -128,6 +132,7 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
     paint = PaintObserver(predictor.grid) if reads_image_paint(metrics.classes) else None
     map_classes = (*metrics.classes, IMAGE_PAINT) if paint is not None else metrics.classes
     vector_logs: dict[str, _LogVectors] = {}
+    lane_graphs: dict[str, dict[str, Any]] = {}
     per_log: dict[str, dict[str, Any]] = {}
     per_camera: dict[str, SegmentationMetrics] = {}
     for path in logs:
@@ -178,9 +183,14 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
         if raster is not None:
             truth = map_elements(sequence.vector_map)
             reading = predictor.lane_reading
-            vector_logs[str(path)] = _LogVectors(sequence.log_id, map_pair(raster, truth, settings=reading),
+            vectors = vectorize_raster(raster, reading)
+            vector_logs[str(path)] = _LogVectors(sequence.log_id, map_pair(raster, truth, vectors),
                                                  frame_pairs(kept, map_classes, truth, fusion, reading),
                                                  frames_scored(kept))
+            graph = lane_graph_of(raster, vectors, [sequence.trajectory.translations_m])
+            if graph is not None:
+                lane_graphs[str(path)] = {"log_id": sequence.log_id,
+                                          **lane_graph_summary(raster, graph, sequence.vector_map)}
     summary = metrics.summary()
     summary["per_camera"] = {name: {"frames": m.frames,
                                     "iou": {c: v["iou"] for c, v in m.summary()["classes"].items()}}
@@ -193,6 +203,7 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
     summary["pictures_dir"] = str(Path(out).resolve()) if written else None
     summary["vector_ap"] = (_vector_summary(vector_logs, metric_classes(metrics.classes), fusion) if vector_logs
                             else None)
+    summary["lane_graph"] = lane_graphs or None
     parts = _log_parts(per_log, vector_logs, metric_classes(metrics.classes))
     summary["intervals"] = _interval_summary(parts)
     return summary, parts

@@ -15,12 +15,13 @@ from hdmap.export.lanelet2 import write_lanelet2
 from hdmap.export.pmtiles_archive import ARCHIVE, write_pmtiles
 from hdmap.export.png import write_map_png, write_tiles
 from hdmap.export.raster import MapRaster
-from hdmap.export.vector import write_geojson, write_vectors_geojson
+from hdmap.export.vector import lane_features, write_geojson, write_vectors_geojson
 from hdmap.export.web import write_web_page
 from hdmap.geometry.geo import GeoReference
 from hdmap.vectorize.elements import MapVectors
+from hdmap.vectorize.evaluate import lane_graph_of
 from hdmap.vectorize.extract import vectorize_raster
-from hdmap.vectorize.lanegraph import build_lane_graph
+from hdmap.vectorize.lanegraph import LaneGraph
 
 log = logging.getLogger(__name__)
 
@@ -40,12 +41,15 @@ def needs_vectors(raster: MapRaster, formats: tuple[str, ...]) -> bool:
 
 def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
                   georef: GeoReference | None, vectors: MapVectors | None = None,
-                  trajectories: dict[str, np.ndarray] | None = None, title: str = "hdmap") -> dict[str, Any]:
+                  trajectories: dict[str, np.ndarray] | None = None, title: str = "hdmap",
+                  graph: LaneGraph | None = None) -> dict[str, Any]:
     """Write the raster exports (everything but rrd) into `out`; returns what was written.
 
     `vectors`: `vectorize_raster(raster)` where the caller already has it (extracted here
-    when needed and not given). `trajectories` (ego positions by log id, city metres) and
-    `title`: for the web page. `web` and `pmtiles` write the tiles they are made of too."""
+    when needed and not given); `graph`: their lane graph likewise (`lane_graph_of`, for
+    vectors.geojson and map.osm, directions from the `trajectories`). `trajectories` (ego
+    positions by log id, city metres) and `title`: for the web page too. `web` and
+    `pmtiles` write the tiles they are made of too."""
     formats = with_implied(formats)
     written: dict[str, Any] = {}
     draw = draws_vectors(raster)
@@ -63,9 +67,6 @@ def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
         extent = (raster.left_m, raster.top_m - h * r, raster.left_m + w * r, raster.top_m)
         if "pmtiles" in formats:
             written["pmtiles"] = write_pmtiles(out / "tiles", out / ARCHIVE, index, extent, georef, title)
-        if "web" in formats:
-            written["web"] = write_web_page(out, index, extent, georef, vectors, trajectories, title,
-                                            ARCHIVE if "pmtiles" in formats else None)
     if "geotiff" in formats:
         write_geotiff(raster, out / "map.tif", georef)
         written["geotiff"] = {"file": "map.tif", "crs": f"EPSG:{georef.epsg}" if georef else None}
@@ -75,9 +76,8 @@ def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
             written["geojson"] = {"skipped": "no georeference; pass --origin LAT,LON"}
         else:
             written["geojson"] = {"file": "map.geojson", "features": write_geojson(raster, out / "map.geojson", georef)}
-    graph = None
-    if georef is not None and {"vectors", "osm"} & set(formats) and set(LANE_CLASSES.values()) & set(raster.classes):
-        graph = build_lane_graph(vectors, list((trajectories or {}).values()))
+    if graph is None and georef is not None and {"vectors", "osm"} & set(formats):
+        graph = lane_graph_of(raster, vectors, list((trajectories or {}).values()))
     for fmt, name in (("vectors", "vectors.geojson"), ("osm", "map.osm")):
         if fmt not in formats:
             continue
@@ -88,6 +88,11 @@ def export_raster(raster: MapRaster, out: Path, formats: tuple[str, ...],
             written[fmt] = {"file": name, "features": write_vectors_geojson(vectors, out / name, georef, graph)}
         else:
             written[fmt] = {"file": name, **write_lanelet2(vectors, out / name, georef, graph)}
+    if "web" in formats:
+        # Last: the page draws what vectors.geojson holds, lane centerlines included.
+        written["web"] = write_web_page(out, index, extent, georef, vectors, trajectories, title,
+                                        ARCHIVE if "pmtiles" in formats else None,
+                                        lane_features(graph, georef) if graph is not None else None)
     return written
 
 

@@ -33,13 +33,13 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from hdmap.data.records import LaneMark, LaneSegment, VectorMap
+from hdmap.data.records import LaneMark, VectorMap
 from hdmap.errors import ConfigError, FormatError, MissingFileError
 from hdmap.export.lanelet2 import SUBTYPES, write_lanelet_map
 from hdmap.geometry.geo import GeoReference
+from hdmap.vectorize.lanegraph import segment_centerline, turn_direction
 
 CORNER_M = 0.05        # boundary end points this close are one point (Lanelet2's validator warns below 5 cm)
-TURN_DEG = 30.0        # heading change of an intersection lane above which it turns
 
 LANE_TAGS = {
     "VEHICLE": {"subtype": "road", "participant:vehicle": "yes", "participant:bicycle": "yes"},
@@ -54,30 +54,6 @@ def line_tags(mark_type: str) -> dict[str, str]:
     if mark is None:
         return {"type": "virtual"}
     return {"type": "line_thin", "subtype": SUBTYPES[mark.style], "color": mark.color}
-
-
-def turn_direction(centerline_xy: np.ndarray, turn_deg: float = TURN_DEG) -> str:
-    """"left", "right" or "straight": the heading change from the first to the last
-    quarter of a centerline ((N, 2), in driving order), counter-clockwise positive."""
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centerline_xy, axis=0), axis=1))])
-    if s[-1] <= 0:
-        return "straight"
-    at = [np.array([np.interp(t * s[-1], s, centerline_xy[:, k]) for k in range(2)]) for t in (0.0, 0.25, 0.75, 1.0)]
-    a, b = at[1] - at[0], at[3] - at[2]
-    change = np.degrees(np.arctan2(a[0] * b[1] - a[1] * b[0], a @ b))
-    return "left" if change > turn_deg else "right" if change < -turn_deg else "straight"
-
-
-def centerline(lane: LaneSegment, count: int = 11) -> np.ndarray:
-    """(count, 2) midpoints of the lane's two boundaries, each resampled at `count` points
-    evenly along its length."""
-    return (_resampled(lane.left_boundary_m[:, :2], count) + _resampled(lane.right_boundary_m[:, :2], count)) / 2
-
-
-def _resampled(xy: np.ndarray, count: int) -> np.ndarray:
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    t = np.linspace(0.0, s[-1], count)
-    return np.column_stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])])
 
 
 @dataclass(frozen=True, eq=False)
@@ -172,7 +148,7 @@ def convert_vector_map(vector_map: VectorMap) -> ConvertedMap:
             tags = {"type": "lanelet", **LANE_TAGS.get(lane.lane_type.upper(), LANE_TAGS["VEHICLE"]),
                     "location": "urban", "one_way": "yes"}
             if lane.is_intersection:
-                tags["turn_direction"] = turn_direction(centerline(lane))
+                tags["turn_direction"] = turn_direction(segment_centerline(lane))
             lanelets[lane.id] = Lanelet(lane.id, left, right, AttributeMap(tags))
             out.add(lanelets[lane.id])
         crosswalks = []

@@ -5,21 +5,25 @@ fusion and export code (per-frame AP, the protocol of the field's benchmarks).""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hdmap.data.groundtruth import DRIVABLE, LANE_WHITE, LANE_YELLOW, PED_CROSSING
+from hdmap.data.groundtruth import DRIVABLE, LANE_CLASSES, LANE_WHITE, LANE_YELLOW, PED_CROSSING
 from hdmap.data.records import VectorMap
 from hdmap.export.raster import MapRaster
+from hdmap.geometry.geo import GeoReference
 from hdmap.geometry.se3 import SE3
+from hdmap.geometry.trajectory import Trajectory
 from hdmap.mapping.fusion import Fuser, FusionConfig, enough_evidence
 from hdmap.mapping.tiles import TiledMap
 from hdmap.vectorize.areas import clipped
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import vectorize_raster
+from hdmap.vectorize.lanegraph import LaneGraph, build_lane_graph
 from hdmap.vectorize.lines import LaneReading, LineSettings
-from hdmap.vectorize.metric import pooled_vector_ap
+from hdmap.vectorize.metric import graph_lane_curves, lane_graph_score, pooled_vector_ap, truth_lane_curves
 from hdmap.vectorize.truth import map_elements
 
 # Which metric classes a map's layers can produce.
@@ -165,3 +169,45 @@ def score_frames(pairs: list[VectorPair], indices: list[int], classes: tuple[str
 def frames_scored(frames: list[BevFrame]) -> dict[str, Any]:
     """Which frames a per-frame AP scored: {"count", "indices"}."""
     return {"count": len(frames), "indices": [f.index for f in frames]}
+
+
+ROUTE_REACH_M = 25.0   # how far from a lanelet a drive's end pose may lie: the camera maps the road ahead of it
+
+
+def lane_graph_of(raster: MapRaster, vectors: MapVectors | None,
+                  trajectories: list[np.ndarray] | None = None) -> LaneGraph | None:
+    """The lane graph (`hdmap.vectorize.lanegraph`) of a map with lane-line layers and its
+    vector elements, directions from the drives' `trajectories`; None for a map without
+    lane lines."""
+    if vectors is None or not set(LANE_CLASSES.values()) & set(raster.classes):
+        return None
+    return build_lane_graph(vectors, trajectories)
+
+
+def lane_graph_summary(raster: MapRaster, graph: LaneGraph, vector_map: VectorMap | None = None,
+                       osm: Path | None = None, georef: GeoReference | None = None,
+                       trajectory: Trajectory | None = None) -> dict[str, Any]:
+    """What a build says of its lane graph: lanelet counts, the rules that gave their
+    directions, its score against the log's lanes on the observed area
+    (`hdmap.vectorize.metric.lane_graph_score`, None without a map), and the vehicle route
+    along the drive in the written `osm` file read back with lanelet2 (lanelet ids, from the
+    lanelet at or within `ROUTE_REACH_M` of the first pose to the one at the last; None
+    where there is none; absent without the file)."""
+    rules: dict[str, int] = {}
+    for lane in graph.lanes:
+        rules[lane.rule] = rules.get(lane.rule, 0) + 1
+    out: dict[str, Any] = {"lanelets": len(graph.lanes),
+                           "junction_lanelets": sum(lane.turn_direction is not None for lane in graph.lanes),
+                           "direction_rules": dict(sorted(rules.items()))}
+    if vector_map is not None:
+        out["score"] = lane_graph_score(graph_lane_curves(graph), truth_lane_curves(vector_map),
+                                        raster.observed_region)
+    if osm is not None and georef is not None and trajectory is not None:
+        from hdmap.export import lanelet2_check
+
+        llmap, _ = lanelet2_check.load(osm, georef)
+        rules_ll = lanelet2_check.vehicle_rules()
+        out["route"] = lanelet2_check.drive_route(llmap, lanelet2_check.routing_graph(llmap, rules_ll), rules_ll,
+                                                  trajectory, ROUTE_REACH_M)
+        out["route_reach_m"] = ROUTE_REACH_M
+    return out

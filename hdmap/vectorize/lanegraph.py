@@ -41,6 +41,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString
 
+from hdmap.data.records import LaneSegment
 from hdmap.vectorize.elements import MapVectors
 
 LANE_CENTERLINE = "lane_centerline"   # the GeoJSON class of a lane's centerline
@@ -168,8 +169,26 @@ def _resampled(xy: np.ndarray, count: int) -> np.ndarray:
 
 
 def turn_of(heading_change_rad: float) -> str:
+    """"left", "right" or "straight" of a heading change (counter-clockwise positive)."""
     deg = np.degrees(heading_change_rad)
     return "left" if deg > TURN_DEG else "right" if deg < -TURN_DEG else "straight"
+
+
+def turn_direction(centerline_xy: np.ndarray) -> str:
+    """`turn_of` the heading change of a centerline ((N, 2), in driving order) from its first
+    quarter to its last."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centerline_xy, axis=0), axis=1))])
+    if s[-1] <= 0:
+        return "straight"
+    at = [np.array([np.interp(t * s[-1], s, centerline_xy[:, k]) for k in range(2)]) for t in (0.0, 0.25, 0.75, 1.0)]
+    a, b = at[1] - at[0], at[3] - at[2]
+    return turn_of(float(np.arctan2(a[0] * b[1] - a[1] * b[0], a @ b)))
+
+
+def segment_centerline(lane: LaneSegment, count: int = 11) -> np.ndarray:
+    """(count, 2) centerline of a map's lane segment: the midpoints of its two boundaries,
+    each resampled at `count` points evenly along its length."""
+    return (_resampled(lane.left_boundary_m[:, :2], count) + _resampled(lane.right_boundary_m[:, :2], count)) / 2
 
 
 def _wrap(a: float | np.ndarray) -> float | np.ndarray:

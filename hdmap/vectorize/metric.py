@@ -387,3 +387,168 @@ def _lane_classes(classes: tuple[str, ...]) -> tuple[str, ...]:
 def _lane_sums(preds: list[Instance], truths: list[Instance], classes: tuple[str, ...]) -> AttributeSums:
     lanes = _lane_classes(classes)
     return attribute_sums([x for x in preds if x.cls in lanes], [x for x in truths if x.cls in lanes])
+
+
+# --- the lane graph (hdmap.vectorize.lanegraph) against the map's lane segments ----------
+
+LANE_THRESHOLD_M = 1.0
+LANE_HEADING_DEG = 30.0
+LANE_SPACING_M = 0.25
+LANE_MATCH_SHARE = 0.5   # a truth lane is matched to the lanelet covering this share of it
+LANE_TYPES = ("VEHICLE", "BUS")
+
+
+@dataclass(frozen=True, eq=False)
+class LaneCurve:
+    """A lane's centerline for scoring: id, (N, 2) points every `LANE_SPACING_M` in
+    driving order, and the ids of its successors."""
+
+    id: int
+    points: np.ndarray
+    successors: tuple[int, ...]
+
+
+def _curve(lane_id: int, xy: np.ndarray, successors: tuple[int, ...]) -> LaneCurve:
+    return LaneCurve(lane_id, resample(np.asarray(xy, np.float64)[:, :2], LANE_SPACING_M), tuple(successors))
+
+
+def truth_lane_curves(vector_map) -> list[LaneCurve]:
+    """The centerlines of a `VectorMap`'s vehicle and bus lane segments."""
+    from hdmap.vectorize.lanegraph import segment_centerline
+
+    return [_curve(s.id, segment_centerline(s, 41), s.successors) for s in vector_map.lane_segments
+            if s.lane_type.upper() in LANE_TYPES]
+
+
+def graph_lane_curves(graph) -> list[LaneCurve]:
+    """The centerlines of a `LaneGraph`'s lanelets."""
+    return [_curve(lane.id, graph.centerline_m(lane, 41), lane.successors) for lane in graph.lanes]
+
+
+def _headings(points: np.ndarray) -> np.ndarray:
+    d = np.gradient(points, axis=0) if len(points) > 1 else np.zeros_like(points)
+    return np.arctan2(d[:, 1], d[:, 0])
+
+
+def _samples(curves: list[LaneCurve], region: shapely.Geometry | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points (N, 2), headings (N,), curve index (N,)) of every curve's points inside `region`."""
+    pts, hs, idx = [], [], []
+    for k, c in enumerate(curves):
+        keep = (shapely.contains_xy(region, c.points[:, 0], c.points[:, 1]) if region is not None
+                else np.ones(len(c.points), bool))
+        pts.append(c.points[keep])
+        hs.append(_headings(c.points)[keep])
+        idx.append(np.full(int(keep.sum()), k))
+    if not pts:
+        return np.zeros((0, 2)), np.zeros(0), np.zeros(0, int)
+    return np.concatenate(pts), np.concatenate(hs), np.concatenate(idx)
+
+
+def _near(a_pts: np.ndarray, a_h: np.ndarray, b_pts: np.ndarray, b_h: np.ndarray, b_idx: np.ndarray,
+          n_curves: int) -> tuple[np.ndarray, np.ndarray]:
+    """For each point of a: whether a point of b lies within `LANE_THRESHOLD_M` heading
+    within `LANE_HEADING_DEG`, and (N, n_curves) bool: which of b's curves do."""
+    from scipy.spatial import cKDTree
+
+    hit = np.zeros(len(a_pts), bool)
+    which = np.zeros((len(a_pts), n_curves), bool)
+    if not len(a_pts) or not len(b_pts):
+        return hit, which
+    cos_max = np.cos(np.radians(LANE_HEADING_DEG))
+    for i, near in enumerate(cKDTree(b_pts).query_ball_point(a_pts, LANE_THRESHOLD_M)):
+        near = np.asarray(near, int)
+        if len(near):
+            ok = near[np.cos(b_h[near] - a_h[i]) >= cos_max]
+            hit[i] = len(ok) > 0
+            which[i, np.unique(b_idx[ok])] = True
+    return hit, which
+
+
+def lane_graph_score(predicted: list[LaneCurve], truth: list[LaneCurve], region: shapely.Geometry | None = None
+                     ) -> dict:
+    """Centerlines and successor links of a lane graph against the map's lanes, on `region`
+    (the observed area; None: everywhere).
+
+    - Centerlines: the points of each side (every `LANE_SPACING_M`, inside the region); a
+      point is found when the other side has one within `LANE_THRESHOLD_M` whose heading is
+      within `LANE_HEADING_DEG`. Precision: the predicted points found; recall: the truth
+      points found; F1 of the two.
+    - Matches: a truth lane is matched to the predicted lanelet that finds the most of its
+      points, if that is at least `LANE_MATCH_SHARE` of them (several truth lanes may match
+      one lanelet: its lanes are longer than Argoverse 2's segments).
+    - Successor links between matched truth lanes a -> b: recalled when the lanelet of b is
+      that of a, follows it, or follows a lanelet without a match that follows it (a
+      junction lanelet the truth splits otherwise). Predicted links between matched lanelets
+      p -> q: correct when a truth lane of q is a truth lane of p or follows one (or follows
+      a lane without a match that follows one).
+    - TOP_ll (OpenLane-V2's lane-lane topology score) on the same matches: per matched
+      lanelet, the average precision of its predicted successors against the truth's (the
+      lanelets of the truth successors of its lanes); every predicted link has confidence 1,
+      so a lanelet's AP is its precision times its recall; lanelets with neither predicted nor
+      true successors are left out; the mean over lanelets.
+
+    Returns:
+        `centerline`: {"precision", "recall", "f1", "predicted_m", "truth_m"} (None without
+        points); `matched_lanes`, `truth_lanes`; `links`: {"recall", "precision", "truth",
+        "predicted"}; `top_ll`; the thresholds.
+    """
+    p_pts, p_h, p_idx = _samples(predicted, region)
+    t_pts, t_h, t_idx = _samples(truth, region)
+    p_hit, _ = _near(p_pts, p_h, t_pts, t_h, t_idx, len(truth))
+    t_hit, t_which = _near(t_pts, t_h, p_pts, p_h, p_idx, len(predicted))
+    precision = float(p_hit.mean()) if len(p_hit) else None
+    recall = float(t_hit.mean()) if len(t_hit) else None
+    f1 = (2 * precision * recall / (precision + recall) if precision is not None and recall is not None
+          and precision + recall > 0 else (0.0 if precision is not None and recall is not None else None))
+    # Matches: truth lane index -> predicted lane index.
+    match: dict[int, int] = {}
+    for k in range(len(truth)):
+        rows = t_which[t_idx == k]
+        if not len(rows):
+            continue
+        counts = rows.sum(axis=0)
+        best = int(np.argmax(counts))
+        if counts[best] >= LANE_MATCH_SHARE * len(rows):
+            match[k] = best
+    t_index = {c.id: k for k, c in enumerate(truth)}
+    p_index = {c.id: k for k, c in enumerate(predicted)}
+    p_succ = [{p_index[j] for j in c.successors if j in p_index} for c in predicted]
+    t_succ = [{t_index[j] for j in c.successors if j in t_index} for c in truth]
+    p_matched = set(match.values())
+
+    def reaches(graph: list[set[int]], matched: set[int], a: int, b: int) -> bool:
+        # a == b, a -> b, or a -> x -> b through an x without a match.
+        return a == b or b in graph[a] or any(b in graph[x] for x in graph[a] if x not in matched)
+
+    truth_links = [(a, b) for a in match for b in t_succ[a] if b in match]
+    found = sum(reaches(p_succ, p_matched, match[a], match[b]) for a, b in truth_links)
+    by_lanelet: dict[int, set[int]] = {}
+    for a, p in match.items():
+        by_lanelet.setdefault(p, set()).add(a)
+    t_matched = set(match)
+    pred_links = [(p, q) for p in by_lanelet for q in _successors_beyond(p_succ, p_matched, p) if q in by_lanelet]
+    correct = sum(any(reaches(t_succ, t_matched, a, b) for a in by_lanelet[p] for b in by_lanelet[q])
+                  for p, q in pred_links)
+    aps = []
+    for p, lanes in by_lanelet.items():
+        true = {match[b] for a in lanes for b in t_succ[a] if b in match} - {p}
+        pred = {q for q in _successors_beyond(p_succ, p_matched, p) if q in by_lanelet} - {p}
+        if true or pred:
+            hit = len(true & pred)
+            aps.append(hit / len(pred) * hit / len(true) if true and pred else 0.0)
+    return {"centerline": {"precision": precision, "recall": recall, "f1": f1,
+                           "predicted_m": round(len(p_pts) * LANE_SPACING_M, 1),
+                           "truth_m": round(len(t_pts) * LANE_SPACING_M, 1)},
+            "truth_lanes": int(len(np.unique(t_idx))), "matched_lanes": len(match),
+            "links": {"truth": len(truth_links), "recall": found / len(truth_links) if truth_links else None,
+                      "predicted": len(pred_links), "precision": correct / len(pred_links) if pred_links else None},
+            "top_ll": float(np.mean(aps)) if aps else None,
+            "threshold_m": LANE_THRESHOLD_M, "heading_deg": LANE_HEADING_DEG}
+
+
+def _successors_beyond(graph: list[set[int]], matched: set[int], a: int) -> set[int]:
+    """The successors of lanelet a, those without a match stepped over once."""
+    out = set()
+    for x in graph[a]:
+        out |= {x} if x in matched else graph[x]
+    return out

@@ -21,10 +21,10 @@ from hdmap.export.lanelet2_convert import (  # noqa: E402
     convert_log,
     convert_vector_map,
     crosswalk_bounds,
-    turn_direction,
     write_converted,
 )
 from hdmap.geometry.geo import GeoReference  # noqa: E402
+from hdmap.vectorize.lanegraph import turn_direction  # noqa: E402
 
 PIT = GeoReference.for_city("PIT")
 

@@ -1,0 +1,72 @@
+"""The lane-graph score (`hdmap.vectorize.metric.lane_graph_score`): centerlines within 1 m
+and 30 degrees, successor links on matched lanes, TOP_ll."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+
+from hdmap.vectorize.metric import LaneCurve, _curve, lane_graph_score, truth_lane_curves
+
+
+def straight(lane_id, x0, x1, y=0.0, successors=()) -> LaneCurve:
+    return _curve(lane_id, np.array([[x0, y], [x1, y]], float), successors)
+
+
+TRUTH = [straight(1, 0, 30, successors=(2,)), straight(2, 30, 60, successors=(3,)), straight(3, 60, 90)]
+
+
+def test_the_truth_scores_one():
+    score = lane_graph_score(TRUTH, TRUTH)
+    assert score["centerline"]["f1"] == 1.0 and score["matched_lanes"] == 3
+    assert score["links"] == {"truth": 2, "recall": 1.0, "predicted": 2, "precision": 1.0}
+    assert score["top_ll"] == 1.0
+
+
+@pytest.mark.parametrize(("offset_m", "f1"), [(0.5, 1.0), (0.95, 1.0), (1.5, 0.0)])
+def test_centerlines_count_within_a_metre(offset_m, f1):
+    pred = [straight(k, c.points[0, 0], c.points[-1, 0], offset_m, c.successors) for k, c in
+            zip((1, 2, 3), TRUTH, strict=True)]
+    assert lane_graph_score(pred, TRUTH)["centerline"]["f1"] == pytest.approx(f1)
+
+
+def test_a_lane_driven_the_wrong_way_is_not_found():
+    pred = [_curve(1, np.array([[90.0, 0.0], [0.0, 0.0]]), ())]
+    score = lane_graph_score(pred, TRUTH)
+    assert score["centerline"]["precision"] == 0.0 and score["centerline"]["recall"] == 0.0
+
+
+def test_links_within_one_lanelet_or_through_an_unmatched_one_are_found():
+    one = [straight(7, 0, 90)]
+    assert lane_graph_score(one, TRUTH)["links"]["recall"] == 1.0
+    apart = [straight(7, 0, 30), straight(8, 30, 90)]
+    score = lane_graph_score(apart, TRUTH)
+    assert score["links"]["recall"] == 0.5 and score["links"]["predicted"] == 0
+    # A lanelet with no truth lane of its own (off to the side) between two matched ones.
+    via = [straight(7, 0, 30, successors=(9,)), _curve(9, np.array([[30.0, 0.0], [30.0, 20.0]]), (8,)),
+           straight(8, 30, 90)]
+    score = lane_graph_score(via, TRUTH)
+    assert score["links"]["recall"] == 1.0 and score["links"]["precision"] == 1.0 and score["top_ll"] == 1.0
+
+
+def test_a_wrong_link_costs_precision_and_top_ll():
+    pred = [straight(7, 0, 30, successors=(8,)), straight(8, 30, 60), straight(9, 60, 90, successors=(7,))]
+    score = lane_graph_score(pred, TRUTH)
+    assert score["links"]["recall"] == 0.5          # 1 -> 2 found, 2 -> 3 not
+    assert score["links"]["precision"] == 0.5       # 3 -> 1 is wrong
+    assert score["top_ll"] == pytest.approx((1.0 + 0.0 + 0.0) / 3)
+
+
+def test_only_the_observed_region_counts():
+    region = shapely.box(-1, -5, 45, 5)
+    score = lane_graph_score([straight(7, 0, 45)], TRUTH, region)
+    assert score["centerline"]["f1"] == 1.0 and score["truth_lanes"] == 2
+    assert score["centerline"]["truth_m"] == pytest.approx(45.0, abs=0.5)
+
+
+def test_the_logs_lanes_are_vehicle_and_bus_lanes(av2_vector_map):
+    curves = truth_lane_curves(av2_vector_map)
+    assert len(curves) == sum(s.lane_type == "VEHICLE" for s in av2_vector_map.lane_segments) == 163
+    score = lane_graph_score(curves, curves)
+    assert score["centerline"]["f1"] == 1.0 and score["links"]["recall"] == 1.0 and score["top_ll"] == 1.0
