@@ -39,8 +39,10 @@ def test_input_warp_puts_a_ground_point_where_the_input_camera_sees_it(scale, tu
     source = tilted(AV2_RING_FRONT_CENTER.scaled(scale), *turn)
     warp = InputWarp(InputConfig(rectify=rectify))
     target = warp.camera(source)
-    if rectify:  # the input camera looks level along the ego's x axis, from the same place
-        np.testing.assert_allclose(target.ego_SE3_cam.rotation, LEVEL_EGO_R_CAM, atol=1e-12)
+    if rectify:  # the input camera looks level in the source's heading, from the same place
+        axis = source.ego_SE3_cam.rotation[:, 2]
+        heading = SE3.from_yaw(np.arctan2(axis[1], axis[0]), np.zeros(3)).rotation
+        np.testing.assert_allclose(target.ego_SE3_cam.rotation, heading @ LEVEL_EGO_R_CAM, atol=1e-12)
     else:
         np.testing.assert_array_equal(target.ego_SE3_cam.rotation, source.ego_SE3_cam.rotation)
     np.testing.assert_array_equal(target.ego_SE3_cam.translation, source.ego_SE3_cam.translation)
@@ -105,8 +107,10 @@ def test_a_rectified_predictor_places_its_bev_at_the_level_input_camera(tmp_path
         (_, prediction), = predictor.predict([f])
         pose = prediction.city_SE3_cam
         np.testing.assert_allclose(pose.translation, f.city_SE3_cam.translation, atol=1e-9)
-        # Its optical axis is the ego's x axis, whatever the mounting.
-        np.testing.assert_allclose(pose.rotation[:, 2], f.city_SE3_ego.rotation[:, 0], atol=1e-9)
+        # Its optical axis is level, in the mounted camera's heading.
+        axis = f.city_SE3_cam.rotation[:, 2]
+        np.testing.assert_allclose(pose.rotation[:, 2], np.array([*axis[:2], 0.0]) / np.linalg.norm(axis[:2]),
+                                   atol=1e-9)
         np.testing.assert_array_equal(prediction.visible, predictor.warp.visible(predictor.grid, f.camera))
 
 

@@ -21,14 +21,24 @@ from hdmap.geometry.se3 import SE3
 LEVEL_EGO_R_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
+def level_rotation(ego_R_cam: np.ndarray) -> np.ndarray:  # noqa: N803
+    """The level camera (no pitch, no roll) looking in the heading of `ego_R_cam`'s optical
+    axis: `LEVEL_EGO_R_CAM` turned about the ego's z axis by that heading."""
+    axis = np.asarray(ego_R_cam)[:, 2]
+    yaw = float(np.arctan2(axis[1], axis[0]))
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ LEVEL_EGO_R_CAM
+
+
 @dataclass(frozen=True)
 class InputConfig:
     """The virtual pinhole camera the network sees: every frame is resampled into it.
 
     The intrinsics are fixed here. The position stays that of the frame's camera (a
     translation cannot be undone from one image). The orientation stays the frame's too,
-    unless `rectify`: then the input camera looks level along the ego's x axis (no pitch,
-    roll or yaw), and the resampling is the rotation's homography. A rotation is exact for
+    unless `rectify`: then the input camera looks level (no pitch or roll) in the frame
+    camera's own heading (a side camera's input looks sideways: the ring cameras share one
+    network), and the resampling is the rotation's homography. A rotation is exact for
     every scene point, so a camera mounted a few degrees off gives the network the image a
     level one would have taken: far ground (25 m ahead, a degree of pitch moves it by 6-11
     m) means the same range in every log.
@@ -43,7 +53,7 @@ class InputConfig:
 
     def camera(self, ego_SE3_cam: SE3, name: str = "network_input") -> PinholeCamera:  # noqa: N803
         if self.rectify:
-            ego_SE3_cam = SE3(LEVEL_EGO_R_CAM, ego_SE3_cam.translation)
+            ego_SE3_cam = SE3(level_rotation(ego_SE3_cam.rotation), ego_SE3_cam.translation)
         return PinholeCamera(name=name, fx_px=self.focal_px, fy_px=self.focal_px, cx_px=self.cx_px,
                              cy_px=self.cy_px, width_px=self.width_px, height_px=self.height_px,
                              ego_SE3_cam=ego_SE3_cam)
