@@ -68,11 +68,10 @@ def test_a_georeferenced_page_is_in_web_mercator_with_the_vector_files_features(
     assert data["crs"] == "EPSG:3857"
     vectors = json.loads((folder / "vectors.geojson").read_text())["features"]
     page = data["features"]["features"]
-    # The page draws the map's elements, not the lane graph's centerlines.
-    assert [f for f in page if f["properties"]["class"] != "trajectory"] == [
-        f for f in vectors if f["properties"]["class"] != "lane_centerline"]
+    # The page draws what vectors.geojson holds: the map's elements and its lane centerlines.
+    assert [f for f in page if f["properties"]["class"] != "trajectory"] == vectors
     classes = {f["properties"]["class"] for f in page}
-    assert {"lane_white", "road_edge", "ped_crossing", "trajectory"} <= classes
+    assert {"lane_white", "road_edge", "ped_crossing", "lane_centerline", "trajectory"} <= classes
     assert [layer["name"] for layer in data["layers"]] == [c for c in VECTOR_LAYERS if c in classes]
     # Every feature lies in the page's bounds (lon/lat near the origin).
     (south, west), (north, east) = data["bounds"]
