@@ -18,7 +18,7 @@ from hdmap.geometry.se3 import SE3
 from hdmap.geometry.trajectory import Trajectory
 from hdmap.mapping.fusion import Fuser, FusionConfig, enough_evidence
 from hdmap.mapping.tiles import TiledMap
-from hdmap.vectorize.areas import clipped
+from hdmap.vectorize.areas import cells_at, clipped
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import vectorize_raster
 from hdmap.vectorize.lanegraph import LaneGraph, build_lane_graph
@@ -177,11 +177,22 @@ ROUTE_REACH_M = 25.0   # how far from a lanelet a drive's end pose may lie: the 
 def lane_graph_of(raster: MapRaster, vectors: MapVectors | None,
                   trajectories: list[np.ndarray] | None = None) -> LaneGraph | None:
     """The lane graph (`hdmap.vectorize.lanegraph`) of a map with lane-line layers and its
-    vector elements, directions from the drives' `trajectories`; None for a map without
-    lane lines."""
+    vector elements, directions from the drives' `trajectories`, lanes carried on to the
+    edge of its observed region; None for a map without lane lines."""
     if vectors is None or not set(LANE_CLASSES.values()) & set(raster.classes):
         return None
-    return build_lane_graph(vectors, trajectories)
+    drivable = None
+    if DRIVABLE in raster.classes:
+        above = raster.mask(DRIVABLE)
+        transform = raster.city_transform()
+
+        def drivable(xy: np.ndarray) -> np.ndarray:
+            rows, cols, inside = cells_at(np.asarray(xy, np.float64).reshape(-1, 2), transform, above.shape)
+            out = np.zeros(len(rows), bool)
+            out[inside] = above[rows[inside], cols[inside]]
+            return out
+
+    return build_lane_graph(vectors, trajectories, raster.observed_region, drivable)
 
 
 def lane_graph_summary(raster: MapRaster, graph: LaneGraph, vector_map: VectorMap | None = None,

@@ -10,6 +10,11 @@ successors, neighbours and the junction lanes that join them (city metres).
   the rays measured. Two boundaries with nothing between, wider apart than one lane and at
   most two for `WIDE_RUN_M`, hold two unmarked lanes: a virtual line down their middle
   parts them.
+- Observed area: where one boundary of a lane leaves it (ends within `BORDER_M` of its
+  edge) and the other goes on, a virtual line carries the lane on beside the other, as
+  wide as it was, for up to `EXTEND_M` (a camera map's lines begin and end where it looked);
+  a road edge with nothing across it before the observed area ends has a lane beside it on
+  its drivable side, as wide as the map's lanes are (their median).
 - Lanelets: strips are cut into cross-sections where any strip of the road begins or ends
   (a cut on one boundary of a strip is carried over to its other boundary, until every
   strip's cuts match), so every lanelet's bounds are whole pieces of the map's lines,
@@ -35,6 +40,7 @@ successors, neighbours and the junction lanes that join them (city metres).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,6 +65,8 @@ MAX_TURN_DEG = 150.0
 TURN_DEG = 30.0
 ARM_M = 15.0             # ends of one arm of a junction lie this close
 WIDE_RUN_M = 10.0        # a gap of two lanes this long gets a virtual line
+BORDER_M = 3.0           # a boundary ending this close to the observed area's edge left it
+EXTEND_M = 30.0          # how far a lane is carried on beyond its boundary's end
 
 
 @dataclass(frozen=True, eq=False)
@@ -205,6 +213,7 @@ class _Line:
     kind: str
     style: str = ""
     color: str = ""
+    kerb: bool = False      # a virtual line standing for a road edge (a lane beside it may be as wide)
 
     @property
     def geom(self) -> LineString:
@@ -276,7 +285,7 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _max_width(a: _Line, b: _Line) -> float:
-    return MAX_EDGE_WIDTH_M if "road_border" in (a.kind, b.kind) else MAX_WIDTH_M
+    return MAX_EDGE_WIDTH_M if "road_border" in (a.kind, b.kind) or a.kerb or b.kerb else MAX_WIDTH_M
 
 
 def _virtual_lines(lines: list[_Line]) -> list[_Line]:
@@ -298,6 +307,77 @@ def _virtual_lines(lines: list[_Line]) -> list[_Line]:
                     continue
                 normals = line.tangent()[a:b] @ np.array([[0.0, 1.0], [-1.0, 0.0]])
                 out.append(_Line(*_sampled(line.xy[a:b] + sign * normals * d[a:b, None] / 2), "virtual"))
+    return out
+
+
+def _border_extensions(lines: list[_Line], region: shapely.Geometry) -> list[_Line]:
+    """Virtual lines that carry a lane on where one of its boundaries leaves the observed
+    `region` (ends within `BORDER_M` of its edge) and the other goes on: parallel to the
+    one that goes on, as far from it as the lane was wide where the other ended, for at
+    most `EXTEND_M`."""
+    tree = shapely.STRtree([ln.geom for ln in lines])
+    border = region.boundary
+    out = []
+    for i, line in enumerate(lines):
+        rays = _rays(lines, tree, i, MAX_EDGE_WIDTH_M)
+        normals = line.tangent() @ np.array([[0.0, 1.0], [-1.0, 0.0]])
+        for side, sign in ((0, 1.0), (1, -1.0)):
+            j, d, par = rays[:, side, 0].astype(int), rays[:, side, 1], rays[:, side, 3] > 0
+            limit = np.array([_max_width(line, lines[k]) if k >= 0 else 0.0 for k in j])
+            ok = (j >= 0) & par & (d >= MIN_WIDTH_M) & (d <= limit)
+            for a, b in _runs(ok):
+                for end, step in ((a, -1), (b - 1, 1)):
+                    other = lines[int(j[end])]
+                    hit = line.xy[end] + sign * normals[end] * d[end]
+                    tip = min((other.xy[0], other.xy[-1]), key=lambda q: float(np.linalg.norm(q - hit)))
+                    # A virtual line (two unmarked lanes parted) ends half a lane from where its edges did.
+                    reach = BORDER_M + (MAX_EDGE_WIDTH_M / 2 if other.kind == "virtual" else 0.0)
+                    near_border = shapely.distance(shapely.Point(tip), border) <= reach
+                    if np.linalg.norm(tip - hit) > 2 * STEP_M or not near_border:
+                        continue
+                    rest = np.arange(end, len(line.xy)) if step > 0 else np.arange(end, -1, -1)
+                    rest = rest[: int(EXTEND_M / STEP_M) + 1]
+                    rest = rest[~ok[rest] | (rest == end)]     # up to where the lane has its boundary again
+                    cut = np.flatnonzero(np.diff(rest) != step)
+                    rest = rest[: cut[0] + 1] if len(cut) else rest
+                    if len(rest) * STEP_M < MIN_LANE_M:
+                        continue
+                    xy = line.xy[rest] + sign * normals[rest] * d[end]
+                    out.append(_Line(*_sampled(xy if step > 0 else xy[::-1]), "virtual",
+                                     kerb=other.kind == "road_border" or other.kerb))
+    return out
+
+
+def _lone_edge_lines(lines: list[_Line], region: shapely.Geometry, drivable: Callable[[np.ndarray], np.ndarray]
+                     ) -> list[_Line]:
+    """Virtual lines one lane (the median width measured) off road edges, on their
+    `drivable` side, that have no boundary across them and whose ray across leaves the
+    observed `region` within `MAX_EDGE_WIDTH_M`: a lane seen along its kerb only, for runs
+    of `WIDE_RUN_M`."""
+    tree = shapely.STRtree([ln.geom for ln in lines])
+    widths, lone = [], []
+    for i, line in enumerate(lines):
+        rays = _rays(lines, tree, i, MAX_EDGE_WIDTH_M)
+        ok = (rays[:, :, 0] >= 0) & (rays[:, :, 3] > 0) & (rays[:, :, 1] >= MIN_WIDTH_M)
+        widths += list(rays[:, :, 1][ok])
+        if line.kind == "road_border":
+            lone.append((i, rays))
+    width = float(np.median(widths)) if widths else None
+    out = []
+    if width is None:
+        return out
+    for i, rays in lone:
+        line = lines[i]
+        normals = line.tangent() @ np.array([[0.0, 1.0], [-1.0, 0.0]])
+        for side, sign in ((0, 1.0), (1, -1.0)):
+            far = line.xy + sign * normals * MAX_EDGE_WIDTH_M
+            near = line.xy + sign * normals * 0.5
+            leaves = ~shapely.contains_xy(region, far[:, 0], far[:, 1]) & shapely.contains_xy(region, near[:, 0],
+                                                                                               near[:, 1])
+            free = (rays[:, side, 0] < 0) & leaves & drivable(line.xy + sign * normals * 1.0)
+            for a, b in _runs(free):
+                if (b - a) * STEP_M >= WIDE_RUN_M:
+                    out.append(_Line(*_sampled(line.xy[a:b] + sign * normals[a:b] * width), "virtual"))
     return out
 
 
@@ -563,16 +643,26 @@ def _hermite(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, count: int = 
             + (t**3 - t**2) * m1)
 
 
-def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None = None) -> LaneGraph:
+def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None = None,
+                     region: shapely.Geometry | None = None,
+                     drivable: Callable[[np.ndarray], np.ndarray] | None = None) -> LaneGraph:
     """The lane graph of `vectors` (see the module's description).
 
     Args:
         vectors: the map's lane lines and road edges (crossings are not used).
         trajectories: the ego's positions of each drive ((N, 2) or (N, 3), city metres, in
             time order), for the driving directions.
+        region: the observed area of the map, where lanes whose boundary leaves it are
+            carried on (`_border_extensions`); None: no lane is.
+        drivable: (N, 2) points -> (N,) bool, whether the map has them drivable: which side
+            of a road edge with nothing across it is road (`_lone_edge_lines`, with `region`).
     """
     lines = _lines(vectors)
     lines += _virtual_lines(lines)
+    if region is not None and not region.is_empty:
+        lines += _border_extensions(lines, region)
+        if drivable is not None:
+            lines += _lone_edge_lines(lines, region, drivable)
     strips = _strips(lines)
     cuts = _cut_strips(lines, strips)
     ego_xy, ego_h = _ego_samples(trajectories or [])

@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+import shapely
 
 lanelet2 = pytest.importorskip("lanelet2")
 
@@ -201,3 +202,33 @@ def test_the_graph_is_deterministic():
     assert [(x.id, x.left, x.right, x.successors) for x in a.lanes] == [(x.id, x.left, x.right, x.successors)
                                                                         for x in b.lanes]
     assert np.array_equal(a.nodes_m, b.nodes_m)
+
+
+def test_a_lane_goes_on_where_one_of_its_boundaries_leaves_the_observed_area(tmp_path):
+    # The edge at y = -7 is seen from x = 30 on only (the area below y = -2 is unobserved before).
+    vectors = MapVectors([LaneLine(seg((0, 0), (100, 0), 21), "yellow", "solid")], [],
+                         [RoadEdge(seg((30, -7), (100, -7), 15)), RoadEdge(seg((0, 7), (100, 7), 21))])
+    region = shapely.union(shapely.box(0, -2, 100, 8), shapely.box(30, -8, 100, 8))
+    llmap, rules, _ = written(vectors, build_lane_graph(vectors, region=region), tmp_path)
+    assert at(llmap, rules, 10, -3.5, 0) is not None and at(llmap, rules, 90, -3.5, 0) is not None
+    # Without the observed area, the lane starts where its edge does.
+    llmap, rules, _ = written(vectors, build_lane_graph(vectors), tmp_path)
+    assert at(llmap, rules, 10, -3.5, 0) is None and at(llmap, rules, 90, -3.5, 0) is not None
+
+
+def test_a_kerb_seen_alone_has_a_lane_on_its_drivable_side(tmp_path):
+    # Lanes 3.5 m wide elsewhere; a kerb at y = -3 whose far side the camera did not see.
+    vectors = MapVectors([LaneLine(seg((0, y), (100, y), 21), "white", "dashed") for y in (20, 23.5, 27)], [],
+                         [RoadEdge(seg((0, -3), (100, -3), 21))])
+    region = shapely.union(shapely.box(0, -12, 100, 2), shapely.box(0, 18, 100, 29))
+
+    def drivable(xy):
+        return xy[:, 1] > -3
+
+    graph = build_lane_graph(vectors, region=region, drivable=drivable)
+    llmap, rules, _ = written(vectors, graph, tmp_path)
+    kerb = at(llmap, rules, 50, -1.25, 0)   # the kerb on its right
+    assert kerb is not None and abs(graph.width_m(graph.lane(kerb.id)) - 3.5) < 0.1
+    assert lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, -4.75]), 0.0) == []
+    assert lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, -4.75]), np.pi) == []
+    assert len(build_lane_graph(vectors, region=region).lanes) == len(graph.lanes) - 1
