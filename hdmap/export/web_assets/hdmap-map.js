@@ -130,8 +130,9 @@
   }
 
   function propertiesTable(feature) {
+    const shown = (v) => (v !== null && typeof v === "object" ? JSON.stringify(v) : v);
     const rows = Object.keys(feature.properties).map((k) =>
-      "<tr><td>" + escapeHtml(k) + "</td><td>" + escapeHtml(feature.properties[k]) + "</td></tr>");
+      "<tr><td>" + escapeHtml(k) + "</td><td>" + escapeHtml(shown(feature.properties[k])) + "</td></tr>");
     return '<table class="hdmap-props">' + rows.join("") + "</table>";
   }
 
