@@ -175,4 +175,5 @@ def test_extra_features_get_their_layers_known_classes_in_their_colours(web_maps
     written = write_web_page(folder, index, (103.0, -157.0, 131.0, -93.0), None, None, extra_features=extra)
     data = read_page_data(folder)
     assert written["features"] == 2 and data["features"]["features"] == extra
-    assert data["layers"] == [{"name": "lane_centerline", "color": "#78e6ff"}, {"name": "stop_line", "color": "#a0a0a0"}]
+    assert data["layers"] == [{"name": "lane_centerline", "color": "#78e6ff"},
+                              {"name": "stop_line", "color": "#a0a0a0"}]
