@@ -771,8 +771,8 @@ def _connect(asm: _Assembler, lanes: list[dict]) -> None:
             (xl, xr), (el_end, er_end) = _lane_ends(asm, x)
             for e in merging:
                 (ml, mr) = _lane_ends(asm, e)[1]
-                left = x["left"] if ml == xl else _curve(asm, e, ml, el_end, x, "left")
-                right = x["right"] if mr == xr else _curve(asm, e, mr, er_end, x, "right")
+                left = x["left"] if ml == xl else _curve(asm, ml, el_end, x["left"])
+                right = x["right"] if mr == xr else _curve(asm, mr, er_end, x["right"])
                 conn = {"id": max(y["id"] for y in lanes) + 1, "left": left, "right": right, "one_way": True,
                         "successors": list(x["successors"]), "turn": None, "rule": "connection"}
                 lanes.append(conn)
@@ -793,8 +793,8 @@ def _connect(asm: _Assembler, lanes: list[dict]) -> None:
         (el, er) = _lane_ends(asm, e)[1]
         for x in starting:
             (xl, xr) = _lane_ends(asm, x)[0]
-            left = e["left"] if xl == el else _curve_from(asm, sl, xl, e, x, "left")
-            right = e["right"] if xr == er else _curve_from(asm, sr, xr, e, x, "right")
+            left = e["left"] if xl == el else _curve(asm, sl, xl, e["left"])
+            right = e["right"] if xr == er else _curve(asm, sr, xr, e["right"])
             conn = {"id": max(y["id"] for y in lanes) + 1, "left": left, "right": right, "one_way": True,
                     "successors": [x["id"]], "turn": None, "rule": "connection"}
             lanes.append(conn)
@@ -886,20 +886,10 @@ def _bound_nodes(asm: _Assembler, ref: tuple[int, bool]) -> list[int]:
     return [b.end, b.start] if ref[1] else [b.start, b.end]
 
 
-def _curve(asm: _Assembler, entry: dict, start: int, end: int, exit_lane: dict, side: str) -> tuple[int, bool]:
-    """A virtual bound of a merge lanelet from `start` (the entry's end) to `end` (the
-    exit's first lanelet's end), tangent to the exit's bound on that side."""
+def _curve(asm: _Assembler, start: int, end: int, along: tuple[int, bool]) -> tuple[int, bool]:
+    """A virtual bound of a merge or split lanelet from node `start` to node `end`, its
+    tangents those of the bound `along` (the lane that goes on)."""
     nodes = np.array(asm.nodes)
-    ref = exit_lane[side]
-    xs, xe = _bound_nodes(asm, ref)
-    h = _heading(nodes[xs], nodes[xe])
-    return asm.virtual(start, end, _hermite(nodes[start], h, nodes[end], h))
-
-
-def _curve_from(asm: _Assembler, start: int, end: int, entry: dict, exit_lane: dict, side: str) -> tuple[int, bool]:
-    """A virtual bound of a split lanelet from `start` (the entry's first lanelet's start)
-    to `end` (the exit's start)."""
-    nodes = np.array(asm.nodes)
-    es, ee = _bound_nodes(asm, entry[side])
-    h = _heading(nodes[es], nodes[ee])
+    a, b = _bound_nodes(asm, along)
+    h = _heading(nodes[a], nodes[b])
     return asm.virtual(start, end, _hermite(nodes[start], h, nodes[end], h))
