@@ -92,17 +92,16 @@ def test_same_seed_same_ring_bytes_and_its_front_camera_is_the_front_log(tmp_pat
     assert [p.name for p in (front / argoverse2.CAMERAS_DIR).iterdir()] == ["ring_front_center"]
 
 
-def test_a_list_of_cameras_renders_those_alone(tmp_path):
+def test_a_list_of_cameras_renders_those_alone(tmp_path, ring_log):
     out = tmp_path / "two"
     summary = simulate_log(out, SimulationConfig(seed=7, cameras="ring_side_left,ring_rear_right", **SMALL),
                            preview=False)
     assert summary.cameras == ("ring_side_left", "ring_rear_right")
     assert sorted(p.name for p in (out / argoverse2.CAMERAS_DIR).iterdir()) == ["ring_rear_right", "ring_side_left"]
     assert list(argoverse2.read_cameras(out)) == ["ring_side_left", "ring_rear_right"]
-    ring = simulate_log(tmp_path / "ring", SimulationConfig(seed=7, cameras="ring", **SMALL), preview=False)
     # A camera's images do not depend on which others are rendered with it.
     for name in summary.cameras:
-        a, b = (argoverse2.list_images(Path(root), name)[0] for root in (out, ring.path))
+        a, b = (argoverse2.list_images(root, name)[0] for root in (out, ring_log))
         assert all(filecmp.cmp(x, y, shallow=False) for x, y in zip(a, b, strict=True))
 
 
