@@ -172,8 +172,9 @@ def test_map_positions_show_their_class_colours_and_a_toggle_hides_a_layer(web_m
     assert page.errors == [] and page.refused == []
 
 
-def test_the_pmtiles_page_over_hdmap_serve(web_maps, browser):
-    server = make_server(web_maps["geo"], "127.0.0.1", 0)
+@pytest.mark.parametrize("name", ["geo", "local"])
+def test_the_pmtiles_page_over_hdmap_serve(web_maps, browser, name):
+    server = make_server(web_maps[name], "127.0.0.1", 0)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     p = Page(browser, (server.url,))
