@@ -111,10 +111,12 @@ def test_rrd_reads_back_with_rerun(built):
     entities: dict[str, int] = {}
     for chunk in reader.stream().to_chunks():
         entities[chunk.entity_path] = entities.get(chunk.entity_path, 0) + chunk.num_rows
-    for entity in ("/world/ego", "/world/ego/camera", "/bev", "/map", "/world/map", "/world/trajectory",
-                   "/geo/trajectory"):
+    camera = "ring_front_center"
+    for entity in ("/world/ego_vehicle", f"/world/ego_vehicle/{camera}", "/bev", f"/bev/{camera}", "/map",
+                   "/world/map", "/world/trajectory", "/geo/trajectory"):
         assert entity in entities, entity
-    assert entities["/bev"] >= 40 + 1          # one BEV per frame, plus the annotation context
+    assert entities[f"/bev/{camera}"] == 40           # one BEV per frame
+    assert not any(e.startswith("/world/live") for e in entities)     # the growing map is for live streams
     assert reader.blueprints()
 
 
