@@ -30,12 +30,13 @@ successors, neighbours and the junction lanes that join them (city metres).
 - Connections: a lanelet end without successor (an entry) is joined to a lanelet start
   without predecessor (an exit) ahead of it, within `JUNCTION_M`, turning less than
   `MAX_TURN_DEG`, on a path no road edge crosses: per pair of arms, straight lanes each to
-  the laterally nearest (so lanes may merge or split across a gap), left turns from the
-  leftmost lane to the leftmost, right turns rightmost to rightmost; a junction lanelet
-  (virtual bounds, cubic curves tangent to both lanes) carries `turn_direction`. Where a
-  lane ends beside one that goes on (a merge: the exit shares a point with the entry's
-  end), the exit's first lanelet is replaced by one lanelet per lane merging into it, all
-  ending at its end; a lane that begins beside one (a split) likewise.
+  the laterally nearest, `MAX_WIDTH_M` off at most (so lanes may merge or split across a
+  gap), left turns from the leftmost lane to the leftmost, right turns rightmost to
+  rightmost; a junction lanelet (virtual bounds, cubic curves tangent to both lanes)
+  carries `turn_direction`. Where a lane ends beside one that goes on (a merge: the exit
+  shares a point with the entry's end), the exit's first lanelet is replaced by one
+  lanelet per lane merging into it, all ending at its end; a lane that begins beside one
+  (a split) likewise.
 """
 
 from __future__ import annotations
@@ -811,9 +812,10 @@ def _connect(asm: _Assembler, lanes: list[dict]) -> None:
     exits = [x for x in live if x["id"] not in has_pred and x["one_way"] and x["rule"] != "connection"]
     if not entries or not exits:
         return
-    edges = [LineString(np.vstack([nodes[b.start], b.inner_m.reshape(-1, 2), nodes[b.end]]))
-             for b in asm.boundaries if b.kind == "road_border"]
-    edge_union = shapely.union_all(edges) if edges else None
+    # A junction path crosses no road edge (paint it may: a model's paint strays into junctions).
+    barriers = [LineString(np.vstack([nodes[b.start], b.inner_m.reshape(-1, 2), nodes[b.end]]))
+                for b in asm.boundaries if b.kind == "road_border"]
+    barrier = shapely.union_all(barriers) if barriers else None
     e_pose = [end_pose(e, True) for e in entries]
     x_pose = [end_pose(x, False) for x in exits]
     candidates = []
@@ -828,8 +830,9 @@ def _connect(asm: _Assembler, lanes: list[dict]) -> None:
             change = float(_wrap(hx - he))
             if abs(np.degrees(change)) > MAX_TURN_DEG:
                 continue
-            path = LineString(np.vstack([pe, _hermite(pe, he, px, hx), px]))
-            if edge_union is not None and path.intersects(edge_union):
+            # The path between its ends (which lie on lines), from the entry's end to the exit's start.
+            path = LineString(_hermite(pe, he, px, hx, 16))
+            if barrier is not None and path.intersects(barrier):
                 continue
             candidates.append((i, j, turn_of(change)))
     arm_e = _arms([(p, h) for p, h, _ in e_pose])
@@ -841,12 +844,20 @@ def _connect(asm: _Assembler, lanes: list[dict]) -> None:
     for (_, _, turn), pairs in sorted(groups.items()):
         ins = sorted({i for i, _ in pairs}, key=lambda i: _lateral(e_pose[i]))
         outs = sorted({j for _, j in pairs}, key=lambda j: _lateral(x_pose[j]))
-        if turn == "straight":   # each lane to the laterally nearest one (lanes merge or split)
+        if turn == "straight":   # each lane to the laterally nearest one, a lane width off at most
             h = e_pose[ins[0]][1]
+
+            def offset(i: int, j: int, h: float = h) -> float:
+                return abs(_lateral(x_pose[j], h) - _lateral(e_pose[i], h))
+
             for i in ins:
-                chosen.add((i, min(outs, key=lambda j: abs(_lateral(x_pose[j], h) - _lateral(e_pose[i], h))), turn))
+                j = min(outs, key=lambda j: offset(i, j))
+                if offset(i, j) <= MAX_WIDTH_M:
+                    chosen.add((i, j, turn))
             for j in outs:
-                chosen.add((min(ins, key=lambda i: abs(_lateral(x_pose[j], h) - _lateral(e_pose[i], h))), j, turn))
+                i = min(ins, key=lambda i: offset(i, j))
+                if offset(i, j) <= MAX_WIDTH_M:
+                    chosen.add((i, j, turn))
         elif turn == "left":
             chosen.add((ins[-1], outs[-1], turn))   # leftmost: largest lateral (left positive)
         else:
