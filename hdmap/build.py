@@ -367,7 +367,7 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
             moment_ns[frame.moment] = frame.timestamp_ns
             moment_ns.pop(frame.moment - 2, None)
             used_frames[MOMENTS] += 1
-        fuser.add(probabilities, visible, city_SE3_bev_cam, moment_ns[frame.moment])
+        fuser.add(probabilities, visible, city_SE3_bev_cam, moment_ns[frame.moment], name)
         used_frames[name] += 1
         timings["fuse"] += time.perf_counter() - t
         if name == reference and frame.index in sampled:

@@ -162,7 +162,7 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
                 layers = (paint.appended(prediction.probabilities, frame.image, frame.camera,
                                          predictor.warp.camera(frame.camera))
                           if paint is not None else prediction.probabilities)
-                fuser.add(layers, prediction.visible, prediction.city_SE3_cam, frame.timestamp_ns)
+                fuser.add(layers, prediction.visible, prediction.city_SE3_cam, frame.timestamp_ns, frame.camera.name)
                 if frame.camera.name == sequence.camera.name and frame.index in sampled:
                     kept.append(BevFrame(frame.index, layers.copy(), prediction.visible.copy(),
                                          prediction.city_SE3_cam, frame.timestamp_ns))

@@ -77,6 +77,10 @@ class FusionConfig:
             states saved with it still load.
         clamp: |L| is clamped to this at export.
         threshold: probability above which a cell is the class, at export.
+        camera_weights: per camera name, the reliability its views' log-odds evidence is
+            weighted with (1 where not given; 0 keeps a camera's views out of the class
+            layers while they still count as seen). The confidence of the cells, which
+            decides what is observed, is the camera's own.
     """
 
     resolution_m: float = 0.15625
@@ -90,6 +94,7 @@ class FusionConfig:
     min_weight: float = 0.0
     clamp: float = 12.0
     threshold: float = 0.5
+    camera_weights: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         # Bad values would otherwise surface far away (an empty map, NaN log-odds).
@@ -111,9 +116,15 @@ class FusionConfig:
         for name, p in self.priors.items():
             if not 0 < p < 1:
                 raise ConfigError(f"fusion config: priors.{name} = {p!r}; expected in (0, 1)")
+        for name, w in self.camera_weights.items():
+            if isinstance(w, bool) or not isinstance(w, int | float) or not 0 <= w <= 4:
+                raise ConfigError(f"fusion config: camera_weights.{name} = {w!r}; expected a number in [0, 4]")
 
     def prior(self, name: str) -> float:
         return float(self.priors.get(name, 0.5))
+
+    def camera_weight(self, camera: str | None) -> float:
+        return float(self.camera_weights.get(camera, 1.0)) if camera is not None else 1.0
 
 
 def confidence_weights(grid: BevGrid, visible: np.ndarray, config: FusionConfig) -> np.ndarray:
@@ -157,8 +168,10 @@ class _Window:
         rows, cols: the block.
         start: where its cells begin in the view's packed per-class buffers.
         weight: (h, w) float32 confidence over the block (contiguous).
-        prior_terms: per class, (h, w) float32 -w logit(prior) over the block; None for
+        prior_terms: per class, (h, w) float32 -e logit(prior) over the block; None for
             a class whose prior is 0.5 (the term is zero).
+        evidence: (h, w) float32 e, the weight of the block's log-odds evidence: the
+            confidence times the camera's reliability (`FusionConfig.camera_weights`).
     """
 
     rows: slice
@@ -166,6 +179,7 @@ class _Window:
     start: int
     weight: np.ndarray
     prior_terms: tuple[np.ndarray | None, ...]
+    evidence: np.ndarray
 
     def of(self, packed: np.ndarray) -> np.ndarray:
         """(C, h, w) view of the block in (C, cells) `packed`."""
@@ -189,6 +203,7 @@ class _View:
     windows: tuple[_Window, ...]
     cells: int
     footprint: np.ndarray
+    reliability: float = 1.0
 
 
 class Fuser:
@@ -230,16 +245,16 @@ class Fuser:
                      config.tile_px, city)
         return cls(m, config, views=views)
 
-    def _view_of(self, visible: np.ndarray) -> _View:
-        """The cached `_View` of a visibility mask, with the layer groups and the window's
-        buffers prepared for it."""
+    def _view_of(self, visible: np.ndarray, reliability: float = 1.0) -> _View:
+        """The cached `_View` of a visibility mask and a camera reliability, with the layer
+        groups and the window's buffers prepared for it."""
         view = self._view
-        if view is not None and np.array_equal(view.visible, visible):
+        if view is not None and view.reliability == reliability and np.array_equal(view.visible, visible):
             return view
-        key = np.packbits(visible).tobytes()
+        key = (np.packbits(visible).tobytes(), reliability)
         view = self._views.get(key)
         if view is None:
-            view = self._views[key] = self._new_view(np.array(visible, bool))
+            view = self._views[key] = self._new_view(np.array(visible, bool), reliability)
         # Cells outside the window stay zero; the weight channel is the same every frame.
         c = len(self.map.classes)
         for group in self._groups:
@@ -249,7 +264,7 @@ class Fuser:
         self._view = view
         return view
 
-    def _new_view(self, visible: np.ndarray) -> _View:
+    def _new_view(self, visible: np.ndarray, reliability: float = 1.0) -> _View:
         w = confidence_weights(self.grid, visible, self.config)
         windows = []
         cells = 0
@@ -262,11 +277,12 @@ class Fuser:
                     continue
                 block = (slice(r0, r1), slice(int(cols[0]), int(cols[-1]) + 1))
                 weight = np.ascontiguousarray(w[block])
-                prior_terms = tuple((-prior * weight).astype(np.float32) if prior != 0 else None
+                evidence = (weight * np.float32(reliability)).astype(np.float32)
+                prior_terms = tuple((-prior * evidence).astype(np.float32) if prior != 0 else None
                                     for prior in self._prior_logit.tolist())
-                windows.append(_Window(*block, cells, weight, prior_terms))
+                windows.append(_Window(*block, cells, weight, prior_terms, evidence))
                 cells += weight.size
-        return _View(visible, w, tuple(windows), cells, footprint_polygon(visible))
+        return _View(visible, w, tuple(windows), cells, footprint_polygon(visible), float(reliability))
 
     def _fill_layers(self, probabilities: np.ndarray, view: _View) -> None:
         """Write the frame's layers into `_groups`, laid out as `Tile.sums`: weighted
@@ -285,23 +301,24 @@ class Fuser:
         np.divide(p, evidence, out=evidence)
         np.log(evidence, out=evidence)              # logit(p)
         for window in view.windows:
-            rows, cols, w = window.rows, window.cols, window.weight
+            rows, cols, w, e = window.rows, window.cols, window.weight, window.evidence
             window_p, window_evidence = window.of(p), window.of(evidence)
             for k in range(c):
                 channel = self._groups[k // 4][rows, cols, k % 4]
                 prior_term = window.prior_terms[k]
                 if prior_term is None:
-                    np.multiply(window_evidence[k], w, out=channel)
-                else:                                   # w (logit(p) - logit(prior))
-                    np.multiply(window_evidence[k], w, out=window_evidence[k])
+                    np.multiply(window_evidence[k], e, out=channel)
+                else:                                   # e (logit(p) - logit(prior))
+                    np.multiply(window_evidence[k], e, out=window_evidence[k])
                     np.add(window_evidence[k], prior_term, out=channel)
             for j, k in enumerate(self._dynamic, start=c + 1):
                 np.multiply(window_p[k], w, out=self._groups[j // 4][rows, cols, j % 4])
 
     def add(self, probabilities: np.ndarray, visible: np.ndarray, city_SE3_cam: SE3,  # noqa: N803
-            timestamp_ns: int) -> None:
+            timestamp_ns: int, camera: str | None = None) -> None:
         """Fuse one frame: (C, H, W) probabilities on the BevGrid of a camera at
-        `city_SE3_cam`, with its (H, W) visibility mask.
+        `city_SE3_cam`, with its (H, W) visibility mask. `camera` (its name) chooses the
+        reliability its log-odds evidence is weighted with (`FusionConfig.camera_weights`).
 
         Raises:
             FormatError: the layers do not match the map's classes or the grid, or some
@@ -319,7 +336,7 @@ class Fuser:
             bad = probabilities.size - int(np.count_nonzero(np.isfinite(probabilities)))
             raise FormatError(f"frame at {timestamp_ns} ns: {bad} of {probabilities.size} BEV probabilities "
                               f"are NaN or infinite (a broken checkpoint?); expected values in [0, 1]")
-        view = self._view_of(visible)
+        view = self._view_of(visible, self.config.camera_weight(camera))
         self._fill_layers(probabilities, view)
         cell_from_pixel = cell_from_map_pixel(self.grid, city_SE3_cam, self.map.resolution_m)
         self._add_patches(tile_patches(view.footprint, cell_from_pixel, self.map.tile_px), timestamp_ns)

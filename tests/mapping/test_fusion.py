@@ -411,3 +411,50 @@ def test_a_bad_value_in_a_fusion_file_names_the_file(tmp_path):
 
     with pytest.raises(ConfigError, match=r"fusion.toml: fusion config: threshold = 2.0; expected in \(0, 1\)"):
         load_fusion_config(str(path))
+
+
+def test_two_cameras_of_one_moment_are_one_observation_of_the_vehicles():
+    """Two views with the same time: where they overlap, the latest vehicle layer keeps
+    the larger probability (a car either camera sees), not whichever came second; a later
+    moment's view replaces it."""
+    vis = GRID.visibility_mask(CAMERA)
+    seen, unseen = empty_bev(), empty_bev()
+    seen[1] = 0.9
+    unseen[1] = 0.1
+    pose = cam_pose(0.0, 0.0, 0.0)
+    fuser = Fuser.new_map(CLASSES, FusionConfig())
+    fuser.add(seen, vis, pose, 10**9)
+    fuser.add(unseen, vis, pose, 10**9)           # the second camera of the moment
+    tiles = list(fuser.map.tiles.values())
+    assert sum(int((t.count == 2).sum()) for t in tiles) > 1000
+    for tile in tiles:
+        np.testing.assert_allclose(tile.latest[tile.count == 2, 0], 0.9, atol=1e-5)
+    fuser.add(unseen, vis, pose, 2 * 10**9)       # the next moment: the newer view wins
+    for tile in tiles:
+        np.testing.assert_allclose(tile.latest[tile.count == 3, 0], 0.1, atol=1e-5)
+
+
+def test_a_cameras_reliability_weights_its_evidence_not_its_coverage():
+    vis = GRID.visibility_mask(CAMERA)
+    p = empty_bev()
+    p[0] = 0.9
+    pose = cam_pose(0.0, 0.0, 0.0)
+    full, half = (Fuser.new_map(CLASSES, FusionConfig(camera_weights=w)) for w in ({}, {"side": 0.5}))
+    full.add(p, vis, pose, 0, "side")
+    half.add(p, vis, pose, 0, "side")
+    for key, tile in full.map.tiles.items():
+        other = half.map.tiles[key]
+        np.testing.assert_allclose(other.logodds[:, :, 0], 0.5 * tile.logodds[:, :, 0], atol=1e-5)
+        np.testing.assert_array_equal(other.count, tile.count)
+        np.testing.assert_allclose(other.weight, tile.weight)
+    # Other cameras keep weight 1.
+    other_camera = Fuser.new_map(CLASSES, FusionConfig(camera_weights={"side": 0.5}))
+    other_camera.add(p, vis, pose, 0, "front")
+    for key, tile in full.map.tiles.items():
+        np.testing.assert_allclose(other_camera.map.tiles[key].logodds, tile.logodds)
+
+
+@pytest.mark.parametrize("weights", [{"a": -1.0}, {"a": "1"}, {"a": True}, {"a": 5.0}])
+def test_bad_camera_weights_are_refused(weights):
+    with pytest.raises(ConfigError, match="camera_weights.a"):
+        FusionConfig(camera_weights=weights)

@@ -49,10 +49,12 @@ def reference_map(frames, classes, dynamic, priors, config):
             weight = values[:, :, len(classes)].astype(np.float32)   # what the map stores and compares
             seen = weight >= config.observed_weight
             count += seen
-            newer = seen & (t >= latest_t)
+            newer = seen & (t > latest_t)
+            same = seen & (t == latest_t)       # another view of the same moment: the larger
             latest_t[newer] = t
             probability = np.minimum(values[:, :, len(classes) + 1:] / np.maximum(weight, 1e-6)[:, :, None], 1.0)
             latest[newer] = probability[newer]
+            latest[same] = np.maximum(latest[same], probability[same])
     return tiles
 
 
