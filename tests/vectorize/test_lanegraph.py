@@ -232,3 +232,23 @@ def test_a_kerb_seen_alone_has_a_lane_on_its_drivable_side(tmp_path):
     assert lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, -4.75]), 0.0) == []
     assert lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, -4.75]), np.pi) == []
     assert len(build_lane_graph(vectors, region=region).lanes) == len(graph.lanes) - 1
+
+
+def test_a_build_of_a_simulated_log_writes_its_lane_graph(sim_log, tmp_path):
+    from hdmap.build import BuildOptions, build_sequence
+
+    out = tmp_path / "out"
+    build_sequence(sim_log, out, BuildOptions(bev_source="groundtruth", classes="hdmap", formats=("vectors", "osm"),
+                                              every=2, origin=(40.44, -79.99)), progress=False)
+    summary = json.loads((out / "summary.json").read_text())["lane_graph"]
+    georef = GeoReference.from_origin(40.44, -79.99)
+    llmap, errors = lanelet2_check.load(out / "map.osm", georef)
+    roads = [ll for ll in llmap.laneletLayer if ll.attributes["subtype"] == "road"]
+    assert errors == [] and len(roads) == summary["lanelets"] >= 4
+    centerlines = [f for f in json.loads((out / "vectors.geojson").read_text())["features"]
+                   if f["properties"]["class"] == "lane_centerline"]
+    assert {f["properties"]["lanelet_id"] for f in centerlines} == {ll.id for ll in roads}
+    # Against the simulated world's own lanes (which have no successors: links go unscored).
+    score = summary["score"]
+    assert score["centerline"]["f1"] >= 0.8 and score["links"]["truth"] == 0
+    assert summary["route"] is not None and summary["direction_rules"].get("ego", 0) >= 1
