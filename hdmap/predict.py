@@ -39,6 +39,9 @@ from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
 T = TypeVar("T")
 
 
+MAX_CACHED_VIEWS = 16  # visibility masks kept: a log's cameras (seven for the ring), a few more
+
+
 class InputWarp:
     """Resamples images of any pinhole camera into the network's input camera.
 
@@ -91,8 +94,10 @@ class InputWarp:
         key = (camera.fx_px, camera.fy_px, camera.cx_px, camera.cy_px, camera.size,
                camera.ego_SE3_cam.as_matrix().tobytes())
         if key not in self._visible:
+            if len(self._visible) >= MAX_CACHED_VIEWS:   # one per camera of a rig, as a rule
+                self._visible.clear()
             view = self.camera(camera)
-            self._visible = {key: grid.visibility_mask(camera, view) & grid.visibility_mask(view)}
+            self._visible[key] = grid.visibility_mask(camera, view) & grid.visibility_mask(view)
         return self._visible[key]
 
 

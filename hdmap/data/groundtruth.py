@@ -334,11 +334,13 @@ def labelled_frames(sequence: Sequence, classes: tuple[LayerClass, ...], grid: B
     the frame's camera (a network's `InputWarp.camera`); None: the frame's camera."""
     grid = grid or BevGrid()
     vector_map = sequence.vector_map
-    rasterizer: GroundTruthRasterizer | None = None
+    rasterizers: dict[str, GroundTruthRasterizer] = {}  # one per camera of the log (set up once each)
     for frame in sequence.frames(every=every):
         cam = frame.camera
+        rasterizer = rasterizers.get(cam.name)
         if rasterizer is None or not same_camera(rasterizer.camera, cam):
-            rasterizer = GroundTruthRasterizer(grid, cam, classes, view(cam) if view is not None else None)
+            rasterizer = rasterizers[cam.name] = GroundTruthRasterizer(grid, cam, classes,
+                                                                       view(cam) if view is not None else None)
         cuboids = sequence.cuboids_at(frame.timestamp_ns, frame.city_SE3_ego)
         yield frame, rasterizer(frame.city_SE3_ego, vector_map, cuboids)
 
