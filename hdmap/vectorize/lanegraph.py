@@ -4,12 +4,13 @@ successors, neighbours and the junction lanes that join them (city metres).
 - Boundaries: the lane lines and road edges. Each is sampled every `STEP_M`; from each
   sample a ray goes out on either side, and the nearest other boundary it meets, running
   within `PARALLEL_DEG` of it, is the neighbour there when it lies `MIN_WIDTH_M` to
-  `MAX_WIDTH_M` away (two lines), or up to `MAX_EDGE_WIDTH_M` (one of them a road edge: as
-  in Argoverse 2's maps, a lane beside the kerb takes in its parking strip or shoulder). A
+  `MAX_WIDTH_M` away (two lines), up to `MAX_EDGE_WIDTH_M` (one of them a road edge: as
+  in Argoverse 2's maps, a lane beside the kerb takes in its parking strip or shoulder), or
+  up to `MAX_UNMARKED_WIDTH_M` (two road edges: wider unmarked streets hold two lanes). A
   run of samples with one neighbour is a strip: a lane between two boundaries, as wide as
   the rays measured. Two boundaries with nothing between, wider apart than one lane and at
-  most two for `WIDE_RUN_M`, hold two unmarked lanes: a virtual line down their middle
-  parts them.
+  most two (two road edges: at most `2 * MAX_EDGE_WIDTH_M`) for `WIDE_RUN_M`, hold two
+  unmarked lanes: a virtual line down their middle parts them.
 - Observed area: where one boundary of a lane leaves it (ends within `BORDER_M` of its
   edge) and the other goes on, a virtual line carries the lane on beside the other, as
   wide as it was, for up to `EXTEND_M` (a camera map's lines begin and end where it looked);
@@ -23,10 +24,12 @@ successors, neighbours and the junction lanes that join them (city metres).
 - Driving direction, strip by strip, the first rule that applies: (1) the ego drove along
   it (poses inside it, heading within `PARALLEL_DEG`); (2) keep right of a yellow line:
   the nearest yellow line across the road (within `ACROSS_M`, no road edge between) lies on
-  the lane's left; (3) the nearest pass of the ego along the road (within `ACROSS_M`) drives
-  it: with the ego driving both ways a road without a yellow line is two-way, the lanes on
-  each side of its middle taking the pass nearer to them; (4) a road edge is on the lane's
-  right; (5) none: the lanelet is two-way (`one_way=no`).
+  the lane's left; (3) a street without lines, parted down its middle (two unmarked lanes
+  between road edges), is two-way: the road edge on the lane's right; (4) the nearest pass
+  of the ego along the road (within `ACROSS_M`) drives it: with the ego driving both ways a
+  road without a yellow line is two-way, the lanes on each side of its middle taking the
+  pass nearer to them, driven one way its lanes (parted by white lines) run alike; (5) a
+  road edge is on the lane's right; (6) none: the lanelet is two-way (`one_way=no`).
 - Connections: a lanelet end without successor (an entry) is joined to a lanelet start
   without predecessor (an exit) ahead of it, within `JUNCTION_M`, turning less than
   `MAX_TURN_DEG`, on a path no road edge crosses: per pair of arms, straight lanes each to
@@ -56,6 +59,7 @@ STEP_M = 1.0
 MIN_WIDTH_M = 2.6        # narrower strips are parking or bike lanes (Argoverse 2 lanes: 2.7 m and up)
 MAX_WIDTH_M = 5.0        # between two lines
 MAX_EDGE_WIDTH_M = 8.5   # beside a road edge: Argoverse 2's lanes take in the parking strip
+MAX_UNMARKED_WIDTH_M = 6.0   # between two road edges: wider is two lanes (unmarked two-way streets)
 PARALLEL_DEG = 30.0
 MIN_LANE_M = 4.0         # shorter strips are not lanes
 SNAP_M = 1.5             # cuts closer than this on one line are one cut
@@ -286,7 +290,9 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _max_width(a: _Line, b: _Line) -> float:
-    return MAX_EDGE_WIDTH_M if "road_border" in (a.kind, b.kind) or a.kerb or b.kerb else MAX_WIDTH_M
+    """The widest one lane between `a` and `b` may be."""
+    edges = sum(x.kind == "road_border" or x.kerb for x in (a, b))
+    return (MAX_WIDTH_M, MAX_EDGE_WIDTH_M, MAX_UNMARKED_WIDTH_M)[edges]
 
 
 def _virtual_lines(lines: list[_Line]) -> list[_Line]:
@@ -302,7 +308,9 @@ def _virtual_lines(lines: list[_Line]) -> list[_Line]:
             limit = np.array([_max_width(line, lines[k]) if k >= 0 else np.inf for k in j])
             # Each pair once: from the road edge, or from the line of lower index.
             first = np.array([k >= 0 and (line.kind, -i) > (lines[k].kind, -k) for k in j])
-            wide = first & par & (d > limit) & (d <= 2 * limit)
+            # Two lanes at most; between two road edges, two lanes with their parking strips.
+            upper = np.where(limit == MAX_UNMARKED_WIDTH_M, 2 * MAX_EDGE_WIDTH_M, 2 * limit)
+            wide = first & par & (d > limit) & (d <= upper)
             for a, b in _runs(wide):
                 if (b - a) * STEP_M < WIDE_RUN_M:
                     continue
@@ -354,7 +362,7 @@ def _lone_edge_lines(lines: list[_Line], region: shapely.Geometry, drivable: Cal
     """Virtual lines one lane (the median width measured) off road edges, on their
     `drivable` side, that have no boundary across them and whose ray across leaves the
     observed `region` within `MAX_EDGE_WIDTH_M`: a lane seen along its kerb only, for runs
-    of `WIDE_RUN_M`."""
+    of `WIDE_RUN_M` turning less than `PARALLEL_DEG`."""
     tree = shapely.STRtree([ln.geom for ln in lines])
     widths, lone = [], []
     for i, line in enumerate(lines):
@@ -376,8 +384,11 @@ def _lone_edge_lines(lines: list[_Line], region: shapely.Geometry, drivable: Cal
             leaves = ~shapely.contains_xy(region, far[:, 0], far[:, 1]) & shapely.contains_xy(region, near[:, 0],
                                                                                                near[:, 1])
             free = (rays[:, side, 0] < 0) & leaves & drivable(line.xy + sign * normals * 1.0)
+            headings = np.unwrap(np.arctan2(normals[:, 0], -normals[:, 1]))
             for a, b in _runs(free):
-                if (b - a) * STEP_M >= WIDE_RUN_M:
+                # A kerb that turns (a junction's corner) bounds no lane of its own.
+                straight = np.ptp(headings[a:b]) <= np.radians(PARALLEL_DEG)
+                if (b - a) * STEP_M >= WIDE_RUN_M and straight:
                     out.append(_Line(*_sampled(line.xy[a:b] + sign * normals[a:b] * width), "virtual"))
     return out
 
@@ -559,7 +570,14 @@ def _directions(lines: list[_Line], strips: list[_Strip], ego_xy: np.ndarray, eg
         if best is not None:
             st.direction, st.rule = (1 if best[1] > 0 else -1), "yellow"
             continue
-        # (3) the nearest parallel pass of the ego across the road
+        # (3) an unmarked street parted down its middle is two-way: its road edge on the right
+        kinds = {lines[st.a].kind, lines[st.b].kind}
+        unmarked = kinds == {"road_border", "virtual"} and not (lines[st.a].kerb or lines[st.b].kerb)
+        if unmarked:
+            edge_side = -st.side if lines[st.a].kind == "road_border" else st.side
+            st.direction, st.rule = (-1 if edge_side > 0 else 1), "road_edge"
+            continue
+        # (4) the nearest parallel pass of the ego across the road
         if ego_pts is not None:
             rel = ego_xy - centre
             along = rel @ np.array([np.cos(ha), np.sin(ha)])
@@ -569,7 +587,7 @@ def _directions(lines: list[_Line], strips: list[_Strip], ego_xy: np.ndarray, eg
                 k = np.flatnonzero(near)[np.argmin(np.abs(across[near]))]
                 st.direction, st.rule = (1 if np.cos(ego_h[k] - ha) > 0 else -1), "ego_pass"
                 continue
-        # (4) a road edge on the lane's right
+        # (5) a road edge on the lane's right
         if lines[st.a].kind == "road_border" or lines[st.b].kind == "road_border":
             edge_side = -st.side if lines[st.a].kind == "road_border" else st.side   # side of the edge, +1 left
             st.direction, st.rule = (-1 if edge_side > 0 else 1), "road_edge"
