@@ -174,9 +174,11 @@ def test_city_vectors_are_the_whole_maps_whatever_the_windows(hdmap_city, tmp_pa
     # Several windows (256 cells) across the city map, lines and crossings straddling their borders.
     assert max(summary["map"]["raster_px"]) > 2 * 256
     merged = export_states(sorted((city_dir / "logs").iterdir()), tmp_path / "merged", ("vectors",))
-    assert merged["outputs"]["vectors"]["features"] == summary["outputs"]["vectors"]["features"]
-    assert (json.loads((city_dir / "vectors.geojson").read_text())
-            == json.loads((tmp_path / "merged" / "vectors.geojson").read_text()))
+    # The merged map also holds its lane graph's centerlines (docs/lane-graph.md); a city map none yet.
+    elements = [f for f in json.loads((tmp_path / "merged" / "vectors.geojson").read_text())["features"]
+                if f["properties"]["class"] != "lane_centerline"]
+    assert len(elements) == summary["outputs"]["vectors"]["features"]
+    assert json.loads((city_dir / "vectors.geojson").read_text())["features"] == elements
 
 
 def test_a_city_without_georeference_skips_the_vector_formats(logs, tmp_path, caplog):
