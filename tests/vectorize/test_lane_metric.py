@@ -70,3 +70,13 @@ def test_the_logs_lanes_are_vehicle_and_bus_lanes(av2_vector_map):
     assert len(curves) == sum(s.lane_type == "VEHICLE" for s in av2_vector_map.lane_segments) == 163
     score = lane_graph_score(curves, curves)
     assert score["centerline"]["f1"] == 1.0 and score["links"]["recall"] == 1.0 and score["top_ll"] == 1.0
+
+
+def test_hdmap_eval_prints_the_lane_graph_table(capsys):
+    from hdmap.cli.evaluate import _echo_lane_graph
+
+    score = lane_graph_score(TRUTH, TRUTH)
+    _echo_lane_graph({"/logs/a": {"log_id": "sim-0042", "lanelets": 3, "score": score}})
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[1].split() == ["log", "prec", "recall", "F1", "links", "l.prec", "TOP_ll", "lanes"]
+    assert lines[2].split() == ["sim-0042", "1.000", "1.000", "1.000", "1.000", "1.000", "1.000", "3"]
