@@ -724,22 +724,22 @@ def _lane_ends(asm: _Assembler, lane: dict) -> tuple[tuple[int, int], tuple[int,
 def _join_broken_lines(asm: _Assembler, lanes: list[dict]) -> None:
     """A lanelet ending where another begins, one point shared and the other within
     `JOIN_M` (a line broken in the map), continues into it: the other point is made one."""
-    starts = {}
+    has_pred = {j for lane in lanes for j in lane["successors"]}
+    starting: dict[int, list[dict]] = {}   # node -> the lanelets starting at it
     for lane in lanes:
-        starts.setdefault(_lane_ends(asm, lane)[0], []).append(lane)
-    ends_free = [lane for lane in lanes if not lane["successors"]]
-    for lane in ends_free:
+        for node in _lane_ends(asm, lane)[0]:
+            starting.setdefault(node, []).append(lane)
+    for lane in [x for x in lanes if not x["successors"]]:
         (le, re) = _lane_ends(asm, lane)[1]
-        for other in lanes:
-            if other is lane or not lane["one_way"] == other["one_way"]:
+        for other in starting.get(le, []) + starting.get(re, []):
+            if other is lane or lane["one_way"] != other["one_way"] or other["id"] in has_pred:
                 continue
             (ls, rs) = _lane_ends(asm, other)[0]
-            if any(other["id"] in x["successors"] for x in lanes):
-                continue
             for shared, a, b in ((le == ls, re, rs), (re == rs, le, ls)):
                 if shared and a != b and np.linalg.norm(asm.nodes[a] - asm.nodes[b]) < JOIN_M:
                     _merge_node(asm, keep=a, drop=b)
                     lane["successors"].append(other["id"])
+                    has_pred.add(other["id"])
                     break
             if lane["successors"]:
                 break
@@ -784,15 +784,25 @@ def _connect(asm: _Assembler, lanes: list[dict]) -> None:
         return (e is not x and bool(set(pair_e) & set(pair_x)) and np.cos(he - hx) > np.cos(np.radians(PARALLEL_DEG))
                 and float(np.linalg.norm(pe - px)) < MAX_WIDTH_M)
 
+    def by_node(group: list[dict], at_end: bool) -> dict[int, list[dict]]:
+        out: dict[int, list[dict]] = {}
+        for lane in group:
+            for node in _lane_ends(asm, lane)[1 if at_end else 0]:
+                out.setdefault(node, []).append(lane)
+        return out
+
+    next_id = iter(range(max((y["id"] for y in lanes), default=0) + 1, 2**62))
+    ending = by_node(entries, True)
     for x in exits:
-        merging = [e for e in entries if beside(e, x)]
+        near = {id(e): e for node in _lane_ends(asm, x)[0] for e in ending.get(node, [])}
+        merging = [e for e in near.values() if beside(e, x)]
         if merging and len(x["successors"]) <= 1:
             (xl, xr), (el_end, er_end) = _lane_ends(asm, x)
             for e in merging:
                 (ml, mr) = _lane_ends(asm, e)[1]
                 left = x["left"] if ml == xl else _curve(asm, ml, el_end, x["left"])
                 right = x["right"] if mr == xr else _curve(asm, mr, er_end, x["right"])
-                conn = {"id": max(y["id"] for y in lanes) + 1, "left": left, "right": right, "one_way": True,
+                conn = {"id": next(next_id), "left": left, "right": right, "one_way": True,
                         "successors": list(x["successors"]), "turn": None, "rule": "connection"}
                 lanes.append(conn)
                 e["successors"].append(conn["id"])
@@ -803,8 +813,10 @@ def _connect(asm: _Assembler, lanes: list[dict]) -> None:
     has_pred = {j for lane in lanes for j in lane["successors"]}
     exits = [x for x in lanes if x["id"] not in has_pred and x["one_way"] and not x.get("dropped")]
     splits = []
+    begin = by_node(exits, False)
     for e in entries:
-        starting = [x for x in exits if beside(e, x)]
+        near = {id(x): x for node in _lane_ends(asm, e)[1] for x in begin.get(node, [])}
+        starting = [x for x in near.values() if beside(e, x)]
         if starting:
             splits.append((e, starting))
     for e, starting in splits:
@@ -814,7 +826,7 @@ def _connect(asm: _Assembler, lanes: list[dict]) -> None:
             (xl, xr) = _lane_ends(asm, x)[0]
             left = e["left"] if xl == el else _curve(asm, sl, xl, e["left"])
             right = e["right"] if xr == er else _curve(asm, sr, xr, e["right"])
-            conn = {"id": max(y["id"] for y in lanes) + 1, "left": left, "right": right, "one_way": True,
+            conn = {"id": next(next_id), "left": left, "right": right, "one_way": True,
                     "successors": [x["id"]], "turn": None, "rule": "connection"}
             lanes.append(conn)
             for y in lanes:
@@ -886,7 +898,7 @@ def _connect(asm: _Assembler, lanes: list[dict]) -> None:
         he, hx = e_pose[i][1], x_pose[j][1]
         left = asm.virtual(el, xl, _hermite(nodes[el], he, nodes[xl], hx))
         right = asm.virtual(er, xr, _hermite(nodes[er], he, nodes[xr], hx))
-        conn = {"id": max(y["id"] for y in lanes) + 1, "left": left, "right": right, "one_way": True,
+        conn = {"id": next(next_id), "left": left, "right": right, "one_way": True,
                 "successors": [x["id"]], "turn": turn, "rule": "connection"}
         lanes.append(conn)
         e["successors"].append(conn["id"])
