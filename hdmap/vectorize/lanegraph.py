@@ -46,6 +46,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import shapely
@@ -220,7 +221,7 @@ class _Line:
     color: str = ""
     kerb: bool = False      # a virtual line standing for a road edge (a lane beside it may be as wide)
 
-    @property
+    @cached_property
     def geom(self) -> LineString:
         return LineString(self.xy)
 
