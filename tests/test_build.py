@@ -112,7 +112,7 @@ def test_rrd_reads_back_with_rerun(built):
     for chunk in reader.stream().to_chunks():
         entities[chunk.entity_path] = entities.get(chunk.entity_path, 0) + chunk.num_rows
     camera = "ring_front_center"
-    for entity in ("/world/ego_vehicle", f"/world/ego_vehicle/{camera}", "/bev", f"/bev/{camera}", "/map",
+    for entity in ("/world/ego_vehicle", f"/world/ego_vehicle/{camera}", "/bev", f"/bev/{camera}", "/map/stitched",
                    "/world/map", "/world/trajectory", "/geo/trajectory"):
         assert entity in entities, entity
     assert entities[f"/bev/{camera}"] == 40           # one BEV per frame

@@ -18,7 +18,9 @@ Entities:
                                    with lane-line layers only)
     world/trajectory               ego path (line strip)
     bev/<camera>                   per-frame BEV of each camera as a segmentation image
-    map                            the stitched map as a segmentation image (2D view)
+    map/stitched                   the stitched map as a segmentation image (2D view), placed
+                                   in map cells (x east, y south from the city origin), as
+                                   the live tiles are
     geo/trajectory, geo/ego        WGS84 line and current position, for the map view
 """
 
@@ -201,11 +203,13 @@ def blueprint(georeferenced: bool, cameras: tuple[str, ...] = ()) -> rrb.Bluepri
     right = [rrb.Spatial2DView(origin="map", name="stitched map")]
     if georeferenced:
         right.append(rrb.MapView(origin="geo", name="on the Earth"))
-    views = [rrb.Spatial2DView(origin=f"world/ego_vehicle/{c}", name=c) for c in cameras]
-    views += [rrb.Spatial2DView(origin=f"bev/{c}", name=f"BEV {c}") for c in cameras]
+    images = [rrb.Spatial2DView(origin=f"world/ego_vehicle/{c}", name=c) for c in cameras]
+    bevs = [rrb.Spatial2DView(origin=f"bev/{c}", name=f"BEV {c}") for c in cameras]
     columns = [rrb.Spatial3DView(origin="world", name="city frame")]
-    if views:
-        columns.append(rrb.Vertical(*views) if len(cameras) == 1 else rrb.Grid(*views, grid_columns=len(cameras)))
+    if len(cameras) == 1:
+        columns.append(rrb.Vertical(*images, *bevs))
+    elif cameras:                       # the images above, the BEVs below, each a grid
+        columns.append(rrb.Vertical(rrb.Grid(*images), rrb.Grid(*bevs)))
     columns.append(rrb.Vertical(*right))
     return rrb.Blueprint(rrb.Horizontal(*columns, column_shares=[3, 2, 2][:len(columns)]), collapse_panels=True)
 
@@ -300,6 +304,7 @@ class RerunRecorder:
         sinks = [*([rr.FileSink(self.tmp)] if self.tmp is not None else []), *([sink] if sink is not None else [])]
         self.active = bool(sinks)      # no sink at all: a recording would only fill memory
         self.cameras: list[str] = []
+        self._laid_out: tuple[str, ...] = ()      # the cameras of the blueprint sent last
         self.positions: list[np.ndarray] = []
         self.fuser = fuser if self.streaming else None
         self._frames_since_refresh = 0
@@ -332,7 +337,8 @@ class RerunRecorder:
             rec.log(entity, _transform(cam.ego_SE3_cam), static=True)
             rec.log(entity, rr.Pinhole(image_from_camera=cam.K, resolution=[cam.width_px, cam.height_px],
                                        camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=2.0), static=True)
-            rec.send_blueprint(blueprint(self.georef is not None, tuple(self.cameras)))
+        else:       # a camera seen again: the round of the cameras is complete, lay them out
+            self._send_blueprint()
         jpeg = frame.jpeg  # the stored file where it is the image: no second encoding, no second loss
         if jpeg is None:
             ok, encoded = cv2.imencode(".jpg", frame.image[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
@@ -352,6 +358,12 @@ class RerunRecorder:
             if (self._frames_since_refresh >= live.refresh_frames
                     and time.monotonic() - self._refreshed_at >= live.refresh_s):
                 self._log_tiles(self.fuser.take_changed())
+
+    def _send_blueprint(self) -> None:
+        """The layout with a view for each camera seen, where those changed since it was sent."""
+        if tuple(self.cameras) != self._laid_out:
+            self._laid_out = tuple(self.cameras)
+            self.rec.send_blueprint(blueprint(self.georef is not None, self._laid_out))
 
     def _log_tiles(self, keys: list[tuple[int, int]]) -> None:
         """Each tile of `keys` as the export would show it now (`MapRaster.from_map`), at
@@ -382,10 +394,11 @@ class RerunRecorder:
             self.rec.log(f"world/live/map/{name}",
                          rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles, vertex_texcoords=texcoords,
                                    albedo_texture=rgba, vertex_normals=np.tile([0.0, 0.0, 1.0], (len(vertices), 1))))
-            # In the 2-D view, pixels north-up (image rows run south): the tile's north-west corner.
-            side = whole.tile_px // step
-            self.rec.log(f"map/live/{name}", rr.Transform3D(translation=[key[0] * side, -(key[1] + 1) * side, 0.0]),
-                         rr.SegmentationImage(ids))
+            # In the 2-D view, in map cells (x east, y south) as the stitched map: the tile's
+            # north-west corner, its pixels `step` cells wide.
+            n = whole.tile_px
+            self.rec.log(f"map/live/{name}", rr.Transform3D(translation=[key[0] * n, -(key[1] + 1) * n, 0.0],
+                                                            scale=float(step)), rr.SegmentationImage(ids))
 
     def close(self, raster: MapRaster | None, max_side_px: int = 4096, vectors: MapVectors | None = None) -> None:
         """Log the stitched map and the trajectory (static), finish the file and the
@@ -394,6 +407,7 @@ class RerunRecorder:
         if not self.active:
             return
         rec = self.rec
+        self._send_blueprint()
         if self._live:              # the stitched map and the whole trajectory replace them
             for entity in LIVE_ENTITIES:
                 rec.log(entity, rr.Clear(recursive=True))
@@ -407,8 +421,10 @@ class RerunRecorder:
         if raster is not None:
             step = max(1, int(np.ceil(max(raster.shape) / max_side_px)))
             probs, observed = raster.probabilities[:, ::step, ::step], raster.observed[::step, ::step]
-            rec.log("map", rr.SegmentationImage(class_ids(probs, raster.classes, observed, raster.threshold)),
-                    static=True)
+            r = raster.resolution_m
+            rec.log("map/stitched", rr.Transform3D(translation=[raster.left_m / r, -raster.top_m / r, 0.0],
+                                                   scale=float(step)),
+                    rr.SegmentationImage(class_ids(probs, raster.classes, observed, raster.threshold)), static=True)
             rgba = colorize(raster)[::step, ::step]
             h, w = raster.shape
             left, top, r = raster.left_m, raster.top_m, raster.resolution_m

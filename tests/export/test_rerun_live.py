@@ -135,7 +135,7 @@ def test_a_build_streams_camera_bev_map_tiles_and_trajectory_to_a_receiver(sim_l
     assert len(tiles) >= 2 and max(tiles.values()) <= frames // 5
     refreshes = got["/world/live/trajectory"]                     # the path so far, at each refresh
     assert max(tiles.values()) <= refreshes <= frames // 5 and got["/world/live"] == 1      # cleared at the end
-    for entity in ("/world/map", "/map", "/world/trajectory"):  # the stitched map when the build ends
+    for entity in ("/world/map", "/map/stitched", "/world/trajectory"):  # the stitched map when the build ends
         assert entity in got, entity
     # The file holds the same recording.
     saved = rows(tmp_path / "map" / "map.rrd")
