@@ -28,6 +28,7 @@ from hdmap.export.raster import MapRaster
 from hdmap.export.rerun import (
     LIVE_CONNECT_TIMEOUT_S,
     LIVE_FLUSH_TIMEOUT_S,
+    LiveHost,
     LiveOptions,
     RerunRecorder,
     live_sink,
@@ -97,11 +98,14 @@ def receiver(tmp_path):
 
 
 def rows(path: Path) -> dict[str, int]:
+    """Rows per entity in the file, over all its recordings."""
     counts: dict[str, int] = {}
     with warnings.catch_warnings():     # a receiver ended by Ctrl-C writes no footer: read it whole
         warnings.filterwarnings("ignore", "RRD file has no footer")
-        for chunk in rr.chunk.RrdReader(path).stream().to_chunks():
-            counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
+        reader = rr.chunk.RrdReader(path)
+        for store in reader.recordings():
+            for chunk in reader.stream(store=store).to_chunks():
+                counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
     return counts
 
 
@@ -226,6 +230,32 @@ def test_serve_grpc_streams_to_a_viewer_that_connects(tmp_path):
         viewer.stop()
     got = rows(viewer.path)
     assert got["/bev/ring_front_center"] == 6 and any(e.startswith("/world/live/map/") for e in got)
+
+
+def test_a_live_host_serves_once_for_builds_that_connect(tmp_path):
+    """build city's way: one server, here; each build's recorder connects to it."""
+    live = LiveOptions("serve_grpc", grpc_port=free_port())
+    host = LiveHost(live)
+    viewer = Receiver(tmp_path / "viewer.rrd", connect=live.target)
+    try:
+        assert host.connect == LiveOptions("connect", url=live.target)
+        fuser = Fuser.new_map(("drivable", "vehicle"), FusionConfig())
+        recorder = RerunRecorder(None, fuser.map.classes, None, "one log", live=host.connect, fuser=fuser)
+        assert recorder.streaming
+        record_frames(recorder, fuser, 0, 3)
+        recorder.close(MapRaster.from_map(fuser.map, FusionConfig()))
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            try:
+                if rows(viewer.path).get("/bev/ring_front_center", 0) == 3:
+                    break
+            except (OSError, ValueError):
+                pass
+            time.sleep(0.2)
+    finally:
+        host.close()
+        viewer.stop()
+    assert rows(viewer.path)["/bev/ring_front_center"] == 3
 
 
 def test_serve_grpc_on_a_port_in_use_is_refused(tmp_path):
