@@ -68,7 +68,7 @@ log = logging.getLogger(__name__)
 
 LIVE_MODES = ("spawn", "connect", "serve_grpc")
 DEFAULT_GRPC_PORT = 9876            # Rerun's: its viewer's, its gRPC server's and its default URL's
-LIVE_HOST = "127.0.0.1"             # spawn and serve_grpc listen here only (forward the port to share it)
+LIVE_HOST = "127.0.0.1"             # serve_grpc listens here only (forward the port to share it)
 LIVE_CONNECT_TIMEOUT_S = 2.0        # a receiver that does not accept a connection in this is taken as absent
 LIVE_FLUSH_TIMEOUT_S = 10.0         # at close, a live receiver gets this long to take the rest of the stream
 LIVE_TILE_STEP = 2                  # live tiles at half resolution: a quarter of the bytes; the end brings full
