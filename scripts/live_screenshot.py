@@ -36,7 +36,7 @@ def free_port() -> int:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("out", type=Path, nargs="?", default=ROOT / "docs" / "live-viewer.jpg")
+    parser.add_argument("out", type=Path, nargs="?", default=ROOT / "docs" / "images" / "live-viewer.jpg")
     parser.add_argument("--log", type=Path, default=ROOT / "examples" / "sim-0042")
     parser.add_argument("--at", type=int, default=60, help="frames into the build")
     args = parser.parse_args()
