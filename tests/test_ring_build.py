@@ -79,3 +79,15 @@ def test_the_cameras_of_a_moment_batched_equal_one_at_a_time(ring_log, backend):
     alone = np.stack([predictor.probabilities([image])[0] for image in images])
     assert batched.shape == alone.shape == (7, len(predictor.classes), 256, 256)
     np.testing.assert_allclose(batched, alone, atol=1e-4)
+
+
+def test_a_city_build_maps_every_ring_camera_of_its_logs(ring_log, ring_builds, tmp_path):
+    from hdmap.city import CityOptions, build_city
+
+    _, ring, _ = ring_builds
+    build = BuildOptions(bev_source="groundtruth", cameras="ring", formats=("png",))
+    report = build_city([ring_log], tmp_path / "city", CityOptions(build=build), progress=False)
+    (city,) = report["cities"].values()
+    log_summary = json.loads((tmp_path / "city" / "SIM-11" / "logs" / "sim-11" / "summary.json").read_text())
+    assert [c["name"] for c in log_summary["cameras"]] == list(RING_CAMERAS)
+    assert city["map"]["observed_area_m2"] == pytest.approx(ring["map"]["observed_area_m2"], rel=1e-6)
