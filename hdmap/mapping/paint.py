@@ -86,7 +86,9 @@ class PaintObserver:
         if key not in self._views:
             seen = self.grid.visibility_mask(camera, bev_camera)[self._row0:]
             shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, self._row0], [0.0, 0.0, 1.0]])
-            self._views = {key: (cell_to_image(self.grid, camera, bev_camera) @ shift, seen)}
+            if len(self._views) >= 16:      # one per camera of a rig (seven for the ring), a few more
+                self._views.clear()
+            self._views[key] = (cell_to_image(self.grid, camera, bev_camera) @ shift, seen)
         return self._views[key]
 
     def __call__(self, image: np.ndarray, camera: PinholeCamera, bev_camera: PinholeCamera | None = None) -> np.ndarray:
