@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 import click
 
-from hdmap.cli.options import example, json_option, threads_option
+from hdmap.cli.options import cameras_option, example, json_option, threads_option
 
 if TYPE_CHECKING:  # the commands import torch lazily
     from hdmap.model.ftvp import FTVP
@@ -257,18 +257,20 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
 @click.option("--only", "only", multiple=True, metavar="CLASS",
               help="Fit only this class's offset (repeatable); the others keep CHECKPOINT's. For a "
                    "network of which only part was retrained (train_only).")
+@cameras_option
 @threads_option
 @json_option
 def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every: int, only: tuple[str, ...],
-                      threads: int | None, as_json: bool) -> None:
+                      cameras: str | None, threads: int | None, as_json: bool) -> None:
     """Fit per-class logit offsets for the largest IoU of CHECKPOINT's masks on LOGS
     (validation or tuning logs with labels: never those you report figures on), and write
     CHECKPOINT with them as --out. The loss's class weighting makes a network overstate
     rare classes; builds, eval and exports with the new file cut its probabilities where
-    the offsets say. Painted classes keep offset 0 (hdmap.model.calibration)."""
+    the offsets say. Painted classes keep offset 0 (hdmap.model.calibration). With
+    --cameras ring, one offset per class fits the views of every camera pooled."""
     from tqdm import tqdm
 
-    from hdmap.data import expand_logs, open_sequence
+    from hdmap.data import expand_logs, open_rig
     from hdmap.data.groundtruth import class_set, labelled_frames
     from hdmap.errors import ConfigError, FormatError, OutputError
     from hdmap.model.calibration import OFFSETS_KEY, calibrated_classes, fit_offsets
@@ -285,7 +287,7 @@ def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
 
     def frames():
         for path in paths:
-            sequence = open_sequence(path)
+            sequence = open_rig(path, cameras)
             labelled = labelled_frames(sequence, classes, predictor.grid, every=every, view=predictor.warp.camera)
             for _, labels, prediction in tqdm(predictor.predict_with(labelled), total=sequence.count(every),
                                               desc=f"calibrating on {sequence.log_id}", unit="frame",
