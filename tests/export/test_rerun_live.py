@@ -222,7 +222,7 @@ def test_serve_grpc_streams_to_a_viewer_that_connects(tmp_path):
             try:
                 if rows(viewer.path).get("/bev/ring_front_center", 0) == 6:
                     break
-            except (OSError, ValueError):       # not there yet, or no recording in it yet
+            except (OSError, ValueError, RuntimeError):  # not there yet, or mid-write (a partial frame)
                 pass
             time.sleep(0.2)
         recorder.close(MapRaster.from_map(fuser.map, FusionConfig()))
@@ -249,7 +249,7 @@ def test_a_live_host_serves_once_for_builds_that_connect(tmp_path):
             try:
                 if rows(viewer.path).get("/bev/ring_front_center", 0) == 3:
                     break
-            except (OSError, ValueError):
+            except (OSError, ValueError, RuntimeError):  # not there yet, or mid-write
                 pass
             time.sleep(0.2)
     finally:
