@@ -710,9 +710,25 @@ def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None 
             previous = lane
     _join_broken_lines(asm, lanes)
     _connect(asm, lanes)
+    _one_lanelet_a_side(asm, [x for x in lanes if not x.get("dropped")])
     return LaneGraph(np.array(asm.nodes).reshape(-1, 2), asm.boundaries,
                      [Lane(x["id"], x["left"], x["right"], x["one_way"], tuple(x["successors"]), x["turn"], x["rule"])
                       for x in lanes if not x.get("dropped")])
+
+
+def _one_lanelet_a_side(asm: _Assembler, lanes: list[dict]) -> None:
+    """Lanelet2's routing graph holds one lanelet on each side of a line string (in each
+    direction): a lanelet that would be the second (strips overlapping along a line, a
+    merge lanelet beside the lane it joins) gets its own copy of that bound."""
+    taken: set[tuple[int, bool, str]] = set()
+    for lane in lanes:
+        for side in ("left", "right"):
+            b, reverse = lane[side]
+            if (b, reverse, side) in taken:
+                old = asm.boundaries[b]
+                asm.boundaries.append(Boundary(old.start, old.end, old.inner_m, old.kind, old.style, old.color))
+                lane[side] = (len(asm.boundaries) - 1, reverse)
+            taken.add((*lane[side], side))
 
 
 def _lane_ends(asm: _Assembler, lane: dict) -> tuple[tuple[int, int], tuple[int, int]]:

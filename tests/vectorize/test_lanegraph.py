@@ -245,6 +245,8 @@ def test_a_build_of_a_simulated_log_writes_its_lane_graph(sim_log, tmp_path):
     llmap, errors = lanelet2_check.load(out / "map.osm", georef)
     roads = [ll for ll in llmap.laneletLayer if ll.attributes["subtype"] == "road"]
     assert errors == [] and len(roads) == summary["lanelets"] >= 4
+    issues = lanelet2_check.validate(llmap)
+    assert [i for i in issues if i.severity == "error"] == []
     centerlines = [f for f in json.loads((out / "vectors.geojson").read_text())["features"]
                    if f["properties"]["class"] == "lane_centerline"]
     assert {f["properties"]["lanelet_id"] for f in centerlines} == {ll.id for ll in roads}
