@@ -504,7 +504,7 @@ def lane_graph_score(predicted: list[LaneCurve], truth: list[LaneCurve], region:
     match: dict[int, int] = {}
     for k in range(len(truth)):
         rows = t_which[t_idx == k]
-        if not len(rows):
+        if not len(rows) or not predicted:      # no point of it, or no predicted lane to match
             continue
         counts = rows.sum(axis=0)
         best = int(np.argmax(counts))

@@ -80,3 +80,9 @@ def test_hdmap_eval_prints_the_lane_graph_table(capsys):
     lines = capsys.readouterr().out.splitlines()
     assert lines[1].split() == ["log", "prec", "recall", "F1", "links", "l.prec", "TOP_ll", "lanes"]
     assert lines[2].split() == ["sim-0042", "1.000", "1.000", "1.000", "1.000", "1.000", "1.000", "3"]
+
+
+def test_a_map_without_lanes_scores_nothing_found():
+    score = lane_graph_score([], TRUTH)
+    assert score["centerline"]["recall"] == 0.0 and score["centerline"]["precision"] is None
+    assert score["matched_lanes"] == 0
