@@ -51,6 +51,15 @@ def logit(p: np.ndarray | float) -> np.ndarray:
 # The dashed-line layer is a thin line like the paint, so it shares the lines' prior.
 PAINT_PRIORS = {"lane_white": 0.35, "lane_yellow": 0.35, "ped_crossing": 0.7, "lane_dashed": 0.35}
 
+# How much the evidence of each ring camera's views counts (1 for the others). Fitted for the
+# shipped weights on the ring tuning worlds 6300 and 6301 (every second moment; each
+# camera's map state built alone, a coordinate search over {0, 0.25, 0.5, 0.75, 1} of their
+# weighted sum; `docs/cameras.md`): fused drivable IoU 0.9525 -> 0.9584 there. Measured after,
+# on logs never tuned on (ring builds, cpu_hdmap): the shared Argoverse 2 layout 0.852 ->
+# 0.861, unseen worlds 7000 and 7001 0.932 -> 0.940 and 0.937 -> 0.945. The right-hand
+# cameras see the kerb and the sidewalk beside the ego closest and say "road" there.
+RING_RELIABILITY = {"ring_side_right": 0.25, "ring_rear_left": 0.5, "ring_rear_right": 0.25}
+
 
 @dataclass(frozen=True)
 class FusionConfig:
@@ -79,8 +88,8 @@ class FusionConfig:
         threshold: probability above which a cell is the class, at export.
         camera_weights: per camera name, the reliability its views' log-odds evidence is
             weighted with (1 where not given; 0 keeps a camera's views out of the class
-            layers while they still count as seen). The confidence of the cells, which
-            decides what is observed, is the camera's own.
+            layers while they still count as seen); the default is `RING_RELIABILITY`. The
+            confidence of the cells, which decides what is observed, is the camera's own.
     """
 
     resolution_m: float = 0.15625
@@ -94,7 +103,7 @@ class FusionConfig:
     min_weight: float = 0.0
     clamp: float = 12.0
     threshold: float = 0.5
-    camera_weights: dict[str, float] = field(default_factory=dict)
+    camera_weights: dict[str, float] = field(default_factory=lambda: dict(RING_RELIABILITY))
 
     def __post_init__(self) -> None:
         # Bad values would otherwise surface far away (an empty map, NaN log-odds).
