@@ -12,7 +12,8 @@
 # CONFIG [cpu_hdmap], EPOCHS [the config's; with a stretch, what the learning-rate decay
 # spans], BATCH frames a step and LR the peak learning rate [the config's: 8 and 1e-4 for
 # cpu_hdmap, sized for a CPU], MINUTES of training [5], INIT a checkpoint to fine-tune [none: random init],
-# DEVICE [auto], JOBS processes for simulation and caching [all cores], WORK a new folder for
+# DEVICE [auto], CAMERAS the cameras rendered and trained on [front; ring: all seven ring
+# cameras, each world then renders about 7x slower], JOBS processes for simulation and caching [all cores], WORK a new folder for
 # the worlds, cache and run [/tmp/hdmap-lease], LIMIT_S the seconds the whole call may take
 # [570: a device call is killed at 600 s, and what OUT lacks then is lost]: training gets
 # at most what simulation and caching leave of it, less RESERVE_S [90] for validating and
@@ -22,7 +23,7 @@ set -euo pipefail
 
 out=${1:?usage: scripts/lease_train.sh OUT}
 WORLDS=${WORLDS:-96} VAL=${VAL:-4} FRAMES=${FRAMES:-200} SEED0=${SEED0:-10000}
-CONFIG=${CONFIG:-cpu_hdmap} MINUTES=${MINUTES:-5} DEVICE=${DEVICE:-auto}
+CONFIG=${CONFIG:-cpu_hdmap} MINUTES=${MINUTES:-5} DEVICE=${DEVICE:-auto} CAMERAS=${CAMERAS:-front}
 JOBS=${JOBS:-$(nproc)} WORK=${WORK:-/tmp/hdmap-lease} LIMIT_S=${LIMIT_S:-570} RESERVE_S=${RESERVE_S:-90}
 for name in LIMIT_S RESERVE_S; do
   [[ ${!name} =~ ^[0-9]+$ ]] || { echo "$name=${!name}: expected whole seconds" >&2; exit 1; }
@@ -58,22 +59,23 @@ simulate() {
   local seed=$1 dir=$2 layout="--layout varied"
   [ $((seed % 4)) = 3 ] && layout=""
   hdmap simulate "$dir/sim-$seed" --seed "$seed" $layout --frames "$FRAMES" \
-    --config configs/training/simulation_painted.toml --threads 1 --json > /dev/null
+    --config configs/training/simulation_painted.toml --cameras "$CAMERAS" --threads 1 --json > /dev/null
 }
 export -f simulate
-export FRAMES
+export FRAMES CAMERAS
 seq "$SEED0" $((SEED0 + WORLDS - 1)) | xargs -P "$JOBS" -I{} bash -c 'simulate {} "$0"' "$WORK/train"
 seq $((SEED0 + WORLDS)) $((SEED0 + WORLDS + VAL - 1)) | xargs -P "$JOBS" -I{} bash -c 'simulate {} "$0"' "$WORK/val"
 echo "simulated $WORLDS + $VAL worlds in $(($(date +%s) - started)) s"
 
-hdmap train "$WORK/train" --val "$WORK/val" --config "$CONFIG" --prepare --workers "$JOBS" --cache "$WORK/cache"
+hdmap train "$WORK/train" --val "$WORK/val" --config "$CONFIG" --prepare --workers "$JOBS" --cache "$WORK/cache" \
+  --cameras "$CAMERAS"
 
 # The training stretch ends in time for the call's limit.
 time_to_train
 minutes=$(awk -v m="$MINUTES" -v s="$left" 'BEGIN { t = s / 60; printf "%.2f", (t < m ? t : m) }')
 echo "training for $minutes minutes ($left s left of LIMIT_S=$LIMIT_S, MINUTES=$MINUTES)"
 hdmap train "$WORK/train" --val "$WORK/val" --config "$CONFIG" --out "$WORK/run" --cache "$WORK/cache" \
-  --device "$DEVICE" --workers "$JOBS" --minutes "$minutes" ${EPOCHS:+--epochs "$EPOCHS"} ${INIT:+--init "$INIT"} \
+  --cameras "$CAMERAS" --device "$DEVICE" --workers "$JOBS" --minutes "$minutes" ${EPOCHS:+--epochs "$EPOCHS"} ${INIT:+--init "$INIT"} \
   ${BATCH:+--batch-size "$BATCH"} ${LR:+--lr "$LR"}
 
 # best.pt exists once an epoch ended (validated); a stretch stopped inside the first has last.pt only.
