@@ -5,8 +5,9 @@
 The photographs (../shared/data/av1/images/ring_front_center_*.jpg, 1920 x 1200) have no
 log of their own; they are placed with the ring_front_center calibration of the Argoverse 1
 test log (same vehicle fleet), used as published (Argoverse images are already undistorted),
-resampled into the network's input camera and predicted. There is no ground truth for them: the picture shows photograph | the input the
-network sees | its BEV (drivable grey, vehicles blue, cells outside the view dimmed).
+resampled into the network's input camera and predicted. There is no ground truth for them:
+the picture shows photograph | the input the network sees | its BEV (drivable grey, vehicles
+blue, cells outside the view dimmed).
 Both photographs come from the argoverse-api documentation and carry its drawn overlays
 (lidar points, cuboids, lane lines), which the network also sees.
 """

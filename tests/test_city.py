@@ -173,7 +173,7 @@ def test_city_vectors_are_the_whole_maps_whatever_the_windows(hdmap_city, tmp_pa
     city_dir, summary = hdmap_city
     # Several windows (256 cells) across the city map, lines and crossings straddling their borders.
     assert max(summary["map"]["raster_px"]) > 2 * 256
-    merged = export_states(sorted((city_dir / "logs").iterdir()), tmp_path / "merged", ("vectors",))
+    export_states(sorted((city_dir / "logs").iterdir()), tmp_path / "merged", ("vectors",))
     # The merged map also holds its lane graph's centerlines (docs/lane-graph.md); a city map none yet.
     elements = [f for f in json.loads((tmp_path / "merged" / "vectors.geojson").read_text())["features"]
                 if f["properties"]["class"] != "lane_centerline"]
