@@ -46,7 +46,6 @@ log = logging.getLogger(__name__)
 
 STATE_DIR = "map_state"
 PIPELINE_DEPTH = 4  # frames queued between reader, network and writer
-MOMENTS = ""  # the key counting moments among the frames used per camera
 CUDA_BATCH = 8  # frames per network call on a GPU, where batches pay (on 2 CPU cores they do not)
 
 
@@ -339,9 +338,9 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
                              "per_frame_accuracy", "record"), 0.0)
     drivable = classes.index(DRIVABLE) if DRIVABLE in classes else None
     per_frame_iou: dict[str, list[float]] = {name: [] for name in sequence.cameras}
-    used_frames: Counter[str] = Counter()
+    used_frames: Counter[str] = Counter()           # per camera
     rasterizers: dict[str, GroundTruthRasterizer] = {}
-    moment_ns: dict[int, int] = {}  # each moment's time: its first frame's (frames come in time order)
+    moment_ns: dict[int, int] = {}  # each moment fused, its time: its first frame's (frames come in time order)
     reference = sequence.camera.name
     total = sequence.count(options.every)
     from hdmap.vectorize.evaluate import BevFrame, sampled_frames
@@ -363,11 +362,8 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
             timings["image_paint"] += time.perf_counter() - t
         t = time.perf_counter()
         # The cameras of one moment are one observation of the moving vehicles: the same time.
-        if frame.moment not in moment_ns:
-            moment_ns[frame.moment] = frame.timestamp_ns
-            moment_ns.pop(frame.moment - 2, None)
-            used_frames[MOMENTS] += 1
-        fuser.add(probabilities, visible, city_SE3_bev_cam, moment_ns[frame.moment], name)
+        time_ns = moment_ns.setdefault(frame.moment, frame.timestamp_ns)
+        fuser.add(probabilities, visible, city_SE3_bev_cam, time_ns, name)
         used_frames[name] += 1
         timings["fuse"] += time.perf_counter() - t
         if name == reference and frame.index in sampled:
@@ -446,7 +442,7 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
         log.warning("%d of %d frames skipped (%s; see summary.json)", len(skipped), total,
                     ", ".join(f"{n} {kind}" for kind, n in by_kind.items()))
     # A frame is one moment of the cameras, a view one camera's image of it (one camera: the same).
-    moments = used_frames[MOMENTS]
+    moments = len(moment_ns)
     all_ious = [iou for ious in per_frame_iou.values() for iou in ious]
     cameras = []
     for seq in sequence.sequences:

@@ -148,15 +148,14 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
                  if sequence.vector_map is not None and metric_classes(metrics.classes) else None)
         sampled = set(sampled_frames(sequence.reference.count(every), every)) if fuser is not None else set()
         kept: list[BevFrame] = []
-        log_metrics = SegmentationMetrics(metrics.classes, metrics.threshold)
+        log_cameras: dict[str, SegmentationMetrics] = {}     # each frame scored once, under its camera
         labelled = labelled_frames(sequence, classes, predictor.grid, every=every, view=predictor.warp.camera)
         predictions = predictor.predict_with(labelled)
         for k, (frame, labels, prediction) in enumerate(tqdm(predictions, total=n, desc=f"evaluating {sequence.log_id}",
                                                              unit="frame", leave=False)):
             visible = labels.visible & prediction.visible
-            log_metrics.update(prediction.probabilities, labels.masks, visible)
-            camera_metrics = per_camera.setdefault(frame.camera.name,
-                                                   SegmentationMetrics(metrics.classes, metrics.threshold))
+            camera_metrics = log_cameras.setdefault(frame.camera.name,
+                                                    SegmentationMetrics(metrics.classes, metrics.threshold))
             camera_metrics.update(prediction.probabilities, labels.masks, visible)
             if fuser is not None:
                 layers = (paint.appended(prediction.probabilities, frame.image, frame.camera,
@@ -175,6 +174,10 @@ def evaluate_with_parts(logs: list[Path], predictor: Predictor, every: int = 1, 
                 cv2.imwrite(str(tmp), picture[:, :, ::-1])
                 os.replace(tmp, target)
                 written.append(str(target))
+        log_metrics = SegmentationMetrics(metrics.classes, metrics.threshold)
+        for name, camera_metrics in log_cameras.items():
+            log_metrics.merge(camera_metrics)
+            per_camera.setdefault(name, SegmentationMetrics(metrics.classes, metrics.threshold)).merge(camera_metrics)
         metrics.merge(log_metrics)
         per_log[str(path)] = {"log_id": sequence.log_id, "frames": log_metrics.frames,
                               "classes": {name: {k: v[k] for k in ("iou", "tp", "fp", "fn")}

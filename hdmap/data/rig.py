@@ -216,9 +216,6 @@ class Rig:
         """How many frames `frames(every=every)` visits (every camera's n-th frames)."""
         return sum(s.count(every) for s in self.sequences)
 
-    def frames_of(self, camera: str) -> int:
-        return len(next(s for s in self.sequences if s.camera.name == camera))
-
     @property
     def skipped(self) -> list[SkippedFrame]:
         """Frames the latest pass skipped, of every camera (`path` names the camera's image)."""

@@ -443,11 +443,13 @@ class Fuser:
                 # Cells another camera saw at this same moment: one observation, the larger
                 # vehicle probability of the two views (a car either camera sees is there).
                 same = np.equal(latest_t, timestamp_ns) & patch_seen
+                if not same.any():
+                    same = None
             np.copyto(latest_t, timestamp_ns, where=newer)
             self._newest_t[patch.key] = (weakref.ref(tile.latest_t), max(newest, timestamp_ns))
             latest = tile.latest[patch.rows, patch.cols]
             for k in range(d):
                 view_p = latest_p[k, start:end].reshape(h, w)
                 np.copyto(latest[:, :, k], view_p, where=newer)
-                if same is not None and same.any():
+                if same is not None:
                     np.copyto(latest[:, :, k], np.maximum(latest[:, :, k], view_p), where=same)

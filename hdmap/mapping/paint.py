@@ -69,6 +69,9 @@ def cell_to_image(grid: BevGrid, camera: PinholeCamera, bev_camera: PinholeCamer
     return camera.ground_homography() @ ego_from_bev @ np.linalg.inv(grid.cell_from_bev_matrix())
 
 
+MAX_CACHED_VIEWS = 16  # camera views kept: one per camera of a rig (seven for the ring), a few more
+
+
 class PaintObserver:
     """Per frame, the `image_paint` probabilities on `grid` (see the module docstring)."""
 
@@ -86,7 +89,7 @@ class PaintObserver:
         if key not in self._views:
             seen = self.grid.visibility_mask(camera, bev_camera)[self._row0:]
             shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, self._row0], [0.0, 0.0, 1.0]])
-            if len(self._views) >= 16:      # one per camera of a rig (seven for the ring), a few more
+            if len(self._views) >= MAX_CACHED_VIEWS:
                 self._views.clear()
             self._views[key] = (cell_to_image(self.grid, camera, bev_camera) @ shift, seen)
         return self._views[key]
