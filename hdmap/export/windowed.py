@@ -16,6 +16,10 @@ the vector features: the GeoJSON's regions, the HD-map elements).
 - GeoJSON: each tile's regions traced, then united across tile edges and simplified.
 - HD-map vectors (vectors.geojson, map.osm): `hdmap.vectorize.extract` by windows, which
   gives the elements of the whole raster whatever the windows.
+- Lane graph: `hdmap.vectorize.lanegraph.build_lane_graph` over those city-wide elements,
+  with the observed region united from the tiles' observed cells (the whole raster's
+  `observed_region`) and the drivable side read by windows: the graph `hdmap merge` makes
+  of the same tiles, with lanes running on across the logs' seams.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import os
 import shutil
 from collections import OrderedDict
 from collections.abc import Iterator
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +38,7 @@ import cv2
 import numpy as np
 import rasterio
 import rasterio.shutil
+import shapely
 from rasterio import features
 from rasterio.enums import Resampling
 from rasterio.transform import Affine
@@ -41,7 +47,7 @@ from shapely import STRtree
 from shapely.geometry import Polygon, box
 from tqdm import tqdm
 
-from hdmap.data.groundtruth import DRIVABLE
+from hdmap.data.groundtruth import DRIVABLE, LANE_CLASSES
 from hdmap.errors import FormatError
 from hdmap.export.geotiff import COUNT_BAND
 from hdmap.export.png import TILE_PX, WEB_MERCATOR_HALF, _halve, colorize, web_zoom_for, write_picture_png
@@ -50,9 +56,10 @@ from hdmap.export.vector import clean_regions, region_features, region_settings
 from hdmap.geometry.geo import GeoReference
 from hdmap.mapping.fusion import FusionConfig, enough_evidence
 from hdmap.mapping.store import Key, TileStore
-from hdmap.vectorize.areas import mask_polygons, quiet_rasterio_warnings
+from hdmap.vectorize.areas import cell_polygons, cells_at, mask_polygons, quiet_rasterio_warnings, region_of, shrunk
 from hdmap.vectorize.elements import MapVectors
 from hdmap.vectorize.extract import WindowedRaster, vectorize_windows
+from hdmap.vectorize.lanegraph import LaneGraph, build_lane_graph
 from hdmap.vectorize.lines import LaneReading, LineSettings
 
 OVERVIEW_PX = 4096   # longest side of map.png and of the map in the recording
@@ -200,6 +207,16 @@ class StoreRaster:
     @property
     def cell_m2(self) -> float:
         return self.resolution_m ** 2
+
+    @cached_property
+    def observed_region(self) -> shapely.Geometry:
+        """`MapRaster.observed_region` of the whole map: the tiles' observed cells united
+        (`region_of` makes the union canonical, so it is the one the whole raster gives) and
+        shrunk by the same edge margin. It grows with the city's outline, as its regions do."""
+        pieces: list[Polygon] = []
+        for row0, col0, rows, cols in self.tile_windows():
+            pieces += cell_polygons(self.window(row0, col0, rows, cols).observed, row0, col0)
+        return shrunk(region_of(pieces, self.city_transform()))
 
 
 # -- GeoTIFF -----------------------------------------------------------------------------
@@ -407,18 +424,42 @@ def write_geojson_windowed(raster: StoreRaster, path: Path, georef: GeoReference
 
 
 # -- HD-map vectors ------------------------------------------------------------------------
-def vectorize_windowed(raster: StoreRaster, window_px: int = TILE_PX,
-                       settings: LineSettings | LaneReading | None = None) -> MapVectors:
-    """`hdmap.vectorize.extract.vectorize_raster` of the city map (lane lines, crossings,
-    road edges in city metres), read by windows of `window_px` cells plus a margin."""
+def _windows(raster: StoreRaster, window_px: int = TILE_PX) -> WindowedRaster:
+    """The city map as `hdmap.vectorize.extract` reads it: by windows of `window_px` cells."""
 
     def read(row0: int, col0: int, rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
         win = raster.window(row0, col0, rows, cols)
         return win.probabilities, win.observed
 
-    windows = WindowedRaster(read, raster.shape, raster.classes, raster.city_transform(), raster.resolution_m,
-                             raster.fusion.threshold, window_px, tuple(raster.blocks(window_px)))
-    return vectorize_windows(windows, settings)
+    return WindowedRaster(read, raster.shape, raster.classes, raster.city_transform(), raster.resolution_m,
+                          raster.fusion.threshold, window_px, tuple(raster.blocks(window_px)))
+
+
+def vectorize_windowed(raster: StoreRaster, window_px: int = TILE_PX,
+                       settings: LineSettings | LaneReading | None = None) -> MapVectors:
+    """`hdmap.vectorize.extract.vectorize_raster` of the city map (lane lines, crossings,
+    road edges in city metres), read by windows of `window_px` cells plus a margin."""
+    return vectorize_windows(_windows(raster, window_px), settings, raster.observed_region)
+
+
+def lane_graph_windowed(raster: StoreRaster, vectors: MapVectors | None,
+                        trajectories: list[np.ndarray] | None = None) -> LaneGraph | None:
+    """`hdmap.vectorize.evaluate.lane_graph_of` of the city map: the lane graph of its
+    (city-wide) `vectors`, directions from the logs' `trajectories` (ego positions, city
+    metres, each in time order), lanes carried on to the edge of the observed region and
+    the drivable side of lone kerbs read by windows; None for a map without lane lines."""
+    if vectors is None or not set(LANE_CLASSES.values()) & set(raster.classes):
+        return None
+    drivable = None
+    if DRIVABLE in raster.classes:
+        sample = _windows(raster).sampler(DRIVABLE)
+        transform = raster.city_transform()
+
+        def drivable(xy: np.ndarray) -> np.ndarray:
+            rows, cols, _ = cells_at(np.asarray(xy, np.float64).reshape(-1, 2), transform, raster.shape)
+            return sample(rows, cols) > raster.fusion.threshold   # unobserved cells sample 0: not drivable
+
+    return build_lane_graph(vectors, trajectories, raster.observed_region, drivable)
 
 
 # -- accuracy ------------------------------------------------------------------------------
@@ -445,5 +486,6 @@ def drivable_accuracy_windowed(raster: StoreRaster, areas: list[np.ndarray]) -> 
             "tp": tp, "fp": fp, "fn": fn}
 
 
-__all__ = ["OVERVIEW_PX", "StoreRaster", "drivable_accuracy_windowed", "overview", "vectorize_windowed",
-           "write_geojson_windowed", "write_geotiff_windowed", "write_picture_png", "write_tiles_windowed"]
+__all__ = ["OVERVIEW_PX", "StoreRaster", "drivable_accuracy_windowed", "lane_graph_windowed", "overview",
+           "vectorize_windowed", "write_geojson_windowed", "write_geotiff_windowed", "write_picture_png",
+           "write_tiles_windowed"]
