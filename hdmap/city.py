@@ -13,7 +13,8 @@ The plan is the same whatever runs it:
    tiles; each tile folds its logs in a fixed order, so the map is the same bit for bit
    whatever the engine, the worker count or the order in which tasks finish, and the same as
    `hdmap merge` of the per-log states given in log-id order.
-4. Export from the store by windows (`hdmap.export.windowed`).
+4. Export from the store by windows (`hdmap.export.windowed`); the lane graph is built over
+   the city-wide vector elements and observed region, directions from every log's drive.
 
 Engines: "local" runs the tasks one after the other in this process; "ray" runs them as Ray
 tasks (`ray.init(address=...)`: a local instance, or an existing cluster), at most `workers`
@@ -48,18 +49,21 @@ from tqdm import tqdm
 from hdmap.build import BuildOptions, build_sequence, georef_dict, georef_from_dict, georeference_for
 from hdmap.config import to_dict
 from hdmap.data import expand_logs, open_sequence
+from hdmap.data.records import LaneSegment, VectorMap
 from hdmap.errors import ConfigError, FormatError, HdmapError
 from hdmap.export import windowed, with_implied
 from hdmap.export.lanelet2 import write_lanelet2
 from hdmap.export.pmtiles_archive import ARCHIVE, write_pmtiles
 from hdmap.export.rerun import LiveHost, record_city
-from hdmap.export.vector import write_vectors_geojson
+from hdmap.export.vector import lane_features, write_vectors_geojson
 from hdmap.export.web import write_web_page
 from hdmap.geometry.geo import GeoReference
+from hdmap.geometry.trajectory import Trajectory
 from hdmap.mapping.store import StateIndex, TileStore, check_mergeable, merge_block, plan_blocks
 from hdmap.outputs import OUTPUT_FORMAT, SUMMARY, OutputFolder, is_hdmap_output, write_json
 from hdmap.threads import available_cores, configure_threads
 from hdmap.vectorize.elements import MapVectors
+from hdmap.vectorize.lanegraph import LaneGraph
 from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LaneReading, lane_reading
 
 log = logging.getLogger(__name__)
@@ -617,8 +621,14 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
     # metres where the city has no georeference).
     vectors = (windowed.vectorize_windowed(raster, settings=reading)
                if "web" in formats or ({"vectors", "osm"} & set(formats) and georef is not None) else None)
-    written.update(_write_vectors(folder, formats, georef, vectors))
-    truth, trajectories = _log_maps_and_paths(logs)
+    seen = _logs_seen(logs)
+    # One graph over the whole city's elements, as `hdmap merge` makes it: lanes run on
+    # across the logs' seams; each log's drive gives directions where it drove.
+    t_graph = time.perf_counter()
+    graph = (windowed.lane_graph_windowed(raster, vectors, [t.translations_m for t in seen.trajectories.values()])
+             if georef is not None and {"vectors", "osm"} & set(formats) else None)
+    graph_s = time.perf_counter() - t_graph
+    written.update(_write_vectors(folder, formats, georef, vectors, graph))
     if "tiles" in formats:
         r = raster.resolution_m
         bounds = (raster.left_m, raster.top_m - raster.shape[0] * r, raster.left_m + raster.shape[1] * r, raster.top_m)
@@ -626,12 +636,13 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
             written["pmtiles"] = write_pmtiles(folder / "tiles", folder / ARCHIVE, index, bounds, georef,
                                                store.layout.city)
         if "web" in formats:
-            written["web"] = write_web_page(folder, index, bounds, georef, vectors, trajectories, store.layout.city,
-                                            ARCHIVE if "pmtiles" in formats else None)
+            written["web"] = write_web_page(folder, index, bounds, georef, vectors, seen.paths, store.layout.city,
+                                            ARCHIVE if "pmtiles" in formats else None,
+                                            lane_features(graph, georef) if graph is not None else None)
     if "rrd" in formats:
         r = raster.resolution_m
         extent = (raster.left_m, raster.top_m, raster.left_m + raster.shape[1] * r, raster.top_m - raster.shape[0] * r)
-        record_city(folder / "map.rrd", raster.classes, georef, store.layout.city, ids, rgba, extent, trajectories,
+        record_city(folder / "map.rrd", raster.classes, georef, store.layout.city, ids, rgba, extent, seen.paths,
                     options.build.live)
         written["rrd"] = "map.rrd"
     cell = raster.cell_m2
@@ -641,16 +652,41 @@ def _export(store: TileStore, folder: Path, options: CityOptions, georef, logs: 
         "tiles": len(store.keys), "tile_m": store.layout.tile_m, "resolution_m": raster.resolution_m,
         "state_bytes": len(store.keys) * store.layout.tile_bytes, "state_disk_bytes": store.nbytes,
         "raster_px": list(raster.shape)}}
-    if truth and "drivable" in raster.classes:
-        summary["accuracy"] = {**windowed.drivable_accuracy_windowed(raster, truth),
+    if seen.areas and "drivable" in raster.classes:
+        summary["accuracy"] = {**windowed.drivable_accuracy_windowed(raster, seen.areas),
                                "against": "the union of the logs' drivable areas"}
+    if graph is not None:
+        osm = folder / "map.osm" if "file" in written.get("osm", {}) else None
+        summary["lane_graph"] = {**_lane_graph_summary(raster, graph, seen, osm, georef), "seconds": graph_s}
     return {"written": written, "summary": summary}
 
 
+def _lane_graph_summary(raster: windowed.StoreRaster, graph: LaneGraph, seen: _LogsSeen, osm: Path | None,
+                        georef: GeoReference) -> dict[str, Any]:
+    """A sequence's `lane_graph` summary (`lane_graph_summary`) for the city: its score
+    against the lanes of all its logs' maps on the city's observed area, and, in place of
+    the one drive's `route`, `routes`: each log's route in the written `osm`, by log id."""
+    from hdmap.vectorize.evaluate import ROUTE_REACH_M, lane_graph_summary
+
+    lanes = VectorMap([], seen.lane_segments) if seen.lane_segments else None
+    out = lane_graph_summary(raster, graph, lanes)
+    if osm is not None:
+        from hdmap.export import lanelet2_check
+
+        llmap, _ = lanelet2_check.load(osm, georef)
+        rules = lanelet2_check.vehicle_rules()
+        routing = lanelet2_check.routing_graph(llmap, rules)
+        out["routes"] = {log_id: lanelet2_check.drive_route(llmap, routing, rules, trajectory, ROUTE_REACH_M)
+                         for log_id, trajectory in seen.trajectories.items()}
+        out["route_reach_m"] = ROUTE_REACH_M
+    return out
+
+
 def _write_vectors(folder: Path, formats: tuple[str, ...], georef: GeoReference | None,
-                   vectors: MapVectors | None) -> dict[str, Any]:
+                   vectors: MapVectors | None, graph: LaneGraph | None = None) -> dict[str, Any]:
     """vectors.geojson and map.osm of the HD-map elements (`vectors`, vectorised by windows
-    where either is wanted); both are in WGS84, so a city without a georeference skips them."""
+    where either is wanted) and their lane `graph`; both are in WGS84, so a city without a
+    georeference skips them."""
     wanted = {fmt: name for fmt, name in (("vectors", "vectors.geojson"), ("osm", "map.osm")) if fmt in formats}
     if not wanted:
         return {}
@@ -661,26 +697,48 @@ def _write_vectors(folder: Path, formats: tuple[str, ...], georef: GeoReference 
     written: dict[str, Any] = {}
     if "vectors" in wanted:
         written["vectors"] = {"file": wanted["vectors"],
-                              "features": write_vectors_geojson(vectors, folder / wanted["vectors"], georef)}
+                              "features": write_vectors_geojson(vectors, folder / wanted["vectors"], georef, graph)}
     if "osm" in wanted:
-        written["osm"] = {"file": wanted["osm"], **write_lanelet2(vectors, folder / wanted["osm"], georef)}
+        written["osm"] = {"file": wanted["osm"], **write_lanelet2(vectors, folder / wanted["osm"], georef, graph)}
     return written
 
 
-def _log_maps_and_paths(logs: list[LogEntry]) -> tuple[list[np.ndarray], dict[str, np.ndarray]]:
-    """The drivable areas of the logs' maps (each distinct area once: logs of one city share
-    them) and each log's trajectory (thinned to about one pose a metre)."""
+@dataclass(frozen=True)
+class _LogsSeen:
+    """What the city's logs hold beside their images, in log-id order.
+
+    Attributes:
+        areas: the drivable areas of the logs' maps, each distinct area once (logs of one
+            city share them).
+        lane_segments: the lane segments of the logs' maps, each id once.
+        paths: each log's (N, 3) ego positions thinned to about one a metre (pictures).
+        trajectories: each log's poses (lane directions, routes).
+    """
+
+    areas: list[np.ndarray]
+    lane_segments: list[LaneSegment]
+    paths: dict[str, np.ndarray]
+    trajectories: dict[str, Trajectory]
+
+
+def _logs_seen(logs: list[LogEntry]) -> _LogsSeen:
+    """`_LogsSeen` of `logs`, read from their poses and maps (not their images)."""
     areas: dict[bytes, np.ndarray] = {}
+    lanes: dict[int, LaneSegment] = {}
     paths: dict[str, np.ndarray] = {}
+    trajectories: dict[str, Trajectory] = {}
     for e in logs:
         seq = open_sequence(e.path, require_images=False)
+        trajectories[e.log_id] = seq.trajectory
         xyz = seq.trajectory.translations_m
         step = np.linalg.norm(np.diff(xyz[:, :2], axis=0), axis=1).mean() if len(xyz) > 1 else 1.0
         paths[e.log_id] = xyz[::max(1, int(1.0 / max(step, 1e-6)))]
         vector_map = seq.vector_map
         for area in (vector_map.drivable_areas if vector_map is not None else []):
             areas.setdefault(np.round(area[:, :2], 3).tobytes(), area)
-    return list(areas.values()), paths
+        for segment in (vector_map.lane_segments if vector_map is not None else []):
+            lanes.setdefault(segment.id, segment)
+    return _LogsSeen(list(areas.values()), list(lanes.values()), paths, trajectories)
 
 
 __all__ = ["ENGINES", "CityOptions", "LocalEngine", "LogEntry", "RayEngine", "build_city", "find_logs",

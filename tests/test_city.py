@@ -1,5 +1,6 @@
 """`build city`: grouping by city, the same map whatever the engine, resume, failing logs,
-and the windowed exports (a valid COG among them; vectors the same as the whole map's)."""
+and the windowed exports (a valid COG among them; vectors and lane graph the same as the
+whole map's, lanes joined across the logs' seam)."""
 
 from __future__ import annotations
 
@@ -15,12 +16,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rasterio
+import shapely
 from click.testing import CliRunner
 
 from hdmap.build import BuildOptions, export_states
 from hdmap.city import CityOptions, build_city, find_logs, group_by_city, start_ray
 from hdmap.cli.city import EXIT_SOME_LOGS_FAILED
 from hdmap.cli.main import cli
+from hdmap.data import open_sequence
 from hdmap.data.simulate.log import SimulationConfig, simulate_log
 from hdmap.errors import ConfigError, FormatError
 from hdmap.export import FORMATS
@@ -139,14 +142,21 @@ def test_the_city_has_its_web_page_and_pmtiles(local_city):
     assert [f for f in features if f["properties"]["class"] != "trajectory"] == vectors
 
 
+# Two drives along one block of the world of SEED, towards each other (7 southbound from
+# its north end, 11 northbound from its south end): their observed areas end 17 m apart.
+SEAM_DRIVES = (7, 11)
+
+
 @pytest.fixture(scope="module")
-def hdmap_city(logs, tmp_path_factory):
-    """Two drives mapped with lane lines and crossings, exporting only the vectors."""
-    out = tmp_path_factory.mktemp("city-hdmap") / "out"
+def hdmap_city(tmp_path_factory):
+    """The two drives of SEAM_DRIVES mapped with lane lines and crossings, exporting only
+    the vectors."""
+    root = tmp_path_factory.mktemp("city-seam")
+    for k in SEAM_DRIVES:
+        simulate_log(root / "logs" / f"drive-{k}", SimulationConfig(seed=SEED, drive=k, **SMALL), preview=False)
     build = BuildOptions(bev_source="groundtruth", classes="hdmap", formats=("vectors", "osm"), origin=ORIGIN)
-    report = build_city([logs / "split" / "drive-1", logs / "split" / "drive-2"], out, CityOptions(build=build),
-                        progress=False)
-    return out / f"SIM-{SEED}", report["cities"][f"SIM-{SEED}"]
+    report = build_city([root / "logs"], root / "out", CityOptions(build=build), progress=False)
+    return root / "out" / f"SIM-{SEED}", report["cities"][f"SIM-{SEED}"]
 
 
 def test_city_vectors_and_osm_read_back(hdmap_city):
@@ -164,21 +174,79 @@ def test_city_vectors_and_osm_read_back(hdmap_city):
                          for xy in f["geometry"]["coordinates"]]).T
     assert np.abs(lat - ORIGIN[0]).max() < 0.05 and np.abs(lon - ORIGIN[1]).max() < 0.05   # WGS84, near the origin
     loaded = lanelet2.io.load(str(city_dir / "map.osm"), projector(GeoReference.from_origin(*ORIGIN)))
-    painted = [ls for ls in loaded.lineStringLayer if ls.attributes["type"] != "virtual"]
-    assert len(painted) == outputs["osm"]["line_strings"] > 0
-    assert len(loaded.laneletLayer) == outputs["osm"]["crosswalks"] > 0
+    subtypes = [ll.attributes["subtype"] for ll in loaded.laneletLayer]
+    assert subtypes.count("crosswalk") == outputs["osm"]["crosswalks"] > 0
+    assert subtypes.count("road") == outputs["osm"]["lanelets"] == summary["lane_graph"]["lanelets"] > 0
+
+
+def centerlines(path: Path) -> list[dict]:
+    return [f for f in json.loads(path.read_text())["features"] if f["properties"]["class"] == "lane_centerline"]
 
 
 def test_city_vectors_are_the_whole_maps_whatever_the_windows(hdmap_city, tmp_path):
+    from hdmap.build import load_state
+    from hdmap.export.raster import MapRaster
+    from hdmap.export.vector import lane_features
+    from hdmap.geometry.geo import GeoReference
+    from hdmap.mapping.fusion import FusionConfig
+    from hdmap.vectorize.evaluate import lane_graph_of
+    from hdmap.vectorize.extract import vectorize_raster
+
     city_dir, summary = hdmap_city
     # Several windows (256 cells) across the city map, lines and crossings straddling their borders.
     assert max(summary["map"]["raster_px"]) > 2 * 256
-    export_states(sorted((city_dir / "logs").iterdir()), tmp_path / "merged", ("vectors",))
-    # The merged map also holds its lane graph's centerlines (docs/lane-graph.md); a city map none yet.
+    states = sorted((city_dir / "logs").iterdir())
+    export_states(states, tmp_path / "merged", ("vectors",))
     elements = [f for f in json.loads((tmp_path / "merged" / "vectors.geojson").read_text())["features"]
                 if f["properties"]["class"] != "lane_centerline"]
-    assert len(elements) == summary["outputs"]["vectors"]["features"]
-    assert json.loads((city_dir / "vectors.geojson").read_text())["features"] == elements
+    city = json.loads((city_dir / "vectors.geojson").read_text())["features"]
+    assert len(city) == summary["outputs"]["vectors"]["features"]
+    assert [f for f in city if f["properties"]["class"] != "lane_centerline"] == elements
+    # The city's lane graph is the whole merged map's, directions from each log's drive
+    # (`hdmap merge` has no drives: its directions come from the lines alone).
+    merged, _ = load_state(tmp_path / "merged")
+    raster = MapRaster.from_map(merged, FusionConfig())
+    drives = [open_sequence(Path(json.loads((s / "summary.json").read_text())["config"]["log"]),
+                            require_images=False).trajectory.translations_m for s in states]
+    graph = lane_graph_of(raster, vectorize_raster(raster), drives)
+    whole = json.loads(json.dumps(lane_features(graph, GeoReference.from_origin(*ORIGIN))))
+    assert centerlines(city_dir / "vectors.geojson") == whole and len(whole) == summary["lane_graph"]["lanelets"]
+    assert summary["lane_graph"]["direction_rules"].get("ego", 0) > 0
+
+
+def test_city_lane_graph_joins_the_logs_across_their_seam(hdmap_city):
+    from hdmap.build import load_state
+    from hdmap.export import lanelet2_check
+    from hdmap.export.raster import MapRaster
+    from hdmap.geometry.geo import GeoReference
+    from hdmap.mapping.fusion import FusionConfig
+
+    pytest.importorskip("lanelet2")
+    city_dir, summary = hdmap_city
+    areas = {s.name: MapRaster.from_map(load_state(s)[0], FusionConfig()).observed_region
+             for s in sorted((city_dir / "logs").iterdir())}
+    assert areas["drive-7"].distance(areas["drive-11"]) > 10   # the camera saw the gap from neither
+    llmap, errors = lanelet2_check.load(city_dir / "map.osm", GeoReference.from_origin(*ORIGIN))
+    rules = lanelet2_check.vehicle_rules()
+    routing = lanelet2_check.routing_graph(llmap, rules)
+    assert errors == [] and [i for i in lanelet2_check.validate(llmap, routing) if i.severity == "error"] == []
+
+    def seen_by(lanelet) -> set[str]:
+        xy = np.array([(p.x, p.y) for p in lanelet.centerline])
+        return {log for log, area in areas.items() if shapely.contains_xy(area, xy[:, 0], xy[:, 1]).any()}
+
+    roads = [ll for ll in llmap.laneletLayer if ll.attributes["subtype"] == "road"]
+    seen = {ll.id: seen_by(ll) for ll in roads}
+    # Lanelets that run from one log's area into the other's, both ways along the street (north-south).
+    across = [ll for ll in roads if seen[ll.id] == set(areas)]
+    assert {np.sign(ll.centerline[-1].y - ll.centerline[0].y) for ll in across} == {-1.0, 1.0}
+    # A vehicle routes from lanes only drive 7 saw into lanes only drive 11 saw, and back.
+    for a, b in (("drive-7", "drive-11"), ("drive-11", "drive-7")):
+        assert any(routing.getRoute(x, y, 0, True) is not None for x in roads if seen[x.id] == {a}
+                   for y in roads if seen[y.id] == {b}), f"no route from {a}'s lanes into {b}'s"
+    lane_graph = summary["lane_graph"]
+    assert lane_graph["lanelets"] == len(roads) and set(lane_graph["routes"]) == set(areas)
+    assert all(route for route in lane_graph["routes"].values())   # each drive's route in the city map
 
 
 def test_a_city_without_georeference_skips_the_vector_formats(logs, tmp_path, caplog):
