@@ -16,6 +16,9 @@ successors, neighbours and the junction lanes that join them (city metres).
   wide as it was, for up to `EXTEND_M` (a camera map's lines begin and end where it looked);
   a road edge with nothing across it before the observed area ends has a lane beside it on
   its drivable side, as wide as the map's lanes are (their median).
+- The ego's own lane: where the ego drove beside a boundary with nothing across it within a
+  lane (the camera saw one side of its lane, or nothing yet at the start of the drive), a
+  virtual line one lane (the median width) off that boundary closes the lane it drove in.
 - Lanelets: strips are cut into cross-sections where any strip of the road begins or ends
   (a cut on one boundary of a strip is carried over to its other boundary, until every
   strip's cuts match), so every lanelet's bounds are whole pieces of the map's lines,
@@ -365,19 +368,15 @@ def _lone_edge_lines(lines: list[_Line], region: shapely.Geometry, drivable: Cal
     observed `region` within `MAX_EDGE_WIDTH_M`: a lane seen along its kerb only, for runs
     of `WIDE_RUN_M` turning less than `PARALLEL_DEG`."""
     tree = shapely.STRtree([ln.geom for ln in lines])
-    widths, lone = [], []
-    for i, line in enumerate(lines):
-        rays = _rays(lines, tree, i, MAX_EDGE_WIDTH_M)
-        ok = (rays[:, :, 0] >= 0) & (rays[:, :, 3] > 0) & (rays[:, :, 1] >= MIN_WIDTH_M)
-        widths += list(rays[:, :, 1][ok])
-        if line.kind == "road_border":
-            lone.append((i, rays))
-    width = float(np.median(widths)) if widths else None
+    all_rays = [_rays(lines, tree, i, MAX_EDGE_WIDTH_M) for i in range(len(lines))]
+    width = _median_width(all_rays)
     out = []
     if width is None:
         return out
-    for i, rays in lone:
+    for i, rays in enumerate(all_rays):
         line = lines[i]
+        if line.kind != "road_border":
+            continue
         normals = line.tangent() @ np.array([[0.0, 1.0], [-1.0, 0.0]])
         for side, sign in ((0, 1.0), (1, -1.0)):
             far = line.xy + sign * normals * MAX_EDGE_WIDTH_M
@@ -390,6 +389,54 @@ def _lone_edge_lines(lines: list[_Line], region: shapely.Geometry, drivable: Cal
                 # A kerb that turns (a junction's corner) bounds no lane of its own.
                 straight = np.ptp(headings[a:b]) <= np.radians(PARALLEL_DEG)
                 if (b - a) * STEP_M >= WIDE_RUN_M and straight:
+                    out.append(_Line(*_sampled(line.xy[a:b] + sign * normals[a:b] * width), "virtual"))
+    return out
+
+
+def _median_width(all_rays: list[np.ndarray]) -> float | None:
+    """The median width the rays of every line measured to a parallel neighbour one lane
+    off (`_rays`, reach `MAX_EDGE_WIDTH_M`), None where none did."""
+    widths = [rays[:, :, 1][(rays[:, :, 0] >= 0) & (rays[:, :, 3] > 0) & (rays[:, :, 1] >= MIN_WIDTH_M)]
+              for rays in all_rays]
+    widths = np.concatenate(widths) if widths else np.zeros(0)
+    return float(np.median(widths)) if len(widths) else None
+
+
+def _ego_lane_lines(lines: list[_Line], ego_xy: np.ndarray, ego_h: np.ndarray) -> list[_Line]:
+    """Virtual lines that close the lanes the ego drove in where the map has one of their
+    boundaries only (the other unseen, or not yet seen at the start of a drive): one lane
+    (the median width) off a boundary with nothing across it within `_max_width`, on the
+    side where the ego drove beside it (its positions within half a lane of that lane's
+    middle, heading within `PARALLEL_DEG` of the boundary either way), for runs of at
+    least `MIN_LANE_M`. Where the lane has both boundaries this adds nothing."""
+    if len(ego_xy) == 0 or not lines:
+        return []
+    from scipy.spatial import cKDTree
+
+    tree = shapely.STRtree([ln.geom for ln in lines])
+    all_rays = [_rays(lines, tree, i, MAX_EDGE_WIDTH_M) for i in range(len(lines))]
+    width = _median_width(all_rays)
+    if width is None:
+        return []
+    ego = cKDTree(ego_xy)
+    cos_par = np.cos(np.radians(PARALLEL_DEG))
+    out = []
+    for line, rays in zip(lines, all_rays, strict=True):
+        if line.kind == "virtual":
+            continue
+        tangent = line.tangent()
+        normals = tangent @ np.array([[0.0, 1.0], [-1.0, 0.0]])
+        heading = np.arctan2(tangent[:, 1], tangent[:, 0])
+        for side, sign in ((0, 1.0), (1, -1.0)):
+            j, d = rays[:, side, 0].astype(int), rays[:, side, 1]
+            limit = np.array([_max_width(line, lines[k]) if k >= 0 else 0.0 for k in j])
+            open_side = (j < 0) | (d > limit)
+            middle = line.xy + sign * normals * (width / 2)
+            near = ego.query_ball_point(middle, width / 2)
+            drove = np.array([any(abs(np.cos(ego_h[k] - heading[n])) >= cos_par for k in ks)
+                              for n, ks in enumerate(near)])
+            for a, b in _runs(open_side & drove):
+                if (b - a) * STEP_M >= MIN_LANE_M:
                     out.append(_Line(*_sampled(line.xy[a:b] + sign * normals[a:b] * width), "virtual"))
     return out
 
@@ -683,9 +730,10 @@ def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None 
         lines += _border_extensions(lines, region)
         if drivable is not None:
             lines += _lone_edge_lines(lines, region, drivable)
+    ego_xy, ego_h = _ego_samples(trajectories or [])
+    lines += _ego_lane_lines(lines, ego_xy, ego_h)
     strips = _strips(lines)
     cuts = _cut_strips(lines, strips)
-    ego_xy, ego_h = _ego_samples(trajectories or [])
     _directions(lines, strips, ego_xy, ego_h)
     asm = _Assembler(lines, cuts)
     lanes: list[dict] = []

@@ -234,6 +234,28 @@ def test_a_kerb_seen_alone_has_a_lane_on_its_drivable_side(tmp_path):
     assert len(build_lane_graph(vectors, region=region).lanes) == len(graph.lanes) - 1
 
 
+def test_the_lane_the_ego_drove_with_one_boundary_seen_is_a_lane(tmp_path):
+    # Lanes 3.5 m wide elsewhere (the westbound pair); eastbound the camera saw the yellow
+    # line only up to x = 60, then the dashed white line too. The ego drove east at y = -1.75.
+    lines = [LaneLine(seg((0, 0), (100, 0), 21), "yellow", "solid"),
+             LaneLine(seg((60, -3.5), (100, -3.5)), "white", "dashed")]
+    lines += [LaneLine(seg((0, y), (100, y), 21), "white", "dashed") for y in (3.5, 7.0)]
+    vectors = MapVectors(lines, [], [])
+    drive = np.column_stack([np.linspace(0, 100, 101), np.full(101, -1.75)])
+    graph = build_lane_graph(vectors, [drive])
+    llmap, rules, g = written(vectors, graph, tmp_path)
+    start, end = at(llmap, rules, 1, -1.75, 0), at(llmap, rules, 99, -1.75, 0)
+    assert start is not None and end is not None
+    assert abs(graph.width_m(graph.lane(start.id)) - 3.5) < 0.1
+    assert route(g, start, end) is not None
+    # Where it drove: nothing on the far side of the yellow line going east, nor south of the lane.
+    assert lanelet2_check.lanelets_at(llmap, rules, np.array([30.0, 1.75]), 0.0) == []
+    assert lanelet2_check.lanelets_at(llmap, rules, np.array([30.0, -5.25]), 0.0) == []
+    # Without the drive, the lane begins where its second boundary does.
+    llmap, rules, _ = written(vectors, build_lane_graph(vectors), tmp_path)
+    assert at(llmap, rules, 30, -1.75, 0) is None and at(llmap, rules, 80, -1.75, 0) is not None
+
+
 def test_a_build_of_a_simulated_log_writes_its_lane_graph(sim_log, tmp_path):
     from hdmap.build import BuildOptions, build_sequence
 
