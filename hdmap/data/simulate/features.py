@@ -35,6 +35,7 @@ from shapely.prepared import prep
 
 from hdmap.data.records import LaneSegment
 from hdmap.data.simulate.paths import Path2D
+from hdmap.data.simulate.topology import with_lane_graph
 from hdmap.data.simulate.world import (
     KERB_WIDTH_M,
     PARKING_WIDTH_M,
@@ -57,6 +58,7 @@ from hdmap.data.simulate.world import (
     _varied_graph,
     _varied_road,
     _xyz,
+    kerb_lane_edge_m,
     painted,
     place_buildings,
     random_vehicle,
@@ -487,6 +489,7 @@ def generate_detailed_world(seed: int, config: VariedConfig | None = None, featu
     for stop in found.bus_stops:
         if stop.bus is not None:
             world.actors.append(_bus(frng, plans[stop.road], stop))
+    with_lane_graph(world)
     return world
 
 
@@ -816,17 +819,19 @@ def detailed_lanes_and_crossings(plans: list[RoadPlan], pockets: list[TurnPocket
                 between = [("pocket", "SOLID_WHITE" if full_pocket else "DASHED_WHITE") if bounds[k][0] == "pocket"
                            else ("lane", "DASHED_WHITE") for k in range(len(bounds) - 1)]
                 for k, (kind, inner, outer) in enumerate(bounds):
+                    road = plan.road
+                    right_mark = painted(road, "edge", "SOLID_WHITE") if k == len(bounds) - 1 \
+                        else painted(road, *between[k])
+                    if k == len(bounds) - 1 and right_mark == "NONE":
+                        outer = kerb_lane_edge_m(road, outer)
                     left = plan.line(s, side, inner)
                     right = plan.line(s, side, outer)
                     if side < 0:  # the lane runs against the path
                         left, right = left[::-1], right[::-1]
                     lane_id = len(lanes) + 1
-                    road = plan.road
                     lanes.append(LaneSegment(lane_id, _xyz(left), _xyz(right),
                                              painted(road, "centre", centre_mark) if k == 0
-                                             else painted(road, *between[k - 1]),
-                                             painted(road, "edge", "SOLID_WHITE") if k == len(bounds) - 1
-                                             else painted(road, *between[k])))
+                                             else painted(road, *between[k - 1]), right_mark))
                     if kind == "pocket":
                         pocket_ids.setdefault((ri, side), []).append(lane_id)
         for s0 in (plan.lo_s + 1.5, plan.hi_s - 4.5):

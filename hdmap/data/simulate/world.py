@@ -8,8 +8,9 @@ and 2.7-3.9 m lanes, divided roads with raised or painted medians, and flared co
 with kerb radii of 3-15 m. Everything the renderer draws and the log stores derives from
 the world: drivable polygons (each one simple, as the Argoverse 2 map archive stores
 them; a raised median is the gap between two of them, a hole in their union), lane
-segments with their markings, sidewalks, crossings, buildings, and parked or moving
-vehicles. Traffic drives on the right. "detailed"
+segments with their markings (and, as Argoverse 2's, their successors, neighbours and
+junction lanes: `hdmap.data.simulate.topology`), sidewalks, crossings, buildings, and
+parked or moving vehicles. Traffic drives on the right. "detailed"
 (`hdmap.data.simulate.features.generate_detailed_world`): the varied city plus turn
 pockets, lane drops, bus bays, parking lots and driveways.
 """
@@ -27,6 +28,7 @@ from shapely.prepared import prep
 
 from hdmap.data.records import LaneSegment, VectorMap
 from hdmap.data.simulate.paths import Path2D
+from hdmap.data.simulate.topology import with_lane_graph
 from hdmap.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -292,6 +294,7 @@ def generate_world(seed: int, config: WorldConfig | None = None, city: str | Non
     world = World(nodes, roads, drivable, sidewalk, kerbs, lanes, crossings, buildings,
                   simulated_city(seed) if city is None else city)
     world.actors.extend(_parked_vehicles(rng, cfg, roads, radii))
+    with_lane_graph(world)
     return world
 
 
@@ -437,6 +440,7 @@ def generate_varied_world(seed: int, config: VariedConfig | None = None, city: s
                   simulated_city(seed) if city is None else city, layout="varied",
                   junction_reach_m=reach, kerb_radius_m=kerb_r, medians=medians)
     world.actors.extend(_parked_vehicles(rng, cfg, roads, reach))
+    with_lane_graph(world)
     return world
 
 
@@ -724,6 +728,8 @@ def _lanes_and_crossings(roads: list[Road], radii: np.ndarray):
                 inner_mark = painted(road, "centre", centre_mark) if k == 0 else painted(road, "lane", "DASHED_WHITE")
                 outer_mark = painted(road, "edge", "SOLID_WHITE") if k == n - 1 else painted(road, "lane",
                                                                                              "DASHED_WHITE")
+                if k == n - 1 and outer_mark == "NONE":
+                    outer = kerb_lane_edge_m(road, outer)
                 inner_line = centre.offset(-side * inner)
                 outer_line = centre.offset(-side * outer)
                 if side < 0:  # the lane runs backwards: its left is the centreline side
@@ -739,6 +745,15 @@ def _lanes_and_crossings(roads: list[Road], radii: np.ndarray):
             crossings.append((np.stack([left.point_at(s), right.point_at(s)]),
                               np.stack([left.point_at(s + 3.0), right.point_at(s + 3.0)])))
     return lanes, crossings
+
+
+def kerb_lane_edge_m(road: Road, lane_edge_m: float | np.ndarray) -> float | np.ndarray:
+    """Where the outermost lane of `road` ends when no edge line bounds it: at the kerb, its
+    parking strip taken in, as Argoverse 2 draws it (the shared Pittsburgh log: 63 of its 71
+    lanes with an unmarked right boundary end within 0.5 m of the road edge, some 8.8 m wide;
+    those with a white edge line end 0.8-9 m inside it); `lane_edge_m`, the lane's painted
+    width, where the road has no parking."""
+    return lane_edge_m + (PARKING_WIDTH_M if road.parking else 0.0)
 
 
 def _centre_mark(road: Road) -> str:

@@ -31,7 +31,7 @@ from hdmap.data.simulate.log import (
     simulate_log,
 )
 from hdmap.data.simulate.render import Palette, Renderer, Scene
-from hdmap.data.simulate.world import VariedConfig, World, generate_varied_world
+from hdmap.data.simulate.world import PARKING_WIDTH_M, VariedConfig, World, generate_varied_world
 from hdmap.errors import ConfigError
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
@@ -114,7 +114,8 @@ def test_lane_segments_match_the_roads_and_their_marks_paint(worlds):
         for mark in (lane.left_mark_type, lane.right_mark_type):
             assert LaneMark.parse(mark) is not None or mark == "NONE"   # unmarked streets
         width = np.linalg.norm(lane.left_boundary_m[:, :2] - lane.right_boundary_m[:, :2], axis=1)
-        assert 2.6 < np.median(width) < 4.0
+        # (a kerb lane without an edge line takes in the parking strip, as in Argoverse 2)
+        assert 2.6 < np.median(width) < (4.0 if lane.right_mark_type != "NONE" else 4.0 + PARKING_WIDTH_M)
     # A divided road: yellow lines along both edges of the median, `median_m` apart.
     road = next(r for r in world.roads if r.median != "none")
     centre = Point(road.path.point_at(road.path.length_m / 2))
@@ -250,6 +251,17 @@ def test_a_varied_log_reads_back_with_its_camera_and_road_under_the_ego(tmp_path
     assert json.loads((out / "simulation.json").read_text())["simulator"]["layout"] == "varied"
 
 
+def _without_lane_graph(document: dict) -> dict:
+    """A map archive as the simulator wrote it before its lanes had a graph
+    (`hdmap.data.simulate.topology`): no junction lanes, successors or neighbours. Other
+    documents as they are."""
+    if "lane_segments" not in document:
+        return document
+    lanes = {k: {**s, "successors": [], "predecessors": [], "left_neighbor_id": None, "right_neighbor_id": None}
+             for k, s in document["lane_segments"].items() if not s["is_intersection"]}
+    return {**document, "lane_segments": lanes}
+
+
 def _content(root: Path) -> tuple[str, dict[str, np.ndarray]]:
     """What a log holds, apart from how the installed libraries encode it: a digest of the
     file names, every table's values (feather), every JSON document and any other file's
@@ -268,7 +280,7 @@ def _content(root: Path) -> tuple[str, dict[str, np.ndarray]]:
             for column in table.column_names:
                 h.update(column.encode() + repr(table[column].to_pylist()).encode())
         elif p.suffix == ".json":
-            h.update(json.dumps(json.loads(p.read_text()), sort_keys=True).encode())
+            h.update(json.dumps(_without_lane_graph(json.loads(p.read_text())), sort_keys=True).encode())
         elif p.suffix == ".jpg":
             images[name] = cv2.imread(str(p), cv2.IMREAD_COLOR)
         else:
@@ -278,6 +290,8 @@ def _content(root: Path) -> tuple[str, dict[str, np.ndarray]]:
 
 # These small grid logs as the simulator wrote them before the varied layout (the tables,
 # map and settings; and their images, `GRID_IMAGES`, decoded, as OpenCV 5.1 wrote them).
+# The lane graph added since is left out of the map (`_without_lane_graph`): its lanes are
+# the same, their paint too.
 GRID_CONTENT = {0: "f2040011e4b4569572f42bd4de2f052ef4ef471c599e25969525a58afb2b25ad",
                 1: "e3cd1fc77bfa45c37b73d1c866036238ece5a53e1d8a7971b1475575cfb0f2f9"}
 GRID_IMAGES = Path(__file__).parent / "grid_log3_images.npz"
@@ -322,8 +336,9 @@ def test_road_markings_follow_their_fractions_and_leave_the_geometry_alone(world
     bare_marks = {m for la in bare.lanes for m in (la.left_mark_type, la.right_mark_type)}
     assert "SOLID_WHITE" not in bare_marks and "DASHED_YELLOW" not in bare_marks   # no edge line, no undivided centre
     assert "SOLID_YELLOW" in bare_marks                                # divided roads keep their median lines
-    painted_marks = {m for la in painted.lanes for m in (la.left_mark_type, la.right_mark_type)}
-    assert "NONE" not in painted_marks
+    painted_marks = {m for la in painted.lanes if not la.is_intersection
+                     for m in (la.left_mark_type, la.right_mark_type)}
+    assert "NONE" not in painted_marks   # (junction lanes are unpainted, as Argoverse 2's)
     with pytest.raises(ConfigError, match="unmarked_fraction"):
         VariedConfig(unmarked_fraction=1.5)
 
@@ -411,4 +426,5 @@ def test_the_painted_config_makes_the_worlds_of_before_unmarked_streets():
     config = _simulation_config("training/simulation_painted")
     world = generate_varied_world(0, config.varied)
     assert {r.markings for r in world.roads} == {"full"} and {r.lane_lines for r in world.roads} == {"dashed"}
-    assert all(m != "NONE" for la in world.lanes for m in (la.left_mark_type, la.right_mark_type))
+    assert all(m != "NONE" for la in world.lanes if not la.is_intersection
+               for m in (la.left_mark_type, la.right_mark_type))
