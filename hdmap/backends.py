@@ -1,7 +1,9 @@
 """Inference backends of the Predictor: eager torch, or ONNX Runtime.
 
-Both take the (B, 3, H, W) float input batch and return (B, C, S, S) float32
-probabilities. The ONNX model is exported from the loaded checkpoint on first use and
+Both take the (B, 3, H, W) float input batch, and optionally (B, C) logit offsets per
+view (the extra offsets of each view's camera, hdmap.model.calibration.view_offsets:
+subtracted from the final logits before the sigmoid, in the graph), and return
+(B, C, S, S) float32 probabilities. The ONNX model is exported from the loaded checkpoint on first use and
 cached in a user cache folder, not beside the checkpoint: the shipped weights live inside
 the installed package, which may be read-only. The cache file is keyed by the checkpoint's
 content hash, the torch/onnx versions, the opset and the model config, written atomically
@@ -55,8 +57,9 @@ BACKENDS = ("auto", "torch", "onnx")
 BACKEND_ENV = "HDMAP_BACKEND"
 OPSET = 18
 # Bump when _ProbabilityModel, the exported inference module (hdmap.model.inference) or the
-# export arguments change: it is part of the cache key. 2: the BN-folded inference module.
-EXPORT_REVISION = 2
+# export arguments change: it is part of the cache key. 2: the BN-folded inference module;
+# 3: the per-view offsets input.
+EXPORT_REVISION = 3
 CACHE_ENTRIES = 8                          # newest exported models kept in the cache folder
 _ATOL = 1e-4                                # export check: largest probability difference
 
@@ -65,9 +68,17 @@ class Backend(Protocol):
     name: str
     streams: int  # calls that may run at once, from as many threads (`ordered_map`), to advantage
 
-    def __call__(self, images: torch.Tensor) -> np.ndarray:
-        """(B, 3, H, W) float in [0, 1] -> (B, C, S, S) float32 probabilities."""
+    def __call__(self, images: torch.Tensor, offsets: np.ndarray | None = None) -> np.ndarray:
+        """(B, 3, H, W) float in [0, 1], (B, C) logit offsets or None (none) -> (B, C, S, S)
+        float32 probabilities."""
         ...
+
+
+def _shifted(logits: torch.Tensor, offsets: np.ndarray | None) -> torch.Tensor:
+    """(B, C, S, S) logits less each view's (B, C) offsets (as they are where None)."""
+    if offsets is None:
+        return logits
+    return logits - torch.from_numpy(offsets).to(logits.device, logits.dtype)[:, :, None, None]
 
 
 class TorchBackend:
@@ -93,10 +104,9 @@ class TorchBackend:
                             model.config.name, err)
 
     @torch.inference_mode()
-    def __call__(self, images: torch.Tensor) -> np.ndarray:
-        if self.inference is not None:
-            return torch.sigmoid(self.inference(images)).numpy()
-        return torch.sigmoid(self.model(images).logits).numpy()
+    def __call__(self, images: torch.Tensor, offsets: np.ndarray | None = None) -> np.ndarray:
+        logits = self.inference(images) if self.inference is not None else self.model(images).logits
+        return torch.sigmoid(_shifted(logits, offsets)).numpy()
 
 
 class CudaBackend:
@@ -111,9 +121,9 @@ class CudaBackend:
         self.model = model.to(device).eval()
 
     @torch.inference_mode()
-    def __call__(self, images: torch.Tensor) -> np.ndarray:
+    def __call__(self, images: torch.Tensor, offsets: np.ndarray | None = None) -> np.ndarray:
         logits = self.model(images.to(self.device, non_blocking=True)).logits
-        return torch.sigmoid(logits).float().cpu().numpy()
+        return torch.sigmoid(_shifted(logits, offsets)).float().cpu().numpy()
 
 
 class OnnxBackend:
@@ -139,24 +149,27 @@ class OnnxBackend:
         per_call = max(1, (threads or default_threads()) // self.streams)
         self.session = ort.InferenceSession(model_bytes, ort_session_options(per_call),
                                             providers=["CPUExecutionProvider"])
-        self.input_name = self.session.get_inputs()[0].name
+        self.input_name, self.offsets_name = (i.name for i in self.session.get_inputs())
+        self.classes = self.session.get_inputs()[1].shape[1]
         self.source = source
 
-    def __call__(self, images: torch.Tensor) -> np.ndarray:
+    def __call__(self, images: torch.Tensor, offsets: np.ndarray | None = None) -> np.ndarray:
         batch = np.ascontiguousarray(images.detach().numpy(), dtype=np.float32)
-        return self.session.run(None, {self.input_name: batch})[0]
+        shift = (np.zeros((len(batch), self.classes), np.float32) if offsets is None
+                 else np.ascontiguousarray(offsets, dtype=np.float32))
+        return self.session.run(None, {self.input_name: batch, self.offsets_name: shift})[0]
 
 
 class _ProbabilityModel(torch.nn.Module):
-    """The exported graph: images -> sigmoid of the final logits of the BN-folded inference
-    form in plain aten ops (no side heads or cycle loss)."""
+    """The exported graph: (images, per-view offsets) -> sigmoid of the final logits of the
+    BN-folded inference form in plain aten ops (no side heads or cycle loss), less the offsets."""
 
     def __init__(self, model: FTVP):
         super().__init__()
         self.model = fuse_for_inference(model, fused_ops=False)
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.model(images))
+    def forward(self, images: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.model(images) - offsets[:, :, None, None])
 
 
 def cache_dir() -> Path:
@@ -182,14 +195,17 @@ def cache_key(weights: Path, model: FTVP) -> dict[str, Any]:
 
 
 def export_onnx(model: FTVP) -> bytes:
-    """The ONNX model (opset 18, dynamic batch) of `model`'s inference form, checked
-    against the plain eval model in eager torch.
+    """The ONNX model (opset 18, dynamic batch) of `model`'s inference form, inputs
+    "images" (B, 3, H, W) and "offsets" (B, C), checked against the plain eval model in
+    eager torch.
 
     Raises:
         ConfigError: the export fails or disagrees with eager torch.
     """
     cfg = model.config.input
-    sample = torch.rand(2, 3, cfg.height_px, cfg.width_px, generator=torch.Generator().manual_seed(0))
+    generator = torch.Generator().manual_seed(0)
+    sample = torch.rand(2, 3, cfg.height_px, cfg.width_px, generator=generator)
+    offsets = torch.rand(2, len(model.classes), generator=generator) * 4 - 2
     model.eval()
     try:
         wrapper = _ProbabilityModel(model).eval()
@@ -201,9 +217,10 @@ def export_onnx(model: FTVP) -> bytes:
         warnings.simplefilter("ignore", category=DeprecationWarning)
         warnings.simplefilter("ignore", category=FutureWarning)
         try:
-            torch.onnx.export(wrapper, (sample,), buffer, dynamo=False, opset_version=OPSET,
-                              input_names=["images"], output_names=["probabilities"],
-                              dynamic_axes={"images": {0: "batch"}, "probabilities": {0: "batch"}})
+            torch.onnx.export(wrapper, (sample, offsets), buffer, dynamo=False, opset_version=OPSET,
+                              input_names=["images", "offsets"], output_names=["probabilities"],
+                              dynamic_axes={"images": {0: "batch"}, "offsets": {0: "batch"},
+                                            "probabilities": {0: "batch"}})
         except Exception as err:  # the exporter raises many types for an unsupported graph
             # The first line says why; the rest is a dump of the traced graph.
             reason = str(err).strip().splitlines()[0][:300] if str(err).strip() else ""
@@ -211,9 +228,9 @@ def export_onnx(model: FTVP) -> bytes:
                               f"({type(err).__name__}: {reason})") from err
     data = buffer.getvalue()
     with torch.inference_mode():
-        expected = torch.sigmoid(model(sample).logits).numpy()
+        expected = torch.sigmoid(model(sample).logits - offsets[:, :, None, None]).numpy()
     try:
-        got = OnnxBackend(data, threads=None)(sample)
+        got = OnnxBackend(data, threads=None)(sample, offsets.numpy())
     except Exception as err:  # onnxruntime's errors derive from Exception only
         raise ConfigError(f"config {model.config.name!r}: ONNX Runtime cannot run the export "
                           f"({type(err).__name__}: {err})") from err

@@ -202,26 +202,6 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
     vector_map = sequence.vector_map
     grid = BevGrid()
     predictor = None
-    if options.bev_source == "groundtruth":
-        if vector_map is None and sequence.annotations is None:
-            raise FormatError(f"{log_dir}: --bev-source groundtruth needs a log with a map or annotations")
-        classes = tuple(c.name for c in class_set(options.groundtruth_classes))
-    else:
-        from hdmap.predict import Predictor
-
-        device = select_device(options.device)
-        batch_size = options.batch_size or (CUDA_BATCH if device.type == "cuda" else 1)
-        predictor = Predictor(options.weights or resolve_weights(MAP_WEIGHTS), batch_size=batch_size,
-                              threads=options.threads, backend=options.backend, device=options.device,
-                              streams=options.streams)
-        classes = predictor.classes
-    # The paint the camera sees, beside the network's layers, where lane lines are read.
-    paint = (PaintObserver(grid) if predictor is not None and options.image_paint and reads_image_paint(classes)
-             else None)
-    if paint is not None:
-        classes = (*classes, IMAGE_PAINT)
-    fuser = Fuser.new_map(classes, options.fusion, city=sequence.city)
-    fuser.map.logs.append(sequence.log_id)
     from hdmap.vectorize.evaluate import (
         frame_vector_ap,
         lane_graph_of,
@@ -233,8 +213,32 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY, LaneReading
     from hdmap.vectorize.truth import map_elements
 
-    # The log map's elements, built once for the whole-map and the per-frame vector AP.
-    truth = map_elements(vector_map) if vector_map is not None and metric_classes(classes) else None
+    # The log map's elements (the whole-map and the per-frame vector AP's truth) are built on
+    # a thread beside the network's loading, which leaves the other core idle; used only if
+    # the classes, known once the network is loaded, have metric classes.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="hdmap-setup") as setup:
+        elements = setup.submit(map_elements, vector_map) if vector_map is not None else None
+        if options.bev_source == "groundtruth":
+            if vector_map is None and sequence.annotations is None:
+                raise FormatError(f"{log_dir}: --bev-source groundtruth needs a log with a map or annotations")
+            classes = tuple(c.name for c in class_set(options.groundtruth_classes))
+        else:
+            from hdmap.predict import Predictor
+
+            device = select_device(options.device)
+            batch_size = options.batch_size or (CUDA_BATCH if device.type == "cuda" else 1)
+            predictor = Predictor(options.weights or resolve_weights(MAP_WEIGHTS), batch_size=batch_size,
+                                  threads=options.threads, backend=options.backend, device=options.device,
+                                  streams=options.streams)
+            classes = predictor.classes
+        truth = elements.result() if elements is not None and metric_classes(classes) else None
+    # The paint the camera sees, beside the network's layers, where lane lines are read.
+    paint = (PaintObserver(grid) if predictor is not None and options.image_paint and reads_image_paint(classes)
+             else None)
+    if paint is not None:
+        classes = (*classes, IMAGE_PAINT)
+    fuser = Fuser.new_map(classes, options.fusion, city=sequence.city)
+    fuser.map.logs.append(sequence.log_id)
     reading = predictor.lane_reading if predictor is not None else LaneReading()  # how lane paint is read
 
     out = Path(out)
@@ -478,7 +482,9 @@ def _predict(batch: list[tuple[CameraFrame, np.ndarray, np.ndarray, SE3]],
     already is the BEV."""
     if predictor is None:
         return batch
-    probabilities = predictor.probabilities([image for _, image, _, _ in batch])
+    # Each view with its camera's extra offsets (hdmap.model.calibration).
+    probabilities = predictor.probabilities([image for _, image, _, _ in batch],
+                                            [frame.camera.name for frame, _, _, _ in batch])
     return [(frame, p, visible, pose) for (frame, _, visible, pose), p in zip(batch, probabilities, strict=True)]
 
 

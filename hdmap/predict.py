@@ -5,14 +5,16 @@ config's intrinsics), so a model trained on one camera model serves logs recorde
 another resolution or focal length. Everything the network needs travels with the
 checkpoint's config: the input camera, the class set (the layer names) and the output
 size; normalisation is fixed inside the network, and the per-class logit offsets fitted
-for the weights (hdmap.model.calibration) are folded into its output head. A checkpoint the map builder cannot
-use is refused with a ConfigError naming the file. The network runs in eager torch or
+for the weights (hdmap.model.calibration) are folded into its output head; a camera's
+extra offsets are subtracted from the logits of its views (`probabilities(images,
+cameras)`). A checkpoint the map builder cannot use is refused with a ConfigError naming
+the file. The network runs in eager torch or
 ONNX Runtime (hdmap.backends) under the thread policy of hdmap.threads.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
@@ -28,7 +30,7 @@ from hdmap.errors import ConfigError
 from hdmap.geometry.camera import PinholeCamera
 from hdmap.geometry.grid import BevGrid
 from hdmap.geometry.se3 import SE3
-from hdmap.model.calibration import apply_offsets, offsets_of
+from hdmap.model.calibration import apply_offsets, camera_offsets_of, offsets_of, view_offsets
 from hdmap.model.checkpoint import load_model
 from hdmap.model.config import InputConfig, ModelConfig
 from hdmap.pipeline import batched, ordered_map
@@ -170,6 +172,8 @@ class Predictor:
         # Where these weights' probabilities are cut into masks (`hdmap model calibrate`).
         self.offsets = offsets_of(payload, self.classes, str(self.weights))
         apply_offsets(self.model, self.offsets)
+        # And per camera, on top of those, for the views of that camera (`calibrate --per-camera`).
+        self.camera_offsets = camera_offsets_of(payload, self.classes, str(self.weights))
         # How to read these weights' lane paint into lines (`hdmap model fit-lines`).
         self.lane_reading = lane_reading(payload.get(LINE_SETTINGS_KEY), str(self.weights))
         self.batch_size = max(1, int(batch_size))
@@ -186,9 +190,11 @@ class Predictor:
         self.streams = self.backend.streams
 
     @torch.inference_mode()
-    def probabilities(self, images: list[np.ndarray]) -> np.ndarray:
-        """Preprocessed input images -> (B, C, H, W) float32 probabilities."""
-        return self.backend(images_to_tensor(images))
+    def probabilities(self, images: list[np.ndarray], cameras: Sequence[str] | None = None) -> np.ndarray:
+        """Preprocessed input images -> (B, C, H, W) float32 probabilities; with `cameras`
+        (each image's camera name), each view shifted by its camera's extra offsets."""
+        offsets = None if cameras is None else view_offsets(self.camera_offsets, self.classes, cameras)
+        return self.backend(images_to_tensor(images), offsets)
 
     def predict(self, frames: Iterable[CameraFrame]) -> Iterator[tuple[CameraFrame, BevPrediction]]:
         """Lazily predict, batching `batch_size` frames at a time."""
@@ -202,7 +208,8 @@ class Predictor:
             yield from predicted
 
     def _run(self, items: list[tuple[CameraFrame, T]]) -> list[tuple[CameraFrame, T, BevPrediction]]:
-        probs = self.probabilities([self.warp(f.image, f.camera) for f, _ in items])
+        probs = self.probabilities([self.warp(f.image, f.camera) for f, _ in items],
+                                   [f.camera.name for f, _ in items])
         return [(frame, extra, BevPrediction(p, self.warp.visible(self.grid, frame.camera), self.classes,
                                              frame.timestamp_ns, self.warp.city_SE3_cam(frame)))
                 for (frame, extra), p in zip(items, probs, strict=True)]

@@ -29,6 +29,15 @@ Two rules keep the fit from moving what it should not (`calibrated_classes`, `MI
   is flat (drivable: 0.9018 at 0, 0.9021 at -0.25), and moving the cut would move every
   road edge for nothing.
 
+Per camera, an extra offset per class may follow (`CAMERA_OFFSETS_KEY`: `hdmap model
+calibrate --per-camera`). The network has mostly seen front-camera views; the views of the
+other ring cameras, resampled into its input camera, are biased differently (vehicles
+overstated more on side views). The extras are fitted with the same grid and rules on
+each camera's views alone, on top of the class offsets, which stay as they are (a front
+camera whose extra is 0 gives what it gave). They cannot be folded into the head, which
+every camera shares: the predictor subtracts each view's extras from its logits before
+the sigmoid, in the network's graph of either backend (`view_offsets`, hdmap.backends).
+
 Everything downstream reads the offset network: masks, the fused map (its priors are
 relative to the network's output), vectors and pictures. Training (`--init`) starts from
 the raw weights.
@@ -37,7 +46,7 @@ the raw weights.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,6 +57,7 @@ from hdmap.errors import ConfigError
 from hdmap.mapping.fusion import PAINT_PRIORS
 
 OFFSETS_KEY = "logit_offsets"  # where a checkpoint keeps {class: offset}
+CAMERA_OFFSETS_KEY = "camera_logit_offsets"  # {camera: {class: extra offset}}, after OFFSETS_KEY's
 OFFSET_GRID = tuple(np.round(np.arange(-1.0, 3.001, 0.25), 2).tolist())
 MIN_GAIN = 0.005  # IoU an offset must buy
 
@@ -64,18 +74,47 @@ def offsets_of(payload: dict[str, Any], classes: tuple[str, ...], source: str) -
         ConfigError: not a table of finite numbers for classes of the model, naming `source`.
     """
     data = payload.get(OFFSETS_KEY)
+    return {} if data is None else _class_table(data, classes, f"{source}: {OFFSETS_KEY}")
+
+
+def camera_offsets_of(payload: dict[str, Any], classes: tuple[str, ...], source: str) -> dict[str, dict[str, float]]:
+    """The checkpoint's extra offsets per camera ({} where it has none), checked against its
+    `classes`; any camera name is taken (a camera a log does not have is never used).
+
+    Raises:
+        ConfigError: not a table {camera: {class: offset}} of finite numbers for classes of
+            the model, naming `source`.
+    """
+    data = payload.get(CAMERA_OFFSETS_KEY)
     if data is None:
         return {}
+    where = f"{source}: {CAMERA_OFFSETS_KEY}"
+    if not isinstance(data, dict) or not all(isinstance(k, str) for k in data):
+        raise ConfigError(f"{where} is {type(data).__name__}; expected a table {{camera: {{class: offset}}}}")
+    return {camera: _class_table(table, classes, f"{where}[{camera!r}]") for camera, table in data.items()}
+
+
+def _class_table(data: Any, classes: tuple[str, ...], where: str) -> dict[str, float]:
     if not isinstance(data, dict):
-        raise ConfigError(f"{source}: {OFFSETS_KEY} is {type(data).__name__}; expected a table {{class: offset}}")
-    unknown = sorted(set(data) - set(classes))
+        raise ConfigError(f"{where} is {type(data).__name__}; expected a table {{class: offset}}")
+    unknown = sorted(set(data) - set(classes), key=str)
     if unknown:
-        raise ConfigError(f"{source}: {OFFSETS_KEY} for {unknown}: not classes of this model ({list(classes)})")
+        raise ConfigError(f"{where} for {unknown}: not classes of this model ({list(classes)})")
     bad = {c: v for c, v in data.items()
            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)}
     if bad:
-        raise ConfigError(f"{source}: {OFFSETS_KEY} {bad}: expected finite numbers")
+        raise ConfigError(f"{where} {bad}: expected finite numbers")
     return {c: float(v) for c, v in data.items()}
+
+
+def view_offsets(camera_offsets: dict[str, dict[str, float]], classes: tuple[str, ...],
+                 cameras: Sequence[str]) -> np.ndarray | None:
+    """(B, C) float32: the extra offset of each view's camera for each class, to subtract from
+    its logits; None where no view has one (nothing to subtract)."""
+    rows = [[camera_offsets.get(name, {}).get(c, 0.0) for c in classes] for name in cameras]
+    if not any(v for row in rows for v in row):
+        return None
+    return np.asarray(rows, np.float32).reshape(len(rows), len(classes))
 
 
 def apply_offsets(model: torch.nn.Module, offsets: dict[str, float]) -> None:
@@ -162,27 +201,65 @@ def fit_offsets(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], cla
         ValueError: no frame was given.
         ConfigError: `only` names a class not in `classes`, or a painted one.
     """
-    fitted = calibrated_classes(classes)
-    if only is not None:
-        unknown = [c for c in only if c not in classes]
-        if unknown:
-            raise ConfigError(f"classes to calibrate {unknown}: not classes of the network {list(classes)}")
-        painted = [c for c in only if c not in fitted]
-        if painted:
-            raise ConfigError(f"classes to calibrate {painted}: painted classes keep offset 0 "
-                              "(their fusion priors set how they add up)")
-        fitted = tuple(c for c in fitted if c in only)
+    fitted = _fitted_classes(classes, only)
     sweep = OffsetSweep(classes, grid)
     for probabilities, masks, valid in frames:
         sweep.add(probabilities, masks, valid)
     if not sweep.frames:
         raise ValueError("no frames to fit the offsets on")
+    return _fitted(sweep, fitted, current or {}, min_gain)
+
+
+def fit_camera_offsets(views: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]], classes: tuple[str, ...],
+                       current: dict[str, dict[str, float]] | None = None, grid: tuple[float, ...] = OFFSET_GRID,
+                       min_gain: float = MIN_GAIN, only: tuple[str, ...] | None = None
+                       ) -> tuple[dict[str, dict[str, float]], dict[str, Any]]:
+    """`fit_offsets` for each camera on its own views ((camera, probabilities, masks,
+    valid)): per camera of `views`, its extra offsets added to `current[camera]` (those the
+    predictions were made with, on top of the network's class offsets).
+
+    Returns:
+        ({camera: {class: offset}}, {"frames": views, "cameras": {camera: fit_offsets' report}}).
+
+    Raises:
+        ValueError: no view was given.
+        ConfigError: `only` names a class not in `classes`, or a painted one.
+    """
+    fitted = _fitted_classes(classes, only)
+    sweeps: dict[str, OffsetSweep] = {}
+    for camera, probabilities, masks, valid in views:
+        sweeps.setdefault(camera, OffsetSweep(classes, grid)).add(probabilities, masks, valid)
+    if not sweeps:
+        raise ValueError("no frames to fit the offsets on")
     current = current or {}
+    offsets, report = {}, {"frames": sum(s.frames for s in sweeps.values()), "min_gain": min_gain, "cameras": {}}
+    for camera, sweep in sweeps.items():
+        offsets[camera], report["cameras"][camera] = _fitted(sweep, fitted, current.get(camera, {}), min_gain)
+    return offsets, report
+
+
+def _fitted_classes(classes: tuple[str, ...], only: tuple[str, ...] | None) -> tuple[str, ...]:
+    fitted = calibrated_classes(classes)
+    if only is None:
+        return fitted
+    unknown = [c for c in only if c not in classes]
+    if unknown:
+        raise ConfigError(f"classes to calibrate {unknown}: not classes of the network {list(classes)}")
+    painted = [c for c in only if c not in fitted]
+    if painted:
+        raise ConfigError(f"classes to calibrate {painted}: painted classes keep offset 0 "
+                          "(their fusion priors set how they add up)")
+    return tuple(c for c in fitted if c in only)
+
+
+def _fitted(sweep: OffsetSweep, fitted: tuple[str, ...], current: dict[str, float],
+            min_gain: float) -> tuple[dict[str, float], dict[str, Any]]:
+    grid = sweep.grid
     iou = sweep.iou()
     zero = grid.index(0.0) if 0.0 in grid else None
     best = sweep.best(min_gain)
     offsets, report = {}, {"frames": sweep.frames, "min_gain": min_gain, "classes": {}}
-    for c, name in enumerate(classes):
+    for c, name in enumerate(sweep.classes):
         step = best[name] if name in fitted else 0.0
         offsets[name] = round(current.get(name, 0.0) + step, 4)
         after = iou[c, grid.index(step)] if step in grid else np.nan
