@@ -78,7 +78,7 @@ def pack_command(checkpoint: Path, out: Path, full: bool, fitted_from: Path | No
     weights it started from); --fitted-from takes them from a checkpoint whose outputs
     the trained part left unchanged, to refit only what it changed (`calibrate --only`)."""
     from hdmap.errors import ConfigError, OutputError
-    from hdmap.model.calibration import OFFSETS_KEY
+    from hdmap.model.calibration import CAMERA_OFFSETS_KEY, OFFSETS_KEY
     from hdmap.model.checkpoint import checkpoint_config, load_checkpoint, load_model, save_checkpoint
     from hdmap.shipped import resolve_weights
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY
@@ -86,7 +86,7 @@ def pack_command(checkpoint: Path, out: Path, full: bool, fitted_from: Path | No
     if out.exists():
         raise OutputError(f"{out}: exists; pack writes a new checkpoint (remove it or pick another name)")
     model, payload = load_model(checkpoint)
-    fitted = (LINE_SETTINGS_KEY, OFFSETS_KEY)
+    fitted = (LINE_SETTINGS_KEY, OFFSETS_KEY, CAMERA_OFFSETS_KEY)
     keep = {k: payload[k] for k in ("train_config", "class_frequencies", "train_logs", "val_logs", *fitted)
             if k in payload}
     if fitted_from is not None:
@@ -147,7 +147,7 @@ def _write_reshaped(checkpoint: Path, out: Path, command: str, keep_fitted: bool
     too when `keep_fitted` (the new network computes the same logits). A ConfigError of
     `reshape` names CHECKPOINT. Returns (old network, new network)."""
     from hdmap.errors import ConfigError, OutputError
-    from hdmap.model.calibration import OFFSETS_KEY
+    from hdmap.model.calibration import CAMERA_OFFSETS_KEY, OFFSETS_KEY
     from hdmap.model.checkpoint import is_packed, load_model, save_checkpoint
     from hdmap.shipped import resolve_weights
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY
@@ -160,8 +160,8 @@ def _write_reshaped(checkpoint: Path, out: Path, command: str, keep_fitted: bool
         new = reshape(model)
     except ConfigError as err:
         raise ConfigError(f"{weights}: {err}") from err
-    kept = ("train_config", "train_logs", "val_logs", "history") + ((OFFSETS_KEY, LINE_SETTINGS_KEY) if keep_fitted
-                                                                     else ())
+    kept = ("train_config", "train_logs", "val_logs", "history") + (
+        (OFFSETS_KEY, CAMERA_OFFSETS_KEY, LINE_SETTINGS_KEY) if keep_fitted else ())
     save_checkpoint(out, new, epoch=payload["epoch"], metrics=payload.get("metrics", {}),
                     extra={k: payload[k] for k in kept if k in payload}, half=is_packed(payload))
     return model, new
@@ -248,7 +248,8 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
 
 
 @model_group.command("calibrate", epilog=example(
-    "hdmap model calibrate runs/mine-lines.pt data/val --out runs/mine-calibrated.pt"))
+    "hdmap model calibrate runs/mine-lines.pt data/val --out runs/mine-calibrated.pt",
+    "hdmap model calibrate cpu_hdmap data/ring-tuning --cameras ring --per-camera --every 2 --out runs/ring.pt"))
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path),
@@ -257,23 +258,34 @@ def fit_lines_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
 @click.option("--only", "only", multiple=True, metavar="CLASS",
               help="Fit only this class's offset (repeatable); the others keep CHECKPOINT's. For a "
                    "network of which only part was retrained (train_only).")
+@click.option("--per-camera", "per_camera", is_flag=True,
+              help="Fit, for each camera of --cameras on its own views, an extra offset per class on top of "
+                   "CHECKPOINT's class offsets (which stay); the other cameras keep theirs.")
 @cameras_option
 @threads_option
 @json_option
 def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every: int, only: tuple[str, ...],
-                      cameras: str | None, threads: int | None, as_json: bool) -> None:
+                      per_camera: bool, cameras: str | None, threads: int | None, as_json: bool) -> None:
     """Fit per-class logit offsets for the largest IoU of CHECKPOINT's masks on LOGS
     (validation or tuning logs with labels: never those you report figures on), and write
     CHECKPOINT with them as --out. The loss's class weighting makes a network overstate
     rare classes; builds, eval and exports with the new file cut its probabilities where
     the offsets say. Painted classes keep offset 0 (hdmap.model.calibration). With
-    --cameras ring, one offset per class fits the views of every camera pooled."""
+    --cameras ring, one offset per class fits the views of every camera pooled; with
+    --per-camera as well, each camera gets extra offsets of its own, fitted on its views
+    alone and applied to its views only (a camera whose extra is 0 maps as before)."""
     from tqdm import tqdm
 
     from hdmap.data import expand_logs, open_rig
     from hdmap.data.groundtruth import class_set, labelled_frames
     from hdmap.errors import ConfigError, FormatError, OutputError
-    from hdmap.model.calibration import OFFSETS_KEY, calibrated_classes, fit_offsets
+    from hdmap.model.calibration import (
+        CAMERA_OFFSETS_KEY,
+        OFFSETS_KEY,
+        calibrated_classes,
+        fit_camera_offsets,
+        fit_offsets,
+    )
     from hdmap.model.checkpoint import save_with_entry
     from hdmap.predict import Predictor
     from hdmap.shipped import resolve_weights
@@ -285,30 +297,48 @@ def calibrate_command(checkpoint: Path, logs: tuple[Path, ...], out: Path, every
     classes = class_set(predictor.config.classes)
     paths = expand_logs(list(logs))
 
-    def frames():
+    def views():
         for path in paths:
             sequence = open_rig(path, cameras)
             labelled = labelled_frames(sequence, classes, predictor.grid, every=every, view=predictor.warp.camera)
-            for _, labels, prediction in tqdm(predictor.predict_with(labelled), total=sequence.count(every),
-                                              desc=f"calibrating on {sequence.log_id}", unit="frame",
-                                              leave=False, disable=as_json):
-                yield prediction.probabilities, labels.masks, labels.visible & prediction.visible
+            for frame, labels, prediction in tqdm(predictor.predict_with(labelled), total=sequence.count(every),
+                                                  desc=f"calibrating on {sequence.log_id}", unit="frame",
+                                                  leave=False, disable=as_json):
+                yield frame.camera.name, prediction.probabilities, labels.masks, labels.visible & prediction.visible
 
     try:
-        offsets, report = fit_offsets(frames(), predictor.classes, predictor.offsets, only=only or None)
+        if per_camera:
+            fitted, report = fit_camera_offsets(views(), predictor.classes, predictor.camera_offsets,
+                                                only=only or None)
+            key, value = CAMERA_OFFSETS_KEY, predictor.camera_offsets | fitted
+        else:
+            offsets, report = fit_offsets((view[1:] for view in views()), predictor.classes, predictor.offsets,
+                                          only=only or None)
+            key, value = OFFSETS_KEY, offsets
     except ConfigError:
         raise                   # a bad --only: the user's, not the logs'
     except ValueError as err:
         raise FormatError(f"{', '.join(map(str, logs))}: {err}") from err
-    save_with_entry(weights, out, OFFSETS_KEY, offsets)
+    save_with_entry(weights, out, key, value)
     report.update({"checkpoint": str(weights), "out": str(out), "logs": [str(p) for p in logs]})
     if as_json:
         click.echo(json.dumps(report, indent=2))
         return
-    click.echo(f"{out}: offsets fitted on {report['frames']} frames; pooled IoU per class:")
-    for name, r in report["classes"].items():
-        before = "-" if r["iou_before"] is None else f"{r['iou_before']:.3f}"
-        after = "-" if r["iou_after"] is None else f"{r['iou_after']:.3f}"
-        why = ("" if r["fitted"] else "  (painted: its fusion prior sets how it adds up)"
-               if name not in calibrated_classes(predictor.classes) else "  (kept: not among --only)")
-        click.echo(f"  {name:<14} offset {r['offset']:+.2f}  IoU {before} -> {after}{why}")
+
+    def table(fit: dict) -> None:
+        for name, r in fit["classes"].items():
+            before = "-" if r["iou_before"] is None else f"{r['iou_before']:.3f}"
+            after = "-" if r["iou_after"] is None else f"{r['iou_after']:.3f}"
+            why = ("" if r["fitted"] else "  (painted: its fusion prior sets how it adds up)"
+                   if name not in calibrated_classes(predictor.classes) else "  (kept: not among --only)")
+            click.echo(f"  {name:<14} offset {r['offset']:+.2f}  IoU {before} -> {after}{why}")
+
+    if not per_camera:
+        click.echo(f"{out}: offsets fitted on {report['frames']} frames; pooled IoU per class:")
+        table(report)
+        return
+    click.echo(f"{out}: extra offsets per camera fitted on {report['frames']} views, on top of the class offsets "
+               f"{predictor.offsets}; pooled IoU per class of each camera's views:")
+    for camera, fit in report["cameras"].items():
+        click.echo(f"{camera} ({fit['frames']} views):")
+        table(fit)

@@ -1,5 +1,6 @@
 """Per-class logit offsets (hdmap.model.calibration): the sweep's counts, the fit's rules,
-and the offsets reaching the network's output in both backends."""
+and the offsets reaching the network's output in both backends; per camera, the extra
+offsets of each camera reaching its views only."""
 
 from __future__ import annotations
 
@@ -11,10 +12,13 @@ from hypothesis import strategies as st
 
 from hdmap.errors import ConfigError
 from hdmap.model.calibration import (
+    CAMERA_OFFSETS_KEY,
     OFFSETS_KEY,
     OffsetSweep,
     apply_offsets,
     calibrated_classes,
+    camera_offsets_of,
+    fit_camera_offsets,
     fit_offsets,
     offsets_of,
 )
@@ -136,4 +140,86 @@ def test_bad_offsets_in_a_checkpoint_are_refused_naming_the_file(tmp_path, grid_
     path = tmp_path / "bad.pt"
     save_checkpoint(path, FTVP(grid_model_config), epoch=0, metrics={}, extra={OFFSETS_KEY: bad})
     with pytest.raises(ConfigError, match=r"bad\.pt.*logit_offsets"):
+        Predictor(path, backend="torch")
+
+
+def test_each_camera_is_fitted_on_its_own_views_on_top_of_its_current_extra():
+    # The side camera overstates vehicles (truth where p >= 0.8: offset 1 best), the front
+    # one does not (truth where p >= 0.5); lane paint is never moved.
+    p = np.linspace(0.01, 0.99, 99, dtype=np.float32).reshape(1, 1, 99).repeat(2, 0)
+    valid = np.ones((1, 99), bool)
+    classes = ("vehicle", "lane_white")
+    views = [("ring_front_center", p, (p >= 0.5).astype(np.float32), valid),
+             ("ring_side_left", p, (p >= 0.8).astype(np.float32), valid)] * 2
+    offsets, report = fit_camera_offsets(views, classes, grid=GRID)
+    assert offsets == {"ring_front_center": {"vehicle": 0.0, "lane_white": 0.0},
+                       "ring_side_left": {"vehicle": 1.0, "lane_white": 0.0}}
+    assert report["frames"] == 4 and report["cameras"]["ring_side_left"]["frames"] == 2
+    side = report["cameras"]["ring_side_left"]["classes"]
+    assert side["vehicle"]["iou_after"] > side["vehicle"]["iou_before"] and not side["lane_white"]["fitted"]
+    # The views were predicted with an extra of 0.5 on the side camera: the fit adds to it.
+    again, _ = fit_camera_offsets(views, classes, current={"ring_side_left": {"vehicle": 0.5}}, grid=GRID)
+    assert again["ring_side_left"]["vehicle"] == 1.5 and again["ring_front_center"]["vehicle"] == 0.0
+    with pytest.raises(ValueError, match="no frames"):
+        fit_camera_offsets([], classes)
+    with pytest.raises(ConfigError, match="painted classes keep offset 0"):
+        fit_camera_offsets(views, classes, only=("lane_white",))
+
+
+def _camera_checkpoints(tmp_path, config, extra):
+    torch.manual_seed(0)
+    model = FTVP(config).eval()
+    plain, shifted = tmp_path / "plain.pt", tmp_path / "per-camera.pt"
+    save_checkpoint(plain, model, epoch=0, metrics={}, extra={OFFSETS_KEY: {"vehicle": 0.5}})
+    save_checkpoint(shifted, model, epoch=0, metrics={},
+                    extra={OFFSETS_KEY: {"vehicle": 0.5}, CAMERA_OFFSETS_KEY: extra})
+    return plain, shifted
+
+
+def test_a_cameras_extra_offsets_move_its_views_only_by_the_known_logit(tmp_path, grid_model_config):
+    plain, shifted = _camera_checkpoints(tmp_path, grid_model_config,
+                                         {"ring_side_left": {"vehicle": 1.5, "drivable": -0.25},
+                                          "ring_front_center": {"vehicle": 0.0},
+                                          "a_camera_no_log_has": {"vehicle": 3.0}})
+    rng = np.random.default_rng(1)
+    images = [rng.integers(0, 256, (256, 256, 3), dtype=np.uint8) for _ in range(3)]
+    cameras = ["ring_front_center", "ring_side_left", "ring_rear_left"]
+    shift = np.array([[0.0, 0.0], [-0.25, 1.5], [0.0, 0.0]]).reshape(3, 2, 1, 1)   # (drivable, vehicle)
+    got = {}
+    for backend in ("torch", "onnx"):
+        raw = Predictor(plain, backend=backend).probabilities(images, cameras)
+        predictor = Predictor(shifted, backend=backend)
+        assert predictor.offsets == {"vehicle": 0.5}            # the class offsets stay as they were
+        assert predictor.camera_offsets["ring_side_left"] == {"vehicle": 1.5, "drivable": -0.25}
+        got[backend] = predictor.probabilities(images, cameras)
+        # Views of cameras without an extra (or with 0) are the very numbers of the plain checkpoint.
+        assert np.array_equal(got[backend][[0, 2]], raw[[0, 2]])
+        assert np.array_equal(predictor.probabilities(images), raw)        # no cameras: no extras
+        logit = np.log(raw / (1 - raw))
+        np.testing.assert_allclose(got[backend], 1 / (1 + np.exp(-(logit - shift))), atol=2e-5)
+        # A batch of mixed cameras is each view alone.
+        alone = np.concatenate([predictor.probabilities([im], [c]) for im, c in zip(images, cameras, strict=True)])
+        np.testing.assert_allclose(got[backend], alone, atol=1e-6)
+    np.testing.assert_allclose(got["onnx"], got["torch"], atol=1e-4)
+
+
+def test_a_checkpoint_without_camera_offsets_predicts_as_before(tmp_path, grid_model_config):
+    plain, _ = _camera_checkpoints(tmp_path, grid_model_config, {})
+    predictor = Predictor(plain, backend="torch")
+    assert predictor.camera_offsets == {} and camera_offsets_of({}, ("vehicle",), "w.pt") == {}
+    images = [np.random.default_rng(2).integers(0, 256, (256, 256, 3), dtype=np.uint8)]
+    assert np.array_equal(predictor.probabilities(images, ["ring_side_left"]), predictor.probabilities(images))
+
+
+@pytest.mark.parametrize("bad, match", [({"ring_side_left": {"tree": 1.0}}, "not classes of this model"),
+                                        ({"ring_side_left": {"vehicle": float("inf")}}, "finite numbers"),
+                                        ({"ring_side_left": {"vehicle": True}}, "finite numbers"),
+                                        ({"ring_side_left": 1.0}, "expected a table"),
+                                        ([{"vehicle": 1.0}], "expected a table")])
+def test_bad_camera_offsets_in_a_checkpoint_are_refused_naming_the_file(tmp_path, grid_model_config, bad, match):
+    with pytest.raises(ConfigError, match=match):
+        camera_offsets_of({CAMERA_OFFSETS_KEY: bad}, ("drivable", "vehicle"), "w.pt")
+    path = tmp_path / "bad.pt"
+    save_checkpoint(path, FTVP(grid_model_config), epoch=0, metrics={}, extra={CAMERA_OFFSETS_KEY: bad})
+    with pytest.raises(ConfigError, match=r"bad\.pt.*camera_logit_offsets"):
         Predictor(path, backend="torch")
