@@ -72,6 +72,22 @@ def cell_to_image(grid: BevGrid, camera: PinholeCamera, bev_camera: PinholeCamer
 MAX_CACHED_VIEWS = 16  # camera views kept: one per camera of a rig (seven for the ring), a few more
 
 
+@dataclass(frozen=True, eq=False)
+class _View:
+    """What the frames of one camera (and BEV camera) share.
+
+    Attributes:
+        homography: (3, 3) cells of the band within reach -> image pixels.
+        box: (rows, cols) slices of the band: the cells the camera sees, grown by the
+            median window's radius.
+        seen_in_box: (h, w) bool, the cells of `box` the camera sees.
+    """
+
+    homography: np.ndarray
+    box: tuple[slice, slice]
+    seen_in_box: np.ndarray
+
+
 class PaintObserver:
     """Per frame, the `image_paint` probabilities on `grid` (see the module docstring)."""
 
@@ -81,9 +97,9 @@ class PaintObserver:
         self._window = int(round(self.config.background_m / grid.cell_lateral_m)) | 1   # odd, for medianBlur
         # Only the rows within reach are warped and filtered: half the grid at 20 m of 40.
         self._row0 = max(0, int(round(grid.rows - self.config.reach_m / grid.cell_forward_m)))
-        self._views: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}   # per camera pair: homography, seen cells
+        self._views: dict[bytes, _View] = {}   # per camera pair
 
-    def _view(self, camera: PinholeCamera, bev_camera: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
+    def _view(self, camera: PinholeCamera, bev_camera: PinholeCamera) -> _View:
         key = (camera.K.tobytes() + camera.ego_SE3_cam.as_matrix().tobytes() + bytes(str(camera.size), "ascii")
                + bev_camera.ego_SE3_cam.as_matrix().tobytes())
         if key not in self._views:
@@ -91,7 +107,15 @@ class PaintObserver:
             shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, self._row0], [0.0, 0.0, 1.0]])
             if len(self._views) >= MAX_CACHED_VIEWS:
                 self._views.clear()
-            self._views[key] = (cell_to_image(self.grid, camera, bev_camera) @ shift, seen)
+            # The seen cells' box, grown by the median window's radius (clipped to the band):
+            # a seen cell's window lies inside it, or meets the band's edge where the whole
+            # band's would (replicated), so its median is the whole band's.
+            rows, cols = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
+            r = self._window // 2
+            box = ((slice(max(0, int(rows[0]) - r), int(rows[-1]) + 1 + r),
+                    slice(max(0, int(cols[0]) - r), int(cols[-1]) + 1 + r)) if len(rows) else (slice(0, 0),) * 2)
+            self._views[key] = _View(cell_to_image(self.grid, camera, bev_camera) @ shift, box,
+                                     np.ascontiguousarray(seen[box]))
         return self._views[key]
 
     def __call__(self, image: np.ndarray, camera: PinholeCamera, bev_camera: PinholeCamera | None = None) -> np.ndarray:
@@ -101,21 +125,26 @@ class PaintObserver:
         if image.ndim != 3 or image.shape[2] != 3 or image.shape[:2] != (camera.height_px, camera.width_px):
             raise ConfigError(f"paint: image of shape {image.shape}; expected ({camera.height_px}, "
                               f"{camera.width_px}, 3) for camera {camera.name}")
-        homography, seen = self._view(camera, bev_camera if bev_camera is not None else camera)
+        view = self._view(camera, bev_camera if bev_camera is not None else camera)
         out = np.full(self.grid.shape, NO_EVIDENCE, np.float32)
-        if not seen.any():
+        if not view.seen_in_box.any():
             return out
-        bev = cv2.warpPerspective(image, homography, (self.grid.cols, self.grid.rows - self._row0),
+        bev = cv2.warpPerspective(image, view.homography, (self.grid.cols, self.grid.rows - self._row0),
                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
-        f = bev.astype(np.float32)
-        grey = f.mean(axis=2)
-        yellow = 0.5 * (f[..., 0] + f[..., 1]) - f[..., 2]
+        # Only the box around the seen cells is filtered (a camera sees a wedge of the band).
+        # Sums of uint8 channels are exact in float32: the mean of the three, as a sum / 3.
+        f = bev[view.box]
+        grey = np.add(f[..., 0], f[..., 1], dtype=np.float32)
+        yellow = 0.5 * grey
+        grey += f[..., 2]
+        grey /= np.float32(3.0)
+        yellow -= f[..., 2]
         contrast = np.maximum(grey - self._background(grey), yellow - self._background(yellow + 128.0) + 128.0)
-        values = contrast[seen]
+        values = contrast[view.seen_in_box]
         # Robust noise scale of the road texture; +1 keeps a flat synthetic road finite.
         scale = 1.4826 * float(np.median(np.abs(values - np.median(values)))) + 1.0
         z = values / scale - self.config.z0
-        out[self._row0:][seen] = 1.0 / (1.0 + np.exp(-np.clip(z, -30.0, 30.0)))
+        out[self._row0:][view.box][view.seen_in_box] = 1.0 / (1.0 + np.exp(-np.clip(z, -30.0, 30.0)))
         return out
 
     def appended(self, layers: np.ndarray, image: np.ndarray, camera: PinholeCamera,

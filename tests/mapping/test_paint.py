@@ -1,11 +1,14 @@
 """The image paint layer: paint on known ground cells found there, and nowhere else."""
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
 
 from hdmap.errors import ConfigError
 from hdmap.geometry.grid import BevGrid
+from hdmap.geometry.se3 import SE3
 from hdmap.mapping.paint import NO_EVIDENCE, PaintConfig, PaintObserver, cell_to_image, reads_image_paint
 
 GRID = BevGrid()
@@ -96,3 +99,38 @@ def test_bad_input_is_refused(simple_camera):
 def test_only_networks_with_lane_lines_get_the_layer():
     assert reads_image_paint(("drivable", "vehicle", "lane_white", "lane_yellow", "ped_crossing"))
     assert not reads_image_paint(("drivable", "vehicle"))
+
+
+def _whole_band(image, camera, bev_camera, config=PaintConfig()) -> np.ndarray:
+    """The layer as the module docstring describes it, every cell of the band within reach
+    warped and filtered (what the observer's box around the seen cells must give)."""
+    row0 = int(round(GRID.rows - config.reach_m / GRID.cell_forward_m))
+    window = int(round(config.background_m / GRID.cell_lateral_m)) | 1
+    shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, row0], [0.0, 0.0, 1.0]])
+    bev = cv2.warpPerspective(image, cell_to_image(GRID, camera, bev_camera) @ shift, (GRID.cols, GRID.rows - row0),
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+    f = bev.astype(np.float32)
+    grey, yellow = f.mean(axis=2), 0.5 * (f[..., 0] + f[..., 1]) - f[..., 2]
+
+    def median(layer):
+        return cv2.medianBlur(np.clip(layer, 0, 255).astype(np.uint8), window).astype(np.float32)
+
+    contrast = np.maximum(grey - median(grey), yellow - median(yellow + 128.0) + 128.0)
+    seen = GRID.visibility_mask(camera, bev_camera)[row0:]
+    values = contrast[seen]
+    scale = 1.4826 * float(np.median(np.abs(values - np.median(values)))) + 1.0
+    out = np.full(GRID.shape, NO_EVIDENCE, np.float32)
+    out[row0:][seen] = 1.0 / (1.0 + np.exp(-np.clip(values / scale - config.z0, -30.0, 30.0)))
+    return out
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 25.0, -40.0])
+def test_filtering_the_seen_cells_box_gives_the_whole_bands_layer(simple_camera, yaw_deg):
+    # A camera turned away from its BEV camera sees a wedge off the band's centre, cut by
+    # the band's edges on one side: the layer is the whole band's, bit for bit.
+    turned = replace(simple_camera, ego_SE3_cam=SE3.from_yaw(np.radians(yaw_deg), [0.0, 0.0, 0.0]).compose(
+        simple_camera.ego_SE3_cam))
+    image = _ground_image(turned, _stripe(1.5, 0.45, 4.0, 18.0) | _stripe(-2.0, 0.3, 2.0, 25.0), seed=3)
+    layer = PaintObserver(GRID)(image, turned, simple_camera)
+    np.testing.assert_array_equal(layer, _whole_band(image, turned, simple_camera))
+    assert (layer != NO_EVIDENCE).sum() > 2_000
