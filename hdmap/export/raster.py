@@ -92,20 +92,26 @@ class MapRaster:
             if not np.isfinite(tile.sums).all():
                 # Fuser.add refuses such frames; a state saved before it did may hold them.
                 raise FormatError(f"map tile {(tx, ty)} holds NaN or infinite sums; rebuild the map")
-            r0, c0 = (ty1 - ty) * n, (tx - tx0) * n
-            block = (slice(r0, r0 + n), slice(c0, c0 + n))
             seen = enough_evidence(tile.weight, tile.count, config)
-            lo = np.clip(tile.logodds, -config.clamp, config.clamp) + prior
+            # Only the box of the cells with enough evidence is converted: the rest stays
+            # unobserved (NaN, count 0), and a tile at the edge of the drive holds a sliver.
+            rows, cols = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
+            if not len(rows):
+                continue
+            box = (slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))
+            sums, seen = tile.sums[box], seen[box]
+            lo = np.clip(sums[:, :, :c], -config.clamp, config.clamp) + prior
             p = (1.0 / (1.0 + np.exp(-lo))).astype(np.float32)
             if dynamic:
                 # A vehicle stays on the map where the latest view still shows it and the
                 # weighted mean of all views agrees (see hdmap.mapping.fusion).
-                c = len(tiled_map.classes)
-                mean = tile.sums[:, :, c + 1:] / np.maximum(tile.weight, 1e-6)[:, :, None]
-                p[:, :, dynamic] = np.minimum(tile.latest, mean)
+                mean = sums[:, :, c + 1:] / np.maximum(sums[:, :, c], 1e-6)[:, :, None]
+                p[:, :, dynamic] = np.minimum(tile.latest[box], mean)
             p[~seen] = np.nan
+            r0, c0 = (ty1 - ty) * n + box[0].start, (tx - tx0) * n + box[1].start
+            block = (slice(r0, r0 + p.shape[0]), slice(c0, c0 + p.shape[1]))
             probs[(slice(None), *block)] = p.transpose(2, 0, 1)
-            count[block] = np.where(seen, tile.count, 0)
+            count[block] = np.where(seen, tile.count[box], 0)
         if not count.any():
             raise FormatError(no_evidence_message(tiled_map, config))
         left = tx0 * tiled_map.tile_m

@@ -458,3 +458,64 @@ def test_a_cameras_reliability_weights_its_evidence_not_its_coverage():
 def test_bad_camera_weights_are_refused(weights):
     with pytest.raises(ConfigError, match="camera_weights.a"):
         FusionConfig(camera_weights=weights)
+
+
+def test_views_taking_turns_fuse_bit_for_bit_as_views_set_up_afresh():
+    # A ring's cameras take turns: the fuser keeps each view's layer buffers rather than
+    # setting them up again at every switch, and the map is the one of a fresh fuser for
+    # every frame (fresh buffers) on the same map, to the last bit.
+    classes = ("drivable", "vehicle", "lane_white", "ped_crossing", "image_paint")
+    rng = np.random.default_rng(3)
+    full = GRID.visibility_mask(CAMERA)
+    part = full.copy()
+    part[:, :110] = False
+    frames = [(rng.random((len(classes), *GRID.shape), dtype=np.float32), (full, part)[i % 2],
+               cam_pose(0.3 * i, 2.0 * i, 0.5 * i), i // 2 * 10**8, ("ring_front_center", "ring_side_right")[i % 2])
+              for i in range(8)]
+    kept = Fuser.new_map(classes, FusionConfig())
+    for frame in frames:
+        kept.add(*frame)
+    afresh = Fuser.new_map(classes, FusionConfig())
+    for frame in frames:
+        Fuser(afresh.map, FusionConfig()).add(*frame)
+    assert kept.map.tiles.keys() == afresh.map.tiles.keys()
+    for key, tile in kept.map.tiles.items():
+        for name, array in tile.arrays().items():
+            np.testing.assert_array_equal(array, afresh.map.tiles[key].arrays()[name], err_msg=f"{key} {name}")
+
+
+def _whole_tiles_raster(tiled_map: TiledMap, config: FusionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(probabilities, count) of `MapRaster.from_map` (uncropped) computed over every cell
+    of every tile: the reference for its conversion of the observed cells' boxes only."""
+    tx0, ty0, tx1, ty1 = tiled_map.bounds_tiles()
+    n, c = tiled_map.tile_px, len(tiled_map.classes)
+    probs = np.full((c, (ty1 - ty0 + 1) * n, (tx1 - tx0 + 1) * n), np.nan, np.float32)
+    count = np.zeros(probs.shape[1:], np.int32)
+    prior = np.log(np.float32(tiled_map.priors) / (1 - np.float32(tiled_map.priors)), dtype=np.float32)
+    for (tx, ty), tile in tiled_map.tiles.items():
+        block = (slice((ty1 - ty) * n, (ty1 - ty + 1) * n), slice((tx - tx0) * n, (tx - tx0 + 1) * n))
+        seen = enough_evidence(tile.weight, tile.count, config)
+        p = (1.0 / (1.0 + np.exp(-(np.clip(tile.logodds, -config.clamp, config.clamp) + prior)))).astype(np.float32)
+        mean = tile.sums[:, :, c + 1:] / np.maximum(tile.weight, 1e-6)[:, :, None]
+        p[:, :, tiled_map.dynamic_index] = np.minimum(tile.latest, mean)
+        p[~seen] = np.nan
+        probs[(slice(None), *block)] = p.transpose(2, 0, 1)
+        count[block] = np.where(seen, tile.count, 0)
+    return probs, count
+
+
+def test_the_export_converts_the_observed_cells_boxes_as_it_would_whole_tiles():
+    # Frames near tile corners leave tiles seen over a sliver, and one tile seen only by
+    # far glimpses (no cell with enough evidence): every cell comes out as over whole tiles.
+    config = FusionConfig(tile_px=64)
+    fuser = Fuser.new_map(CLASSES, config)
+    rng = np.random.default_rng(5)
+    for i in range(6):
+        fuser.add(rng.random((2, *GRID.shape), dtype=np.float32), GRID.visibility_mask(CAMERA),
+                  cam_pose(rng.uniform(-np.pi, np.pi), *rng.uniform(-8, 8, 2) + 64 * config.resolution_m), i)
+    assert any(not enough_evidence(t.weight, t.count, config).all() for t in fuser.map.tiles.values())
+    raster = MapRaster.from_map(fuser.map, config, crop=False)
+    probs, count = _whole_tiles_raster(fuser.map, config)
+    np.testing.assert_array_equal(raster.probabilities, probs)
+    np.testing.assert_array_equal(raster.count, count)
+    assert raster.observed.sum() > 50_000
