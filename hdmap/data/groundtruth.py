@@ -247,6 +247,9 @@ class GroundTruthRasterizer:
         self._reach_m = float(np.linalg.norm(ego[:, :2], axis=1).max())
         # City-frame shapes of the lane and crossing classes, made once per vector map.
         self._shapes: tuple[int, dict[str, tuple[list[shapely.Geometry], np.ndarray]]] | None = None
+        # The drivable areas' (lo, hi) x/y bounding boxes, (N, 2) each, once per vector map
+        # (held: an id could be reused by a later map).
+        self._area_bounds: tuple[VectorMap, np.ndarray, np.ndarray] | None = None
 
     def _map_shapes(self, vector_map: VectorMap, name: str) -> tuple[list[shapely.Geometry], np.ndarray]:
         if self._shapes is None or self._shapes[0] != id(vector_map):
@@ -296,17 +299,20 @@ class GroundTruthRasterizer:
         return raster.astype(bool)
 
     def drivable_polygons_ego(self, vector_map: VectorMap, city_SE3_ego: SE3) -> list[np.ndarray]:  # noqa: N803
-        ego_SE3_city = city_SE3_ego.inverse()
+        """The drivable areas whose bounding box is within reach of the grid, in the ego
+        frame (x/y), in the map's order."""
+        areas = vector_map.drivable_areas
+        if self._area_bounds is None or self._area_bounds[0] is not vector_map:
+            # Every frame tests every area of the log: their boxes, once, one array.
+            boxes = [(a[:, :2].min(0), a[:, :2].max(0)) if len(a) else (np.full(2, np.inf), np.full(2, -np.inf))
+                     for a in areas]
+            self._area_bounds = (vector_map, np.array([b[0] for b in boxes]).reshape(-1, 2),
+                                 np.array([b[1] for b in boxes]).reshape(-1, 2))
+        _, lo, hi = self._area_bounds
         centre = city_SE3_ego.translation[:2]
-        out = []
-        for area in vector_map.drivable_areas:
-            xy = area[:, :2]
-            lo, hi = xy.min(0), xy.max(0)
-            # Skip polygons whose bounding box is out of reach of the grid.
-            if (np.maximum(lo - centre, 0) ** 2 + np.maximum(centre - hi, 0) ** 2).sum() > self._reach_m ** 2:
-                continue
-            out.append(ego_SE3_city.transform_points(area)[:, :2])
-        return out
+        gap = (np.maximum(lo - centre, 0) ** 2 + np.maximum(centre - hi, 0) ** 2).sum(axis=1)
+        ego_SE3_city = city_SE3_ego.inverse()
+        return [ego_SE3_city.transform_points(areas[i])[:, :2] for i in np.flatnonzero(~(gap > self._reach_m ** 2))]
 
     def __call__(self, city_SE3_ego: SE3, vector_map: VectorMap | None,  # noqa: N803
                  cuboids_ego: Cuboids | None) -> BevLabels:

@@ -166,3 +166,15 @@ def test_real_log_vehicles_stand_on_the_road(rasterizer, av2_log, av2_trajectory
     vehicles, drivable = labels.masks[1], labels.masks[0]
     assert vehicles.sum() > 500
     assert (vehicles & drivable).sum() > 0.9 * vehicles.sum()
+
+
+def test_the_areas_in_reach_come_in_the_maps_order_and_an_empty_one_is_skipped(rasterizer, av2_camera):
+    square = bev_square_in_ego(av2_camera, 9.0, 11.0, -1.0, 1.0)
+    vm = VectorMap([square + [500.0, 0.0, 0.0], square, np.zeros((0, 3)), square + [1.0, 0.0, 0.0]])
+    polygons = rasterizer.drivable_polygons_ego(vm, SE3.identity())
+    assert len(polygons) == 2
+    np.testing.assert_allclose(polygons[0], square[:, :2])
+    np.testing.assert_allclose(polygons[1], square[:, :2] + [1.0, 0.0])
+    # The areas' boxes are kept per map: another map is tested against its own.
+    assert rasterizer.drivable_polygons_ego(VectorMap([square + [500.0, 0.0, 0.0]]), SE3.identity()) == []
+    assert len(rasterizer.drivable_polygons_ego(vm, SE3.from_yaw(0.0, [499.0, 0.0, 0.0]))) == 1
