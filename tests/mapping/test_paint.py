@@ -101,9 +101,11 @@ def test_only_networks_with_lane_lines_get_the_layer():
     assert not reads_image_paint(("drivable", "vehicle"))
 
 
-def _whole_band(image, camera, bev_camera, config=PaintConfig()) -> np.ndarray:
-    """The layer as the module docstring describes it, every cell of the band within reach
-    warped and filtered (what the observer's box around the seen cells must give)."""
+def _whole_band(image, camera, bev_camera) -> np.ndarray:
+    """The layer as the module docstring describes it (default settings), every cell of the
+    band within reach warped and filtered (what the observer's box around the seen cells
+    must give)."""
+    config = PaintConfig()
     row0 = int(round(GRID.rows - config.reach_m / GRID.cell_forward_m))
     window = int(round(config.background_m / GRID.cell_lateral_m)) | 1
     shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, row0], [0.0, 0.0, 1.0]])
