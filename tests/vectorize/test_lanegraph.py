@@ -272,7 +272,8 @@ def test_a_build_of_a_simulated_log_writes_its_lane_graph(sim_log, tmp_path):
     centerlines = [f for f in json.loads((out / "vectors.geojson").read_text())["features"]
                    if f["properties"]["class"] == "lane_centerline"]
     assert {f["properties"]["lanelet_id"] for f in centerlines} == {ll.id for ll in roads}
-    # Against the simulated world's own lanes (which have no successors: links go unscored).
+    # Against the simulated world's own lanes (a painted lane runs a whole road, longer than the
+    # lanelets that find it: none matches, so links go unscored; docs/lane-graph.md, Measured).
     score = summary["score"]
     assert score["centerline"]["f1"] >= 0.8 and score["links"]["truth"] == 0
     assert summary["route"] is not None and summary["direction_rules"].get("ego", 0) >= 1
