@@ -33,10 +33,12 @@ types, so nothing this module adds or moves is painted.
 from __future__ import annotations
 
 from dataclasses import replace
+from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
 import shapely
+from scipy.spatial import cKDTree
 from shapely.ops import unary_union
 
 from hdmap.data.records import LaneSegment
@@ -109,23 +111,23 @@ def _successors(lanes: list[LaneSegment]) -> list[LaneSegment]:
     starts = np.array([[*_xy(la.left_boundary_m)[0], *_xy(la.right_boundary_m)[0]] for la in lanes])
     heading_end = np.array([_lane_direction(la, True) for la in lanes])
     heading_start = np.array([_lane_direction(la, False) for la in lanes])
-    zero_starts = np.flatnonzero(np.linalg.norm(starts[:, :2] - starts[:, 2:], axis=1) < ZERO_WIDTH_M)
+    # Candidates: starts with a bound's start point near one of the end's bound end points.
+    tree = cKDTree(np.vstack([starts[:, :2], starts[:, 2:]]))
+    near = [set(tree.query_ball_point(ends[i, :2], MATCH_M)) | set(tree.query_ball_point(ends[i, 2:], MATCH_M))
+            for i in range(len(lanes))]
+    zero_end = np.linalg.norm(ends[:, :2] - ends[:, 2:], axis=1) < ZERO_WIDTH_M
+    zero_start = np.linalg.norm(starts[:, :2] - starts[:, 2:], axis=1) < ZERO_WIDTH_M
     out = []
     for i, la in enumerate(lanes):
-        e = ends[i]
-        along = heading_start @ heading_end[i] > np.cos(np.radians(TURN_DEG))
-        gap_left = np.linalg.norm(starts[:, :2] - e[:2], axis=1)
-        gap_right = np.linalg.norm(starts[:, 2:] - e[2:], axis=1)
-        found = set(np.flatnonzero((gap_left < MATCH_M) & (gap_right < MATCH_M) & along))
-        if np.linalg.norm(e[:2] - e[2:]) < ZERO_WIDTH_M:   # a merge: into the lane whose bound ends here
-            touch = (gap_left < MATCH_M) | (np.linalg.norm(starts[:, 2:] - e[:2], axis=1) < MATCH_M)
-            found |= set(np.flatnonzero(touch & along))
-        for j in zero_starts:
-            # a split: a lane beginning with no width continues the lane whose bound ends there
-            p = starts[j, :2]
-            if along[j] and (np.linalg.norm(e[:2] - p) < MATCH_M or np.linalg.norm(e[2:] - p) < MATCH_M):
-                found.add(int(j))
-        found.discard(i)
+        e, found = ends[i], set()
+        for j in {k % len(lanes) for k in near[i]} - {i}:
+            if heading_start[j] @ heading_end[i] <= np.cos(np.radians(TURN_DEG)):
+                continue
+            both = np.linalg.norm(starts[j, :2] - e[:2]) < MATCH_M and np.linalg.norm(starts[j, 2:] - e[2:]) < MATCH_M
+            # A lane ending without width merges into the lane whose bound ends there; a lane
+            # beginning without width splits from the lane whose bound ends there.
+            if both or zero_end[i] or zero_start[j]:
+                found.add(j)
         out.append(replace(la, successors=tuple(sorted(lanes[j].id for j in found))))
     return out
 
@@ -269,8 +271,8 @@ def _connector(lane_id: int, a: LaneSegment, b: LaneSegment, area) -> LaneSegmen
 
 
 def _curve(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.ndarray, n: int, k: float = 2 / 3) -> np.ndarray:
-    """(n, 2) points (n >= 4) of a cubic Bezier from `p0` leaving along `d0` to `p1` arriving along `d1`
-    (its ends exactly `p0` and `p1`).
+    """(n, 2) points (n >= 4) of a cubic Bezier from `p0` leaving along `d0` to `p1` arriving
+    along `d1` (its ends exactly `p0` and `p1`).
 
     Where the two lines meet ahead of `p0` and behind `p1`, at `q`, the handles reach `k`
     of the way to `q` (2/3: the quadratic curve with control point `q`, which stays in the
@@ -278,15 +280,24 @@ def _curve(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.ndarray, n: in
     lane shifted sideways) they are `k / 2` of the chord.
     """
     chord = float(np.linalg.norm(p1 - p0))
-    m = np.column_stack([d0, d1])
-    c0, c1 = p0 + k / 2 * chord * d0, p1 - k / 2 * chord * d1
-    if abs(np.linalg.det(m)) > 0.05:
-        a, b = np.linalg.solve(m, p1 - p0)
+    h0 = h1 = k / 2 * chord
+    det = d0[0] * d1[1] - d0[1] * d1[0]
+    if abs(det) > 0.05:   # p0 + a d0 = p1 - b d1
+        r = p1 - p0
+        a, b = (r[0] * d1[1] - r[1] * d1[0]) / det, (d0[0] * r[1] - d0[1] * r[0]) / det
         if 0 < a < 2 * chord and 0 < b < 2 * chord:
             # (a tenth of the chord at least: a handle of nothing leaves the end's direction open)
-            c0, c1 = p0 + max(k * a, chord / 10) * d0, p1 - max(k * b, chord / 10) * d1
-    # Two points close to the ends as well: the first and last pieces run along the lanes joined.
-    t = np.unique(np.concatenate([np.linspace(0.0, 1.0, n - 2), [0.01, 0.99]]))[:, None]
-    out = (1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * c0 + 3 * (1 - t) * t**2 * c1 + t**3 * p1
+            h0, h1 = max(k * a, chord / 10), max(k * b, chord / 10)
+    out = _bernstein(n) @ np.stack([p0, p0 + h0 * d0, p1 - h1 * d1, p1])
     out[0], out[-1] = p0, p1
+    return out
+
+
+@lru_cache(maxsize=128)
+def _bernstein(n: int) -> np.ndarray:
+    """(n, 4) cubic Bernstein weights at n parameters from 0 to 1, two of them close to the
+    ends as well: the first and last pieces run along the lanes joined."""
+    t = np.unique(np.concatenate([np.linspace(0.0, 1.0, n - 2), [0.01, 0.99]]))[:, None]
+    out = np.hstack([(1 - t) ** 3, 3 * (1 - t) ** 2 * t, 3 * (1 - t) * t**2, t**3])
+    out.setflags(write=False)
     return out
