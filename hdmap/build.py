@@ -45,7 +45,11 @@ from hdmap.shipped import MAP_WEIGHTS, resolve_weights
 log = logging.getLogger(__name__)
 
 STATE_DIR = "map_state"
-PIPELINE_DEPTH = 4  # frames queued between reader, network and writer
+# Moments queued between reader, network and writer. In moments, not views: the network
+# takes a whole moment at once, and with queues shorter than a ring's seven views the
+# reader could not finish the next moment while the network ran, nor the network's thread
+# hand over a moment without waiting on the writer (docs/performance.md).
+PIPELINE_DEPTH = 4
 CUDA_BATCH = 8  # frames per network call on a GPU, where batches pay (on 2 CPU cores they do not)
 
 
@@ -404,11 +408,12 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
                 yield frame, labels.masks.astype(np.float32), labels.visible, frame.city_SE3_cam
 
     writer: Worker[tuple[CameraFrame, np.ndarray, np.ndarray, SE3]] | None = None
-    reader = prefetch(_timed(inputs(), timings, "read"), depth=PIPELINE_DEPTH)
+    depth = PIPELINE_DEPTH * len(sequence.cameras)      # in views
+    reader = prefetch(_timed(inputs(), timings, "read"), depth=depth)
     results = None
     loop_start = time.perf_counter()
     try:
-        writer = Worker(write, depth=PIPELINE_DEPTH)
+        writer = Worker(write, depth=depth)
         stream = _timed(reader, timings, "wait_input")
         size = predictor.batch_size if predictor is not None else 1
         streams = predictor.streams if predictor is not None else 1
