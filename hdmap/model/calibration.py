@@ -31,12 +31,14 @@ Two rules keep the fit from moving what it should not (`calibrated_classes`, `MI
 
 Per camera, an extra offset per class may follow (`CAMERA_OFFSETS_KEY`: `hdmap model
 calibrate --per-camera`). The network has mostly seen front-camera views; the views of the
-other ring cameras, resampled into its input camera, are biased differently (vehicles
-overstated more on side views). The extras are fitted with the same grid and rules on
-each camera's views alone, on top of the class offsets, which stay as they are (a front
-camera whose extra is 0 gives what it gave). They cannot be folded into the head, which
-every camera shares: the predictor subtracts each view's extras from its logits before
-the sigmoid, in the network's graph of either backend (`view_offsets`, hdmap.backends).
+other ring cameras, resampled into its input camera, are biased differently (the shipped
+weights understate vehicles and road on side and rear views). The extras are fitted with
+the same search and rules (`MIN_GAIN`, painted classes 0) on each camera's views alone,
+on a grid reaching as far below 0 as above (`CAMERA_OFFSET_GRID`), on top of the class
+offsets, which stay as they are (a camera whose extra is 0 gives what it gave). They
+cannot be folded into the head, which every camera shares: the predictor subtracts each
+view's extras from its logits before the sigmoid, in the network's graph of either
+backend (`view_offsets`, hdmap.backends).
 
 Everything downstream reads the offset network: masks, the fused map (its priors are
 relative to the network's output), vectors and pictures. Training (`--init`) starts from
@@ -59,6 +61,9 @@ from hdmap.mapping.fusion import PAINT_PRIORS
 OFFSETS_KEY = "logit_offsets"  # where a checkpoint keeps {class: offset}
 CAMERA_OFFSETS_KEY = "camera_logit_offsets"  # {camera: {class: extra offset}}, after OFFSETS_KEY's
 OFFSET_GRID = tuple(np.round(np.arange(-1.0, 3.001, 0.25), 2).tolist())
+# A camera's extra goes either way: the ring tuning worlds' side and rear views of the
+# shipped weights understate vehicles and road (best extras -0.5 to below -1; the front +0).
+CAMERA_OFFSET_GRID = tuple(np.round(np.arange(-3.0, 3.001, 0.25), 2).tolist())
 MIN_GAIN = 0.005  # IoU an offset must buy
 
 
@@ -211,12 +216,14 @@ def fit_offsets(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], cla
 
 
 def fit_camera_offsets(views: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]], classes: tuple[str, ...],
-                       current: dict[str, dict[str, float]] | None = None, grid: tuple[float, ...] = OFFSET_GRID,
+                       current: dict[str, dict[str, float]] | None = None,
+                       grid: tuple[float, ...] = CAMERA_OFFSET_GRID,
                        min_gain: float = MIN_GAIN, only: tuple[str, ...] | None = None
                        ) -> tuple[dict[str, dict[str, float]], dict[str, Any]]:
     """`fit_offsets` for each camera on its own views ((camera, probabilities, masks,
     valid)): per camera of `views`, its extra offsets added to `current[camera]` (those the
-    predictions were made with, on top of the network's class offsets).
+    predictions were made with, on top of the network's class offsets). The default grid
+    reaches as far below 0 as above (`CAMERA_OFFSET_GRID`).
 
     Returns:
         ({camera: {class: offset}}, {"frames": views, "cameras": {camera: fit_offsets' report}}).
