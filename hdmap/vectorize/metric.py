@@ -394,7 +394,8 @@ def _lane_sums(preds: list[Instance], truths: list[Instance], classes: tuple[str
 LANE_THRESHOLD_M = 1.0
 LANE_HEADING_DEG = 30.0
 LANE_SPACING_M = 0.25
-LANE_MATCH_SHARE = 0.5   # a truth lane is matched to the lanelet covering this share of it
+LANE_MATCH_SHARE = 0.5   # a truth lane's piece is matched to the lanelet covering this share of it
+LANE_PIECE_M = 10.0      # truth lanes are matched in pieces this long at most (simulated lanes run a whole road)
 LANE_TYPES = ("VEHICLE", "BUS")
 
 
@@ -473,17 +474,19 @@ def lane_graph_score(predicted: list[LaneCurve], truth: list[LaneCurve], region:
       point is found when the other side has one within `LANE_THRESHOLD_M` whose heading is
       within `LANE_HEADING_DEG`. Precision: the predicted points found; recall: the truth
       points found; F1 of the two.
-    - Matches: a truth lane is matched to the predicted lanelet that finds the most of its
-      points, if that is at least `LANE_MATCH_SHARE` of them (several truth lanes may match
-      one lanelet: its lanes are longer than Argoverse 2's segments).
-    - Successor links between matched truth lanes a -> b: recalled when the lanelet of b is
-      that of a, follows it, or follows a lanelet without a match that follows it (a
-      junction lanelet the truth splits otherwise). Predicted links between matched lanelets
-      p -> q: correct when a truth lane of q is a truth lane of p or follows one (or follows
-      a lane without a match that follows one).
+    - Matches: each truth lane is cut into pieces of at most `LANE_PIECE_M` (a simulated
+      lane runs a whole road, longer than any lanelet cut at the road's cross-sections); a
+      piece is matched to the predicted lanelet that finds the most of its points, if that
+      is at least `LANE_MATCH_SHARE` of them (several pieces may match one lanelet).
+    - Successor links of the truth a -> b, between the last piece of a and the first of b,
+      both matched: recalled when the lanelet of b's piece is that of a's, follows it, or
+      follows a lanelet without a match that follows it (a junction lanelet the truth splits
+      otherwise). Predicted links between matched lanelets p -> q: correct when a piece of q
+      is a piece of p or follows one (the next piece of its lane, or the first of a
+      successor lane), or follows a piece without a match that follows one.
     - TOP_ll (OpenLane-V2's lane-lane topology score) on the same matches: per matched
       lanelet, the average precision of its predicted successors against the truth's (the
-      lanelets of the truth successors of its lanes); every predicted link has confidence 1,
+      lanelets of the pieces that follow its pieces); every predicted link has confidence 1,
       so a lanelet's AP is its precision times its recall; lanelets with neither predicted nor
       true successors are left out; the mean over lanelets.
 
@@ -500,27 +503,32 @@ def lane_graph_score(predicted: list[LaneCurve], truth: list[LaneCurve], region:
     recall = float(t_hit.mean()) if len(t_hit) else None
     f1 = (2 * precision * recall / (precision + recall) if precision is not None and recall is not None
           and precision + recall > 0 else (0.0 if precision is not None and recall is not None else None))
-    # Matches: truth lane index -> predicted lane index.
+    # Matches: truth piece index -> predicted lane index.
+    pieces, piece_succ, first, last = _truth_pieces(truth, t_idx)
     match: dict[int, int] = {}
-    for k in range(len(truth)):
-        rows = t_which[t_idx == k]
+    for k, rows_of in enumerate(pieces):
+        rows = t_which[rows_of]
         if not len(rows) or not predicted:      # no point of it, or no predicted lane to match
             continue
         counts = rows.sum(axis=0)
-        best = int(np.argmax(counts))
+        # Ties (lanes that split share their first metres) go to the lanelet finding more of the whole lane.
+        whole = t_which[t_idx == t_idx[rows_of[0]]].sum(axis=0)
+        best = int(np.argmax(counts + whole / (len(t_idx) + 1.0)))
         if counts[best] >= LANE_MATCH_SHARE * len(rows):
             match[k] = best
     t_index = {c.id: k for k, c in enumerate(truth)}
     p_index = {c.id: k for k, c in enumerate(predicted)}
     p_succ = [{p_index[j] for j in c.successors if j in p_index} for c in predicted]
-    t_succ = [{t_index[j] for j in c.successors if j in t_index} for c in truth]
+    t_succ = piece_succ
     p_matched = set(match.values())
 
     def reaches(graph: list[set[int]], matched: set[int], a: int, b: int) -> bool:
         # a == b, a -> b, or a -> x -> b through an x without a match.
         return a == b or b in graph[a] or any(b in graph[x] for x in graph[a] if x not in matched)
 
-    truth_links = [(a, b) for a in match for b in t_succ[a] if b in match]
+    # The truth's own links, from the last piece of a lane to the first of its successor.
+    truth_links = [(last[a], first[t_index[j]]) for a, c in enumerate(truth) for j in c.successors
+                   if j in t_index and last[a] in match and first[t_index[j]] in match]
     found = sum(reaches(p_succ, p_matched, match[a], match[b]) for a, b in truth_links)
     by_lanelet: dict[int, set[int]] = {}
     for a, p in match.items():
@@ -539,11 +547,37 @@ def lane_graph_score(predicted: list[LaneCurve], truth: list[LaneCurve], region:
     return {"centerline": {"precision": precision, "recall": recall, "f1": f1,
                            "predicted_m": round(len(p_pts) * LANE_SPACING_M, 1),
                            "truth_m": round(len(t_pts) * LANE_SPACING_M, 1)},
-            "truth_lanes": int(len(np.unique(t_idx))), "matched_lanes": len(match),
+            "truth_lanes": int(len(np.unique(t_idx))),
+            "matched_lanes": len({int(t_idx[pieces[k][0]]) for k in match}), "matched_pieces": len(match),
             "links": {"truth": len(truth_links), "recall": found / len(truth_links) if truth_links else None,
                       "predicted": len(pred_links), "precision": correct / len(pred_links) if pred_links else None},
             "top_ll": float(np.mean(aps)) if aps else None,
             "threshold_m": LANE_THRESHOLD_M, "heading_deg": LANE_HEADING_DEG}
+
+
+def _truth_pieces(truth: list[LaneCurve], t_idx: np.ndarray
+                  ) -> tuple[list[np.ndarray], list[set[int]], list[int], list[int]]:
+    """The truth lanes' sampled points (`t_idx`: the lane of each) cut into pieces of at most
+    `LANE_PIECE_M` along each lane, for matching: (the sample indices of each piece, each
+    piece's successors (the next piece of its lane, or the first pieces of the lane's
+    successors), the first and the last piece of each lane (-1 for a lane without samples)).
+    A lane without samples in the region still links its predecessors to its successors
+    through one empty piece."""
+    index = {c.id: k for k, c in enumerate(truth)}
+    pieces: list[np.ndarray] = []
+    first, last = [], []
+    for k in range(len(truth)):
+        rows = np.flatnonzero(t_idx == k)
+        n = max(int(np.ceil((len(rows) - 1) * LANE_SPACING_M / LANE_PIECE_M - 1e-9)), 1)
+        first.append(len(pieces))
+        pieces += list(np.array_split(rows, n))
+        last.append(len(pieces) - 1)
+    succ: list[set[int]] = [set() for _ in pieces]
+    for k, c in enumerate(truth):
+        for p in range(first[k], last[k]):
+            succ[p].add(p + 1)
+        succ[last[k]] |= {first[index[j]] for j in c.successors if j in index}
+    return pieces, succ, first, last
 
 
 def _successors_beyond(graph: list[set[int]], matched: set[int], a: int) -> set[int]:

@@ -50,6 +50,22 @@ def test_links_within_one_lanelet_or_through_an_unmatched_one_are_found():
     assert score["links"]["recall"] == 1.0 and score["links"]["precision"] == 1.0 and score["top_ll"] == 1.0
 
 
+def test_a_long_truth_lane_is_matched_in_pieces():
+    # A simulated lane runs the whole road (60 m), the graph cuts it at cross-sections.
+    truth = [straight(1, 0, 60, successors=(2,)), straight(2, 60, 80)]
+    pred = [straight(7, 0, 20, successors=(8,)), straight(8, 20, 40, successors=(9,)), straight(9, 40, 80)]
+    score = lane_graph_score(pred, truth)
+    assert score["matched_lanes"] == 2 and score["matched_pieces"] == 8
+    assert score["links"] == {"truth": 1, "recall": 1.0, "predicted": 2, "precision": 1.0}
+    # The link 1 -> 2 lost: the lanelet at the end of lane 1 leads nowhere.
+    cut = [straight(7, 0, 20, successors=(8,)), straight(8, 20, 60), straight(9, 60, 80)]
+    score = lane_graph_score(cut, truth)
+    assert score["links"]["recall"] == 0.0 and score["links"]["precision"] == 1.0
+    # A predicted link backwards along the lane is wrong.
+    back = [straight(7, 0, 20), straight(8, 20, 40, successors=(7,)), straight(9, 40, 80)]
+    assert lane_graph_score(back, truth)["links"]["precision"] == 0.0
+
+
 def test_a_wrong_link_costs_precision_and_top_ll():
     pred = [straight(7, 0, 30, successors=(8,)), straight(8, 30, 60), straight(9, 60, 90, successors=(7,))]
     score = lane_graph_score(pred, TRUTH)
