@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -216,18 +215,6 @@ class _View:
     reliability: float = 1.0
 
 
-MAX_VIEW_LAYERS = 16  # views whose layer buffers a fuser keeps: a rig's cameras (seven for the ring), a few more
-
-
-class _Layers(NamedTuple):
-    """A fuser's buffers for the frames of one view: the interleaved layer `groups` and
-    the windows' packed maths (`clipped`, `logit`), (C, cells) each."""
-
-    groups: list[np.ndarray]
-    clipped: np.ndarray
-    logit: np.ndarray
-
-
 class Fuser:
     """Adds frames to a map. `add` is the only writer of map tiles during a build."""
 
@@ -242,16 +229,13 @@ class Fuser:
         self._dynamic = tiled_map.dynamic_index
         self._views: dict[bytes, _View] = views if views is not None else {}
         self._view: _View | None = None      # the view `_groups` and the window buffers are for
+        self._clipped = self._logit = np.empty((0, 0), np.float32)    # the windows' maths, packed
         c, d = len(tiled_map.classes), len(self._dynamic)
         # The layers `Tile.sums` adds, interleaved in groups of at most 4 channels (what one
         # cv2.warpAffine resamples). Reused, so they stay in cache for the warp: cv2.merge
-        # writes past the cache, and resampling its output took three times as long. One set
-        # per view (`_layers`): a ring's views take turns, and setting the groups up again
-        # for each (zeros, the weight channel) cost a tenth of a view's fusion.
-        self._group_sizes = [min(4, c + 1 + d - k) for k in range(0, c + 1 + d, 4)]
-        self._layers: dict[_View, _Layers] = {}
-        self._groups: list[np.ndarray] = []
-        self._clipped = self._logit = np.empty((0, 0), np.float32)    # the windows' maths, packed
+        # writes past the cache, and resampling its output took three times as long.
+        sizes = [min(4, c + 1 + d - k) for k in range(0, c + 1 + d, 4)]
+        self._groups = [np.zeros((*self.grid.shape, k), np.float32) for k in sizes]
         self._capacity = 0                   # cells of the per-frame scratch below, grown on demand
         self._warped: list[np.ndarray] = []
         self._w = self._inverse_w = self._p = np.empty(0, np.float32)
@@ -280,17 +264,12 @@ class Fuser:
         view = self._views.get(key)
         if view is None:
             view = self._views[key] = self._new_view(np.array(visible, bool), reliability)
-        layers = self._layers.get(view)
-        if layers is None:
-            if len(self._layers) >= MAX_VIEW_LAYERS:
-                self._layers.clear()
-            # Cells outside the windows stay zero; the weight channel is the same every frame.
-            c = len(self.map.classes)
-            groups = [np.zeros((*self.grid.shape, k), np.float32) for k in self._group_sizes]
-            groups[c // 4][:, :, c % 4] = view.weight
-            layers = self._layers[view] = _Layers(groups, np.empty((c, view.cells), np.float32),
-                                                  np.empty((c, view.cells), np.float32))
-        self._groups, self._clipped, self._logit = layers
+        # Cells outside the window stay zero; the weight channel is the same every frame.
+        c = len(self.map.classes)
+        for group in self._groups:
+            group.fill(0.0)
+        self._groups[c // 4][:, :, c % 4] = view.weight
+        self._clipped, self._logit = np.empty((c, view.cells), np.float32), np.empty((c, view.cells), np.float32)
         self._view = view
         return view
 

@@ -461,9 +461,9 @@ def test_bad_camera_weights_are_refused(weights):
 
 
 def test_views_taking_turns_fuse_bit_for_bit_as_views_set_up_afresh():
-    # A ring's cameras take turns: the fuser keeps each view's layer buffers rather than
-    # setting them up again at every switch, and the map is the one of a fresh fuser for
-    # every frame (fresh buffers) on the same map, to the last bit.
+    # A ring's cameras take turns through one fuser's reused layer buffers: nothing of one
+    # view stays in them for the next, the map is that of a fresh fuser for every frame
+    # (fresh buffers) on the same map, to the last bit.
     classes = ("drivable", "vehicle", "lane_white", "ped_crossing", "image_paint")
     rng = np.random.default_rng(3)
     full = GRID.visibility_mask(CAMERA)
