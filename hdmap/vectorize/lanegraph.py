@@ -10,7 +10,9 @@ successors, neighbours and the junction lanes that join them (city metres).
   run of samples with one neighbour is a strip: a lane between two boundaries, as wide as
   the rays measured. Two boundaries with nothing between, wider apart than one lane and at
   most two (two road edges: at most `2 * MAX_EDGE_WIDTH_M`) for `WIDE_RUN_M`, hold two
-  unmarked lanes: a virtual line down their middle parts them.
+  unmarked lanes: a virtual line down their middle parts them. With the map's drivable
+  area, a strip whose middle is off the road where observed (`_on_road`: across a raised
+  median, between its kerbs or from a line along it to the far kerb) is no lane.
 - Observed area: where one boundary of a lane leaves it (ends within `BORDER_M` of its
   edge) and the other goes on, a virtual line carries the lane on beside the other, as
   wide as it was, for up to `EXTEND_M` (a camera map's lines begin and end where it looked);
@@ -26,23 +28,30 @@ successors, neighbours and the junction lanes that join them (city metres).
   drive the same way), and successive lanelets of a strip share the cut's points.
 - Driving direction, strip by strip, the first rule that applies: (1) the ego drove along
   it (poses inside it, heading within `PARALLEL_DEG`); (2) keep right of a yellow line:
-  the nearest yellow line across the road (within `ACROSS_M`, no road edge between) lies on
-  the lane's left; (3) a street without lines, parted down its middle (two unmarked lanes
-  between road edges), is two-way: the road edge on the lane's right; (4) the nearest pass
-  of the ego along the road (within `ACROSS_M`) drives it: with the ego driving both ways a
-  road without a yellow line is two-way, the lanes on each side of its middle taking the
-  pass nearer to them, driven one way its lanes (parted by white lines) run alike; (5) a
-  road edge is on the lane's right; (6) none: the lanelet is two-way (`one_way=no`).
+  the nearest yellow line across the road (within `ACROSS_M`, no road edge between but
+  within `KERB_SLACK_M` of the line: a median's yellow edge line) lies on the lane's left;
+  (3) a street without lines, parted down its middle (two unmarked lanes between road
+  edges), is two-way: the road edge on the lane's right; (4) the nearest pass of the ego
+  along the road (within `ACROSS_M`) drives it: with the ego driving both ways a road
+  without a yellow line is two-way, the lanes on each side of its middle taking the pass
+  nearer to them, driven one way its lanes (parted by white lines) run alike; (5) a road
+  edge is on the lane's right; (6) none: the lanelet is two-way (`one_way=no`). In (3) and
+  (5) a median's kerb (`_median`: across it, past the off-road ground, observed road again
+  within `MEDIAN_M`) is on the lane's left instead. Then lanes parted by a white line run
+  alike: a strip of (5) or (6) bounded by painted lines or edges takes the direction of a
+  strip beside it across a white line decided otherwise ("beside"), until none changes.
 - Connections: a lanelet end without successor (an entry) is joined to a lanelet start
   without predecessor (an exit) ahead of it, within `JUNCTION_M`, turning less than
   `MAX_TURN_DEG`, on a path no road edge crosses: per pair of arms, straight lanes each to
   the laterally nearest, `MAX_WIDTH_M` off at most (so lanes may merge or split across a
   gap), left turns from the leftmost lane to the leftmost, right turns rightmost to
-  rightmost; a junction lanelet (virtual bounds, cubic curves tangent to both lanes)
-  carries `turn_direction`. Where a lane ends beside one that goes on (a merge: the exit
-  shares a point with the entry's end), the exit's first lanelet is replaced by one
-  lanelet per lane merging into it, all ending at its end; a lane that begins beside one
-  (a split) likewise.
+  rightmost; and where the ego drove from an entry's end to the first exit it reached
+  (`_ego_crossings`: within `EGO_NEAR_M` of both, at most `EGO_JUNCTION_M` of driving, so
+  junctions wider than `JUNCTION_M` too), that pair; a junction lanelet (virtual bounds,
+  cubic curves tangent to both lanes) carries `turn_direction`. Where a lane ends beside
+  one that goes on (a merge: the exit shares a point with the entry's end), the exit's
+  first lanelet is replaced by one lanelet per lane merging into it, all ending at its
+  end; a lane that begins beside one (a split) likewise.
 """
 
 from __future__ import annotations
@@ -75,7 +84,13 @@ TURN_DEG = 30.0
 ARM_M = 15.0             # ends of one arm of a junction lie this close
 WIDE_RUN_M = 10.0        # a gap of two lanes this long gets a virtual line
 BORDER_M = 3.0           # a boundary ending this close to the observed area's edge left it
+EGO_NEAR_M = 2.5         # an ego pose this close to a lane's end passed it
+EGO_JUNCTION_M = 150.0   # the longest drive through a junction joined by the ego's pass
 EXTEND_M = 30.0          # how far a lane is carried on beyond its boundary's end
+ROAD_SAMPLES = 9         # points along a strip's middle tested for road
+KERB_SLACK_M = 0.5       # a line this close beyond a road edge is still on its near side
+MEDIAN_M = 12.0          # road again this close across a road edge: the edge is a median's
+ROAD_SHARE = 0.5         # of them (where observed) drivable, or the strip is no lane
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,7 +124,7 @@ class Lane:
         successors: ids of the lanelets that continue it.
         turn_direction: "straight", "left" or "right" for junction lanelets, else None.
         rule: which direction rule decided it ("ego", "yellow", "ego_pass", "road_edge",
-            "none", or "connection").
+            "beside", "none", or "connection").
     """
 
     id: int
@@ -493,6 +508,18 @@ def _strips(lines: list[_Line]) -> list[_Strip]:
     return strips
 
 
+def _on_road(lines: list[_Line], st: _Strip, region: shapely.Geometry,
+             drivable: Callable[[np.ndarray], np.ndarray]) -> bool:
+    """Whether the strip is road: of its middle's points (`ROAD_SAMPLES`) inside the observed
+    `region`, at least `ROAD_SHARE` are `drivable` (a strip across a raised median, between
+    its kerbs or from a line along it to the far kerb, is none; unobserved points count as
+    road: a lane carried on past the observed area)."""
+    s, t = np.linspace(st.s0, st.s1, ROAD_SAMPLES), np.linspace(st.t0, st.t1, ROAD_SAMPLES)
+    mid = (np.array([lines[st.a].at(x) for x in s]) + np.array([lines[st.b].at(x) for x in t])) / 2
+    seen = shapely.contains_xy(region, mid[:, 0], mid[:, 1])
+    return bool(np.asarray(drivable(mid), bool)[seen].sum() >= ROAD_SHARE * seen.sum())
+
+
 # --- cuts --------------------------------------------------------------------------------
 
 
@@ -581,7 +608,9 @@ def _strip_polygon(lines: list[_Line], st: _Strip) -> shapely.Polygon:
     return shapely.Polygon(np.vstack([a, b[::-1]])).buffer(0)
 
 
-def _directions(lines: list[_Line], strips: list[_Strip], ego_xy: np.ndarray, ego_h: np.ndarray) -> None:
+def _directions(lines: list[_Line], strips: list[_Strip], ego_xy: np.ndarray, ego_h: np.ndarray,
+                region: shapely.Geometry | None = None,
+                drivable: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
     cos_par = np.cos(np.radians(PARALLEL_DEG))
     edges = [ln.geom for ln in lines if ln.kind == "road_border"]
     edge_union = shapely.union_all(edges) if edges else None
@@ -611,7 +640,10 @@ def _directions(lines: list[_Line], strips: list[_Strip], ego_xy: np.ndarray, eg
                 if hit.is_empty:
                     continue
                 d = float(shapely.distance(shapely.points(centre), hit))
-                if edge_union is not None and LineString([centre, centre + sign * normal * d]).crosses(edge_union):
+                # (a yellow edge line painted on a median's kerb may lie a little beyond it)
+                short = max(d - KERB_SLACK_M, 0.0)
+                if edge_union is not None and short > 0 and LineString(
+                        [centre, centre + sign * normal * short]).crosses(edge_union):
                     continue
                 if best is None or d < best[0]:
                     best = (d, sign)
@@ -623,6 +655,9 @@ def _directions(lines: list[_Line], strips: list[_Strip], ego_xy: np.ndarray, eg
         unmarked = kinds == {"road_border", "virtual"} and not (lines[st.a].kerb or lines[st.b].kerb)
         if unmarked:
             edge_side = -st.side if lines[st.a].kind == "road_border" else st.side
+            if _median(lines[st.a] if lines[st.a].kind == "road_border" else lines[st.b], centre, edge_side * normal,
+                       region, drivable):
+                edge_side = -edge_side
             st.direction, st.rule = (-1 if edge_side > 0 else 1), "road_edge"
             continue
         # (4) the nearest parallel pass of the ego across the road
@@ -635,12 +670,70 @@ def _directions(lines: list[_Line], strips: list[_Strip], ego_xy: np.ndarray, eg
                 k = np.flatnonzero(near)[np.argmin(np.abs(across[near]))]
                 st.direction, st.rule = (1 if np.cos(ego_h[k] - ha) > 0 else -1), "ego_pass"
                 continue
-        # (5) a road edge on the lane's right
+        # (5) a road edge on the lane's right, a median's on its left
         if lines[st.a].kind == "road_border" or lines[st.b].kind == "road_border":
             edge_side = -st.side if lines[st.a].kind == "road_border" else st.side   # side of the edge, +1 left
+            if _median(lines[st.a] if lines[st.a].kind == "road_border" else lines[st.b], centre, edge_side * normal,
+                       region, drivable):
+                edge_side = -edge_side
             st.direction, st.rule = (-1 if edge_side > 0 else 1), "road_edge"
             continue
         st.direction, st.rule = 0, "none"
+    _alike_across_white_lines(lines, strips)
+
+
+def _median(edge: _Line, centre: np.ndarray, out: np.ndarray, region: shapely.Geometry | None,
+            drivable: Callable[[np.ndarray], np.ndarray] | None) -> bool:
+    """Whether the road `edge` beside a lane (its middle at `centre`, the edge lying along
+    unit vector `out` from it) is a raised median's kerb: across it, off the road, the map
+    has observed road again within `MEDIAN_M`."""
+    if region is None or drivable is None:
+        return False
+    d = float(shapely.distance(shapely.points(centre), edge.geom))
+    pts = centre + np.outer(d + np.arange(0.5, MEDIAN_M + 0.25, 0.5), out)
+    seen = shapely.contains_xy(region, pts[:, 0], pts[:, 1])
+    road = np.asarray(drivable(pts), bool) & seen
+    off = np.flatnonzero(seen & ~road)
+    return bool(len(off) and road[off[0]:].any())
+
+
+def _alike_across_white_lines(lines: list[_Line], strips: list[_Strip]) -> None:
+    """Lanes parted by a white line run alike (US markings: white parts lanes of one
+    direction): a strip whose direction came from the weak rules (a road edge on its right,
+    or none) takes that of a strip beside it across a white lane line, decided by a stronger
+    rule, until no strip changes."""
+    def along(st: _Strip, i: int) -> int:   # its direction along line i (one of its bounds)
+        return st.direction if i == st.a else st.direction * (1 if st.t1 >= st.t0 else -1)
+
+    def span(st: _Strip, i: int) -> tuple[float, float]:
+        return (st.s0, st.s1) if i == st.a else (min(st.t0, st.t1), max(st.t0, st.t1))
+
+    weak = {id(st) for st in strips if st.rule in ("road_edge", "none")
+            and "virtual" not in (lines[st.a].kind, lines[st.b].kind)}
+    changed = True
+    while changed:
+        changed = False
+        for st in strips:
+            if id(st) not in weak:
+                continue
+            for i in (st.a, st.b):
+                if lines[i].kind != "line_thin" or lines[i].color != "white":
+                    continue
+                lo, hi = span(st, i)
+                for other in strips:
+                    if other is st or id(other) in weak or other.direction == 0 or i not in (other.a, other.b):
+                        continue
+                    olo, ohi = span(other, i)
+                    if min(hi, ohi) - max(lo, olo) < MIN_LANE_M:
+                        continue
+                    want = along(other, i)
+                    st.direction = want if i == st.a else want * (1 if st.t1 >= st.t0 else -1)
+                    st.rule = "beside"
+                    weak.discard(id(st))
+                    changed = True
+                    break
+                if id(st) not in weak:
+                    break
 
 
 # --- assembly ----------------------------------------------------------------------------
@@ -733,8 +826,10 @@ def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None 
     ego_xy, ego_h = _ego_samples(trajectories or [])
     lines += _ego_lane_lines(lines, ego_xy, ego_h)
     strips = _strips(lines)
+    if region is not None and not region.is_empty and drivable is not None:
+        strips = [st for st in strips if _on_road(lines, st, region, drivable)]
     cuts = _cut_strips(lines, strips)
-    _directions(lines, strips, ego_xy, ego_h)
+    _directions(lines, strips, ego_xy, ego_h, region, drivable)
     asm = _Assembler(lines, cuts)
     lanes: list[dict] = []
     for st in strips:
@@ -757,7 +852,7 @@ def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None 
             lanes.append(lane)
             previous = lane
     _join_broken_lines(asm, lanes)
-    _connect(asm, lanes)
+    _connect(asm, lanes, ego_xy, ego_h)
     _one_lanelet_a_side(asm, [x for x in lanes if not x.get("dropped")])
     return LaneGraph(np.array(asm.nodes).reshape(-1, 2), asm.boundaries,
                      [Lane(x["id"], x["left"], x["right"], x["one_way"], tuple(x["successors"]), x["turn"], x["rule"])
@@ -822,7 +917,7 @@ def _heading(xy_from: np.ndarray, xy_to: np.ndarray) -> float:
     return float(np.arctan2(d[1], d[0]))
 
 
-def _connect(asm: _Assembler, lanes: list[dict]) -> None:
+def _connect(asm: _Assembler, lanes: list[dict], ego_xy: np.ndarray, ego_h: np.ndarray) -> None:
     """Junction lanelets from entries to exits, and merge/split lanelets (see the module's
     description)."""
     has_pred = {j for lane in lanes for j in lane["successors"]}
@@ -957,6 +1052,8 @@ def _connect(asm: _Assembler, lanes: list[dict]) -> None:
             chosen.add((ins[-1], outs[-1], turn))   # leftmost: largest lateral (left positive)
         else:
             chosen.add((ins[0], outs[0], turn))
+    for i, j in _ego_crossings(e_pose, x_pose, ego_xy, ego_h):
+        chosen.add((i, j, turn_of(float(_wrap(x_pose[j][1] - e_pose[i][1])))))
     for i, j, turn in sorted(chosen):
         e, x = entries[i], exits[j]
         (el, er), (xl, xr) = _lane_ends(asm, e)[1], _lane_ends(asm, x)[0]
@@ -967,6 +1064,36 @@ def _connect(asm: _Assembler, lanes: list[dict]) -> None:
                 "successors": [x["id"]], "turn": turn, "rule": "connection"}
         lanes.append(conn)
         e["successors"].append(conn["id"])
+
+
+def _ego_crossings(e_pose: list[tuple], x_pose: list[tuple], ego_xy: np.ndarray, ego_h: np.ndarray
+                   ) -> list[tuple[int, int]]:
+    """(entry, exit) pairs the ego drove through: it left the entry's end (a pose within
+    `EGO_NEAR_M` of its middle, heading within `PARALLEL_DEG`) and the first exit start it
+    reached next so is within `EGO_JUNCTION_M` of driving (junctions wider than `JUNCTION_M`
+    among them)."""
+    if len(ego_xy) < 2:
+        return []
+    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ego_xy, axis=0), axis=1))])
+    cos_par = np.cos(np.radians(PARALLEL_DEG))
+
+    def passes(pose: tuple) -> np.ndarray:
+        return np.flatnonzero((np.linalg.norm(ego_xy - pose[0], axis=1) < EGO_NEAR_M)
+                              & (np.cos(ego_h - pose[1]) >= cos_par))
+
+    at_exit = [passes(p) for p in x_pose]
+    out = []
+    for i, pose in enumerate(e_pose):
+        left = passes(pose)
+        if not len(left):
+            continue
+        k = int(left[-1])
+        reached = [(int(ks[ks > k][0]), j) for j, ks in enumerate(at_exit) if (ks > k).any()]
+        if reached:
+            k2, j = min(reached)
+            if travelled[k2] - travelled[k] <= EGO_JUNCTION_M:
+                out.append((i, j))
+    return out
 
 
 def _lateral(pose: tuple, heading: float | None = None) -> float:

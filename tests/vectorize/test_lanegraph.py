@@ -277,3 +277,86 @@ def test_a_build_of_a_simulated_log_writes_its_lane_graph(sim_log, tmp_path):
     score = summary["score"]
     assert score["centerline"]["f1"] >= 0.8 and score["links"]["truth"] == 0
     assert summary["route"] is not None and summary["direction_rules"].get("ego", 0) >= 1
+
+
+def divided_road() -> tuple[MapVectors, shapely.Geometry, object]:
+    """A divided road along x, 100 m: a raised median (kerbs at y = -4 and 4, yellow edge
+    lines along them, 0.1 m onto the median as the oracle map draws them) between two
+    carriageways of two lanes each (dashed white at y = -7.5 and 7.5, outer kerbs at -11 and
+    11); the whole road observed, the median not drivable. Returns the vectors, the observed
+    area and the drivable test."""
+    lines = [LaneLine(seg((0, y), (100, y), 21), "yellow", "solid") for y in (-3.9, 3.9)]
+    lines += [LaneLine(seg((0, y), (100, y), 21), "white", "dashed") for y in (-7.5, 7.5)]
+    edges = [RoadEdge(seg((0, y), (100, y), 21)) for y in (-11, -4, 4, 11)]
+
+    def drivable(xy):
+        return np.abs(xy[:, 1]) > 4
+
+    return MapVectors(lines, [], edges), shapely.box(-5, -12, 105, 12), drivable
+
+
+def test_a_raised_median_holds_no_lane_and_its_kerb_is_on_the_left(tmp_path):
+    vectors, region, drivable = divided_road()
+    graph = build_lane_graph(vectors, region=region, drivable=drivable)
+    llmap, rules, g = written(vectors, graph, tmp_path)
+    for heading in (0, 180):   # nothing on the median (between its kerbs, or a yellow line and the far kerb)
+        for y in (-3, 0, 3):
+            assert lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, y]), np.radians(heading)) == []
+    # Each carriageway: two lanes, the median on their left (right-hand traffic).
+    for y, heading in ((-5.75, 0), (-9.25, 0), (5.75, 180), (9.25, 180)):
+        lane = at(llmap, rules, 50, y, heading)
+        assert lane is not None and lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, y]),
+                                                               np.radians(heading + 180)) == []
+    # The yellow lines say it past their kerbs (a kerb just before the line is no barrier).
+    assert {lane.rule for lane in graph.lanes} <= {"yellow", "road_edge"} and sum(
+        lane.rule == "yellow" for lane in graph.lanes) >= 4
+    # Without the drivable area a strip from a yellow line across the median to the far kerb is a lane.
+    llmap, rules, _ = written(vectors, build_lane_graph(vectors), tmp_path)
+    assert any(lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, 0.0]), np.radians(h)) for h in (0, 180))
+
+
+def test_a_median_kerb_without_lines_is_on_the_lanes_left(tmp_path):
+    # The divided road with no paint: each carriageway (7 m) two unmarked lanes, both one way.
+    _, region, drivable = divided_road()
+    vectors = MapVectors([], [], [RoadEdge(seg((0, y), (100, y), 21)) for y in (-11, -4, 4, 11)])
+    graph = build_lane_graph(vectors, region=region, drivable=drivable)
+    llmap, rules, _ = written(vectors, graph, tmp_path)
+    for y, heading in ((-5.75, 0), (-9.25, 0), (5.75, 180), (9.25, 180)):
+        assert at(llmap, rules, 50, y, heading) is not None
+        assert lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, y]), np.radians(heading + 180)) == []
+    assert lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, 0.0]), 0.0) == []
+    # Without the drivable area each kerb is taken for an outer one (an unmarked two-way
+    # street each side): the lanes along the median run the wrong way.
+    graph = build_lane_graph(vectors)
+    llmap, rules, _ = written(vectors, graph, tmp_path)
+    assert at(llmap, rules, 50, -5.75, 180) is not None and at(llmap, rules, 50, -5.75, 0) is None
+
+
+def test_lanes_parted_by_white_lines_run_alike():
+    # Five lanes south of a yellow line, parted by dashed white lines, no road edge, no drive:
+    # the yellow line (15 m across at most) decides the inner four, the outermost (its middle
+    # 15.75 m off) takes their direction across the white line.
+    lines = [LaneLine(seg((0, 0), (100, 0), 21), "yellow", "solid")]
+    lines += [LaneLine(seg((0, y), (100, y), 21), "white", "dashed") for y in (-3.5, -7.0, -10.5, -14.0, -17.5)]
+    graph = build_lane_graph(MapVectors(lines, [], []))
+    heading = {round(float(graph.centerline_m(lane)[5, 1]), 2): graph.centerline_m(lane)[-1, 0] > graph.centerline_m(
+        lane)[0, 0] for lane in graph.lanes}
+    assert heading == {-1.75: True, -5.25: True, -8.75: True, -12.25: True, -15.75: True}
+    rules = {round(float(graph.centerline_m(lane)[5, 1]), 2): lane.rule for lane in graph.lanes}
+    assert rules[-1.75] == "yellow" and rules[-15.75] == "beside"
+
+
+def test_the_ego_drives_through_a_wide_junction():
+    # Eastbound lanes ending at x = 0 and beginning again at x = 80 (a junction wider than
+    # JUNCTION_M), the ego driving straight across; nothing joins them without the drive.
+    lines = [LaneLine(seg((x0, y), (x0 + 60, y)), c, s) for x0 in (-60, 80)
+             for y, c, s in ((0, "yellow", "solid"), (-3.5, "white", "solid"))]
+    vectors = MapVectors(lines, [], [])
+    assert not any(lane.turn_direction for lane in build_lane_graph(vectors).lanes)
+    drive = np.column_stack([np.linspace(-60, 140, 201), np.full(201, -1.75)])
+    graph = build_lane_graph(vectors, [drive])
+    junction = [lane for lane in graph.lanes if lane.turn_direction]
+    assert [lane.turn_direction for lane in junction] == ["straight"]
+    before = next(lane for lane in graph.lanes if junction[0].id in lane.successors)
+    assert graph.centerline_m(before)[-1, 0] == pytest.approx(0, abs=0.1)
+    assert graph.centerline_m(graph.lane(junction[0].successors[0]))[0, 0] == pytest.approx(80, abs=0.1)
