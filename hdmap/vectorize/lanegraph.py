@@ -81,6 +81,7 @@ ACROSS_M = 15.0
 JUNCTION_M = 45.0
 MAX_TURN_DEG = 150.0
 TURN_DEG = 30.0
+TURN_HANDLE = 2 / 3      # a junction curve's handles: this share of the way to its corner
 ARM_M = 15.0             # ends of one arm of a junction lie this close
 WIDE_RUN_M = 10.0        # a gap of two lanes this long gets a virtual line
 BORDER_M = 3.0           # a boundary ending this close to the observed area's edge left it
@@ -794,6 +795,25 @@ class _Assembler:
         return (b.end, b.start) if ref[1] else (b.start, b.end)
 
 
+def _turn_curve(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, count: int = 8) -> np.ndarray:
+    """(count - 2, 2) inner points of a junction lanelet's bound: a cubic Bezier from p0
+    (heading h0) to p1 (heading h1) whose handles reach `TURN_HANDLE` of the way to where
+    the two headings' lines meet (ahead of p0, behind p1: the quadratic curve through that
+    corner, near a circular arc; a tenth of the chord at least), else (nearly parallel ends)
+    the cubic of `_hermite`."""
+    d0, d1 = np.array([np.cos(h0), np.sin(h0)]), np.array([np.cos(h1), np.sin(h1)])
+    chord = float(np.linalg.norm(p1 - p0))
+    det = d0[0] * d1[1] - d0[1] * d1[0]
+    if abs(det) > 0.05:
+        r = p1 - p0
+        a, b = (r[0] * d1[1] - r[1] * d1[0]) / det, (d0[0] * r[1] - d0[1] * r[0]) / det
+        if 0 < a < 2 * chord and 0 < b < 2 * chord:
+            c0, c1 = p0 + max(TURN_HANDLE * a, chord / 10) * d0, p1 - max(TURN_HANDLE * b, chord / 10) * d1
+            t = np.linspace(0.0, 1.0, count)[1:-1, None]
+            return (1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * c0 + 3 * (1 - t) * t**2 * c1 + t**3 * p1
+    return _hermite(p0, h0, p1, h1, count)
+
+
 def _hermite(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, count: int = 8) -> np.ndarray:
     """(count - 2, 2) inner points of a cubic from p0 (heading h0) to p1 (heading h1)."""
     d = float(np.linalg.norm(p1 - p0))
@@ -1021,7 +1041,7 @@ def _connect(asm: _Assembler, lanes: list[dict], ego_xy: np.ndarray, ego_h: np.n
             if abs(np.degrees(change)) > MAX_TURN_DEG:
                 continue
             # The path between its ends (which lie on lines), from the entry's end to the exit's start.
-            path = LineString(_hermite(pe, he, px, hx, 16))
+            path = LineString(_turn_curve(pe, he, px, hx, 16))
             if barrier is not None and path.intersects(barrier):
                 continue
             candidates.append((i, j, turn_of(change)))
@@ -1058,8 +1078,8 @@ def _connect(asm: _Assembler, lanes: list[dict], ego_xy: np.ndarray, ego_h: np.n
         e, x = entries[i], exits[j]
         (el, er), (xl, xr) = _lane_ends(asm, e)[1], _lane_ends(asm, x)[0]
         he, hx = e_pose[i][1], x_pose[j][1]
-        left = asm.virtual(el, xl, _hermite(nodes[el], he, nodes[xl], hx))
-        right = asm.virtual(er, xr, _hermite(nodes[er], he, nodes[xr], hx))
+        left = asm.virtual(el, xl, _turn_curve(nodes[el], he, nodes[xl], hx))
+        right = asm.virtual(er, xr, _turn_curve(nodes[er], he, nodes[xr], hx))
         conn = {"id": next(next_id), "left": left, "right": right, "one_way": True,
                 "successors": [x["id"]], "turn": turn, "rule": "connection"}
         lanes.append(conn)

@@ -360,3 +360,17 @@ def test_the_ego_drives_through_a_wide_junction():
     before = next(lane for lane in graph.lanes if junction[0].id in lane.successors)
     assert graph.centerline_m(before)[-1, 0] == pytest.approx(0, abs=0.1)
     assert graph.centerline_m(graph.lane(junction[0].successors[0]))[0, 0] == pytest.approx(80, abs=0.1)
+
+
+def test_a_turn_keeps_inside_its_corner():
+    # An eastbound lane ending at x = 0 (centre y = -1.75) and a southbound one beginning at
+    # y = -8 (centre x = 23.25): the right turn between them runs inside the triangle of its
+    # ends and the corner where their lines meet (23.25, -1.75), however unequal the arms.
+    lines = [LaneLine(seg((-60, y), (0, y)), c, "solid") for y, c in ((0, "yellow"), (-3.5, "white"), (3.5, "white"))]
+    lines += [LaneLine(seg((x, -8), (x, -60)), c, "solid") for x, c in ((25, "yellow"), (21.5, "white"), (28.5, "white"))]
+    graph = build_lane_graph(MapVectors(lines, [], []))
+    rights = [lane for lane in graph.lanes if lane.turn_direction == "right"]
+    assert len(rights) == 1
+    corner = shapely.Polygon([(0, -1.75), (23.25, -1.75), (23.25, -8)]).buffer(0.05)
+    centre = graph.centerline_m(rights[0], 41)
+    assert shapely.contains_xy(corner, centre[:, 0], centre[:, 1]).all()
