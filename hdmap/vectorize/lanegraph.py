@@ -48,7 +48,8 @@ successors, neighbours and the junction lanes that join them (city metres).
   rightmost; and where the ego drove from an entry's end to the first exit it reached
   (`_ego_crossings`: within `EGO_NEAR_M` of both, at most `EGO_JUNCTION_M` of driving, so
   junctions wider than `JUNCTION_M` too), that pair; a junction lanelet (virtual bounds,
-  cubic curves tangent to both lanes) carries `turn_direction`. Where a lane ends beside
+  cubic curves tangent to both lanes, their handles `TURN_HANDLE` of the way to the corner
+  where the lanes' headings meet) carries `turn_direction`. Where a lane ends beside
   one that goes on (a merge: the exit shares a point with the entry's end), the exit's
   first lanelet is replaced by one lanelet per lane merging into it, all ending at its
   end; a lane that begins beside one (a split) likewise.

@@ -367,7 +367,8 @@ def test_a_turn_keeps_inside_its_corner():
     # y = -8 (centre x = 23.25): the right turn between them runs inside the triangle of its
     # ends and the corner where their lines meet (23.25, -1.75), however unequal the arms.
     lines = [LaneLine(seg((-60, y), (0, y)), c, "solid") for y, c in ((0, "yellow"), (-3.5, "white"), (3.5, "white"))]
-    lines += [LaneLine(seg((x, -8), (x, -60)), c, "solid") for x, c in ((25, "yellow"), (21.5, "white"), (28.5, "white"))]
+    lines += [LaneLine(seg((x, -8), (x, -60)), c, "solid")
+              for x, c in ((25, "yellow"), (21.5, "white"), (28.5, "white"))]
     graph = build_lane_graph(MapVectors(lines, [], []))
     rights = [lane for lane in graph.lanes if lane.turn_direction == "right"]
     assert len(rights) == 1
