@@ -181,7 +181,9 @@ class OffsetSweep:
         out = {}
         for c, name in enumerate(self.classes):
             best = max(order, key=lambda j: iou[c, j])   # the first of equals: the smallest |offset|
-            if iou[c, best] < iou[c, order[0]] + min_gain:
+            # No true cell (tp + fn, the same at every offset): an offset could only add false ones.
+            never = self.counts[c, 0, 0] + self.counts[c, 0, 2] == 0
+            if never or iou[c, best] < iou[c, order[0]] + min_gain:
                 best = order[0]
             out[name] = float(self.grid[best])
         return out

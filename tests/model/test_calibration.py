@@ -160,6 +160,13 @@ def test_each_camera_is_fitted_on_its_own_views_on_top_of_its_current_extra():
     # The views were predicted with an extra of 0.5 on the side camera: the fit adds to it.
     again, _ = fit_camera_offsets(views, classes, current={"ring_side_left": {"vehicle": 0.5}}, grid=GRID)
     assert again["ring_side_left"]["vehicle"] == 1.5 and again["ring_front_center"]["vehicle"] == 0.0
+    # A camera that never sees the class keeps 0, though its masks are empty only at 0 and
+    # above (IoU undefined there, 0 where an offset would make false cells).
+    low = np.full((2, 1, 99), 0.3, np.float32)
+    empty, report = fit_camera_offsets([("ring_side_right", low, np.zeros_like(low), valid)], classes, grid=GRID)
+    assert empty == {"ring_side_right": {"vehicle": 0.0, "lane_white": 0.0}}
+    assert report["cameras"]["ring_side_right"]["classes"]["vehicle"]["iou_by_offset"] == {
+        "-1.0": 0.0, "0.0": None, "1.0": None, "2.0": None}
     with pytest.raises(ValueError, match="no frames"):
         fit_camera_offsets([], classes)
     with pytest.raises(ConfigError, match="painted classes keep offset 0"):
