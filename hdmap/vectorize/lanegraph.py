@@ -874,6 +874,8 @@ def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None 
             previous = lane
     _join_broken_lines(asm, lanes)
     _connect(asm, lanes, ego_xy, ego_h)
+    for traj in trajectories or []:
+        _ego_ends(asm, lanes, *_ego_samples([traj]))
     _one_lanelet_a_side(asm, [x for x in lanes if not x.get("dropped")])
     return LaneGraph(np.array(asm.nodes).reshape(-1, 2), asm.boundaries,
                      [Lane(x["id"], x["left"], x["right"], x["one_way"], tuple(x["successors"]), x["turn"], x["rule"])
@@ -893,6 +895,73 @@ def _one_lanelet_a_side(asm: _Assembler, lanes: list[dict]) -> None:
                 asm.boundaries.append(Boundary(old.start, old.end, old.inner_m, old.kind, old.style, old.color))
                 lane[side] = (len(asm.boundaries) - 1, reverse)
             taken.add((*lane[side], side))
+
+
+def _ego_ends(asm: _Assembler, lanes: list[dict], ego_xy: np.ndarray, ego_h: np.ndarray) -> None:
+    """Lanelets along the ego's path where its drive begins (or ends) outside every lanelet
+    (a junction, road the camera saw no line of) and it then enters a lanelet at its start
+    (leaves one at its end: within `MAX_EDGE_WIDTH_M` of it): from the first pose to that start (that end to the
+    last pose), as wide as the lanelet, its middle the path drawn in to the lanelet's; rule
+    "ego". Only for `WIDE_RUN_M` of driving or more outside the lanelets."""
+    live = [x for x in lanes if not x.get("dropped")]
+    if len(ego_xy) < 2 or not live:
+        return
+    nodes = np.array(asm.nodes)
+    cos_par = np.cos(np.radians(PARALLEL_DEG))
+    polys, heads = [], []
+    for lane in live:
+        left, right = _bound_xy(asm, lane["left"]), _bound_xy(asm, lane["right"])
+        polys.append(shapely.Polygon(np.vstack([left, right[::-1]])).buffer(0))
+        heads.append(_heading((left[0] + right[0]) / 2, (left[-1] + right[-1]) / 2))
+    tree = shapely.STRtree(polys)
+    held = np.full(len(ego_xy), -1)
+    for k, j in zip(*tree.query(shapely.points(ego_xy), predicate="within"), strict=True):
+        if held[k] < 0 and (not live[j]["one_way"] or np.cos(ego_h[k] - heads[j]) >= cos_par):
+            held[k] = j
+    inside = np.flatnonzero(held >= 0)
+    if not len(inside):
+        return
+    next_id = max(x["id"] for x in lanes) + 1
+    for at_start in (True, False):
+        k = int(inside[0] if at_start else inside[-1])
+        lane = live[int(held[k])]
+        path = ego_xy[:k] if at_start else ego_xy[k + 1:]
+        pair = _lane_ends(asm, lane)[0 if at_start else 1]
+        if len(path) * STEP_M < WIDE_RUN_M:   # (the few metres behind the camera's first view)
+            continue
+        a, b = nodes[pair[0]], nodes[pair[1]]
+        if shapely.distance(shapely.points(ego_xy[k]), LineString([a, b])) > MAX_EDGE_WIDTH_M:
+            continue   # it entered (left) the lanelet across its side, a lane or more from its end
+        path = np.vstack([path, (a + b) / 2]) if at_start else np.vstack([(a + b) / 2, path])
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        w = s / max(s[-1], 1e-9) if at_start else 1 - s / max(s[-1], 1e-9)
+        mid = path + w[:, None] * ((a + b) / 2 - (path[-1] if at_start else path[0]))
+        tangent = np.gradient(mid, axis=0)
+        normal = tangent[:, ::-1] * np.array([-1.0, 1.0]) / np.maximum(np.linalg.norm(tangent, axis=1,
+                                                                                    keepdims=True), 1e-9)
+        half = float(np.linalg.norm(a - b)) / 2
+        left, right = mid + normal * half, mid - normal * half
+        free = 0 if at_start else -1   # the end of the new lanelet away from the lanelet it joins
+        asm.nodes += [left[free], right[free]]
+        new_l, new_r = len(asm.nodes) - 2, len(asm.nodes) - 1
+        if at_start:
+            bounds = (asm.virtual(new_l, pair[0], left[1:-1]), asm.virtual(new_r, pair[1], right[1:-1]))
+        else:
+            bounds = (asm.virtual(pair[0], new_l, left[1:-1]), asm.virtual(pair[1], new_r, right[1:-1]))
+        new = {"id": next_id, "left": bounds[0], "right": bounds[1], "one_way": True, "successors": [],
+               "turn": None, "rule": "ego"}
+        next_id += 1
+        if at_start:
+            new["successors"].append(lane["id"])
+        else:
+            lane["successors"].append(new["id"])
+        lanes.append(new)
+
+
+def _bound_xy(asm: _Assembler, ref: tuple[int, bool]) -> np.ndarray:
+    b = asm.boundaries[ref[0]]
+    xy = np.vstack([asm.nodes[b.start], b.inner_m.reshape(-1, 2), asm.nodes[b.end]])
+    return xy[::-1] if ref[1] else xy
 
 
 def _lane_ends(asm: _Assembler, lane: dict) -> tuple[tuple[int, int], tuple[int, int]]:

@@ -272,10 +272,11 @@ def test_a_build_of_a_simulated_log_writes_its_lane_graph(sim_log, tmp_path):
     centerlines = [f for f in json.loads((out / "vectors.geojson").read_text())["features"]
                    if f["properties"]["class"] == "lane_centerline"]
     assert {f["properties"]["lanelet_id"] for f in centerlines} == {ll.id for ll in roads}
-    # Against the simulated world's own lanes (a painted lane runs a whole road, longer than the
-    # lanelets that find it: none matches, so links go unscored; docs/lane-graph.md, Measured).
+    # Against the simulated world's own lanes (truth lanes matched in pieces of 10 m: links
+    # are scored where matched lanes link, none on a few painted streets).
     score = summary["score"]
-    assert score["centerline"]["f1"] >= 0.8 and score["links"]["truth"] == 0
+    assert score["centerline"]["f1"] >= 0.8
+    assert score["links"]["truth"] == 0 or score["links"]["recall"] >= 0.5
     assert summary["route"] is not None and summary["direction_rules"].get("ego", 0) >= 1
 
 
@@ -375,3 +376,20 @@ def test_a_turn_keeps_inside_its_corner():
     corner = shapely.Polygon([(0, -1.75), (23.25, -1.75), (23.25, -8)]).buffer(0.05)
     centre = graph.centerline_m(rights[0], 41)
     assert shapely.contains_xy(corner, centre[:, 0], centre[:, 1]).all()
+
+
+def test_the_drive_begins_and_ends_where_the_map_has_no_lane(tmp_path):
+    # Eastbound lanes from x = 0 to 60 only; the ego drove from x = -30 (inside a junction, say)
+    # to x = 80: lanelets along its path lead into the first lanelet and out of the last.
+    lines = [LaneLine(seg((0, y), (60, y)), c, "solid") for y, c in ((0, "yellow"), (-3.5, "white"))]
+    vectors = MapVectors(lines, [], [])
+    drive = np.column_stack([np.linspace(-30, 80, 111), np.full(111, -1.75)])
+    graph = build_lane_graph(vectors, [drive])
+    llmap, rules, g = written(vectors, graph, tmp_path)
+    first, last = at(llmap, rules, -29, -1.75, 0), at(llmap, rules, 79, -1.75, 0)
+    assert first is not None and last is not None and graph.lane(first.id).rule == "ego"
+    assert len(route(g, first, last)) == 3
+    assert abs(graph.width_m(graph.lane(first.id)) - 3.5) < 0.05
+    # A drive that begins a few metres before the lanes (the camera's first view) gets none.
+    graph = build_lane_graph(vectors, [drive[25:]])
+    assert len(graph.lanes) == 2
