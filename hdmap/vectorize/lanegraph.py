@@ -53,6 +53,10 @@ successors, neighbours and the junction lanes that join them (city metres).
   one that goes on (a merge: the exit shares a point with the entry's end), the exit's
   first lanelet is replaced by one lanelet per lane merging into it, all ending at its
   end; a lane that begins beside one (a split) likewise.
+- The drive's ends: where a drive begins (ends) `WIDE_RUN_M` or more outside every
+  lanelet and then enters one at its start (leaves one at its end, within
+  `MAX_EDGE_WIDTH_M`), a lanelet along its path, as wide as that one, leads into it (out
+  of it), rule "ego" (`_ego_ends`).
 """
 
 from __future__ import annotations
