@@ -10,7 +10,8 @@ successors, neighbours and the junction lanes that join them (city metres).
   run of samples with one neighbour is a strip: a lane between two boundaries, as wide as
   the rays measured. Two boundaries with nothing between, wider apart than one lane and at
   most two (two road edges: at most `2 * MAX_EDGE_WIDTH_M`) for `WIDE_RUN_M`, hold two
-  unmarked lanes: a virtual line down their middle parts them. With the map's drivable
+  unmarked lanes: a virtual line down their middle parts them. Between two yellow lines
+  lies a painted median, no lane. With the map's drivable
   area, a strip whose middle is off the road where observed (`_on_road`: across a raised
   median, between its kerbs or from a line along it to the far kerb) is no lane.
 - Observed area: where one boundary of a lane leaves it (ends within `BORDER_M` of its
@@ -850,7 +851,8 @@ def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None 
             lines += _lone_edge_lines(lines, region, drivable)
     ego_xy, ego_h = _ego_samples(trajectories or [])
     lines += _ego_lane_lines(lines, ego_xy, ego_h)
-    strips = _strips(lines)
+    # Between two yellow lines lies a painted median, no lane.
+    strips = [st for st in _strips(lines) if not lines[st.a].color == lines[st.b].color == "yellow"]
     if region is not None and not region.is_empty and drivable is not None:
         strips = [st for st in strips if _on_road(lines, st, region, drivable)]
     cuts = _cut_strips(lines, strips)

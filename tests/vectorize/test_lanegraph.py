@@ -393,3 +393,16 @@ def test_the_drive_begins_and_ends_where_the_map_has_no_lane(tmp_path):
     # A drive that begins a few metres before the lanes (the camera's first view) gets none.
     graph = build_lane_graph(vectors, [drive[25:]])
     assert len(graph.lanes) == 2
+
+
+def test_a_painted_median_between_yellow_lines_holds_no_lane(tmp_path):
+    # One lane each way (edges at y = -5.7 and 5.7), a painted median 4.4 m wide between
+    # yellow lines at y = -2.2 and 2.2.
+    lines = [LaneLine(seg((0, y), (100, y), 21), "yellow", "solid") for y in (-2.2, 2.2)]
+    vectors = MapVectors(lines, [], [RoadEdge(seg((0, y), (100, y), 21)) for y in (-5.7, 5.7)])
+    graph = build_lane_graph(vectors)
+    llmap, rules, _ = written(vectors, graph, tmp_path)
+    assert len(graph.lanes) == 2
+    assert at(llmap, rules, 50, -3.95, 0) is not None and at(llmap, rules, 50, 3.95, 180) is not None
+    for heading in (0, np.pi):
+        assert lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, 0.0]), heading) == []
