@@ -45,10 +45,9 @@ from hdmap.shipped import MAP_WEIGHTS, resolve_weights
 log = logging.getLogger(__name__)
 
 STATE_DIR = "map_state"
-# Moments queued between reader, network and writer. In moments, not views: the network
-# takes a whole moment at once, and with queues shorter than a ring's seven views the
-# reader could not finish the next moment while the network ran, nor the network's thread
-# hand over a moment without waiting on the writer (docs/performance.md).
+# Frames queued between reader, network and writer. Queues of 4 moments instead (28 ring
+# views) took the waits for input and for the writer out of the ring's loop but made the
+# builds slower (0.81x, 4 interleaved rounds, docs/performance.md).
 PIPELINE_DEPTH = 4
 CUDA_BATCH = 8  # frames per network call on a GPU, where batches pay (on 2 CPU cores they do not)
 
@@ -408,12 +407,11 @@ def _run(sequence, predictor, fuser: Fuser, recorder, grid: BevGrid, vector_map,
                 yield frame, labels.masks.astype(np.float32), labels.visible, frame.city_SE3_cam
 
     writer: Worker[tuple[CameraFrame, np.ndarray, np.ndarray, SE3]] | None = None
-    depth = PIPELINE_DEPTH * len(sequence.cameras)      # in views
-    reader = prefetch(_timed(inputs(), timings, "read"), depth=depth)
+    reader = prefetch(_timed(inputs(), timings, "read"), depth=PIPELINE_DEPTH)
     results = None
     loop_start = time.perf_counter()
     try:
-        writer = Worker(write, depth=depth)
+        writer = Worker(write, depth=PIPELINE_DEPTH)
         stream = _timed(reader, timings, "wait_input")
         size = predictor.batch_size if predictor is not None else 1
         streams = predictor.streams if predictor is not None else 1
