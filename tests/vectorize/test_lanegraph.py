@@ -348,19 +348,24 @@ def test_lanes_parted_by_white_lines_run_alike():
 
 
 def test_the_ego_drives_through_a_wide_junction():
-    # Eastbound lanes ending at x = 0 and beginning again at x = 80 (a junction wider than
+    # Eastbound lanes ending at x = 0 and beginning again at x = 100 (a junction wider than
     # JUNCTION_M), the ego driving straight across; nothing joins them without the drive.
-    lines = [LaneLine(seg((x0, y), (x0 + 60, y)), c, s) for x0 in (-60, 80)
+    lines = [LaneLine(seg((x0, y), (x0 + 60, y)), c, s) for x0 in (-60, 100)
              for y, c, s in ((0, "yellow", "solid"), (-3.5, "white", "solid"))]
     vectors = MapVectors(lines, [], [])
     assert not any(lane.turn_direction for lane in build_lane_graph(vectors).lanes)
-    drive = np.column_stack([np.linspace(-60, 140, 201), np.full(201, -1.75)])
+    drive = np.column_stack([np.linspace(-60, 160, 221), np.full(221, -1.75)])
     graph = build_lane_graph(vectors, [drive])
     junction = [lane for lane in graph.lanes if lane.turn_direction]
     assert [lane.turn_direction for lane in junction] == ["straight"]
     before = next(lane for lane in graph.lanes if junction[0].id in lane.successors)
     assert graph.centerline_m(before)[-1, 0] == pytest.approx(0, abs=0.1)
-    assert graph.centerline_m(graph.lane(junction[0].successors[0]))[0, 0] == pytest.approx(80, abs=0.1)
+    assert graph.centerline_m(graph.lane(junction[0].successors[0]))[0, 0] == pytest.approx(100, abs=0.1)
+    # 70 m across (the simulator's junction lanes meet them up to 50 m from the centre): joined anyway.
+    lines = [LaneLine(seg((x0, y), (x0 + 60, y)), c, s) for x0 in (-60, 70)
+             for y, c, s in ((0, "yellow", "solid"), (-3.5, "white", "solid"))]
+    assert [lane.turn_direction for lane in build_lane_graph(MapVectors(lines, [], [])).lanes
+            if lane.turn_direction] == ["straight"]
 
 
 def test_a_turn_keeps_inside_its_corner():
