@@ -43,7 +43,9 @@ successors, neighbours and the junction lanes that join them (city metres).
   strip beside it across a white line decided otherwise ("beside"), until none changes.
 - Connections: a lanelet end without successor (an entry) is joined to a lanelet start
   without predecessor (an exit) ahead of it, within `JUNCTION_M`, turning less than
-  `MAX_TURN_DEG`, on a path no road edge crosses: per pair of arms, straight lanes each to
+  `MAX_TURN_DEG`, on a path no road edge crosses and, for joins longer than `SEEN_JOIN_M`,
+  at most `UNSEEN_SHARE` of which lies outside the observed area (a long join over ground
+  never seen is a guess): per pair of arms, straight lanes each to
   the laterally nearest, `MAX_WIDTH_M` off at most (so lanes may merge or split across a
   gap), left turns from the leftmost lane to the leftmost, right turns rightmost to
   rightmost; and where the ego drove from an entry's end to the first exit it reached
@@ -93,6 +95,8 @@ WIDE_RUN_M = 10.0        # a gap of two lanes this long gets a virtual line
 BORDER_M = 3.0           # a boundary ending this close to the observed area's edge left it
 EGO_NEAR_M = 2.5         # an ego pose this close to a lane's end passed it
 EGO_JUNCTION_M = 150.0   # the longest drive through a junction joined by the ego's pass
+SEEN_JOIN_M = 45.0        # joins longer than this need the camera to have seen their path ...
+UNSEEN_SHARE = 0.5       # ... but for at most this share of it
 EXTEND_M = 30.0          # how far a lane is carried on beyond its boundary's end
 ROAD_SAMPLES = 9         # points along a strip's middle tested for road
 KERB_SLACK_M = 0.5       # a line this close beyond a road edge is still on its near side
@@ -879,7 +883,7 @@ def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None 
             lanes.append(lane)
             previous = lane
     _join_broken_lines(asm, lanes)
-    _connect(asm, lanes, ego_xy, ego_h)
+    _connect(asm, lanes, ego_xy, ego_h, region if region is not None and not region.is_empty else None)
     for traj in trajectories or []:
         _ego_ends(asm, lanes, *_ego_samples([traj]))
     _one_lanelet_a_side(asm, [x for x in lanes if not x.get("dropped")])
@@ -1013,7 +1017,8 @@ def _heading(xy_from: np.ndarray, xy_to: np.ndarray) -> float:
     return float(np.arctan2(d[1], d[0]))
 
 
-def _connect(asm: _Assembler, lanes: list[dict], ego_xy: np.ndarray, ego_h: np.ndarray) -> None:
+def _connect(asm: _Assembler, lanes: list[dict], ego_xy: np.ndarray, ego_h: np.ndarray,
+             region: shapely.Geometry | None = None) -> None:
     """Junction lanelets from entries to exits, and merge/split lanelets (see the module's
     description)."""
     has_pred = {j for lane in lanes for j in lane["successors"]}
@@ -1117,8 +1122,14 @@ def _connect(asm: _Assembler, lanes: list[dict], ego_xy: np.ndarray, ego_h: np.n
             if abs(np.degrees(change)) > MAX_TURN_DEG:
                 continue
             # The path between its ends (which lie on lines), from the entry's end to the exit's start.
-            path = LineString(_turn_curve(pe, he, px, hx, 16))
+            curve = _turn_curve(pe, he, px, hx, 16)
+            path = LineString(curve)
             if barrier is not None and path.intersects(barrier):
+                continue
+            # A long join mostly over ground the camera never saw is a guess (arms of a large
+            # junction); a short one carries a street on across a gap (two logs' seam).
+            if (region is not None and dist > SEEN_JOIN_M
+                    and (~shapely.contains_xy(region, curve[:, 0], curve[:, 1])).mean() > UNSEEN_SHARE):
                 continue
             candidates.append((i, j, turn_of(change)))
     arm_e = _arms([(p, h) for p, h, _ in e_pose])

@@ -140,6 +140,25 @@ def test_t_junction_has_its_turns(tmp_path):
     assert len(lefts) == 1 and graph.lane(lefts[0]).successors == (south_out_left.id,)
 
 
+def test_no_long_join_over_ground_the_camera_never_saw():
+    # Eastbound lanes ending at x = 0 and beginning again at x = 70 (a large junction's arms).
+    lines = [LaneLine(seg((x0, y), (x0 + 60, y)), c, s) for x0 in (-60, 70)
+             for y, c, s in ((0, "yellow", "solid"), (-3.5, "white", "solid"))]
+    vectors = MapVectors(lines, [], [])
+    seen = shapely.box(-60, -10, 130, 5)
+
+    def joins(region):
+        return [lane for lane in build_lane_graph(vectors, region=region).lanes if lane.turn_direction]
+
+    assert len(joins(seen)) == 1
+    assert joins(seen.difference(shapely.box(10, -10, 60, 5))) == []   # 50 of its 70 m never seen
+    # A short gap never seen (a street between two logs' maps) is still carried across.
+    lines = [LaneLine(seg((x0, y), (x0 + 60, y)), c, s) for x0 in (-60, 30)
+             for y, c, s in ((0, "yellow", "solid"), (-3.5, "white", "solid"))]
+    vectors = MapVectors(lines, [], [])
+    assert len(joins(shapely.box(-60, -10, 90, 5).difference(shapely.box(5, -10, 25, 5)))) == 1
+
+
 def test_a_lane_ending_merges_into_the_one_beside_it(tmp_path):
     vectors = lane_drop()
     graph = build_lane_graph(vectors)
