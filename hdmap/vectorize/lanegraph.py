@@ -174,9 +174,7 @@ class LaneGraph:
 
     def bound_m(self, ref: tuple[int, bool]) -> np.ndarray:
         """(N, 2) points of a bound (boundary index, reversed), in its lane's direction."""
-        b = self.boundaries[ref[0]]
-        xy = np.vstack([self.nodes_m[b.start], b.inner_m.reshape(-1, 2), self.nodes_m[b.end]])
-        return xy[::-1] if ref[1] else xy
+        return _bound_points(self.nodes_m, self.boundaries, ref)
 
     def centerline_m(self, lane: Lane, count: int = 11) -> np.ndarray:
         """(count, 2) midpoints of the lane's bounds resampled evenly, in driving order."""
@@ -665,11 +663,7 @@ def _directions(lines: list[_Line], strips: list[_Strip], ego_xy: np.ndarray, eg
         kinds = {lines[st.a].kind, lines[st.b].kind}
         unmarked = kinds == {"road_border", "virtual"} and not (lines[st.a].kerb or lines[st.b].kerb)
         if unmarked:
-            edge_side = -st.side if lines[st.a].kind == "road_border" else st.side
-            if _median(lines[st.a] if lines[st.a].kind == "road_border" else lines[st.b], centre, edge_side * normal,
-                       region, drivable):
-                edge_side = -edge_side
-            st.direction, st.rule = (-1 if edge_side > 0 else 1), "road_edge"
+            st.direction, st.rule = _kerb_direction(lines, st, centre, normal, region, drivable), "road_edge"
             continue
         # (4) the nearest parallel pass of the ego across the road
         if ego_pts is not None:
@@ -683,14 +677,21 @@ def _directions(lines: list[_Line], strips: list[_Strip], ego_xy: np.ndarray, eg
                 continue
         # (5) a road edge on the lane's right, a median's on its left
         if lines[st.a].kind == "road_border" or lines[st.b].kind == "road_border":
-            edge_side = -st.side if lines[st.a].kind == "road_border" else st.side   # side of the edge, +1 left
-            if _median(lines[st.a] if lines[st.a].kind == "road_border" else lines[st.b], centre, edge_side * normal,
-                       region, drivable):
-                edge_side = -edge_side
-            st.direction, st.rule = (-1 if edge_side > 0 else 1), "road_edge"
+            st.direction, st.rule = _kerb_direction(lines, st, centre, normal, region, drivable), "road_edge"
             continue
         st.direction, st.rule = 0, "none"
     _alike_across_white_lines(lines, strips)
+
+
+def _kerb_direction(lines: list[_Line], st: _Strip, centre: np.ndarray, normal: np.ndarray,
+                    region: shapely.Geometry | None, drivable: Callable[[np.ndarray], np.ndarray] | None) -> int:
+    """The direction of a strip bounded by a road edge (its middle at `centre`, `normal`
+    pointing to line a's left): the edge on the lane's right, a median's kerb on its left."""
+    edge_side = -st.side if lines[st.a].kind == "road_border" else st.side   # side of the edge, +1 left
+    edge = lines[st.a] if lines[st.a].kind == "road_border" else lines[st.b]
+    if _median(edge, centre, edge_side * normal, region, drivable):
+        edge_side = -edge_side
+    return -1 if edge_side > 0 else 1
 
 
 def _median(edge: _Line, centre: np.ndarray, out: np.ndarray, region: shapely.Geometry | None,
@@ -847,9 +848,11 @@ def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None 
         drivable: (N, 2) points -> (N,) bool, whether the map has them drivable: which side
             of a road edge with nothing across it is road (`_lone_edge_lines`, with `region`).
     """
+    if region is not None and region.is_empty:
+        region = None
     lines = _lines(vectors)
     lines += _virtual_lines(lines)
-    if region is not None and not region.is_empty:
+    if region is not None:
         lines += _border_extensions(lines, region)
         if drivable is not None:
             lines += _lone_edge_lines(lines, region, drivable)
@@ -857,7 +860,7 @@ def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None 
     lines += _ego_lane_lines(lines, ego_xy, ego_h)
     # Between two yellow lines lies a painted median, no lane.
     strips = [st for st in _strips(lines) if not lines[st.a].color == lines[st.b].color == "yellow"]
-    if region is not None and not region.is_empty and drivable is not None:
+    if region is not None and drivable is not None:
         strips = [st for st in strips if _on_road(lines, st, region, drivable)]
     cuts = _cut_strips(lines, strips)
     _directions(lines, strips, ego_xy, ego_h, region, drivable)
@@ -883,7 +886,7 @@ def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None 
             lanes.append(lane)
             previous = lane
     _join_broken_lines(asm, lanes)
-    _connect(asm, lanes, ego_xy, ego_h, region if region is not None and not region.is_empty else None)
+    _connect(asm, lanes, ego_xy, ego_h, region)
     for traj in trajectories or []:
         _ego_ends(asm, lanes, *_ego_samples([traj]))
     _one_lanelet_a_side(asm, [x for x in lanes if not x.get("dropped")])
@@ -920,7 +923,7 @@ def _ego_ends(asm: _Assembler, lanes: list[dict], ego_xy: np.ndarray, ego_h: np.
     cos_par = np.cos(np.radians(PARALLEL_DEG))
     polys, heads = [], []
     for lane in live:
-        left, right = _bound_xy(asm, lane["left"]), _bound_xy(asm, lane["right"])
+        left, right = (_bound_points(asm.nodes, asm.boundaries, lane[side]) for side in ("left", "right"))
         polys.append(shapely.Polygon(np.vstack([left, right[::-1]])).buffer(0))
         heads.append(_heading((left[0] + right[0]) / 2, (left[-1] + right[-1]) / 2))
     tree = shapely.STRtree(polys)
@@ -968,9 +971,11 @@ def _ego_ends(asm: _Assembler, lanes: list[dict], ego_xy: np.ndarray, ego_h: np.
         lanes.append(new)
 
 
-def _bound_xy(asm: _Assembler, ref: tuple[int, bool]) -> np.ndarray:
-    b = asm.boundaries[ref[0]]
-    xy = np.vstack([asm.nodes[b.start], b.inner_m.reshape(-1, 2), asm.nodes[b.end]])
+def _bound_points(nodes, boundaries: list[Boundary], ref: tuple[int, bool]) -> np.ndarray:
+    """(N, 2) points of the bound `ref` (boundary index, reversed), in its lane's direction:
+    its end nodes (of `nodes`, indexable by node id) around its inner points."""
+    b = boundaries[ref[0]]
+    xy = np.vstack([nodes[b.start], b.inner_m.reshape(-1, 2), nodes[b.end]])
     return xy[::-1] if ref[1] else xy
 
 
@@ -1104,8 +1109,8 @@ def _connect(asm: _Assembler, lanes: list[dict], ego_xy: np.ndarray, ego_h: np.n
     if not entries or not exits:
         return
     # A junction path crosses no road edge (paint it may: a model's paint strays into junctions).
-    barriers = [LineString(np.vstack([nodes[b.start], b.inner_m.reshape(-1, 2), nodes[b.end]]))
-                for b in asm.boundaries if b.kind == "road_border"]
+    barriers = [LineString(_bound_points(nodes, asm.boundaries, (k, False)))
+                for k, b in enumerate(asm.boundaries) if b.kind == "road_border"]
     barrier = shapely.union_all(barriers) if barriers else None
     e_pose = [end_pose(e, True) for e in entries]
     x_pose = [end_pose(x, False) for x in exits]
