@@ -73,6 +73,7 @@ import shapely
 from shapely.geometry import LineString
 
 from hdmap.data.records import LaneSegment
+from hdmap.geometry.curves import corner_handles
 from hdmap.vectorize.elements import MapVectors
 
 LANE_CENTERLINE = "lane_centerline"   # the GeoJSON class of a lane's centerline
@@ -813,16 +814,12 @@ def _turn_curve(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, count: int
     corner, near a circular arc; a tenth of the chord at least), else (nearly parallel ends)
     the cubic of `_hermite`."""
     d0, d1 = np.array([np.cos(h0), np.sin(h0)]), np.array([np.cos(h1), np.sin(h1)])
-    chord = float(np.linalg.norm(p1 - p0))
-    det = d0[0] * d1[1] - d0[1] * d1[0]
-    if abs(det) > 0.05:
-        r = p1 - p0
-        a, b = (r[0] * d1[1] - r[1] * d1[0]) / det, (d0[0] * r[1] - d0[1] * r[0]) / det
-        if 0 < a < 2 * chord and 0 < b < 2 * chord:
-            c0, c1 = p0 + max(TURN_HANDLE * a, chord / 10) * d0, p1 - max(TURN_HANDLE * b, chord / 10) * d1
-            t = np.linspace(0.0, 1.0, count)[1:-1, None]
-            return (1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * c0 + 3 * (1 - t) * t**2 * c1 + t**3 * p1
-    return _hermite(p0, h0, p1, h1, count)
+    handles = corner_handles(p0, d0, p1, d1, TURN_HANDLE)
+    if handles is None:
+        return _hermite(p0, h0, p1, h1, count)
+    c0, c1 = p0 + handles[0] * d0, p1 - handles[1] * d1
+    t = np.linspace(0.0, 1.0, count)[1:-1, None]
+    return (1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * c0 + 3 * (1 - t) * t**2 * c1 + t**3 * p1
 
 
 def _hermite(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, count: int = 8) -> np.ndarray:

@@ -42,6 +42,7 @@ from scipy.spatial import cKDTree
 from shapely.ops import unary_union
 
 from hdmap.data.records import LaneSegment
+from hdmap.geometry.curves import corner_handles
 
 if TYPE_CHECKING:
     from hdmap.data.simulate.world import World
@@ -279,15 +280,8 @@ def _curve(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.ndarray, n: in
     triangle of the three points; less: nearer the chord); else (nearly parallel lines, a
     lane shifted sideways) they are `k / 2` of the chord.
     """
-    chord = float(np.linalg.norm(p1 - p0))
-    h0 = h1 = k / 2 * chord
-    det = d0[0] * d1[1] - d0[1] * d1[0]
-    if abs(det) > 0.05:   # p0 + a d0 = p1 - b d1
-        r = p1 - p0
-        a, b = (r[0] * d1[1] - r[1] * d1[0]) / det, (d0[0] * r[1] - d0[1] * r[0]) / det
-        if 0 < a < 2 * chord and 0 < b < 2 * chord:
-            # (a tenth of the chord at least: a handle of nothing leaves the end's direction open)
-            h0, h1 = max(k * a, chord / 10), max(k * b, chord / 10)
+    handles = corner_handles(p0, d0, p1, d1, k)
+    h0, h1 = handles if handles is not None else (k / 2 * float(np.linalg.norm(p1 - p0)),) * 2
     out = _bernstein(n) @ np.stack([p0, p0 + h0 * d0, p1 - h1 * d1, p1])
     out[0], out[-1] = p0, p1
     return out
