@@ -94,12 +94,13 @@ def _echo_lane_graph(lane_graph: dict) -> None:
 
     click.echo("lane graph against the log's lanes (centerlines within 1 m and 30 degrees; links on matched lanes):")
     click.echo(f"  {'log':<24} {'prec':>6} {'recall':>6} {'F1':>6} {'links':>6} {'l.prec':>6} {'TOP_ll':>6} "
-               f"{'lanes':>6}")
+               f"{'lanes':>6} {'R.seen':>6}")
     for v in lane_graph.values():
         s = v["score"]
         click.echo(f"  {v['log_id'][:24]:<24} {f(s['centerline']['precision'])} {f(s['centerline']['recall'])} "
                    f"{f(s['centerline']['f1'])} {f(s['links']['recall'])} {f(s['links']['precision'])} "
-                   f"{f(s['top_ll'])} {v['lanelets']:>6}")
+                   f"{f(s['top_ll'])} {v['lanelets']:>6} {f(s['centerline'].get('recall_seen_arms'))}")
+    click.echo("  (R.seen: the recall without the junction lanes into arms the map never observed)")
 
 
 def _echo_vector_ap(vector_ap: dict) -> None:

@@ -397,27 +397,30 @@ LANE_SPACING_M = 0.25
 LANE_MATCH_SHARE = 0.5   # a truth lane's piece is matched to the lanelet covering this share of it
 LANE_PIECE_M = 10.0      # truth lanes are matched in pieces this long at most (simulated lanes run a whole road)
 LANE_TYPES = ("VEHICLE", "BUS")
+UNSEEN_ARM_M = 1.0       # a lane observed for less than this is an arm the camera never saw
 
 
 @dataclass(frozen=True, eq=False)
 class LaneCurve:
     """A lane's centerline for scoring: id, (N, 2) points every `LANE_SPACING_M` in
-    driving order, and the ids of its successors."""
+    driving order, the ids of its successors, and whether it is a junction's lane (truth)."""
 
     id: int
     points: np.ndarray
     successors: tuple[int, ...]
+    junction: bool = False
 
 
-def _curve(lane_id: int, xy: np.ndarray, successors: tuple[int, ...]) -> LaneCurve:
-    return LaneCurve(lane_id, resample(np.asarray(xy, np.float64)[:, :2], LANE_SPACING_M), tuple(successors))
+def _curve(lane_id: int, xy: np.ndarray, successors: tuple[int, ...], junction: bool = False) -> LaneCurve:
+    return LaneCurve(lane_id, resample(np.asarray(xy, np.float64)[:, :2], LANE_SPACING_M), tuple(successors),
+                     junction)
 
 
 def truth_lane_curves(vector_map) -> list[LaneCurve]:
     """The centerlines of a `VectorMap`'s vehicle and bus lane segments."""
     from hdmap.vectorize.lanegraph import segment_centerline
 
-    return [_curve(s.id, segment_centerline(s, 41), s.successors) for s in vector_map.lane_segments
+    return [_curve(s.id, segment_centerline(s, 41), s.successors, s.is_intersection) for s in vector_map.lane_segments
             if s.lane_type.upper() in LANE_TYPES]
 
 
@@ -489,11 +492,16 @@ def lane_graph_score(predicted: list[LaneCurve], truth: list[LaneCurve], region:
       lanelets of the pieces that follow its pieces); every predicted link has confidence 1,
       so a lanelet's AP is its precision times its recall; lanelets with neither predicted nor
       true successors are left out; the mean over lanelets.
+    - What the camera could not know (a diagnosis, not part of the score): the truth inside
+      the region that is a junction's lane into or out of an arm observed for less than
+      `UNSEEN_ARM_M` (its course across the junction depends on where that arm lies), and
+      the recall of the rest.
 
     Returns:
-        `centerline`: {"precision", "recall", "f1", "predicted_m", "truth_m"} (None without
-        points); `matched_lanes`, `truth_lanes`; `links`: {"recall", "precision", "truth",
-        "predicted"}; `top_ll`; the thresholds.
+        `centerline`: {"precision", "recall", "f1", "predicted_m", "truth_m",
+        "unseen_arms_m", "recall_seen_arms"} (None without points); `matched_lanes`,
+        `truth_lanes`; `links`: {"recall", "precision", "truth", "predicted"}; `top_ll`; the
+        thresholds.
     """
     p_pts, p_h, p_idx = _samples(predicted, region)
     t_pts, t_h, t_idx = _samples(truth, region)
@@ -503,6 +511,8 @@ def lane_graph_score(predicted: list[LaneCurve], truth: list[LaneCurve], region:
     recall = float(t_hit.mean()) if len(t_hit) else None
     f1 = (2 * precision * recall / (precision + recall) if precision is not None and recall is not None
           and precision + recall > 0 else (0.0 if precision is not None and recall is not None else None))
+    blind = np.isin(t_idx, np.flatnonzero(_into_unseen_arms(truth, t_idx)))
+    recall_seen = float(t_hit[~blind].mean()) if (~blind).any() else None
     # Matches: truth piece index -> predicted lane index.
     pieces, piece_succ, first, last = _truth_pieces(truth, t_idx)
     match: dict[int, int] = {}
@@ -546,13 +556,29 @@ def lane_graph_score(predicted: list[LaneCurve], truth: list[LaneCurve], region:
             aps.append(hit / len(pred) * hit / len(true) if true and pred else 0.0)
     return {"centerline": {"precision": precision, "recall": recall, "f1": f1,
                            "predicted_m": round(len(p_pts) * LANE_SPACING_M, 1),
-                           "truth_m": round(len(t_pts) * LANE_SPACING_M, 1)},
+                           "truth_m": round(len(t_pts) * LANE_SPACING_M, 1),
+                           "unseen_arms_m": round(int(blind.sum()) * LANE_SPACING_M, 1),
+                           "recall_seen_arms": recall_seen},
             "truth_lanes": int(len(np.unique(t_idx))),
             "matched_lanes": len({int(t_idx[pieces[k][0]]) for k in match}), "matched_pieces": len(match),
             "links": {"truth": len(truth_links), "recall": found / len(truth_links) if truth_links else None,
                       "predicted": len(pred_links), "precision": correct / len(pred_links) if pred_links else None},
             "top_ll": float(np.mean(aps)) if aps else None,
             "threshold_m": LANE_THRESHOLD_M, "heading_deg": LANE_HEADING_DEG}
+
+
+def _into_unseen_arms(truth: list[LaneCurve], t_idx: np.ndarray) -> np.ndarray:
+    """(len(truth),) bool: junction lanes with a predecessor or successor lane of which
+    fewer than `UNSEEN_ARM_M` lie inside the region (`t_idx`: the curve of each point inside)."""
+    seen_m = np.bincount(t_idx, minlength=len(truth)) * LANE_SPACING_M
+    index = {c.id: k for k, c in enumerate(truth)}
+    arms: list[list[int]] = [[index[j] for j in c.successors if j in index] for c in truth]
+    for k, c in enumerate(truth):
+        for j in c.successors:
+            if j in index:
+                arms[index[j]].append(k)
+    return np.array([c.junction and any(seen_m[a] < UNSEEN_ARM_M for a in arms[k]) for k, c in enumerate(truth)],
+                    bool)
 
 
 def _truth_pieces(truth: list[LaneCurve], t_idx: np.ndarray

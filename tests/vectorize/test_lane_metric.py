@@ -94,11 +94,30 @@ def test_hdmap_eval_prints_the_lane_graph_table(capsys):
     score = lane_graph_score(TRUTH, TRUTH)
     _echo_lane_graph({"/logs/a": {"log_id": "sim-0042", "lanelets": 3, "score": score}})
     lines = capsys.readouterr().out.splitlines()
-    assert lines[1].split() == ["log", "prec", "recall", "F1", "links", "l.prec", "TOP_ll", "lanes"]
-    assert lines[2].split() == ["sim-0042", "1.000", "1.000", "1.000", "1.000", "1.000", "1.000", "3"]
+    assert lines[1].split() == ["log", "prec", "recall", "F1", "links", "l.prec", "TOP_ll", "lanes", "R.seen"]
+    assert lines[2].split() == ["sim-0042", "1.000", "1.000", "1.000", "1.000", "1.000", "1.000", "3", "1.000"]
 
 
 def test_a_map_without_lanes_scores_nothing_found():
     score = lane_graph_score([], TRUTH)
     assert score["centerline"]["recall"] == 0.0 and score["centerline"]["precision"] is None
     assert score["matched_lanes"] == 0
+
+
+def test_junction_lanes_into_arms_never_observed_are_told_apart():
+    # An entry lane (1, observed), a junction lane (2) turning into an arm (3) the camera
+    # never saw, and a junction lane (4) straight on to an observed exit (5).
+    entry = straight(1, 0, 30, successors=(2, 4))
+    turn = _curve(2, np.array([[30.0, 0.0], [40.0, 0.0], [45.0, 20.0]]), (3,), junction=True)
+    arm = _curve(3, np.array([[45.0, 20.0], [45.0, 60.0]]), ())
+    on = _curve(4, np.array([[30.0, 0.0], [50.0, 0.0]]), (5,), junction=True)
+    exit_ = straight(5, 50, 80)
+    truth = [entry, turn, arm, on, exit_]
+    region = shapely.box(-1, -5, 81, 12)     # the arm (y >= 20) lies outside, the turn half inside
+    score = lane_graph_score([straight(7, 0, 80)], truth, region)["centerline"]
+    inside_turn_m = shapely.intersection(shapely.LineString(turn.points), region).length
+    assert score["unseen_arms_m"] == pytest.approx(inside_turn_m, abs=0.5)
+    assert score["recall"] < 1.0 and score["recall_seen_arms"] == 1.0
+    # Observed, the same arm is no excuse.
+    whole = lane_graph_score([straight(7, 0, 80)], truth, shapely.box(-1, -5, 81, 61))["centerline"]
+    assert whole["unseen_arms_m"] == 0.0 and whole["recall_seen_arms"] == whole["recall"] < 1.0
