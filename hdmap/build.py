@@ -45,6 +45,7 @@ from hdmap.shipped import MAP_WEIGHTS, resolve_weights
 log = logging.getLogger(__name__)
 
 STATE_DIR = "map_state"
+DRIVES_KEY = "drives"   # a state's map.json: {log id: the ego's (N, 2) positions}, for the lane graph of a merge
 # Frames queued between reader, network and writer. Queues of 4 moments instead (28 ring
 # views) took the waits for input and for the writer out of the ring's loop but made the
 # builds slower (0.81x, 4 interleaved rounds, docs/performance.md).
@@ -264,7 +265,8 @@ def build_sequence(log_dir: Path, out: Path, options: BuildOptions, progress: bo
                                        truth, reading) if kept else None
             t0 = time.perf_counter()
             extra = {"georeference": georef_dict(georef), "fusion": to_dict(options.fusion),
-                     LINE_SETTINGS_KEY: to_dict(reading)}
+                     LINE_SETTINGS_KEY: to_dict(reading),
+                     DRIVES_KEY: _drives_dict({sequence.log_id: sequence.trajectory.translations_m})}
             fuser.map.save(tmp / STATE_DIR, extra=extra)
             raster = MapRaster.from_map(fuser.map, options.fusion)
             early = tuple(f for f in options.formats if f in RASTER_ONLY_FORMATS)
@@ -499,6 +501,31 @@ def _map_summary(raster: MapRaster, tiled_map: TiledMap) -> dict[str, Any]:
                     "resolution_m": raster.resolution_m, "state_bytes": tiled_map.nbytes}}
 
 
+def _drives_dict(drives: dict[str, np.ndarray]) -> dict[str, list[list[float]]]:
+    """The drives as map.json keeps them: each log's (N, 2) positions, to the centimetre."""
+    return {log_id: np.round(np.asarray(xy, np.float64)[:, :2], 2).tolist() for log_id, xy in drives.items()}
+
+
+def state_drives(meta: dict[str, Any], source: Path) -> dict[str, np.ndarray]:
+    """The drives a state's map.json holds (`DRIVES_KEY`; none in a state written before
+    they were kept), checked: FormatError naming `source` where they are not (N, 2) finite
+    positions by log id."""
+    raw = meta.get(DRIVES_KEY, {})
+    if not isinstance(raw, dict):
+        raise FormatError(f"{source}: map.json '{DRIVES_KEY}' must map log ids to (N, 2) positions")
+    out = {}
+    for log_id, xy in raw.items():
+        try:
+            arr = np.asarray(xy, np.float64)
+        except (TypeError, ValueError):
+            arr = np.zeros((0, 3))
+        if arr.ndim != 2 or arr.shape[1] != 2 or not np.isfinite(arr).all():
+            raise FormatError(f"{source}: map.json '{DRIVES_KEY}' of log {log_id!r} must be (N, 2) finite "
+                              "positions in metres")
+        out[str(log_id)] = arr
+    return out
+
+
 def load_state(folder: Path) -> tuple[TiledMap, dict[str, Any]]:
     """A saved map state and the extra metadata written beside it."""
     folder = Path(folder)
@@ -524,8 +551,10 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
 
     reading = lane_reading(meta.get(LINE_SETTINGS_KEY), str(states[0]))  # as the first state's build read them
+    drives = state_drives(meta, states[0])     # the lane graph's directions: every state's drives
     for path in states[1:]:
         other, other_meta = load_state(path)
+        drives.update(state_drives(other_meta, path))
         if other_meta.get("georeference") != meta.get("georeference") and origin is None:
             raise FormatError(f"{path}: georeference differs from {states[0]}'s; pass --origin to choose one")
         try:
@@ -537,10 +566,10 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
     with output:
         tmp = output.staging
         merged.save(tmp / STATE_DIR, extra={"georeference": georef_dict(georef), "fusion": to_dict(fusion),
-                                            LINE_SETTINGS_KEY: to_dict(reading)})
+                                            LINE_SETTINGS_KEY: to_dict(reading), DRIVES_KEY: _drives_dict(drives)})
         raster = MapRaster.from_map(merged, fusion)
         vectors = vectorize_raster(raster, reading) if needs_vectors(raster, formats) else None  # once for all formats
-        written = export_raster(raster, tmp, formats, georef, vectors, title="+".join(merged.logs))
+        written = export_raster(raster, tmp, formats, georef, vectors, drives, title="+".join(merged.logs))
         if "rrd" in formats:
             recorder = RerunRecorder(tmp / "map.rrd", merged.classes, georef, "+".join(merged.logs))
             recorder.close(raster, vectors=vectors)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -291,6 +292,31 @@ def test_cli_build_export_merge(sim_log, tmp_path):
     assert result.exit_code == 1 and "unknown formats" in result.output
     result = runner.invoke(cli, ["view", str(out)])
     assert result.exit_code == 1 and "no recording" in result.output
+
+
+def test_a_merge_keeps_the_drives_and_takes_its_lane_directions_from_them(sim_log, tmp_path):
+    runner = CliRunner()
+    twin = tmp_path / "sim-5-again"                  # the same drive under another log id
+    shutil.copytree(sim_log, twin)
+    archive = next((twin / "map").glob("log_map_archive_*.json"))
+    archive.rename(archive.with_name(archive.name.replace("sim-5____", "sim-5-again____")))
+    common = ["--bev-source", "groundtruth", "--classes", "hdmap", "--every", "2", "--formats", "png",
+              "--origin", "40.44,-79.99"]
+    for log, out in ((sim_log, "a"), (twin, "b")):
+        result = runner.invoke(cli, ["build", "sequence", str(log), "--out", str(tmp_path / out), *common])
+        assert result.exit_code == 0, result.output
+    _, meta = load_state(tmp_path / "a")
+    xy = open_sequence(sim_log).trajectory.translations_m[:, :2]
+    np.testing.assert_allclose(meta["drives"]["sim-5"], xy, atol=0.006)      # kept to the centimetre
+    result = runner.invoke(cli, ["merge", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "m"),
+                                 "--formats", "vectors"])
+    assert result.exit_code == 0, result.output
+    _, merged_meta = load_state(tmp_path / "m")
+    assert sorted(merged_meta["drives"]) == ["sim-5", "sim-5-again"]          # a merge of merges keeps them
+    features = json.loads((tmp_path / "m" / "vectors.geojson").read_text())["features"]
+    rules = Counter(f["properties"]["direction_rule"] for f in features
+                    if f["properties"]["class"] == "lane_centerline")
+    assert rules["ego"] >= 1, rules                 # the lanes the ego drove, decided by its drive
 
 
 def test_a_build_without_the_camera_paint_merges_with_one_that_has_it(sim_log, tmp_path):

@@ -181,7 +181,8 @@ def c_truncated_tiles_npz(sim_log, tmp):
 
 @pytest.mark.parametrize("field_name, value", [("resolution_m", 0), ("resolution_m", -1.0), ("tile_px", 100),
                                                ("priors", [0.0, 0.5]), ("priors", [1.0, 0.5]),
-                                               ("classes", ["drivable"])])
+                                               ("classes", ["drivable"]), ("drives", "a drive"),
+                                               ("drives", {"sim-5": [[1.0, 2.0, 3.0]]})])
 def test_an_edited_map_state_is_refused_by_export_and_merge(sim_log, tmp_path, field_name, value):
     state = edit_state(build_state(sim_log, tmp_path / "state"), **{field_name: value})
     other = build_state(sim_log, tmp_path / "other")
