@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import shutil
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -256,6 +257,15 @@ def test_groundtruth_needs_a_map_or_annotations(sim_log, tmp_path):
         build_sequence(log, tmp_path / "map", BuildOptions(bev_source="groundtruth"), progress=False)
 
 
+def _twin_log(sim_log: Path, tmp_path: Path) -> Path:
+    """The same drive under another log id (sim-5-again), in the same city."""
+    twin = tmp_path / "sim-5-again"
+    shutil.copytree(sim_log, twin)
+    archive = next((twin / "map").glob("log_map_archive_*.json"))
+    archive.rename(archive.with_name(archive.name.replace("sim-5____", "sim-5-again____")))
+    return twin
+
+
 def test_cli_build_export_merge(sim_log, tmp_path):
     runner = CliRunner()
     out = tmp_path / "a"
@@ -274,10 +284,7 @@ def test_cli_build_export_merge(sim_log, tmp_path):
     assert result.exit_code == 1 and "both contain log(s) sim-5" in result.output
     assert f"{tmp_path / 'b'}: cannot merge maps" in result.output           # the state at fault is named
     # The same drive under another log id (same city) merges: its evidence adds up.
-    twin = tmp_path / "sim-5-again"
-    shutil.copytree(sim_log, twin)
-    archive = next((twin / "map").glob("log_map_archive_*.json"))
-    archive.rename(archive.with_name(archive.name.replace("sim-5____", "sim-5-again____")))
+    twin = _twin_log(sim_log, tmp_path)
     result = runner.invoke(cli, ["build", "sequence", str(twin), "--bev-source", "groundtruth", "--out",
                                  str(tmp_path / "t"), "--formats", "png", "--origin", "40.44,-79.99", "--every", "2"])
     assert result.exit_code == 0, result.output
@@ -296,10 +303,7 @@ def test_cli_build_export_merge(sim_log, tmp_path):
 
 def test_a_merge_keeps_the_drives_and_takes_its_lane_directions_from_them(sim_log, tmp_path):
     runner = CliRunner()
-    twin = tmp_path / "sim-5-again"                  # the same drive under another log id
-    shutil.copytree(sim_log, twin)
-    archive = next((twin / "map").glob("log_map_archive_*.json"))
-    archive.rename(archive.with_name(archive.name.replace("sim-5____", "sim-5-again____")))
+    twin = _twin_log(sim_log, tmp_path)
     common = ["--bev-source", "groundtruth", "--classes", "hdmap", "--every", "2", "--formats", "png",
               "--origin", "40.44,-79.99"]
     for log, out in ((sim_log, "a"), (twin, "b")):
@@ -321,10 +325,7 @@ def test_a_merge_keeps_the_drives_and_takes_its_lane_directions_from_them(sim_lo
 
 def test_a_build_without_the_camera_paint_merges_with_one_that_has_it(sim_log, tmp_path):
     runner = CliRunner()
-    twin = tmp_path / "sim-5-again"                  # the same drive under another log id
-    shutil.copytree(sim_log, twin)
-    archive = next((twin / "map").glob("log_map_archive_*.json"))
-    archive.rename(archive.with_name(archive.name.replace("sim-5____", "sim-5-again____")))
+    twin = _twin_log(sim_log, tmp_path)
     common = ["--weights", "cpu_hdmap", "--every", "4", "--formats", "png"]
     assert runner.invoke(cli, ["build", "sequence", str(sim_log), "--out", str(tmp_path / "p"), *common]).exit_code == 0
     result = runner.invoke(cli, ["build", "sequence", str(twin), "--out", str(tmp_path / "n"), "--no-image-paint",
