@@ -69,6 +69,10 @@ def print_report(summary: dict, out: Path) -> None:
         per_frame = summary.get("per_frame")
         click.echo(f"  drivable IoU against the log's map: {_iou_text(summary['accuracy']['drivable_iou'])}"
                    + (f" (mean per-frame {_iou_text(per_frame['drivable_iou_mean'])})" if per_frame else ""))
+    lines = (summary.get("vector_ap") or {}).get("lane_lines")
+    if lines and lines["f1"] is not None:
+        click.echo(f"  lane lines within {lines['threshold_m']:g} m of the log's paint: precision "
+                   f"{lines['precision']:.3f}, recall {lines['recall']:.3f}, F1 {lines['f1']:.3f}")
     click.echo(f"  outputs in {out}/: " + ", ".join(sorted(k for k in summary["outputs"])))
 
 

@@ -122,6 +122,10 @@ def _echo_vector_ap(vector_ap: dict) -> None:
     means = vector_ap["mean_ap"]
     click.echo(f"  {'mean of the logs':<24}   {ap(means['whole_map'])} {ap(means['per_frame'])}")
     _echo_lane_attributes(pooled["whole_map"].get("lane_attributes"))
+    lines = pooled["whole_map"].get("lane_lines")
+    if lines and lines["f1"] is not None:
+        click.echo(f"lane lines within {lines['threshold_m']:g} m of the paint, whole map (pooled): precision "
+                   f"{lines['precision']:.3f}, recall {lines['recall']:.3f}, F1 {lines['f1']:.3f}")
 
 
 def _echo_lane_attributes(attrs: dict | None) -> None:

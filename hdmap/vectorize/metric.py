@@ -21,7 +21,7 @@
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -318,7 +318,8 @@ def pooled_vector_ap(pairs: Sequence[tuple[MapVectors, MapVectors]], thresholds:
         `classes`: per class {"ap": {threshold: AP}, "mean_ap", "truth", "predicted"}
         (instance counts over all pairs); `mean_ap`: the mean over classes with truth of
         their mean AP (None if none has); `pairs`; `thresholds_m`; `lane_attributes`
-        (`_attributes`, of the lane classes among `classes`).
+        (`_attributes`, of the lane classes among `classes`); `lane_lines` (`lane_line_f1`
+        of the lane classes' colours among `classes`, None without one).
 
     Raises:
         ConfigError: a class not in `CLASSES`.
@@ -339,7 +340,51 @@ def pooled_vector_ap(pairs: Sequence[tuple[MapVectors, MapVectors]], thresholds:
     pred_inst = [x for p, _ in per_pair for x in p]
     truth_inst = [x for _, t in per_pair for x in t]
     result["lane_attributes"] = _lane_sums(pred_inst, truth_inst, classes).as_dict()
+    lanes = _lane_classes(classes)
+    result["lane_lines"] = lane_line_f1(pairs, tuple(c.removeprefix("lane_") for c in lanes)) if lanes else None
     return result
+
+
+LINE_F1_M = 1.0          # a lane line point this close to the other side's lines is found
+
+
+def lane_line_f1(pairs: Sequence[tuple[MapVectors, MapVectors]], colors: tuple[str, ...] = ("white", "yellow")
+                 ) -> dict:
+    """Where the map's lane lines lie against the painted lane boundaries: the lines of
+    each (predicted, truth) pair (both clipped to its region) sampled every `SPACING_M`; a
+    point is found when a line of the other side of its pair passes within `LINE_F1_M`,
+    whatever its colour or style. Precision (predicted points found), recall (truth points
+    found) and F1 over all pairs, and `by_color` the same with the lines of one of
+    `colors` on both sides. Unlike the Chamfer AP, a line is not one instance to be matched
+    whole: a line found over half its length counts for that half.
+
+    Returns:
+        {"precision", "recall", "f1" (None where a side has no point), "predicted_m",
+        "truth_m", "threshold_m", "by_color": {color: the same without by_color}}.
+    """
+    def score(keep: Callable[[LaneLine], bool]) -> dict:
+        found_p = found_t = n_p = n_t = 0
+        for predicted, truth in pairs:
+            p_lines = [ln.points_m[:, :2] for ln in predicted.lane_lines if keep(ln) and len(ln.points_m) > 1]
+            t_lines = [ln.points_m[:, :2] for ln in truth.lane_lines if keep(ln) and len(ln.points_m) > 1]
+            p_pts = np.concatenate([resample(xy) for xy in p_lines]) if p_lines else np.zeros((0, 2))
+            t_pts = np.concatenate([resample(xy) for xy in t_lines]) if t_lines else np.zeros((0, 2))
+            n_p, n_t = n_p + len(p_pts), n_t + len(t_pts)
+            if len(p_pts) and len(t_pts):
+                t_geom = shapely.MultiLineString([LineString(xy) for xy in t_lines])
+                p_geom = shapely.MultiLineString([LineString(xy) for xy in p_lines])
+                found_p += int(shapely.dwithin(t_geom, shapely.points(p_pts), LINE_F1_M).sum())
+                found_t += int(shapely.dwithin(p_geom, shapely.points(t_pts), LINE_F1_M).sum())
+        precision = found_p / n_p if n_p else None
+        recall = found_t / n_t if n_t else None
+        f1 = (None if precision is None or recall is None else
+              2 * precision * recall / (precision + recall) if precision + recall else 0.0)
+        return {"precision": precision, "recall": recall, "f1": f1, "predicted_m": round(n_p * SPACING_M, 1),
+                "truth_m": round(n_t * SPACING_M, 1), "threshold_m": LINE_F1_M}
+
+    out = score(lambda ln: True)
+    out["by_color"] = {c: score(lambda ln, c=c: ln.color == c) for c in colors}
+    return out
 
 
 def lane_attribute_sums(predicted: MapVectors, truth: MapVectors,

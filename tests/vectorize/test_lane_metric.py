@@ -121,3 +121,31 @@ def test_junction_lanes_into_arms_never_observed_are_told_apart():
     # Observed, the same arm is no excuse.
     whole = lane_graph_score([straight(7, 0, 80)], truth, shapely.box(-1, -5, 81, 61))["centerline"]
     assert whole["unseen_arms_m"] == 0.0 and whole["recall_seen_arms"] == whole["recall"] < 1.0
+
+
+def _line(y0: float, x0: float, x1: float, color: str = "white", y1: float | None = None):
+    from hdmap.vectorize.elements import LaneLine
+
+    return LaneLine(np.array([[x0, y0], [x1, y0 if y1 is None else y1]]), color, "solid")
+
+
+def test_lane_lines_count_where_they_lie_within_a_metre_of_the_paint():
+    from hdmap.vectorize.elements import MapVectors
+    from hdmap.vectorize.metric import lane_line_f1
+
+    truth = MapVectors([_line(0.0, 0, 20), _line(10.0, 0, 20, "yellow")], [], [])
+    # Half of the white line found (0.5 m off), its other half read 3 m off; the yellow one
+    # found whole but read as white.
+    predicted = MapVectors([_line(0.5, 0, 10), _line(3.0, 10, 20), _line(10.2, 0, 20)], [], [])
+    score = lane_line_f1([(predicted, truth)])
+    assert score["precision"] == pytest.approx(30 / 40, abs=0.02)
+    assert score["recall"] == pytest.approx((30 + np.sqrt(1 - 0.5 ** 2)) / 40, abs=0.01)   # past the end too
+    assert score["truth_m"] == pytest.approx(40.0, abs=0.6)
+    assert score["by_color"]["white"]["precision"] == pytest.approx(10 / 40, abs=0.02)   # the "white" at y=10 is wrong
+    assert score["by_color"]["yellow"]["recall"] == 0.0 and score["by_color"]["yellow"]["precision"] is None
+    # Pooled pairs: a line is only ever found against its own pair's paint.
+    far = MapVectors([_line(0.0, 100, 120)], [], [])
+    pooled = lane_line_f1([(predicted, truth), (truth, far)])
+    assert pooled["recall"] == pytest.approx((30 + np.sqrt(0.75)) / 60, abs=0.01)
+    assert pooled["precision"] == pytest.approx(30 / 80, abs=0.02)
+    assert lane_line_f1([(truth, truth)])["f1"] == 1.0
