@@ -103,6 +103,7 @@ ROAD_SAMPLES = 9         # points along a strip's middle tested for road
 KERB_SLACK_M = 0.5       # a line this close beyond a road edge is still on its near side
 MEDIAN_M = 12.0          # road again this close across a road edge: the edge is a median's
 ROAD_SHARE = 0.5         # of them (where observed) drivable, or the strip is no lane
+DOUBLE_SHARE = 0.8       # two strips sharing a bound and this much of their area are one lane
 
 
 @dataclass(frozen=True, eq=False)
@@ -530,6 +531,43 @@ def _on_road(lines: list[_Line], st: _Strip, region: shapely.Geometry,
     return bool(np.asarray(drivable(mid), bool)[seen].sum() >= ROAD_SHARE * seen.sum())
 
 
+def _without_doubles(lines: list[_Line], strips: list[_Strip]) -> list[_Strip]:
+    """`strips` without the second of two that are one lane: sharing a bound along
+    `DOUBLE_SHARE` of the shorter one, their other bounds within `KERB_SLACK_M` of each
+    other there (a lane line painted on a kerb, or a few decimetres off it, bounds the
+    lane as the kerb does). The strip with more painted bounds stays (the lanelet's bound
+    is the paint), then the longer."""
+    def extent(st: _Strip, i: int) -> tuple[float, float]:
+        return (st.s0, st.s1) if i == st.a else (min(st.t0, st.t1), max(st.t0, st.t1))
+
+    def double(x: _Strip, y: _Strip) -> bool:
+        for shared in {x.a, x.b} & {y.a, y.b}:
+            (x0, x1), (y0, y1) = extent(x, shared), extent(y, shared)
+            overlap = min(x1, y1) - max(x0, y0)
+            if overlap < DOUBLE_SHARE * min(x1 - x0, y1 - y0):
+                continue
+            ox = x.b if shared == x.a else x.a
+            oy = y.b if shared == y.a else y.a
+            if ox == oy:
+                return True
+            lo, hi = extent(x, ox)
+            along = lines[ox].s
+            pts = lines[ox].xy[(along >= lo) & (along <= hi)]
+            if len(pts) and np.median(shapely.distance(shapely.points(pts), lines[oy].geom)) <= KERB_SLACK_M:
+                return True
+        return False
+
+    def painted(st: _Strip) -> int:
+        return sum(lines[i].kind == "line_thin" for i in (st.a, st.b))
+
+    order = sorted(range(len(strips)), key=lambda k: (-(strips[k].s1 - strips[k].s0), -painted(strips[k]), k))
+    kept: list[int] = []
+    for k in order:
+        if not any(double(strips[k], strips[j]) for j in kept):
+            kept.append(k)
+    return [strips[k] for k in sorted(kept)]
+
+
 # --- cuts --------------------------------------------------------------------------------
 
 
@@ -859,6 +897,7 @@ def build_lane_graph(vectors: MapVectors, trajectories: list[np.ndarray] | None 
     strips = [st for st in _strips(lines) if not lines[st.a].color == lines[st.b].color == "yellow"]
     if region is not None and drivable is not None:
         strips = [st for st in strips if _on_road(lines, st, region, drivable)]
+    strips = _without_doubles(lines, strips)
     cuts = _cut_strips(lines, strips)
     _directions(lines, strips, ego_xy, ego_h, region, drivable)
     asm = _Assembler(lines, cuts)

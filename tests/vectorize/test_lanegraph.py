@@ -430,3 +430,19 @@ def test_a_painted_median_between_yellow_lines_holds_no_lane(tmp_path):
     assert at(llmap, rules, 50, -3.95, 0) is not None and at(llmap, rules, 50, 3.95, 180) is not None
     for heading in (0, np.pi):
         assert lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, 0.0]), heading) == []
+
+
+def test_a_line_painted_on_a_kerb_bounds_one_lanelet_not_two(tmp_path):
+    # One-way eastbound, 100 m: a median kerb at y = 0 with a yellow edge line 0.1 m off it,
+    # a dashed white line at -3.5 and the outer kerb at -7. The yellow line and the kerb
+    # bound the same lane: one lanelet there, its left bound the paint.
+    lines = [LaneLine(seg((0, -0.1), (100, -0.1), 21), "yellow", "solid"),
+             LaneLine(seg((0, -3.5), (100, -3.5), 21), "white", "dashed")]
+    vectors = MapVectors(lines, [], [RoadEdge(seg((0, y), (100, y), 21)) for y in (0.0, -7.0)])
+    graph = build_lane_graph(vectors, [np.column_stack([np.linspace(0, 100, 101), np.full(101, -1.8)])])
+    llmap, rules, _ = written(vectors, graph, tmp_path)
+    assert len(graph.lanes) == 2
+    inner = at(llmap, rules, 50, -1.8, 0)
+    assert inner is not None and graph.boundaries[graph.lane(inner.id).left[0]].color == "yellow"
+    assert len(lanelet2_check.lanelets_at(llmap, rules, np.array([50.0, -1.8]), 0.0)) == 1
+    assert at(llmap, rules, 50, -5.2, 0) is not None
