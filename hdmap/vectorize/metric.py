@@ -371,10 +371,8 @@ def lane_line_f1(pairs: Sequence[tuple[MapVectors, MapVectors]], colors: tuple[s
             t_pts = np.concatenate([resample(xy) for xy in t_lines]) if t_lines else np.zeros((0, 2))
             n_p, n_t = n_p + len(p_pts), n_t + len(t_pts)
             if len(p_pts) and len(t_pts):
-                t_geom = shapely.MultiLineString([LineString(xy) for xy in t_lines])
-                p_geom = shapely.MultiLineString([LineString(xy) for xy in p_lines])
-                found_p += int(shapely.dwithin(t_geom, shapely.points(p_pts), LINE_F1_M).sum())
-                found_t += int(shapely.dwithin(p_geom, shapely.points(t_pts), LINE_F1_M).sum())
+                found_p += _within(p_pts, t_lines)
+                found_t += _within(t_pts, p_lines)
         precision = found_p / n_p if n_p else None
         recall = found_t / n_t if n_t else None
         f1 = (None if precision is None or recall is None else
@@ -385,6 +383,14 @@ def lane_line_f1(pairs: Sequence[tuple[MapVectors, MapVectors]], colors: tuple[s
     out = score(lambda ln: True)
     out["by_color"] = {c: score(lambda ln, c=c: ln.color == c) for c in colors}
     return out
+
+
+def _within(points: np.ndarray, lines: list[np.ndarray]) -> int:
+    """How many of `points` lie within `LINE_F1_M` of one of `lines` (an STRtree of the
+    lines: a city map's lines are many)."""
+    tree = shapely.STRtree([LineString(xy) for xy in lines])
+    hits, _ = tree.query(shapely.points(points), predicate="dwithin", distance=LINE_F1_M)
+    return len(np.unique(hits))
 
 
 def lane_attribute_sums(predicted: MapVectors, truth: MapVectors,
