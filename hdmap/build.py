@@ -547,6 +547,7 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
     merged, meta = load_state(states[0])
     georef = georef_from_dict(meta.get("georeference"))
     fusion = from_dict(FusionConfig, meta.get("fusion") or {}, f"{states[0]} (fusion)")
+    from hdmap.vectorize.evaluate import lane_graph_of, lane_graph_summary
     from hdmap.vectorize.extract import vectorize_raster
     from hdmap.vectorize.lines import LINE_SETTINGS_KEY, lane_reading
 
@@ -569,13 +570,17 @@ def export_states(states: list[Path], out: Path, formats: tuple[str, ...],
                                             LINE_SETTINGS_KEY: to_dict(reading), DRIVES_KEY: _drives_dict(drives)})
         raster = MapRaster.from_map(merged, fusion)
         vectors = vectorize_raster(raster, reading) if needs_vectors(raster, formats) else None  # once for all formats
-        written = export_raster(raster, tmp, formats, georef, vectors, drives, title="+".join(merged.logs))
+        graph = lane_graph_of(raster, vectors, list(drives.values())) if vectors is not None else None
+        written = export_raster(raster, tmp, formats, georef, vectors, drives, title="+".join(merged.logs),
+                                graph=graph)
         if "rrd" in formats:
             recorder = RerunRecorder(tmp / "map.rrd", merged.classes, georef, "+".join(merged.logs))
             recorder.close(raster, vectors=vectors)
             written["rrd"] = "map.rrd"
         summary = {"states": [str(s) for s in states], "logs": merged.logs, **_map_summary(raster, merged),
                    "outputs": {**written, "map_state": STATE_DIR}, "georeference": georef_dict(georef)}
+        if graph is not None:
+            summary["lane_graph"] = lane_graph_summary(raster, graph)
         output.publish(summary)
         return summary
 

@@ -321,6 +321,9 @@ def test_a_merge_keeps_the_drives_and_takes_its_lane_directions_from_them(sim_lo
     rules = Counter(f["properties"]["direction_rule"] for f in features
                     if f["properties"]["class"] == "lane_centerline")
     assert rules["ego"] >= 1, rules                 # the lanes the ego drove, decided by its drive
+    summary = json.loads((tmp_path / "m" / "summary.json").read_text())
+    assert summary["lane_graph"]["lanelets"] == sum(rules.values())
+    assert summary["lane_graph"]["direction_rules"] == dict(sorted(rules.items()))
 
 
 def test_a_build_without_the_camera_paint_merges_with_one_that_has_it(sim_log, tmp_path):
