@@ -17,6 +17,7 @@ from hdmap.export.raster import MapRaster
 from hdmap.geometry.geo import GeoReference
 
 COUNT_BAND = "observations"
+GDAL_CACHE_MB = 128  # GDAL's block cache while writing (its default, 5 % of RAM, holds the whole map once more)
 
 
 def utm_transform(raster: MapRaster, georef: GeoReference) -> Affine:
@@ -31,8 +32,8 @@ def write_geotiff(raster: MapRaster, path: Path, georef: GeoReference | None) ->
     Without a georeference the raster keeps city coordinates and has no CRS."""
     path = Path(path)
     h, w = raster.shape
-    data = np.concatenate([raster.probabilities, np.where(raster.observed, raster.count, np.nan)[None]])
-    data = data.astype(np.float32)
+    data = np.concatenate([raster.probabilities, np.where(raster.observed, raster.count, np.nan)[None]],
+                          dtype=np.float32)
     transform = utm_transform(raster, georef) if georef else raster.city_transform()
     tmp = path.with_name(f".{path.stem}.partial.tif")
     profile = {"driver": "COG", "width": w, "height": h, "count": data.shape[0], "dtype": "float32",
@@ -41,7 +42,7 @@ def write_geotiff(raster: MapRaster, path: Path, georef: GeoReference | None) ->
                "overview_count": int(min(8, max(1, np.ceil(np.log2(max(h, w) / 128)))))}
     if georef:
         profile["crs"] = f"EPSG:{georef.epsg}"
-    with rasterio.open(tmp, "w", **profile) as dst:
+    with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), rasterio.open(tmp, "w", **profile) as dst:
         dst.write(data)
         for i, name in enumerate((*raster.classes, COUNT_BAND), start=1):
             dst.set_band_description(i, name)

@@ -16,6 +16,8 @@ from hdmap.errors import FormatError
 from hdmap.mapping.fusion import FusionConfig, enough_evidence, logit
 from hdmap.mapping.tiles import TiledMap
 
+CROP_MARGIN = 2   # cells kept around the observed ones when a raster is cropped to them
+
 
 @dataclass(frozen=True, eq=False)
 class MapRaster:
@@ -84,10 +86,9 @@ class MapRaster:
         n = tiled_map.tile_px
         h, w = (ty1 - ty0 + 1) * n, (tx1 - tx0 + 1) * n
         c = len(tiled_map.classes)
-        probs = np.full((c, h, w), np.nan, np.float32)
-        count = np.zeros((h, w), np.int32)
         prior = logit(np.array(tiled_map.priors, dtype=np.float32))
         dynamic = tiled_map.dynamic_index
+        parts = []      # (tile, the box of its cells with enough evidence, their mask, its row and column)
         for (tx, ty), tile in tiled_map.tiles.items():
             if not np.isfinite(tile.sums).all():
                 # Fuser.add refuses such frames; a state saved before it did may hold them.
@@ -96,10 +97,23 @@ class MapRaster:
             # Only the box of the cells with enough evidence is converted: the rest stays
             # unobserved (NaN, count 0), and a tile at the edge of the drive holds a sliver.
             rows, cols = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
-            if not len(rows):
-                continue
-            box = (slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))
-            sums, seen = tile.sums[box], seen[box]
+            if len(rows):
+                box = (slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))
+                parts.append((tile, box, seen[box], (ty1 - ty) * n + box[0].start, (tx - tx0) * n + box[1].start))
+        if not parts:
+            raise FormatError(no_evidence_message(tiled_map, config))
+        # The raster's window: the tiles' whole box, or (crop) the observed cells' box and a
+        # margin, allocated as such (a long drive's box of tiles is several times its cells).
+        r0, c0, r1, c1 = 0, 0, h, w
+        if crop:
+            r0 = max(min(p[3] for p in parts) - CROP_MARGIN, 0)
+            c0 = max(min(p[4] for p in parts) - CROP_MARGIN, 0)
+            r1 = min(max(p[3] + p[2].shape[0] for p in parts) + CROP_MARGIN, h)
+            c1 = min(max(p[4] + p[2].shape[1] for p in parts) + CROP_MARGIN, w)
+        probs = np.full((c, r1 - r0, c1 - c0), np.nan, np.float32)
+        count = np.zeros((r1 - r0, c1 - c0), np.int32)
+        for tile, box, seen, row, col in parts:
+            sums = tile.sums[box]
             lo = np.clip(sums[:, :, :c], -config.clamp, config.clamp) + prior
             p = (1.0 / (1.0 + np.exp(-lo))).astype(np.float32)
             if dynamic:
@@ -108,27 +122,13 @@ class MapRaster:
                 mean = sums[:, :, c + 1:] / np.maximum(sums[:, :, c], 1e-6)[:, :, None]
                 p[:, :, dynamic] = np.minimum(tile.latest[box], mean)
             p[~seen] = np.nan
-            r0, c0 = (ty1 - ty) * n + box[0].start, (tx - tx0) * n + box[1].start
-            block = (slice(r0, r0 + p.shape[0]), slice(c0, c0 + p.shape[1]))
+            block = (slice(row - r0, row - r0 + p.shape[0]), slice(col - c0, col - c0 + p.shape[1]))
             probs[(slice(None), *block)] = p.transpose(2, 0, 1)
             count[block] = np.where(seen, tile.count[box], 0)
-        if not count.any():
-            raise FormatError(no_evidence_message(tiled_map, config))
-        left = tx0 * tiled_map.tile_m
-        top = (ty1 + 1) * tiled_map.tile_m
-        raster = cls(probs, count, tiled_map.classes, tiled_map.resolution_m, left, top, config.threshold)
-        return raster.cropped() if crop else raster
-
-    def cropped(self, margin: int = 2) -> MapRaster:
-        rows = np.flatnonzero(self.observed.any(axis=1))
-        cols = np.flatnonzero(self.observed.any(axis=0))
-        if len(rows) == 0:
-            return self
-        r0, r1 = max(rows[0] - margin, 0), min(rows[-1] + margin + 1, self.shape[0])
-        c0, c1 = max(cols[0] - margin, 0), min(cols[-1] + margin + 1, self.shape[1])
-        r = self.resolution_m
-        return MapRaster(self.probabilities[:, r0:r1, c0:c1].copy(), self.count[r0:r1, c0:c1].copy(),
-                         self.classes, r, self.left_m + c0 * r, self.top_m - r0 * r, self.threshold)
+        r = tiled_map.resolution_m
+        left = tx0 * tiled_map.tile_m + c0 * r
+        top = (ty1 + 1) * tiled_map.tile_m - r0 * r
+        return cls(probs, count, tiled_map.classes, r, left, top, config.threshold)
 
 
 def no_evidence_message(tiled_map: TiledMap, config: FusionConfig) -> str:

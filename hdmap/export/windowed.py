@@ -49,7 +49,7 @@ from tqdm import tqdm
 
 from hdmap.data.groundtruth import DRIVABLE, LANE_CLASSES
 from hdmap.errors import FormatError
-from hdmap.export.geotiff import COUNT_BAND
+from hdmap.export.geotiff import COUNT_BAND, GDAL_CACHE_MB
 from hdmap.export.png import TILE_PX, WEB_MERCATOR_HALF, _halve, colorize, web_zoom_for, write_picture_png
 from hdmap.export.raster import MapRaster
 from hdmap.export.vector import clean_regions, region_features, region_settings
@@ -64,7 +64,6 @@ from hdmap.vectorize.lines import LaneReading, LineSettings
 
 OVERVIEW_PX = 4096   # longest side of map.png and of the map in the recording
 CACHE_TILES = 64     # tiles' probabilities kept in memory (about 0.8 MB each with 2 classes)
-GDAL_CACHE_MB = 128  # GDAL's block cache while writing the GeoTIFF (its default is 5% of RAM)
 MAX_PYRAMID_LEVELS = 12
 
 
