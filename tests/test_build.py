@@ -309,6 +309,9 @@ def test_a_merge_keeps_the_drives_and_takes_its_lane_directions_from_them(sim_lo
     for log, out in ((sim_log, "a"), (twin, "b")):
         result = runner.invoke(cli, ["build", "sequence", str(log), "--out", str(tmp_path / out), *common])
         assert result.exit_code == 0, result.output
+    # Ground-truth BEVs: the map's lane lines lie on the log's paint.
+    line = next(x for x in result.output.splitlines() if "lane lines within 1 m of the log's paint" in x)
+    assert float(line.rsplit("F1 ", 1)[1]) >= 0.9
     _, meta = load_state(tmp_path / "a")
     xy = open_sequence(sim_log).trajectory.translations_m[:, :2]
     np.testing.assert_allclose(meta["drives"]["sim-5"], xy, atol=0.006)      # kept to the centimetre
