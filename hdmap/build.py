@@ -517,9 +517,9 @@ def state_drives(meta: dict[str, Any], source: Path) -> dict[str, np.ndarray]:
     for log_id, xy in raw.items():
         try:
             arr = np.asarray(xy, np.float64)
-        except (TypeError, ValueError):
-            arr = np.zeros((0, 3))
-        if arr.ndim != 2 or arr.shape[1] != 2 or not np.isfinite(arr).all():
+        except (TypeError, ValueError):   # ragged, or not numbers
+            arr = None
+        if arr is None or arr.ndim != 2 or arr.shape[1] != 2 or not np.isfinite(arr).all():
             raise FormatError(f"{source}: map.json '{DRIVES_KEY}' of log {log_id!r} must be (N, 2) finite "
                               "positions in metres")
         out[str(log_id)] = arr

@@ -312,7 +312,7 @@ class GroundTruthRasterizer:
         centre = city_SE3_ego.translation[:2]
         gap = (np.maximum(lo - centre, 0) ** 2 + np.maximum(centre - hi, 0) ** 2).sum(axis=1)
         ego_SE3_city = city_SE3_ego.inverse()
-        return [ego_SE3_city.transform_points(areas[i])[:, :2] for i in np.flatnonzero(~(gap > self._reach_m ** 2))]
+        return [ego_SE3_city.transform_points(areas[i])[:, :2] for i in np.flatnonzero(gap <= self._reach_m ** 2)]
 
     def __call__(self, city_SE3_ego: SE3, vector_map: VectorMap | None,  # noqa: N803
                  cuboids_ego: Cuboids | None) -> BevLabels:

@@ -1,4 +1,4 @@
-"""Junction curves: the handles of a cubic Bezier that turns from one lane into another.
+"""Junction curves: cubic Beziers that turn from one lane into another (their handles, their points).
 
 Shared by the simulator's junction lanes (hdmap.data.simulate.topology) and the lane graph's
 junction lanelets (hdmap.vectorize.lanegraph), so the truth and the graph bend alike.
@@ -28,4 +28,11 @@ def corner_handles(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.ndarra
     return max(share * a, chord / 10), max(share * b, chord / 10)
 
 
-__all__ = ["corner_handles"]
+def bernstein(t: np.ndarray) -> np.ndarray:
+    """(N, 4) cubic Bernstein weights at parameters `t` (N,): a cubic Bezier's points are
+    these @ its (4, 2) control points."""
+    t = np.asarray(t, np.float64).reshape(-1, 1)
+    return np.hstack([(1 - t) ** 3, 3 * (1 - t) ** 2 * t, 3 * (1 - t) * t**2, t**3])
+
+
+__all__ = ["bernstein", "corner_handles"]

@@ -73,7 +73,7 @@ import shapely
 from shapely.geometry import LineString
 
 from hdmap.data.records import LaneSegment
-from hdmap.geometry.curves import corner_handles
+from hdmap.geometry.curves import bernstein, corner_handles
 from hdmap.vectorize.elements import MapVectors
 
 LANE_CENTERLINE = "lane_centerline"   # the GeoJSON class of a lane's centerline
@@ -535,14 +535,11 @@ def _without_doubles(lines: list[_Line], strips: list[_Strip]) -> list[_Strip]:
     """`strips` without the second of two that are one lane: sharing a bound along
     `DOUBLE_SHARE` of the shorter one, their other bounds within `KERB_SLACK_M` of each
     other there (a lane line painted on a kerb, or a few decimetres off it, bounds the
-    lane as the kerb does). The strip with more painted bounds stays (the lanelet's bound
-    is the paint), then the longer."""
-    def extent(st: _Strip, i: int) -> tuple[float, float]:
-        return (st.s0, st.s1) if i == st.a else (min(st.t0, st.t1), max(st.t0, st.t1))
-
+    lane as the kerb does). The longer strip stays, then the one with more painted bounds
+    (the lanelet's bound is the paint)."""
     def double(x: _Strip, y: _Strip) -> bool:
         for shared in {x.a, x.b} & {y.a, y.b}:
-            (x0, x1), (y0, y1) = extent(x, shared), extent(y, shared)
+            (x0, x1), (y0, y1) = _extent(x, shared), _extent(y, shared)
             overlap = min(x1, y1) - max(x0, y0)
             if overlap < DOUBLE_SHARE * min(x1 - x0, y1 - y0):
                 continue
@@ -550,7 +547,7 @@ def _without_doubles(lines: list[_Line], strips: list[_Strip]) -> list[_Strip]:
             oy = y.b if shared == y.a else y.a
             if ox == oy:
                 return True
-            lo, hi = extent(x, ox)
+            lo, hi = _extent(x, ox)
             along = lines[ox].s
             pts = lines[ox].xy[(along >= lo) & (along <= hi)]
             if len(pts) and np.median(shapely.distance(shapely.points(pts), lines[oy].geom)) <= KERB_SLACK_M:
@@ -562,10 +559,19 @@ def _without_doubles(lines: list[_Line], strips: list[_Strip]) -> list[_Strip]:
 
     order = sorted(range(len(strips)), key=lambda k: (-(strips[k].s1 - strips[k].s0), -painted(strips[k]), k))
     kept: list[int] = []
+    kept_on: dict[int, list[int]] = {}     # line -> kept strips bounded by it (only those can be doubles)
     for k in order:
-        if not any(double(strips[k], strips[j]) for j in kept):
+        st = strips[k]
+        if not any(double(st, strips[j]) for i in {st.a, st.b} for j in kept_on.get(i, [])):
             kept.append(k)
+            for i in {st.a, st.b}:
+                kept_on.setdefault(i, []).append(k)
     return [strips[k] for k in sorted(kept)]
+
+
+def _extent(st: _Strip, i: int) -> tuple[float, float]:
+    """The strip's extent (arc length, increasing) along line i, one of its bounds."""
+    return (st.s0, st.s1) if i == st.a else (min(st.t0, st.t1), max(st.t0, st.t1))
 
 
 # --- cuts --------------------------------------------------------------------------------
@@ -756,9 +762,6 @@ def _alike_across_white_lines(lines: list[_Line], strips: list[_Strip]) -> None:
     def along(st: _Strip, i: int) -> int:   # its direction along line i (one of its bounds)
         return st.direction if i == st.a else st.direction * (1 if st.t1 >= st.t0 else -1)
 
-    def span(st: _Strip, i: int) -> tuple[float, float]:
-        return (st.s0, st.s1) if i == st.a else (min(st.t0, st.t1), max(st.t0, st.t1))
-
     weak = {id(st) for st in strips if st.rule in ("road_edge", "none")
             and "virtual" not in (lines[st.a].kind, lines[st.b].kind)}
     changed = True
@@ -770,11 +773,11 @@ def _alike_across_white_lines(lines: list[_Line], strips: list[_Strip]) -> None:
             for i in (st.a, st.b):
                 if lines[i].kind != "line_thin" or lines[i].color != "white":
                     continue
-                lo, hi = span(st, i)
+                lo, hi = _extent(st, i)
                 for other in strips:
                     if other is st or id(other) in weak or other.direction == 0 or i not in (other.a, other.b):
                         continue
-                    olo, ohi = span(other, i)
+                    olo, ohi = _extent(other, i)
                     if min(hi, ohi) - max(lo, olo) < MIN_LANE_M:
                         continue
                     want = along(other, i)
@@ -855,9 +858,8 @@ def _turn_curve(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, count: int
     handles = corner_handles(p0, d0, p1, d1, TURN_HANDLE)
     if handles is None:
         return _hermite(p0, h0, p1, h1, count)
-    c0, c1 = p0 + handles[0] * d0, p1 - handles[1] * d1
-    t = np.linspace(0.0, 1.0, count)[1:-1, None]
-    return (1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * c0 + 3 * (1 - t) * t**2 * c1 + t**3 * p1
+    return bernstein(np.linspace(0.0, 1.0, count)[1:-1]) @ np.stack([p0, p0 + handles[0] * d0,
+                                                                      p1 - handles[1] * d1, p1])
 
 
 def _hermite(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, count: int = 8) -> np.ndarray:

@@ -375,14 +375,20 @@ def lane_line_f1(pairs: Sequence[tuple[MapVectors, MapVectors]], colors: tuple[s
                 found_t += _within(t_pts, p_lines)
         precision = found_p / n_p if n_p else None
         recall = found_t / n_t if n_t else None
-        f1 = (None if precision is None or recall is None else
-              2 * precision * recall / (precision + recall) if precision + recall else 0.0)
-        return {"precision": precision, "recall": recall, "f1": f1, "predicted_m": round(n_p * SPACING_M, 1),
-                "truth_m": round(n_t * SPACING_M, 1), "threshold_m": LINE_F1_M}
+        return {"precision": precision, "recall": recall, "f1": _f1(precision, recall),
+                "predicted_m": round(n_p * SPACING_M, 1), "truth_m": round(n_t * SPACING_M, 1),
+                "threshold_m": LINE_F1_M}
 
     out = score(lambda ln: True)
     out["by_color"] = {c: score(lambda ln, c=c: ln.color == c) for c in colors}
     return out
+
+
+def _f1(precision: float | None, recall: float | None) -> float | None:
+    """Their harmonic mean: None without one of them, 0 where both are 0."""
+    if precision is None or recall is None:
+        return None
+    return 2 * precision * recall / (precision + recall) if precision + recall else 0.0
 
 
 def _within(points: np.ndarray, lines: list[np.ndarray]) -> int:
@@ -560,8 +566,7 @@ def lane_graph_score(predicted: list[LaneCurve], truth: list[LaneCurve], region:
     t_hit, t_which = _near(t_pts, t_h, p_pts, p_h, p_idx, len(predicted))
     precision = float(p_hit.mean()) if len(p_hit) else None
     recall = float(t_hit.mean()) if len(t_hit) else None
-    f1 = (2 * precision * recall / (precision + recall) if precision is not None and recall is not None
-          and precision + recall > 0 else (0.0 if precision is not None and recall is not None else None))
+    f1 = _f1(precision, recall)
     blind = np.isin(t_idx, np.flatnonzero(_into_unseen_arms(truth, t_idx)))
     recall_seen = float(t_hit[~blind].mean()) if (~blind).any() else None
     # Matches: truth piece index -> predicted lane index.

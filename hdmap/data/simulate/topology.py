@@ -42,7 +42,7 @@ from scipy.spatial import cKDTree
 from shapely.ops import unary_union
 
 from hdmap.data.records import LaneSegment
-from hdmap.geometry.curves import corner_handles
+from hdmap.geometry.curves import bernstein, corner_handles
 
 if TYPE_CHECKING:
     from hdmap.data.simulate.world import World
@@ -291,7 +291,6 @@ def _curve(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.ndarray, n: in
 def _bernstein(n: int) -> np.ndarray:
     """(n, 4) cubic Bernstein weights at n parameters from 0 to 1, two of them close to the
     ends as well: the first and last pieces run along the lanes joined."""
-    t = np.unique(np.concatenate([np.linspace(0.0, 1.0, n - 2), [0.01, 0.99]]))[:, None]
-    out = np.hstack([(1 - t) ** 3, 3 * (1 - t) ** 2 * t, 3 * (1 - t) * t**2, t**3])
+    out = bernstein(np.unique(np.concatenate([np.linspace(0.0, 1.0, n - 2), [0.01, 0.99]])))
     out.setflags(write=False)
     return out
